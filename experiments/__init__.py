@@ -1,0 +1,1 @@
+"""Experiments stage: configs, sweeps, statistics, and figures."""

@@ -1,0 +1,43 @@
+"""Generate the interaction dataset: `python -m experiments.dataset --preset smoke --out PATH`."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+
+from mjx_sim import dataset
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.dataset",
+        description="Simulate the reach-and-enclose interaction grid and write one .npz file.")
+    parser.add_argument("--preset", choices=sorted(dataset.PRESETS), default="smoke",
+                        help="grid size: smoke (108 interactions, CPU minutes) or paper (46,656)")
+    parser.add_argument("--out", required=True, help="output .npz path")
+    parser.add_argument("--engine", choices=("auto", "mjx", "c"), default=None,
+                        help="physics engine (default: the preset's, 'auto' = mjx on GPU, c on CPU)")
+    parser.add_argument("--seed", type=int, default=None, help="placement-noise seed")
+    parser.add_argument("--batch-size", type=int, default=None, help="interactions per MJX call")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    args = parser.parse_args(argv)
+
+    cfg = dataset.PRESETS[args.preset]
+    overrides = {k: v for k, v in (("engine", args.engine), ("seed", args.seed),
+                                   ("batch_size", args.batch_size)) if v is not None}
+    try:
+        cfg = dataclasses.replace(cfg, **overrides)
+    except ValueError as e:
+        parser.error(str(e))
+    t0 = time.perf_counter()
+    data = dataset.generate(dataset.StageConfigs(dataset=cfg), progress=not args.no_progress)
+    checksum = dataset.save(data, args.out)
+    print(f"wrote {args.out} ({len(data)} interactions, sha256 {checksum[:12]}) "
+          f"in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

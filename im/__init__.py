@@ -1,0 +1,1 @@
+"""Intrinsic-motivation stage: forward models, learning progress, and the exploration scan."""

@@ -1,0 +1,1 @@
+"""Latent stage: encoders, clustering, and region construction over simulated states."""

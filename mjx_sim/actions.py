@@ -1,0 +1,98 @@
+"""The parameterised "reach and enclose" action.
+
+Our reading of the paper's Fig. 2 (the figure itself is not available): the tool point moves on a
+vertical semicircle of radius r_path in the plane that contains the object's vertical axis and the
+horizontal direction u = (cos phi_path, sin phi_path, 0). It starts at height z_low + r_path,
+displaced by r_path along +u, passes its lowest point (height z_low, the fixed clearance above the
+table) on the object's axis halfway through, and ends at the start height displaced by -u. The hand
+thus approaches the object moving along -u: phi_path is the approach direction, and whatever is
+grasped is carried up the far side of the arc. The gripper keeps a fixed orientation during the
+action: fingers pointing along -u pitched down by `pitch`, fingers closing horizontally across u.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+GRIPPER_STATES = ("closed", "half_open", "open")
+
+
+@dataclasses.dataclass(frozen=True)
+class ActionConfig:
+    """Action space and timing.
+
+    r_path_range: semicircle radius (m), the paper's [26, 31] cm.
+    z_low: height of the tool point above the table at the lowest point (m).
+    pitch_deg: downward tilt of the fingers from horizontal.
+    move_time: duration of the semicircle (s); the arc parameter follows a minimum-jerk profile.
+    settle_time: time after the move before the final pose is read (s).
+    control_dt: controller period (s); targets and the grasp reflex update at this rate.
+    """
+
+    r_path_range: tuple[float, float] = (0.26, 0.31)
+    z_low: float = 0.05
+    pitch_deg: float = 45.0
+    move_time: float = 1.4
+    settle_time: float = 0.3
+    control_dt: float = 0.02
+
+    def __post_init__(self):
+        lo, hi = self.r_path_range
+        if not 0 < lo <= hi:
+            raise ValueError(f"r_path_range must satisfy 0 < lo <= hi, got {self.r_path_range}")
+        if self.move_time <= 0 or self.settle_time < 0 or self.control_dt <= 0:
+            raise ValueError("move_time and control_dt must be > 0 and settle_time >= 0")
+
+    @property
+    def n_move_ticks(self) -> int:
+        return int(round(self.move_time / self.control_dt))
+
+    @property
+    def n_ticks(self) -> int:
+        return self.n_move_ticks + int(round(self.settle_time / self.control_dt))
+
+
+def action_vector(r_path, phi_path, gripper_state):
+    """A = (r_path, phi_path, closed, half_open, open) with a one-hot gripper state index."""
+    r_path = np.asarray(r_path, np.float32)
+    one_hot = np.eye(len(GRIPPER_STATES), dtype=np.float32)[np.asarray(gripper_state)]
+    return np.concatenate([r_path[..., None], np.asarray(phi_path, np.float32)[..., None], one_hot],
+                          axis=-1)
+
+
+def min_jerk(s):
+    """Minimum-jerk time scaling on [0, 1]: zero velocity and acceleration at both ends."""
+    s = jnp.clip(s, 0.0, 1.0)
+    return s**3 * (10.0 - 15.0 * s + 6.0 * s**2)
+
+
+def semicircle(center_xy, r_path, phi_path, theta, z_low):
+    """Tool point on the semicircle at arc angle theta in [0, pi] (0 start, pi/2 lowest, pi end)."""
+    u = jnp.array([jnp.cos(phi_path), jnp.sin(phi_path), 0.0])
+    centre = jnp.array([center_xy[0], center_xy[1], z_low + r_path])
+    return centre + r_path * jnp.cos(theta) * u - jnp.array([0.0, 0.0, r_path]) * jnp.sin(theta)
+
+
+def tool_rotation(phi_path, pitch):
+    """World rotation of the tool frame: z = finger direction, x = closing axis (horizontal)."""
+    u = jnp.array([jnp.cos(phi_path), jnp.sin(phi_path), 0.0])
+    z_axis = -jnp.cos(pitch) * u - jnp.sin(pitch) * jnp.array([0.0, 0.0, 1.0])
+    x_axis = jnp.array([-jnp.sin(phi_path), jnp.cos(phi_path), 0.0])
+    y_axis = jnp.cross(z_axis, x_axis)
+    return jnp.stack([x_axis, y_axis, z_axis], axis=1)
+
+
+def tool_path(cfg: ActionConfig, center_xy, r_path, phi_path):
+    """Tool positions [n_ticks + 1, 3] and rotations [n_ticks + 1, 3, 3] at t = 0 and at the end of
+    each control tick. During the settle ticks the tool holds the end of the arc.
+    """
+    ticks = jnp.arange(cfg.n_ticks + 1) * cfg.control_dt
+    theta = jnp.pi * min_jerk(ticks / cfg.move_time)
+    pos = jax.vmap(lambda th: semicircle(center_xy, r_path, phi_path, th, cfg.z_low))(theta)
+    rot = jnp.broadcast_to(tool_rotation(phi_path, jnp.deg2rad(cfg.pitch_deg)), (cfg.n_ticks + 1, 3, 3))
+    return pos, rot
+

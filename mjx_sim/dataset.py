@@ -1,0 +1,326 @@
+"""The interaction dataset: the grid, generation with either engine, and a pickle-free file format.
+
+Interactions are a full grid per object type and gripper state: object values (cup yaw, cylinder or
+sphere radius) x path radii x approach directions. Depth images are stored once per distinct object
+(type, value), with an index per interaction.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import platform
+import time
+from importlib import metadata
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from mjx_sim import actions, camera, rollout, scene
+
+FORMAT_VERSION = 1
+ARRAY_FIELDS = ("object_type", "object_index", "object_param", "image_index", "action", "outcome",
+                "lifted", "valid", "touched", "noise", "ik_error", "images")
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetConfig:
+    """The interaction grid and how it is generated.
+
+    n_object_values: cup yaws / cylinder radii / sphere radii per object type.
+    n_path_radii, n_directions: r_path values over ActionConfig.r_path_range, phi_path values
+      over [0, 2 pi). The paper's 5,184 per type and gripper state is 12 x 12 x 36.
+    noise_xy: standard deviation of the object's placement perturbation (m), per interaction.
+    noise_yaw: standard deviation of the object's yaw perturbation (rad).
+    engine: "mjx" (jax.jit + vmap), "c" (C MuJoCo on a thread pool) or "auto" (mjx on an
+      accelerator, c on CPU, where C MuJoCo is 10-25x faster than MJX).
+    batch_size: interactions per MJX call (bounded by device memory).
+    """
+
+    object_types: tuple[str, ...] = scene.OBJECT_TYPES
+    gripper_states: tuple[str, ...] = actions.GRIPPER_STATES
+    n_object_values: int = 12
+    n_path_radii: int = 12
+    n_directions: int = 36
+    noise_xy: float = 0.005
+    noise_yaw: float = 0.02
+    seed: int = 0
+    engine: str = "auto"
+    batch_size: int = 16384
+
+    def __post_init__(self):
+        for name in ("n_object_values", "n_path_radii", "n_directions", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"DatasetConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.engine not in ("auto", "mjx", "c"):
+            raise ValueError(f"engine must be 'auto', 'mjx' or 'c', got {self.engine!r}")
+        for t in self.object_types:
+            if t not in scene.OBJECT_TYPES:
+                raise ValueError(f"unknown object type {t!r}; expected from {scene.OBJECT_TYPES}")
+        for g in self.gripper_states:
+            if g not in actions.GRIPPER_STATES:
+                raise ValueError(f"unknown gripper state {g!r}; expected {actions.GRIPPER_STATES}")
+        if self.noise_xy < 0 or self.noise_yaw < 0:
+            raise ValueError("noise standard deviations must be >= 0")
+
+    @property
+    def n_interactions(self) -> int:
+        per = self.n_object_values * self.n_path_radii * self.n_directions
+        return len(self.object_types) * len(self.gripper_states) * per
+
+
+PRESETS = {
+    "smoke": DatasetConfig(n_object_values=2, n_path_radii=2, n_directions=4, batch_size=256),
+    "paper": DatasetConfig(),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class StageConfigs:
+    """The configs of every simulation stage, recorded in the file's metadata."""
+
+    dataset: DatasetConfig = DatasetConfig()
+    scene: scene.SceneConfig = scene.SceneConfig()
+    action: actions.ActionConfig = actions.ActionConfig()
+    rollout: rollout.RolloutConfig = rollout.RolloutConfig()
+    camera: camera.CameraConfig = camera.CameraConfig()
+
+
+@dataclasses.dataclass(frozen=True)
+class Dataset:
+    """Named arrays, one row per interaction, plus the distinct objects' depth images.
+
+    object_type: index into metadata["object_types"]; object_index: value index within the type;
+    object_param: cup yaw (rad) or radius (m); images[image_index[i]] is interaction i's depth
+    image (m, z-depth); action [N, 5] = (r_path, phi_path, closed, half_open, open); outcome [N, 5]
+    = (dx, dy, dz, sin dyaw, cos dyaw); lifted, valid, touched (the reflex fired): bool; noise
+    [N, 3] = placement perturbation (dx, dy, dyaw); ik_error: worst IK residual on the path (m).
+    """
+
+    object_type: np.ndarray
+    object_index: np.ndarray
+    object_param: np.ndarray
+    image_index: np.ndarray
+    action: np.ndarray
+    outcome: np.ndarray
+    lifted: np.ndarray
+    valid: np.ndarray
+    touched: np.ndarray
+    noise: np.ndarray
+    ik_error: np.ndarray
+    images: np.ndarray
+    metadata: dict
+
+    def __len__(self) -> int:
+        return len(self.action)
+
+    @property
+    def gripper(self) -> np.ndarray:
+        return np.argmax(self.action[:, 2:5], axis=1)
+
+
+def grid(cfg: DatasetConfig):
+    """Per-interaction grid coordinates (type, value index, gripper, path radius, direction)."""
+    t, g, v, r, p = np.meshgrid(
+        [scene.OBJECT_TYPES.index(x) for x in cfg.object_types],
+        [actions.GRIPPER_STATES.index(x) for x in cfg.gripper_states],
+        np.arange(cfg.n_object_values), np.arange(cfg.n_path_radii), np.arange(cfg.n_directions),
+        indexing="ij")
+    return [a.reshape(-1) for a in (t, g, v, r, p)]
+
+
+def _package_versions() -> dict:
+    out = {"python": platform.python_version()}
+    for pkg in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def _resolve_engine(engine: str) -> str:
+    if engine == "auto":
+        return "c" if jax.default_backend() == "cpu" else "mjx"
+    return engine
+
+
+def object_models(configs: StageConfigs, object_type: str, values: np.ndarray):
+    """Compiled models for one object type: one per radius (cylinder, sphere) or one (cup)."""
+    if object_type == "cup":
+        return [mujoco.MjModel.from_xml_string(scene.scene_xml(configs.scene, "cup"))]
+    return [mujoco.MjModel.from_xml_string(scene.scene_xml(configs.scene, object_type, r))
+            for r in values]
+
+
+def render_objects(configs: StageConfigs, object_type: str, values: np.ndarray,
+                   models: list[mujoco.MjModel]) -> np.ndarray:
+    """Depth images [n_values, H, W] of each distinct object at its nominal pose."""
+    render = jax.jit(camera.make_depth_renderer(models[0], configs.camera))
+    images = []
+    for i, value in enumerate(values):
+        m = models[0] if object_type == "cup" else models[i]
+        d = mujoco.MjData(m)
+        qadr = m.joint("object").qposadr[0]
+        if object_type == "cup":
+            d.qpos[qadr + 3:qadr + 7] = np.asarray(rollout.yaw_quat(value))
+        mujoco.mj_forward(m, d)
+        images.append(np.asarray(render(d.geom_xpos, d.geom_xmat, m.geom_size)))
+    return np.stack(images).astype(np.float32)
+
+
+def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset:
+    """Simulate the whole grid. Invalid interactions are kept, flagged, and reported."""
+    from tqdm.auto import tqdm
+
+    cfg = configs.dataset
+    engine_name = _resolve_engine(cfg.engine)
+    t_type, t_grip, t_val, t_r, t_phi = grid(cfg)
+    n = len(t_type)
+    rng = np.random.default_rng(cfg.seed)
+    noise = np.concatenate([rng.normal(0.0, cfg.noise_xy, (n, 2)),
+                            rng.normal(0.0, cfg.noise_yaw, (n, 1))], axis=1).astype(np.float32)
+    r_values = np.linspace(*configs.action.r_path_range, cfg.n_path_radii)
+    phi_values = np.arange(cfg.n_directions) * (2 * np.pi / cfg.n_directions)
+    r_path, phi_path = r_values[t_r], phi_values[t_phi]
+    planner = jax.jit(jax.vmap(rollout.make_planner(configs.scene, configs.action)))
+
+    params = np.zeros(n, np.float32)
+    qpos0, qpos1 = np.zeros((n, 7), np.float64), np.zeros((n, 7), np.float64)
+    touched, speed, spin = np.zeros(n, bool), np.zeros(n), np.zeros(n)
+    ik_error = np.zeros(n, np.float32)
+    images, image_index = [], np.zeros(n, np.int32)
+    timings = {"models": 0.0, "render": 0.0, "plan": 0.0, "simulate": 0.0}
+    bar = tqdm(total=n, desc=f"simulate ({engine_name})", disable=not progress, unit="int")
+    for type_id in sorted(set(t_type.tolist())):
+        object_type = scene.OBJECT_TYPES[type_id]
+        t0 = time.perf_counter()
+        values = scene.object_size_values(configs.scene.objects, object_type, cfg.n_object_values)
+        models = object_models(configs, object_type, values)
+        engine = (rollout.make_mjx_engine(models, configs.scene, configs.action)
+                  if engine_name == "mjx" else
+                  rollout.make_c_engine(models, configs.scene, configs.action))
+        timings["models"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        image_base = sum(len(x) for x in images)
+        images.append(render_objects(configs, object_type, values, models))
+        timings["render"] += time.perf_counter() - t0
+        rows = np.flatnonzero(t_type == type_id)
+        for start in range(0, len(rows), cfg.batch_size):
+            idx = rows[start:start + cfg.batch_size]
+            params[idx] = values[t_val[idx]]
+            image_index[idx] = image_base + t_val[idx]
+            radius = (np.full(len(idx), configs.scene.objects.cup_radius) if object_type == "cup"
+                      else values[t_val[idx]])
+            yaw = (values[t_val[idx]] if object_type == "cup" else 0.0) + noise[idx, 2]
+            variant = np.zeros(len(idx), np.int32) if object_type == "cup" else t_val[idx]
+            t0 = time.perf_counter()
+            plan = planner(jnp.asarray(variant), jnp.full(len(idx), type_id),
+                           jnp.asarray(radius, jnp.float32), jnp.asarray(yaw, jnp.float32),
+                           jnp.asarray(noise[idx, :2]), jnp.asarray(r_path[idx], jnp.float32),
+                           jnp.asarray(phi_path[idx], jnp.float32), jnp.asarray(t_grip[idx]))
+            jax.block_until_ready(plan)
+            timings["plan"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            res = jax.tree.map(np.asarray, engine(plan))
+            timings["simulate"] += time.perf_counter() - t0
+            qpos0[idx], qpos1[idx] = res.object_qpos0, res.object_qpos
+            touched[idx], speed[idx], spin[idx] = res.touched, res.max_speed, res.max_spin
+            ik_error[idx] = np.asarray(plan.ik_error)
+            bar.update(len(idx))
+    bar.close()
+
+    result = rollout.Result(object_qpos0=qpos0, object_qpos=qpos1, touched=touched,
+                            max_speed=speed, max_spin=spin)
+    outcome, lifted, valid = rollout.outcomes(result, configs.rollout)
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "object_types": list(scene.OBJECT_TYPES),
+        "gripper_states": list(actions.GRIPPER_STATES),
+        "engine": engine_name,
+        "device": str(jax.devices()[0].device_kind),
+        "configs": dataclasses.asdict(configs),
+        "seed": cfg.seed,
+        "versions": _package_versions(),
+        "timings_s": timings,
+        "n_steps_per_interaction": configs.action.n_ticks
+        * int(round(configs.action.control_dt / configs.scene.timestep)),
+    }
+    data = Dataset(object_type=t_type.astype(np.int8), object_index=t_val.astype(np.int16),
+                   object_param=params, image_index=image_index,
+                   action=actions.action_vector(r_path, phi_path, t_grip),
+                   outcome=outcome, lifted=lifted, valid=valid, touched=touched, noise=noise,
+                   ik_error=ik_error, images=np.concatenate(images), metadata=meta)
+    if log:
+        log(summary(data))
+    return data
+
+
+def summary(data: Dataset) -> str:
+    """Lifted fraction per object type x gripper state, invalid count, stage times."""
+    meta = data.metadata
+    lines = [f"{len(data)} interactions, engine {meta['engine']} on {meta['device']}",
+             "lifted fraction (valid interactions):",
+             "  " + "".join(f"{g:>11}" for g in meta["gripper_states"])]
+    for t, name in enumerate(meta["object_types"]):
+        row = []
+        for g in range(len(meta["gripper_states"])):
+            sel = (data.object_type == t) & (data.gripper == g) & data.valid
+            row.append(f"{data.lifted[sel].mean():11.3f}" if sel.any() else f"{'-':>11}")
+        lines.append(f"  {name:<9}" + "".join(row))
+    n_bad = int((~data.valid).sum())
+    lines.append(f"invalid: {n_bad} of {len(data)}"
+                 + (f" (first rows: {np.flatnonzero(~data.valid)[:10].tolist()})" if n_bad else ""))
+    lines.append("max IK residual: %.2e m" % float(data.ik_error.max()))
+    lines.append("time per stage (s): " + ", ".join(
+        f"{k} {v:.2f}" for k, v in meta["timings_s"].items()))
+    return "\n".join(lines)
+
+
+def _checksum(arrays: dict) -> str:
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(name.encode())
+        h.update(str(a.dtype).encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def save(data: Dataset, path: str) -> str:
+    """Write one .npz (no pickles) atomically: a temporary file, then a rename."""
+    arrays = {k: getattr(data, k) for k in ARRAY_FIELDS}
+    meta = dict(data.metadata, checksum=_checksum(arrays))
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, metadata=np.array(json.dumps(meta)), **arrays)
+    os.replace(tmp, path)
+    return meta["checksum"]
+
+
+class DatasetError(ValueError):
+    """A dataset file that is missing, truncated, tampered with, or from another version."""
+
+
+def load(path: str) -> Dataset:
+    """Read a file written by `save`, verifying its format version and checksum."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            meta = json.loads(str(f["metadata"]))
+            arrays = {k: f[k] for k in ARRAY_FIELDS}
+    except FileNotFoundError:
+        raise DatasetError(f"no dataset file at {path}") from None
+    except (OSError, ValueError, KeyError) as e:
+        raise DatasetError(f"{path} is not a readable dataset file ({e})") from None
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise DatasetError(f"{path} has format version {meta.get('format_version')}, "
+                           f"this code reads version {FORMAT_VERSION}")
+    if _checksum(arrays) != meta.get("checksum"):
+        raise DatasetError(f"{path}: checksum mismatch (file modified or corrupted)")
+    return Dataset(**arrays, metadata=meta)

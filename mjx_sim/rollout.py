@@ -1,0 +1,235 @@
+"""Rolling out interactions: the shared plan, the MJX engine (jit + vmap + scan) and the C engine.
+
+Both engines run the same control law on the same MJCF: every `control_dt` the arm's position
+actuators get the next inverse-kinematics joint target, and the fingers are driven to the gripper
+state's opening until the gripper touches the object, after which (a latched reflex) they are driven
+closed with limited force. Contact is checked at the end of each control tick, from the contacts
+the last physics step found.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import os
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from mjx_sim import actions, kinematics, scene
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+    """Outcome bookkeeping and validity checks.
+
+    lift_height: an object counts as lifted when it ends this much higher than it started (m).
+    max_speed: a faster object (m/s) at any tick end marks an explosion; the hand moves < 1 m/s.
+    max_spin: likewise for the object's angular speed (rad/s); thin cylinders roll at ~30.
+    max_travel: an object further than this from where it started is invalid (m).
+    min_height: an object whose frame ends below this height fell through the table (m).
+    """
+
+    lift_height: float = 0.05
+    max_speed: float = 5.0
+    max_spin: float = 300.0
+    max_travel: float = 1.5
+    min_height: float = -0.01
+
+
+@struct.dataclass
+class Plan:
+    """Everything an engine needs for a batch of interactions (leading axis = interaction)."""
+
+    variant: jax.Array  # int32 index of the object size variant (model)
+    qpos0: jax.Array  # [nq] initial state: arm on the path start, fingers open, object placed
+    arm_targets: jax.Array  # [n_ticks, 6] joint targets, one per control tick
+    finger_open: jax.Array  # opening of the gripper state (half gap, m)
+    ik_error: jax.Array  # worst IK pose residual along the path (m)
+
+
+@struct.dataclass
+class Result:
+    """What an engine returns per interaction."""
+
+    object_qpos0: jax.Array  # [7] object pose before the action
+    object_qpos: jax.Array  # [7] object pose at the end
+    touched: jax.Array  # bool: the reflex fired
+    max_speed: jax.Array  # largest object speed (m/s) seen at a tick end
+    max_spin: jax.Array  # largest object angular speed (rad/s) seen at a tick end
+
+
+def yaw_quat(yaw):
+    return jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)], axis=-1)
+
+
+def make_planner(scene_cfg: scene.SceneConfig, action_cfg: actions.ActionConfig,
+                 ik_cfg: kinematics.IKConfig = kinematics.IKConfig()):
+    """Returns plan(variant, object_type, radius, yaw, noise_xy, r_path, phi_path, gripper) -> Plan.
+
+    One interaction's arguments; vmap it for a batch. `radius` sets the object's resting height,
+    `yaw` its orientation, `noise_xy` the placement perturbation ("simulation noise"). The
+    semicircle is centred on the nominal object position, so noise misaligns hand and object.
+    """
+    solve = kinematics.make_ik_solver(scene_cfg.base_pos, scene_cfg.gripper.tcp_offset, ik_cfg)
+    half_gaps = jnp.asarray(scene_cfg.gripper.half_gaps, jnp.float32)
+    centre = jnp.asarray(scene_cfg.object_xy, jnp.float32)
+    objects = scene_cfg.objects
+
+    def plan(variant, object_type, radius, yaw, noise_xy, r_path, phi_path, gripper):
+        pos, rot = actions.tool_path(action_cfg, centre, r_path, phi_path)
+        qs, errs = solve(pos, rot)
+        rest_z = jnp.where(object_type == scene.OBJECT_TYPES.index("sphere"), radius,
+                           jnp.where(object_type == 0, objects.cup_height, objects.cylinder_height)
+                           / 2)
+        obj = jnp.concatenate([centre + noise_xy, rest_z[None], yaw_quat(yaw)])
+        g = half_gaps[gripper]
+        qpos0 = jnp.concatenate([qs[0], jnp.stack([g, g]), obj])
+        return Plan(variant=jnp.asarray(variant, jnp.int32), qpos0=qpos0, arm_targets=qs[1:],
+                    finger_open=g, ik_error=errs.max())
+
+    return plan
+
+
+def contact_pair_mask(mj_model: mujoco.MjModel, geom_pairs: np.ndarray) -> np.ndarray:
+    """True where a (geom1, geom2) pair is gripper-vs-object (gripper geoms live in group 2)."""
+    obj = mj_model.body("object").id
+    is_hand = mj_model.geom_group[geom_pairs] == 2
+    is_obj = mj_model.geom_bodyid[geom_pairs] == obj
+    return (is_hand[:, 0] & is_obj[:, 1]) | (is_hand[:, 1] & is_obj[:, 0])
+
+
+def _stack_varying(models: list[mjx.Model]):
+    """Stack the leaves that differ between size variants; share the rest."""
+    leaves = [jax.tree.leaves(m) for m in models]
+    treedef = jax.tree.structure(models[0])
+    varying = [
+        any(not np.array_equal(np.asarray(ls[i]), np.asarray(leaves[0][i])) for ls in leaves[1:])
+        for i in range(len(leaves[0]))
+    ]
+    stacked = [jnp.stack([jnp.asarray(ls[i]) for ls in leaves]) if v else leaves[0][i]
+               for i, v in enumerate(varying)]
+    return treedef, stacked, varying
+
+
+def _object_dofs(mj_model: mujoco.MjModel):
+    jnt = mj_model.joint("object")
+    return int(jnt.qposadr[0]), int(jnt.dofadr[0])
+
+
+def make_mjx_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
+                    action_cfg: actions.ActionConfig):
+    """Returns run(plan: Plan batch) -> Result batch, jitted, vmapped over interactions.
+
+    `variants` are the compiled models of one object type (one per size); they must share their
+    structure. Fields that differ (sizes, masses, inertias, bounding radii) are gathered per
+    interaction, so mass and inertia stay right for every size (see shared/notes/mjx.md).
+    """
+    mx = [mjx.put_model(m) for m in variants]
+    treedef, stacked, varying = _stack_varying(mx)
+    substeps = int(round(action_cfg.control_dt / scene_cfg.timestep))
+    close = scene_cfg.gripper.close_target
+    qadr, vadr = _object_dofs(variants[0])
+    d_probe = jax.jit(mjx.forward)(mx[0], mjx.make_data(mx[0]))  # fills the static pair list
+    pair_mask = jnp.asarray(contact_pair_mask(variants[0], np.asarray(d_probe._impl.contact.geom)))
+
+    def model_of(variant):
+        return jax.tree.unflatten(
+            treedef, [x[variant] if v else x for x, v in zip(stacked, varying, strict=True)])
+
+    def run_one(p: Plan) -> Result:
+        m = model_of(p.variant)
+        d = mjx.make_data(m).replace(qpos=p.qpos0)
+        d = d.replace(ctrl=jnp.concatenate([p.qpos0[:6], jnp.stack([p.finger_open] * 2)]))
+        d = mjx.forward(m, d)
+
+        def tick(carry, target):
+            d, touched, vmax = carry
+            finger = jnp.where(touched, close, p.finger_open)
+            d = d.replace(ctrl=jnp.concatenate([target, jnp.stack([finger, finger])]))
+            d = jax.lax.fori_loop(0, substeps, lambda _, d: mjx.step(m, d), d)
+            c = d._impl.contact
+            touched = touched | jnp.any(pair_mask & (c.dist < 0))
+            v = d.qvel[vadr:vadr + 6]
+            vmax = jnp.maximum(vmax, jnp.stack([jnp.linalg.norm(v[:3]), jnp.linalg.norm(v[3:])]))
+            return (d, touched, vmax), None
+
+        init = (d, jnp.array(False), jnp.zeros(2, d.qvel.dtype))
+        (d, touched, vmax), _ = jax.lax.scan(tick, init, p.arm_targets)
+        return Result(object_qpos0=p.qpos0[qadr:qadr + 7], object_qpos=d.qpos[qadr:qadr + 7],
+                      touched=touched, max_speed=vmax[0], max_spin=vmax[1])
+
+    return jax.jit(jax.vmap(run_one))
+
+
+def make_c_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
+                  action_cfg: actions.ActionConfig, threads: int | None = None):
+    """The same control law in C MuJoCo, one interaction per task on a thread pool.
+
+    mj_step releases the GIL, so threads scale over cores. Returns run(plan) -> Result (numpy).
+    """
+    substeps = int(round(action_cfg.control_dt / scene_cfg.timestep))
+    close = scene_cfg.gripper.close_target
+    qadr, vadr = _object_dofs(variants[0])
+    threads = threads or os.cpu_count() or 1
+
+    def run_one(m: mujoco.MjModel, qpos0, targets, finger_open):
+        d = mujoco.MjData(m)
+        d.qpos[:] = qpos0
+        d.ctrl[:] = np.concatenate([qpos0[:6], [finger_open] * 2])
+        mujoco.mj_forward(m, d)
+        touched, vmax = False, np.zeros(2)
+        for target in targets:
+            finger = close if touched else finger_open
+            d.ctrl[:6] = target
+            d.ctrl[6:8] = finger
+            mujoco.mj_step(m, d, nstep=substeps)
+            if not touched and d.ncon:
+                geom = d.contact.geom[: d.ncon]
+                hit = contact_pair_mask(m, geom) & (d.contact.dist[: d.ncon] < 0)
+                touched = bool(hit.any())
+            v = d.qvel[vadr:vadr + 6]
+            vmax = np.maximum(vmax, [np.linalg.norm(v[:3]), np.linalg.norm(v[3:])])
+        return d.qpos[qadr:qadr + 7].copy(), touched, vmax
+
+    def run(p: Plan) -> Result:
+        p = jax.tree.map(np.asarray, p)
+        n = len(p.variant)
+        with concurrent.futures.ThreadPoolExecutor(threads) as pool:
+            out = list(pool.map(
+                lambda i: run_one(variants[int(p.variant[i])], p.qpos0[i].astype(np.float64),
+                                  p.arm_targets[i].astype(np.float64), float(p.finger_open[i])),
+                range(n)))
+        return Result(object_qpos0=p.qpos0[:, qadr:qadr + 7],
+                      object_qpos=np.stack([o[0] for o in out]),
+                      touched=np.array([o[1] for o in out]),
+                      max_speed=np.array([o[2][0] for o in out]),
+                      max_spin=np.array([o[2][1] for o in out]))
+
+    return run
+
+
+def quat_yaw(q):
+    """Yaw (rotation about world z) of a wxyz quaternion."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def outcomes(result: Result, cfg: RolloutConfig = RolloutConfig()):
+    """Outcome O = (dx, dy, dz, sin dyaw, cos dyaw), lifted and valid flags (numpy)."""
+    q0 = np.asarray(result.object_qpos0, np.float64)
+    q1 = np.asarray(result.object_qpos, np.float64)
+    delta = q1[:, :3] - q0[:, :3]
+    dyaw = quat_yaw(q1[:, 3:]) - quat_yaw(q0[:, 3:])
+    outcome = np.concatenate([delta, np.sin(dyaw)[:, None], np.cos(dyaw)[:, None]], axis=1)
+    speed, spin = np.asarray(result.max_speed), np.asarray(result.max_spin)
+    finite = np.isfinite(q1).all(axis=1) & np.isfinite(speed) & np.isfinite(spin)
+    valid = (finite & (speed < cfg.max_speed) & (spin < cfg.max_spin)
+             & (q1[:, 2] > cfg.min_height)
+             & (np.linalg.norm(np.nan_to_num(delta, nan=1e9), axis=1) < cfg.max_travel))
+    lifted = valid & (delta[:, 2] > cfg.lift_height)
+    return outcome.astype(np.float32), lifted, valid

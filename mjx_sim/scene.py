@@ -1,0 +1,233 @@
+"""The table-top scene as MJCF: a table, a UR10 arm with a two-finger gripper, and one object.
+
+Collision design (MJX's JAX engine computes every candidate pair every step, and has no
+cylinder-box pair): only the gripper (capsules) and the object collide with each other, and the
+object with the table plane. Arm links are visual only. Geom groups: 0 = table and object (what the
+depth camera sees), 1 = arm visuals, 2 = gripper collision geoms.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from mjx_sim.kinematics import UR10_DH_A, UR10_DH_ALPHA, UR10_DH_D
+
+OBJECT_TYPES = ("cup", "cylinder", "sphere")
+
+# contype/conaffinity bits: the table touches objects, the gripper touches objects, nothing else.
+_TABLE_BIT, _OBJECT_BIT, _HAND_BIT = 1, 2, 4
+
+# UR10 link masses (kg) from Universal Robots' URDF, and rough link radii for visuals and inertia.
+_UR10_MASS = (7.778, 12.93, 3.87, 1.96, 1.96, 0.202)
+_UR10_RADIUS = (0.075, 0.06, 0.05, 0.045, 0.045, 0.045)
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectConfig:
+    """Object geometry from the paper (metres) and material.
+
+    The cup's handle is a vertical capsule whose outer surface is `cup_handle_outer` from the cup's
+    axis, `cup_handle_length` long, joined to the body by two horizontal capsules.
+    """
+
+    cup_radius: float = 0.075
+    cup_height: float = 0.15
+    cup_handle_outer: float = 0.125
+    cup_handle_length: float = 0.10
+    cup_handle_radius: float = 0.01
+    cylinder_height: float = 0.15
+    cylinder_radius_range: tuple[float, float] = (0.015, 0.075)
+    sphere_radius_range: tuple[float, float] = (0.03, 0.075)
+    density: float = 250.0
+    friction: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class GripperConfig:
+    """Two parallel fingers, each two capsules, closing along the tool x axis.
+
+    half_gaps: distance from the tool axis to each finger's inner surface for the closed,
+    half-open and open states (m). On contact with the object the fingers are driven to
+    `close_target` with at most `max_force` newtons each.
+    """
+
+    finger_length: float = 0.10
+    finger_radius: float = 0.008
+    finger_spread: float = 0.015
+    palm_offset: float = 0.03
+    palm_radius: float = 0.015
+    tcp_inset: float = 0.02
+    half_gaps: tuple[float, float, float] = (0.0, 0.05, 0.10)
+    close_target: float = -0.02
+    kp: float = 1000.0
+    max_force: float = 20.0
+    finger_mass: float = 0.1
+
+    @property
+    def tcp_offset(self) -> np.ndarray:
+        """Tool centre point in the flange frame: between the fingers, `tcp_inset` from the tips."""
+        return np.array([0.0, 0.0, self.palm_offset + self.finger_length - self.tcp_inset])
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneConfig:
+    """Physics options and layout.
+
+    Solver settings follow shared/notes/mjx.md (stable grasps in both engines): Newton,
+    implicitfast, pyramidal cone, impratio 1, few iterations.
+    """
+
+    object_xy: tuple[float, float] = (0.65, 0.0)
+    base_pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    timestep: float = 0.005
+    iterations: int = 4
+    ls_iterations: int = 8
+    arm_kp: tuple[float, ...] = (20000.0, 20000.0, 10000.0, 2000.0, 2000.0, 2000.0)
+    arm_armature: tuple[float, ...] = (1.0, 1.0, 0.5, 0.2, 0.2, 0.2)
+    objects: ObjectConfig = ObjectConfig()
+    gripper: GripperConfig = GripperConfig()
+
+
+def _fmt(v) -> str:
+    return " ".join(f"{float(x):.9g}" for x in np.atleast_1d(v))
+
+
+def _quat_rx(alpha: float) -> np.ndarray:
+    return np.array([np.cos(alpha / 2), np.sin(alpha / 2), 0.0, 0.0])
+
+
+def _link_inertial(i: int, seg: np.ndarray) -> str:
+    """Point the COM at the middle of the link segment; inertia of a rod of the link's size."""
+    mass, radius = _UR10_MASS[i], _UR10_RADIUS[i]
+    length = max(float(np.linalg.norm(seg)), 2 * radius)
+    i_axial = 0.5 * mass * radius**2
+    i_perp = mass * (3 * radius**2 + length**2) / 12
+    return (f'<inertial pos="{_fmt(seg / 2)}" mass="{mass}" '
+            f'diaginertia="{_fmt([i_perp, i_perp, i_axial])}"/>')
+
+
+def _gripper_xml(g: GripperConfig) -> str:
+    h = g.half_gaps[-1] + g.finger_radius
+    hand = (f'contype="{_HAND_BIT}" conaffinity="{_OBJECT_BIT}" group="2" condim="3" '
+            f'friction="1 0.005 0.0001" rgba=".2 .2 .25 1"')
+    fingers = []
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        x = sign * g.finger_radius
+        caps = "".join(
+            f'<geom name="finger_{side}_{k}" type="capsule" size="{g.finger_radius}" '
+            f'fromto="{_fmt([x, s, 0.0, x, s, g.finger_length])}" mass="{g.finger_mass / 2}" {hand}/>'
+            for k, s in enumerate((-g.finger_spread, g.finger_spread))
+        )
+        fingers.append(
+            f'<body name="finger_{side}" pos="0 0 {g.palm_offset}" gravcomp="1">'
+            f'<joint name="finger_{side}" type="slide" axis="{_fmt([sign, 0, 0])}" '
+            f'range="0 {g.half_gaps[-1] + 0.005}" damping="5" armature="0.01"/>{caps}</body>'
+        )
+    return (
+        f'<geom name="palm" type="capsule" size="{g.palm_radius}" '
+        f'fromto="{_fmt([-h, 0, g.palm_offset - g.palm_radius, h, 0, g.palm_offset - g.palm_radius])}"'
+        f' mass="0.5" {hand}/>'
+        f'<site name="tcp" pos="{_fmt(g.tcp_offset)}" size="0.005" rgba="1 0 0 1"/>'
+        + "".join(fingers)
+    )
+
+
+def _arm_xml(cfg: SceneConfig) -> str:
+    """Nested DH bodies: body i turns about its own z axis (joint i); the next body sits at the
+    DH offset (a_i, 0, d_i) rotated by Rx(alpha_i), so body frames equal the DH frames."""
+    inner = _gripper_xml(cfg.gripper)
+    for i in reversed(range(6)):
+        seg = np.array([UR10_DH_A[i], 0.0, UR10_DH_D[i]])
+        name = "flange" if i == 5 else f"link{i + 2}"
+        child = (f'<body name="{name}" pos="{_fmt(seg)}" quat="{_fmt(_quat_rx(UR10_DH_ALPHA[i]))}"'
+                 f' gravcomp="1">{inner}</body>')
+        visual = (f'<geom type="capsule" size="{_UR10_RADIUS[i]}" fromto="0 0 0 {_fmt(seg)}" '
+                  f'contype="0" conaffinity="0" group="1" rgba=".7 .7 .75 1"/>')
+        inner = (f'<joint name="q{i + 1}" axis="0 0 1" range="-6.2832 6.2832" '
+                 f'armature="{cfg.arm_armature[i]}"/>{_link_inertial(i, seg)}{visual}{child}')
+    return f'<body name="link1" pos="{_fmt(cfg.base_pos)}" gravcomp="1">{inner}</body>'
+
+
+def object_size_values(objects: ObjectConfig, object_type: str, n: int) -> np.ndarray:
+    """The grid of the object parameter: cup yaw in [0, 2 pi), else radius over its range."""
+    if object_type == "cup":
+        return np.arange(n) * (2 * np.pi / n)
+    lo, hi = {"cylinder": objects.cylinder_radius_range, "sphere": objects.sphere_radius_range}[
+        _check_type(object_type)]
+    return np.linspace(lo, hi, n)
+
+
+def _check_type(object_type: str) -> str:
+    if object_type not in OBJECT_TYPES:
+        raise ValueError(f"unknown object type {object_type!r}; expected one of {OBJECT_TYPES}")
+    return object_type
+
+
+def object_rest_height(objects: ObjectConfig, object_type: str, radius: float) -> float:
+    """Height of the object's frame when it rests upright on the table."""
+    if object_type == "sphere":
+        return radius
+    return (objects.cup_height if object_type == "cup" else objects.cylinder_height) / 2
+
+
+def _object_xml(objects: ObjectConfig, object_type: str, radius: float, xy) -> str:
+    common = (f'contype="{_OBJECT_BIT}" conaffinity="{_TABLE_BIT | _HAND_BIT}" group="0" '
+              f'density="{objects.density}" friction="{objects.friction} 0.005 0.0001" condim="3"')
+    z = object_rest_height(objects, object_type, radius)
+    if object_type == "sphere":
+        geoms = f'<geom name="obj_body" type="sphere" size="{radius}" rgba=".2 .6 .9 1" {common}/>'
+    elif object_type == "cylinder":
+        geoms = (f'<geom name="obj_body" type="cylinder" size="{radius} {objects.cylinder_height / 2}"'
+                 f' rgba=".9 .6 .2 1" {common}/>')
+    else:
+        o = objects
+        x_bar = o.cup_handle_outer - o.cup_handle_radius
+        hz = o.cup_handle_length / 2 - o.cup_handle_radius
+        x_in = o.cup_radius - o.cup_handle_radius
+        rgba = 'rgba=".8 .3 .3 1"'
+        geoms = (
+            f'<geom name="obj_body" type="cylinder" size="{o.cup_radius} {o.cup_height / 2}" '
+            f'{rgba} {common}/>'
+            f'<geom name="obj_handle" type="capsule" size="{o.cup_handle_radius}" '
+            f'fromto="{_fmt([x_bar, 0, -hz, x_bar, 0, hz])}" {rgba} {common}/>'
+            + "".join(
+                f'<geom name="obj_handle_{k}" type="capsule" size="{o.cup_handle_radius}" '
+                f'fromto="{_fmt([x_in, 0, zz, x_bar, 0, zz])}" {rgba} {common}/>'
+                for k, zz in enumerate((-hz, hz))
+            )
+        )
+    return (f'<body name="object" pos="{xy[0]} {xy[1]} {z}"><freejoint name="object"/>'
+            f'{geoms}</body>')
+
+
+def scene_xml(cfg: SceneConfig, object_type: str, radius: float | None = None) -> str:
+    """MJCF of the whole scene for one object type; `radius` is ignored for the cup."""
+    _check_type(object_type)
+    if object_type != "cup" and radius is None:
+        raise ValueError(f"a {object_type} needs a radius")
+    radius = cfg.objects.cup_radius if object_type == "cup" else float(radius)
+    g = cfg.gripper
+    arm_act = "".join(
+        f'<position name="q{i + 1}" joint="q{i + 1}" kp="{cfg.arm_kp[i]}" dampratio="1" '
+        f'ctrlrange="-6.2832 6.2832"/>' for i in range(6))
+    finger_act = "".join(
+        f'<position name="finger_{s}" joint="finger_{s}" kp="{g.kp}" dampratio="1" '
+        f'ctrlrange="{g.close_target} {g.half_gaps[-1]}" '
+        f'forcerange="{-g.max_force} {g.max_force}"/>' for s in ("left", "right"))
+    return f"""<mujoco model="latent_im_{object_type}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{cfg.timestep}" iterations="{cfg.iterations}"
+    ls_iterations="{cfg.ls_iterations}" solver="Newton" integrator="implicitfast"
+    cone="pyramidal" impratio="1"/>
+  <asset><material name="table" rgba=".55 .45 .35 1"/></asset>
+  <worldbody>
+    <light pos="0.6 0 2" dir="0 0 -1"/>
+    <geom name="table" type="plane" size="0 0 0.05" material="table" group="0"
+      contype="{_TABLE_BIT}" conaffinity="{_OBJECT_BIT}" condim="3"/>
+    {_arm_xml(cfg)}
+    {_object_xml(cfg.objects, object_type, radius, cfg.object_xy)}
+  </worldbody>
+  <actuator>{arm_act}{finger_act}</actuator>
+</mujoco>"""
