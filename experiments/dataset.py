@@ -18,7 +18,7 @@ def main(argv=None) -> int:
                         help="grid size: smoke (108 interactions, CPU minutes) or paper (46,656)")
     parser.add_argument("--out", required=True, help="output .npz path")
     parser.add_argument("--engine", choices=("auto", "mjx", "c"), default=None,
-                        help="physics engine (default: the preset's, 'auto' = mjx on GPU, c on CPU)")
+                        help="physics engine (default 'auto': mjx on an accelerator, c on CPU)")
     parser.add_argument("--seed", type=int, default=None, help="placement-noise seed")
     parser.add_argument("--batch-size", type=int, default=None, help="interactions per MJX call")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")

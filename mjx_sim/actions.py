@@ -8,6 +8,10 @@ table) on the object's axis halfway through, and ends at the start height displa
 thus approaches the object moving along -u: phi_path is the approach direction, and whatever is
 grasped is carried up the far side of the arc. The gripper keeps a fixed orientation during the
 action: fingers pointing along -u pitched down by `pitch`, fingers closing horizontally across u.
+
+Timing: the reach (first quarter circle) and the withdrawal (second) each follow a minimum-jerk
+profile, with a short pause at the lowest point in between, so the hand meets the object slowly,
+as a reaching human hand does, and the fingers have time to enclose it before the lift.
 """
 
 from __future__ import annotations
@@ -28,32 +32,37 @@ class ActionConfig:
     r_path_range: semicircle radius (m), the paper's [26, 31] cm.
     z_low: height of the tool point above the table at the lowest point (m).
     pitch_deg: downward tilt of the fingers from horizontal.
-    move_time: duration of the semicircle (s); the arc parameter follows a minimum-jerk profile.
+    reach_time, enclose_time, withdraw_time: durations of the descent to the lowest point, the
+      pause there, and the rise to the end point (s).
     settle_time: time after the move before the final pose is read (s).
     control_dt: controller period (s); targets and the grasp reflex update at this rate.
     """
 
     r_path_range: tuple[float, float] = (0.26, 0.31)
-    z_low: float = 0.05
-    pitch_deg: float = 45.0
-    move_time: float = 1.4
-    settle_time: float = 0.3
+    z_low: float = 0.07
+    pitch_deg: float = 40.0
+    reach_time: float = 0.7
+    enclose_time: float = 0.15
+    withdraw_time: float = 0.7
+    settle_time: float = 0.25
     control_dt: float = 0.02
 
     def __post_init__(self):
         lo, hi = self.r_path_range
         if not 0 < lo <= hi:
             raise ValueError(f"r_path_range must satisfy 0 < lo <= hi, got {self.r_path_range}")
-        if self.move_time <= 0 or self.settle_time < 0 or self.control_dt <= 0:
-            raise ValueError("move_time and control_dt must be > 0 and settle_time >= 0")
+        if min(self.reach_time, self.withdraw_time, self.control_dt) <= 0:
+            raise ValueError("reach_time, withdraw_time and control_dt must be > 0")
+        if min(self.enclose_time, self.settle_time) < 0:
+            raise ValueError("enclose_time and settle_time must be >= 0")
 
     @property
-    def n_move_ticks(self) -> int:
-        return int(round(self.move_time / self.control_dt))
+    def duration(self) -> float:
+        return self.reach_time + self.enclose_time + self.withdraw_time + self.settle_time
 
     @property
     def n_ticks(self) -> int:
-        return self.n_move_ticks + int(round(self.settle_time / self.control_dt))
+        return int(round(self.duration / self.control_dt))
 
 
 def action_vector(r_path, phi_path, gripper_state):
@@ -90,9 +99,12 @@ def tool_path(cfg: ActionConfig, center_xy, r_path, phi_path):
     """Tool positions [n_ticks + 1, 3] and rotations [n_ticks + 1, 3, 3] at t = 0 and at the end of
     each control tick. During the settle ticks the tool holds the end of the arc.
     """
-    ticks = jnp.arange(cfg.n_ticks + 1) * cfg.control_dt
-    theta = jnp.pi * min_jerk(ticks / cfg.move_time)
+    t = jnp.arange(cfg.n_ticks + 1) * cfg.control_dt
+    t_rise = cfg.reach_time + cfg.enclose_time
+    theta = 0.5 * jnp.pi * (min_jerk(t / cfg.reach_time)
+                            + min_jerk((t - t_rise) / cfg.withdraw_time))
     pos = jax.vmap(lambda th: semicircle(center_xy, r_path, phi_path, th, cfg.z_low))(theta)
-    rot = jnp.broadcast_to(tool_rotation(phi_path, jnp.deg2rad(cfg.pitch_deg)), (cfg.n_ticks + 1, 3, 3))
+    rot = tool_rotation(phi_path, jnp.deg2rad(cfg.pitch_deg))
+    rot = jnp.broadcast_to(rot, (cfg.n_ticks + 1, 3, 3))
     return pos, rot
 

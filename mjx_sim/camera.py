@@ -61,7 +61,7 @@ class CameraConfig:
     width: int = 128
     height: int = 128
     fovy_deg: float = 45.0
-    position: tuple[float, float, float] = (0.65, 0.0, 0.75)
+    position: tuple[float, float, float] = (0.75, 0.0, 0.75)
     far: float = 2.0
     geomgroups: tuple[int, ...] = (0,)
 

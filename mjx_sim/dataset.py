@@ -13,6 +13,7 @@ import json
 import os
 import platform
 import time
+import zipfile
 from importlib import metadata
 
 import jax
@@ -24,7 +25,7 @@ from mjx_sim import actions, camera, rollout, scene
 
 FORMAT_VERSION = 1
 ARRAY_FIELDS = ("object_type", "object_index", "object_param", "image_index", "action", "outcome",
-                "lifted", "valid", "touched", "noise", "ik_error", "images")
+                "lifted", "valid", "touched", "noise", "ik_error", "final_qpos", "images")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,7 +99,8 @@ class Dataset:
     object_param: cup yaw (rad) or radius (m); images[image_index[i]] is interaction i's depth
     image (m, z-depth); action [N, 5] = (r_path, phi_path, closed, half_open, open); outcome [N, 5]
     = (dx, dy, dz, sin dyaw, cos dyaw); lifted, valid, touched (the reflex fired): bool; noise
-    [N, 3] = placement perturbation (dx, dy, dyaw); ik_error: worst IK residual on the path (m).
+    [N, 3] = placement perturbation (dx, dy, dyaw); ik_error: worst IK residual on the path (m);
+    final_qpos [N, nq]: the whole scene's final joint state (to draw final frames).
     """
 
     object_type: np.ndarray
@@ -112,6 +114,7 @@ class Dataset:
     touched: np.ndarray
     noise: np.ndarray
     ik_error: np.ndarray
+    final_qpos: np.ndarray
     images: np.ndarray
     metadata: dict
 
@@ -192,6 +195,7 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
     params = np.zeros(n, np.float32)
     qpos0, qpos1 = np.zeros((n, 7), np.float64), np.zeros((n, 7), np.float64)
     touched, speed, spin = np.zeros(n, bool), np.zeros(n), np.zeros(n)
+    final_qpos = None  # [n, nq], allocated once nq is known
     ik_error = np.zeros(n, np.float32)
     images, image_index = [], np.zeros(n, np.int32)
     timings = {"models": 0.0, "render": 0.0, "plan": 0.0, "simulate": 0.0}
@@ -230,12 +234,15 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
             timings["simulate"] += time.perf_counter() - t0
             qpos0[idx], qpos1[idx] = res.object_qpos0, res.object_qpos
             touched[idx], speed[idx], spin[idx] = res.touched, res.max_speed, res.max_spin
+            if final_qpos is None:
+                final_qpos = np.zeros((n, res.final_qpos.shape[1]), np.float32)
+            final_qpos[idx] = res.final_qpos
             ik_error[idx] = np.asarray(plan.ik_error)
             bar.update(len(idx))
     bar.close()
 
     result = rollout.Result(object_qpos0=qpos0, object_qpos=qpos1, touched=touched,
-                            max_speed=speed, max_spin=spin)
+                            max_speed=speed, max_spin=spin, final_qpos=final_qpos)
     outcome, lifted, valid = rollout.outcomes(result, configs.rollout)
     meta = {
         "format_version": FORMAT_VERSION,
@@ -254,7 +261,8 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
                    object_param=params, image_index=image_index,
                    action=actions.action_vector(r_path, phi_path, t_grip),
                    outcome=outcome, lifted=lifted, valid=valid, touched=touched, noise=noise,
-                   ik_error=ik_error, images=np.concatenate(images), metadata=meta)
+                   ik_error=ik_error, final_qpos=final_qpos, images=np.concatenate(images),
+                   metadata=meta)
     if log:
         log(summary(data))
     return data
@@ -275,7 +283,7 @@ def summary(data: Dataset) -> str:
     n_bad = int((~data.valid).sum())
     lines.append(f"invalid: {n_bad} of {len(data)}"
                  + (f" (first rows: {np.flatnonzero(~data.valid)[:10].tolist()})" if n_bad else ""))
-    lines.append("max IK residual: %.2e m" % float(data.ik_error.max()))
+    lines.append(f"max IK residual: {float(data.ik_error.max()):.2e} m")
     lines.append("time per stage (s): " + ", ".join(
         f"{k} {v:.2f}" for k, v in meta["timings_s"].items()))
     return "\n".join(lines)
@@ -316,7 +324,7 @@ def load(path: str) -> Dataset:
             arrays = {k: f[k] for k in ARRAY_FIELDS}
     except FileNotFoundError:
         raise DatasetError(f"no dataset file at {path}") from None
-    except (OSError, ValueError, KeyError) as e:
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
         raise DatasetError(f"{path} is not a readable dataset file ({e})") from None
     if meta.get("format_version") != FORMAT_VERSION:
         raise DatasetError(f"{path} has format version {meta.get('format_version')}, "

@@ -51,7 +51,8 @@ def dh_transform(q: jax.Array, d: float, a: float, alpha: float) -> jax.Array:
     )
 
 
-def forward(q: jax.Array, base_pos: jax.Array, tool_offset: jax.Array) -> tuple[jax.Array, jax.Array]:
+def forward(q: jax.Array, base_pos: jax.Array,
+            tool_offset: jax.Array) -> tuple[jax.Array, jax.Array]:
     """World pose (position, rotation matrix) of the tool point for joint angles q[6].
 
     base_pos: world position of the arm's base frame (axes aligned with the world).
@@ -65,8 +66,12 @@ def forward(q: jax.Array, base_pos: jax.Array, tool_offset: jax.Array) -> tuple[
 
 
 def _rotation_error(rot: jax.Array, rot_target: jax.Array) -> jax.Array:
-    """Small-angle axis error that takes rot towards rot_target (zero iff equal)."""
-    return 0.5 * jnp.sum(jnp.cross(rot.T, rot_target.T), axis=0)
+    """Column differences of the two rotations (9 values).
+
+    Their squared norm, 2 (3 - trace(R_t^T R)), vanishes only at R = R_t. The common axis error
+    sum(r_i x r_t,i) also vanishes at a half-turn away, where Gauss-Newton can stall.
+    """
+    return (rot_target - rot).reshape(-1)
 
 
 def make_ik_solver(base_pos, tool_offset, cfg: IKConfig = IKConfig()):
@@ -85,7 +90,7 @@ def make_ik_solver(base_pos, tool_offset, cfg: IKConfig = IKConfig()):
     def gn_step(q, pos_t, rot_t):
         r = residual(q, pos_t, rot_t)
         jac = -jax.jacfwd(residual)(q, pos_t, rot_t)
-        dq = jac.T @ jnp.linalg.solve(jac @ jac.T + cfg.damping * jnp.eye(6), r)
+        dq = jnp.linalg.solve(jac.T @ jac + cfg.damping * jnp.eye(6), jac.T @ r)
         return q + dq
 
     def solve_point(q, pos_t, rot_t, iterations):

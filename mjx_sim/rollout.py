@@ -61,6 +61,7 @@ class Result:
     touched: jax.Array  # bool: the reflex fired
     max_speed: jax.Array  # largest object speed (m/s) seen at a tick end
     max_spin: jax.Array  # largest object angular speed (rad/s) seen at a tick end
+    final_qpos: jax.Array  # [nq] the whole scene at the end (arm, fingers, object), for pictures
 
 
 def yaw_quat(yaw):
@@ -68,14 +69,15 @@ def yaw_quat(yaw):
 
 
 def make_planner(scene_cfg: scene.SceneConfig, action_cfg: actions.ActionConfig,
-                 ik_cfg: kinematics.IKConfig = kinematics.IKConfig()):
+                 ik_cfg: kinematics.IKConfig | None = None):
     """Returns plan(variant, object_type, radius, yaw, noise_xy, r_path, phi_path, gripper) -> Plan.
 
     One interaction's arguments; vmap it for a batch. `radius` sets the object's resting height,
     `yaw` its orientation, `noise_xy` the placement perturbation ("simulation noise"). The
     semicircle is centred on the nominal object position, so noise misaligns hand and object.
     """
-    solve = kinematics.make_ik_solver(scene_cfg.base_pos, scene_cfg.gripper.tcp_offset, ik_cfg)
+    solve = kinematics.make_ik_solver(scene_cfg.base_pos, scene_cfg.gripper.tcp_offset,
+                                      ik_cfg or kinematics.IKConfig())
     half_gaps = jnp.asarray(scene_cfg.gripper.half_gaps, jnp.float32)
     centre = jnp.asarray(scene_cfg.object_xy, jnp.float32)
     objects = scene_cfg.objects
@@ -161,7 +163,7 @@ def make_mjx_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig
         init = (d, jnp.array(False), jnp.zeros(2, d.qvel.dtype))
         (d, touched, vmax), _ = jax.lax.scan(tick, init, p.arm_targets)
         return Result(object_qpos0=p.qpos0[qadr:qadr + 7], object_qpos=d.qpos[qadr:qadr + 7],
-                      touched=touched, max_speed=vmax[0], max_spin=vmax[1])
+                      touched=touched, max_speed=vmax[0], max_spin=vmax[1], final_qpos=d.qpos)
 
     return jax.jit(jax.vmap(run_one))
 
@@ -194,7 +196,7 @@ def make_c_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
                 touched = bool(hit.any())
             v = d.qvel[vadr:vadr + 6]
             vmax = np.maximum(vmax, [np.linalg.norm(v[:3]), np.linalg.norm(v[3:])])
-        return d.qpos[qadr:qadr + 7].copy(), touched, vmax
+        return d.qpos.copy(), touched, vmax
 
     def run(p: Plan) -> Result:
         p = jax.tree.map(np.asarray, p)
@@ -205,10 +207,11 @@ def make_c_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
                                   p.arm_targets[i].astype(np.float64), float(p.finger_open[i])),
                 range(n)))
         return Result(object_qpos0=p.qpos0[:, qadr:qadr + 7],
-                      object_qpos=np.stack([o[0] for o in out]),
+                      object_qpos=np.stack([o[0][qadr:qadr + 7] for o in out]),
                       touched=np.array([o[1] for o in out]),
                       max_speed=np.array([o[2][0] for o in out]),
-                      max_spin=np.array([o[2][1] for o in out]))
+                      max_spin=np.array([o[2][1] for o in out]),
+                      final_qpos=np.stack([o[0] for o in out]))
 
     return run
 

@@ -30,6 +30,13 @@ class ObjectConfig:
 
     The cup's handle is a vertical capsule whose outer surface is `cup_handle_outer` from the cup's
     axis, `cup_handle_length` long, joined to the body by two horizontal capsules.
+
+    cylinder_collider: how cylinders (and the cup's body) collide. "mesh": a convex prism of
+    `mesh_sides` sides (vertices on the true radius), while an exact cylinder, which does not
+    collide, carries the mass and is what the depth camera sees. "primitive": MuJoCo's cylinder
+    geom. MJX collides capsule-cylinder with an approximate signed-distance search, C MuJoCo
+    differently, and grasps of primitive cylinders disagreed between the two engines (lifted in
+    83% of the same interactions); capsule-vs-convex-mesh is analytic in both.
     """
 
     cup_radius: float = 0.075
@@ -42,6 +49,15 @@ class ObjectConfig:
     sphere_radius_range: tuple[float, float] = (0.03, 0.075)
     density: float = 250.0
     friction: float = 1.0
+    cylinder_collider: str = "mesh"
+    mesh_sides: int = 20
+
+    def __post_init__(self):
+        if self.cylinder_collider not in ("mesh", "primitive"):
+            raise ValueError("cylinder_collider must be 'mesh' or 'primitive', "
+                             f"got {self.cylinder_collider!r}")
+        if self.mesh_sides < 6:
+            raise ValueError(f"mesh_sides must be >= 6, got {self.mesh_sides}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,11 +70,11 @@ class GripperConfig:
     """
 
     finger_length: float = 0.10
-    finger_radius: float = 0.008
-    finger_spread: float = 0.015
+    finger_radius: float = 0.01
+    finger_spread: float = 0.01
     palm_offset: float = 0.03
     palm_radius: float = 0.015
-    tcp_inset: float = 0.02
+    tcp_depth: float = 0.03
     half_gaps: tuple[float, float, float] = (0.0, 0.05, 0.10)
     close_target: float = -0.02
     kp: float = 1000.0
@@ -67,8 +83,9 @@ class GripperConfig:
 
     @property
     def tcp_offset(self) -> np.ndarray:
-        """Tool centre point in the flange frame: between the fingers, `tcp_inset` from the tips."""
-        return np.array([0.0, 0.0, self.palm_offset + self.finger_length - self.tcp_inset])
+        """Tool centre point in the flange frame: between the fingers, `tcp_depth` in front of the
+        palm, so that at the lowest point of the path the palm meets the object's near side."""
+        return np.array([0.0, 0.0, self.palm_offset + self.tcp_depth])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,7 +96,7 @@ class SceneConfig:
     implicitfast, pyramidal cone, impratio 1, few iterations.
     """
 
-    object_xy: tuple[float, float] = (0.65, 0.0)
+    object_xy: tuple[float, float] = (0.75, 0.0)
     base_pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
     timestep: float = 0.005
     iterations: int = 4
@@ -110,6 +127,7 @@ def _link_inertial(i: int, seg: np.ndarray) -> str:
 
 def _gripper_xml(g: GripperConfig) -> str:
     h = g.half_gaps[-1] + g.finger_radius
+    palm_z = g.palm_offset - g.palm_radius
     hand = (f'contype="{_HAND_BIT}" conaffinity="{_OBJECT_BIT}" group="2" condim="3" '
             f'friction="1 0.005 0.0001" rgba=".2 .2 .25 1"')
     fingers = []
@@ -117,7 +135,8 @@ def _gripper_xml(g: GripperConfig) -> str:
         x = sign * g.finger_radius
         caps = "".join(
             f'<geom name="finger_{side}_{k}" type="capsule" size="{g.finger_radius}" '
-            f'fromto="{_fmt([x, s, 0.0, x, s, g.finger_length])}" mass="{g.finger_mass / 2}" {hand}/>'
+            f'fromto="{_fmt([x, s, 0.0, x, s, g.finger_length])}" '
+            f'mass="{g.finger_mass / 2}" {hand}/>'
             for k, s in enumerate((-g.finger_spread, g.finger_spread))
         )
         fingers.append(
@@ -127,7 +146,7 @@ def _gripper_xml(g: GripperConfig) -> str:
         )
     return (
         f'<geom name="palm" type="capsule" size="{g.palm_radius}" '
-        f'fromto="{_fmt([-h, 0, g.palm_offset - g.palm_radius, h, 0, g.palm_offset - g.palm_radius])}"'
+        f'fromto="{_fmt([-h, 0, palm_z, h, 0, palm_z])}"'
         f' mass="0.5" {hand}/>'
         f'<site name="tcp" pos="{_fmt(g.tcp_offset)}" size="0.005" rgba="1 0 0 1"/>'
         + "".join(fingers)
@@ -172,24 +191,49 @@ def object_rest_height(objects: ObjectConfig, object_type: str, radius: float) -
     return (objects.cup_height if object_type == "cup" else objects.cylinder_height) / 2
 
 
-def _object_xml(objects: ObjectConfig, object_type: str, radius: float, xy) -> str:
+def _prism_mesh(name: str, radius: float, half_height: float, sides: int) -> str:
+    angles = np.arange(sides) * (2 * np.pi / sides)
+    ring = np.stack([radius * np.cos(angles), radius * np.sin(angles)], axis=1)
+    verts = np.concatenate([np.c_[ring, np.full(sides, -half_height)],
+                            np.c_[ring, np.full(sides, half_height)]])
+    return f'<mesh name="{name}" vertex="{_fmt(verts.reshape(-1))}"/>'
+
+
+def _cylinder_body(objects: ObjectConfig, radius: float, half_height: float, rgba: str,
+                   common: str) -> tuple[str, str]:
+    """(asset, geoms) of a cylinder body: a primitive, or an exact visual plus a mesh collider."""
+    size = f'size="{radius} {half_height}"'
+    if objects.cylinder_collider == "primitive":
+        return "", f'<geom name="obj_body" type="cylinder" {size} {rgba} {common}/>'
+    collide = common.replace('group="0"', 'group="3"').replace(
+        f'density="{objects.density}"', 'density="0"')
+    visual = common.replace(f'contype="{_OBJECT_BIT}" conaffinity="{_TABLE_BIT | _HAND_BIT}"',
+                            'contype="0" conaffinity="0"')
+    asset = _prism_mesh("obj_prism", radius, half_height, objects.mesh_sides)
+    return asset, (f'<geom name="obj_body" type="mesh" mesh="obj_prism" {collide}/>'
+                   f'<geom name="obj_visual" type="cylinder" {size} {rgba} {visual}/>')
+
+
+def _object_xml(objects: ObjectConfig, object_type: str, radius: float, xy) -> tuple[str, str]:
+    """(asset, body) MJCF of the object on its free joint, resting upright at xy."""
     common = (f'contype="{_OBJECT_BIT}" conaffinity="{_TABLE_BIT | _HAND_BIT}" group="0" '
               f'density="{objects.density}" friction="{objects.friction} 0.005 0.0001" condim="3"')
     z = object_rest_height(objects, object_type, radius)
+    asset = ""
     if object_type == "sphere":
         geoms = f'<geom name="obj_body" type="sphere" size="{radius}" rgba=".2 .6 .9 1" {common}/>'
     elif object_type == "cylinder":
-        geoms = (f'<geom name="obj_body" type="cylinder" size="{radius} {objects.cylinder_height / 2}"'
-                 f' rgba=".9 .6 .2 1" {common}/>')
+        asset, geoms = _cylinder_body(objects, radius, objects.cylinder_height / 2,
+                                      'rgba=".9 .6 .2 1"', common)
     else:
         o = objects
         x_bar = o.cup_handle_outer - o.cup_handle_radius
         hz = o.cup_handle_length / 2 - o.cup_handle_radius
         x_in = o.cup_radius - o.cup_handle_radius
         rgba = 'rgba=".8 .3 .3 1"'
+        asset, body = _cylinder_body(o, o.cup_radius, o.cup_height / 2, rgba, common)
         geoms = (
-            f'<geom name="obj_body" type="cylinder" size="{o.cup_radius} {o.cup_height / 2}" '
-            f'{rgba} {common}/>'
+            body +
             f'<geom name="obj_handle" type="capsule" size="{o.cup_handle_radius}" '
             f'fromto="{_fmt([x_bar, 0, -hz, x_bar, 0, hz])}" {rgba} {common}/>'
             + "".join(
@@ -198,8 +242,8 @@ def _object_xml(objects: ObjectConfig, object_type: str, radius: float, xy) -> s
                 for k, zz in enumerate((-hz, hz))
             )
         )
-    return (f'<body name="object" pos="{xy[0]} {xy[1]} {z}"><freejoint name="object"/>'
-            f'{geoms}</body>')
+    return asset, (f'<body name="object" pos="{xy[0]} {xy[1]} {z}"><freejoint name="object"/>'
+                   f'{geoms}</body>')
 
 
 def scene_xml(cfg: SceneConfig, object_type: str, radius: float | None = None) -> str:
@@ -216,18 +260,19 @@ def scene_xml(cfg: SceneConfig, object_type: str, radius: float | None = None) -
         f'<position name="finger_{s}" joint="finger_{s}" kp="{g.kp}" dampratio="1" '
         f'ctrlrange="{g.close_target} {g.half_gaps[-1]}" '
         f'forcerange="{-g.max_force} {g.max_force}"/>' for s in ("left", "right"))
+    obj_asset, obj_body = _object_xml(cfg.objects, object_type, radius, cfg.object_xy)
     return f"""<mujoco model="latent_im_{object_type}">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{cfg.timestep}" iterations="{cfg.iterations}"
     ls_iterations="{cfg.ls_iterations}" solver="Newton" integrator="implicitfast"
     cone="pyramidal" impratio="1"/>
-  <asset><material name="table" rgba=".55 .45 .35 1"/></asset>
+  <asset><material name="table" rgba=".55 .45 .35 1"/>{obj_asset}</asset>
   <worldbody>
     <light pos="0.6 0 2" dir="0 0 -1"/>
     <geom name="table" type="plane" size="0 0 0.05" material="table" group="0"
       contype="{_TABLE_BIT}" conaffinity="{_OBJECT_BIT}" condim="3"/>
     {_arm_xml(cfg)}
-    {_object_xml(cfg.objects, object_type, radius, cfg.object_xy)}
+    {obj_body}
   </worldbody>
   <actuator>{arm_act}{finger_act}</actuator>
 </mujoco>"""

@@ -18,9 +18,15 @@ def _jaxlib_version() -> tuple[int, ...]:
         return (0, 0)
 
 
+def _has_gpu_plugin() -> bool:
+    """A CUDA/ROCm plugin means MJX runs on the accelerator, where the CPU flag is irrelevant."""
+    names = {d.metadata["Name"].lower() for d in metadata.distributions()}
+    return any(n.startswith(("jax-cuda", "jax_cuda", "jax-rocm")) for n in names)
+
+
 def set_cpu_flags() -> None:
     flags = os.environ.get("XLA_FLAGS", "")
-    if CPU_FUSION_FLAG not in flags and _jaxlib_version() < (0, 12):
+    if CPU_FUSION_FLAG not in flags and _jaxlib_version() < (0, 12) and not _has_gpu_plugin():
         os.environ["XLA_FLAGS"] = f"{flags} {CPU_FUSION_FLAG}".strip()
 
 

@@ -21,7 +21,7 @@ from mjx_sim.camera import (
     rendered_geoms,
 )
 
-CAM_Z = CameraConfig().position[2]
+CAM_X, CAM_Y, CAM_Z = CameraConfig().position
 
 # Every supported type, some tilted, a finite tilted plane, plus geoms the camera must not see: a
 # transparent sphere (mj_ray skips it too) and a group-1 "robot" box hovering over the scene.
@@ -42,7 +42,7 @@ SCENE_XML = """
     <geom name="brick" type="box" size="0.05 0.03 0.02" pos="0.58 -0.02 0.06" euler="20 30 40"/>
     <geom name="egg" type="ellipsoid" size="0.04 0.03 0.02" pos="0.8 0.0 0.05" euler="0 30 0"/>
     <geom name="ghost" type="sphere" size="0.05" pos="0.65 0.25 0.1" rgba="1 0 0 0"/>
-    <geom name="robot" type="box" group="1" size="0.1 0.1 0.02" pos="0.65 0 0.4"/>
+    <geom name="robot" type="box" group="1" size="0.1 0.1 0.02" pos="0.75 0 0.4"/>
   </worldbody>
 </mujoco>
 """
@@ -164,7 +164,7 @@ def test_centre_depth_of_object_resting_on_plane(analytic, geom, top):
     """An object resting on the floor under the camera reads camera height minus its height."""
     m, render, _, place = analytic
     centre_z = top / 2
-    depth = np.asarray(render(*place(**{geom: (0.65, 0.0, centre_z)})))
+    depth = np.asarray(render(*place(**{geom: (CAM_X, CAM_Y, centre_z)})))
     assert depth[16, 16] == pytest.approx(CAM_Z - top, abs=1e-4)
     assert depth.min() == pytest.approx(CAM_Z - top, abs=1e-4)  # nothing is nearer than the top
 
@@ -179,8 +179,8 @@ def test_empty_scene_reads_camera_height(analytic):
 def test_image_orientation(analytic):
     """Image up is world +x, image right is world -y."""
     _, render, _, place = analytic
-    ahead = np.asarray(render(*place(ball=(0.65 + 0.15, 0.0, 0.05))))
-    right = np.asarray(render(*place(ball=(0.65, -0.15, 0.05))))
+    ahead = np.asarray(render(*place(ball=(CAM_X + 0.15, CAM_Y, 0.05))))
+    right = np.asarray(render(*place(ball=(CAM_X, CAM_Y - 0.15, 0.05))))
     i, j = np.unravel_index(np.argmin(ahead), ahead.shape)
     assert i < 16 and j == 16
     i, j = np.unravel_index(np.argmin(right), right.shape)

@@ -1,0 +1,149 @@
+"""Simulation throughput: MJX (jit + vmap) against C MuJoCo on every core of the same machine.
+
+Prints a table and writes JSON. Compile time is reported apart from steady-state time.
+
+  python benchmarks/sim_throughput.py --out results/bench/sim.json [--batches 4096 16384]
+  [--chain-depth]  (also time MJX kinematics for hinge chains of depth 1-8)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from mujoco import mjx  # noqa: E402
+
+import mjx_sim  # noqa: E402,F401  (sets XLA flags before jax loads)
+from mjx_sim import camera, dataset, rollout, scene  # noqa: E402
+
+
+def timed(fn, *args, repeats=2):
+    """(first-call seconds incl. compile, best steady-state seconds, output)."""
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return first, best, out
+
+
+def make_plans(configs, object_type, n, seed=0):
+    """A random batch of interactions of one object type (all gripper states mixed)."""
+    rng = np.random.default_rng(seed)
+    values = scene.object_size_values(configs.scene.objects, object_type, 12)
+    models = dataset.object_models(configs, object_type, values)
+    vi = rng.integers(0, len(values), n)
+    type_id = scene.OBJECT_TYPES.index(object_type)
+    radius = (np.full(n, configs.scene.objects.cup_radius) if object_type == "cup" else values[vi])
+    yaw = values[vi] if object_type == "cup" else np.zeros(n)
+    variant = np.zeros(n, np.int32) if object_type == "cup" else vi.astype(np.int32)
+    planner = jax.jit(jax.vmap(rollout.make_planner(configs.scene, configs.action)))
+    plan = planner(jnp.asarray(variant), jnp.full(n, type_id), jnp.asarray(radius, jnp.float32),
+                   jnp.asarray(yaw, jnp.float32), jnp.asarray(rng.normal(0, 0.005, (n, 2)),
+                                                              jnp.float32),
+                   jnp.asarray(rng.uniform(0.26, 0.31, n), jnp.float32),
+                   jnp.asarray(rng.uniform(0, 2 * np.pi, n), jnp.float32),
+                   jnp.asarray(rng.integers(0, 3, n)))
+    return models, jax.block_until_ready(plan)
+
+
+def chain_depth_sweep(batch=4096, depths=range(1, 9)):
+    rows = []
+    for depth in depths:
+        body = ""
+        for _ in range(depth):
+            body = f'<body pos="0 0 0.1"><joint axis="0 1 0"/><geom size="0.02 0.05" type="capsule"/>{body}</body>'  # noqa: E501
+        m = mujoco.MjModel.from_xml_string(f"<mujoco><worldbody>{body}</worldbody></mujoco>")
+        mx = mjx.put_model(m)
+        qpos = jnp.asarray(np.random.default_rng(0).normal(size=(batch, m.nq)), jnp.float32)
+        fn = jax.jit(jax.vmap(lambda q, mx=mx: mjx.kinematics(mx, mjx.make_data(mx).replace(
+            qpos=q)).xpos))
+        first, best, _ = timed(fn, qpos, repeats=5)
+        rows.append({"depth": depth, "batch": batch, "compile_s": first - best,
+                     "kinematics_ms": best * 1e3})
+        print(f"  chain depth {depth}: {best * 1e3:8.3f} ms per batched kinematics "
+              f"(compile {first - best:.1f} s)")
+    return rows
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="results/bench/sim.json")
+    parser.add_argument("--batches", type=int, nargs="+", default=[4096, 16384])
+    parser.add_argument("--types", nargs="+", default=list(scene.OBJECT_TYPES))
+    parser.add_argument("--c-interactions", type=int, default=512)
+    parser.add_argument("--chain-depth", action="store_true")
+    args = parser.parse_args(argv)
+
+    configs = dataset.StageConfigs()
+    steps = configs.action.n_ticks * int(round(configs.action.control_dt
+                                               / configs.scene.timestep))
+    device = jax.devices()[0]
+    report = {"device": device.device_kind, "platform": device.platform,
+              "cpu_count": os.cpu_count(), "host": platform.node(),
+              "steps_per_interaction": steps, "rows": []}
+    print(f"device {device.device_kind}, {os.cpu_count()} CPU cores, {steps} steps/interaction")
+    if args.chain_depth:
+        report["chain_depth"] = chain_depth_sweep()
+
+    for object_type in args.types:
+        models_c, plan_c = make_plans(configs, object_type, args.c_interactions)
+        c_engine = rollout.make_c_engine(models_c, configs.scene, configs.action)
+        t0 = time.perf_counter()
+        c_engine(plan_c)
+        c_s = time.perf_counter() - t0
+        c_rate = args.c_interactions / c_s
+        row = {"object": object_type, "engine": "c", "threads": os.cpu_count(),
+               "batch": args.c_interactions, "run_s": c_s, "interactions_per_s": c_rate,
+               "env_steps_per_s": c_rate * steps}
+        report["rows"].append(row)
+        print(f"  {object_type:8s} C x{os.cpu_count():3d} threads  batch {args.c_interactions:6d}:"
+              f" {c_rate:10.0f} int/s {c_rate * steps / 1e6:7.3f} M steps/s")
+        for batch in args.batches:
+            models, plan = make_plans(configs, object_type, batch)
+            t0 = time.perf_counter()
+            engine = rollout.make_mjx_engine(models, configs.scene, configs.action)
+            build = time.perf_counter() - t0
+            first, best, _ = timed(engine, plan, repeats=1)
+            rate = batch / best
+            row = {"object": object_type, "engine": "mjx", "batch": batch, "build_s": build,
+                   "compile_s": first - best, "run_s": best, "interactions_per_s": rate,
+                   "env_steps_per_s": rate * steps, "speedup_vs_c": rate / c_rate}
+            report["rows"].append(row)
+            print(f"  {object_type:8s} MJX             batch {batch:6d}: {rate:10.0f} int/s "
+                  f"{rate * steps / 1e6:7.3f} M steps/s  compile {first - best:5.1f} s  "
+                  f"x{rate / c_rate:.2f} vs C")
+
+    # Depth rendering throughput (the dataset needs one image per distinct object only).
+    m = dataset.object_models(configs, "cup", np.zeros(1))[0]
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    render = jax.jit(jax.vmap(camera.make_depth_renderer(m, configs.camera), in_axes=(0, 0, None)))
+    n_img = 4096
+    xpos = jnp.broadcast_to(jnp.asarray(d.geom_xpos, jnp.float32), (n_img, m.ngeom, 3))
+    xmat = jnp.broadcast_to(jnp.asarray(d.geom_xmat, jnp.float32), (n_img, m.ngeom, 9))
+    first, best, _ = timed(render, xpos, xmat, jnp.asarray(m.geom_size, jnp.float32))
+    report["depth_images_per_s"] = n_img / best
+    print(f"  depth 128x128: {n_img / best:10.0f} images/s (compile {first - best:.1f} s)")
+
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(report, f, indent=1)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

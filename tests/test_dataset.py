@@ -1,0 +1,135 @@
+"""The dataset: grid, generation, depth images stored once, file format, integrity checks."""
+
+import dataclasses
+import json
+import zipfile
+
+import numpy as np
+import pytest
+
+from experiments import dataset as dataset_cli
+from mjx_sim import dataset, scene
+
+TINY = dataset.DatasetConfig(n_object_values=2, n_path_radii=1, n_directions=3, engine="c",
+                             seed=3)
+
+
+@pytest.fixture(scope="module")
+def tiny(configs):
+    return dataset.generate(dataclasses.replace(configs, dataset=TINY), progress=False, log=None)
+
+
+def test_grid_size_and_presets():
+    assert dataset.PRESETS["paper"].n_interactions == 46_656 == 3 * 3 * 5184
+    assert TINY.n_interactions == 3 * 3 * 2 * 1 * 3
+    t, g, v, r, p = dataset.grid(TINY)
+    assert len(set(zip(t, g, v, r, p, strict=True))) == TINY.n_interactions
+
+
+@pytest.mark.parametrize("kwargs", [dict(n_directions=0), dict(engine="gpu"),
+                                    dict(object_types=("teapot",)), dict(noise_xy=-1.0),
+                                    dict(gripper_states=("fist",))])
+def test_bad_dataset_config(kwargs):
+    with pytest.raises(ValueError):
+        dataset.DatasetConfig(**kwargs)
+
+
+def test_generated_arrays(tiny):
+    n = TINY.n_interactions
+    assert len(tiny) == n
+    assert tiny.action.shape == (n, 5) and tiny.outcome.shape == (n, 5)
+    np.testing.assert_array_equal(tiny.action[:, 2:].sum(1), 1.0)
+    assert tiny.images.shape == (3 * TINY.n_object_values, 128, 128)  # once per object
+    assert np.isfinite(tiny.outcome[tiny.valid]).all()
+    np.testing.assert_allclose(np.square(tiny.outcome[tiny.valid, 3:]).sum(1), 1.0, atol=1e-5)
+    assert tiny.metadata["engine"] == "c" and tiny.metadata["seed"] == 3
+    assert not tiny.lifted[tiny.gripper == 0].any()
+    # noise is per interaction and seeded
+    assert np.std(tiny.noise[:, 0]) > 0 and abs(np.std(tiny.noise[:, 0]) - 0.005) < 0.003
+
+
+def test_images_belong_to_their_objects(tiny, configs):
+    """Each interaction's image shows its own object: sphere tops at camera height - 2r,
+    cylinder tops at camera height - h, and the cup's handle turns with its yaw."""
+    cam_z = configs.camera.position[2]
+    centre = configs.camera.height // 2
+    for i in np.flatnonzero(tiny.object_type == scene.OBJECT_TYPES.index("sphere")):
+        img = tiny.images[tiny.image_index[i]]
+        assert img.min() == pytest.approx(cam_z - 2 * tiny.object_param[i], abs=2e-3)
+    for i in np.flatnonzero(tiny.object_type == scene.OBJECT_TYPES.index("cylinder")):
+        img = tiny.images[tiny.image_index[i]]
+        assert img[centre, centre] == pytest.approx(cam_z - 0.15, abs=1e-4)
+    cups = np.unique(tiny.image_index[tiny.object_type == 0])
+    assert len(cups) == 2 and not np.allclose(tiny.images[cups[0]], tiny.images[cups[1]])
+
+
+def test_save_load_roundtrip(tiny, tmp_path):
+    path = tmp_path / "d.npz"
+    dataset.save(tiny, str(path))
+    back = dataset.load(str(path))
+    for name in dataset.ARRAY_FIELDS:
+        np.testing.assert_array_equal(getattr(back, name), getattr(tiny, name))
+    assert back.metadata["configs"] == json.loads(json.dumps(tiny.metadata["configs"]))
+    assert not list(tmp_path.glob("*.tmp*"))  # the temporary file was renamed away
+
+
+def _rewrite(src, dst, change):
+    with np.load(src, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    change(arrays)
+    with open(dst, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def test_tampered_truncated_and_foreign_files_fail(tiny, tmp_path):
+    path = str(tmp_path / "d.npz")
+    dataset.save(tiny, path)
+
+    def flip_outcome(a):
+        a["outcome"] = a["outcome"].copy()
+        a["outcome"][0, 0] += 1.0
+
+    _rewrite(path, tmp_path / "tampered.npz", flip_outcome)
+    with pytest.raises(dataset.DatasetError, match="checksum"):
+        dataset.load(str(tmp_path / "tampered.npz"))
+
+    def old_version(a):
+        meta = json.loads(str(a["metadata"]))
+        meta["format_version"] = 0
+        a["metadata"] = np.array(json.dumps(meta))
+
+    _rewrite(path, tmp_path / "old.npz", old_version)
+    with pytest.raises(dataset.DatasetError, match="format version"):
+        dataset.load(str(tmp_path / "old.npz"))
+
+    raw = open(path, "rb").read()
+    (tmp_path / "trunc.npz").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(dataset.DatasetError):
+        dataset.load(str(tmp_path / "trunc.npz"))
+    with pytest.raises(dataset.DatasetError, match="no dataset"):
+        dataset.load(str(tmp_path / "missing.npz"))
+    assert zipfile.is_zipfile(path)  # the original is untouched
+
+
+def test_summary_reports_lift_and_invalid(tiny):
+    text = dataset.summary(tiny)
+    assert "lifted fraction" in text and "invalid:" in text and "time per stage" in text
+    for name in scene.OBJECT_TYPES:
+        assert name in text
+
+
+def test_cli_writes_a_loadable_file(tmp_path, capsys):
+    out = tmp_path / "smoke.npz"
+    assert dataset_cli.main(["--preset", "smoke", "--out", str(out), "--no-progress",
+                             "--engine", "c"]) == 0
+    data = dataset.load(str(out))
+    assert len(data) == dataset.PRESETS["smoke"].n_interactions
+    assert "wrote" in capsys.readouterr().out
+
+
+def test_cli_rejects_bad_arguments(tmp_path):
+    with pytest.raises(SystemExit):
+        dataset_cli.main(["--preset", "huge", "--out", str(tmp_path / "x.npz")])
+    with pytest.raises(SystemExit):
+        dataset_cli.main(["--preset", "smoke", "--out", str(tmp_path / "x.npz"),
+                          "--batch-size", "0"])

@@ -1,0 +1,153 @@
+"""Rollouts: the physics behaves (closed grippers push, open grippers lift), the two engines
+agree within measured tolerances, and broken interactions are flagged."""
+
+import jax
+import mujoco
+import numpy as np
+import pytest
+
+from mjx_sim import dataset, rollout, scene
+
+PHIS = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+SMALL_CYLINDER = 0.03  # radius (m): fits the half-open gripper
+
+
+@pytest.fixture(scope="module")
+def cylinder_models(configs):
+    return dataset.object_models(configs, "cylinder", np.array([SMALL_CYLINDER, 0.06]))
+
+
+@pytest.fixture(scope="module")
+def c_engines(configs):
+    """A C engine per object type, with models for a small and a large size."""
+    out = {}
+    for t in scene.OBJECT_TYPES:
+        values = {"cup": np.zeros(1), "cylinder": np.array([SMALL_CYLINDER, 0.06]),
+                  "sphere": np.array([0.04, 0.07])}[t]
+        models = dataset.object_models(configs, t, values)
+        out[t] = (values, rollout.make_c_engine(models, configs.scene, configs.action))
+    return out
+
+
+def test_closed_gripper_never_lifts(c_engines, make_plan, configs):
+    for t, (values, engine) in c_engines.items():
+        rows = [(t, i % len(values), values[i % len(values)], 0.28, phi, 0)
+                for i, phi in enumerate(PHIS)]
+        res = engine(make_plan(rows))
+        _, lifted, valid = rollout.outcomes(res, configs.rollout)
+        assert res.touched.all(), t  # the closed hand does meet the object: it pushes it
+        assert not lifted.any(), t
+        assert valid.all(), t
+
+
+@pytest.mark.parametrize("gripper", [1, 2])
+def test_open_gripper_lifts_small_cylinder_from_every_side(c_engines, make_plan, configs,
+                                                           gripper):
+    _, engine = c_engines["cylinder"]
+    rows = [("cylinder", 0, SMALL_CYLINDER, 0.28, phi, gripper) for phi in PHIS]
+    res = engine(make_plan(rows))
+    outcome, lifted, valid = rollout.outcomes(res, configs.rollout)
+    assert valid.all() and lifted.all()
+    # carried up the far side of the arc: it ends near the path's end point, minus hanging
+    np.testing.assert_array_less(0.15, outcome[:, 2])
+
+
+def test_large_cylinder_defeats_half_open_gripper(c_engines, make_plan, configs):
+    _, engine = c_engines["cylinder"]
+    rows = [("cylinder", 1, 0.06, 0.28, phi, 1) for phi in PHIS]
+    _, lifted, _ = rollout.outcomes(engine(make_plan(rows)), configs.rollout)
+    assert lifted.mean() <= 0.25
+
+
+def test_object_under_the_table_is_invalid(c_engines, make_plan, configs):
+    """A real broken start (object placed through the table) is detected, not kept as valid."""
+    _, engine = c_engines["sphere"]
+    plan = make_plan([("sphere", 0, 0.04, 0.28, 0.0, 2)] * 2)
+    qpos0 = np.asarray(plan.qpos0).copy()
+    qpos0[0, -5] = -0.3  # object frame 30 cm below the table top
+    res = engine(plan.replace(qpos0=qpos0))
+    _, _, valid = rollout.outcomes(res, configs.rollout)
+    assert valid.tolist() == [False, True]
+
+
+def test_outcome_flags_on_synthetic_results():
+    q0 = np.tile([0.75, 0.0, 0.075, 1.0, 0.0, 0.0, 0.0], (5, 1))
+    q1 = q0.copy()
+    q1[1, 2] += 0.2  # lifted
+    q1[2, 0] = np.nan  # NaN
+    q1[3, 2] = -0.5  # through the table
+    yaw = 0.3
+    q1[4, 3:] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+    speed = np.array([0.1, 0.5, 0.1, 0.1, 50.0])  # the last one exploded
+    res = rollout.Result(object_qpos0=q0, object_qpos=q1, touched=np.ones(5, bool),
+                         max_speed=speed, max_spin=np.zeros(5), final_qpos=np.zeros((5, 15)))
+    outcome, lifted, valid = rollout.outcomes(res)
+    assert valid.tolist() == [True, True, False, False, False]
+    assert lifted.tolist() == [False, True, False, False, False]
+    np.testing.assert_allclose(outcome[0], [0, 0, 0, 0, 1], atol=1e-7)
+    np.testing.assert_allclose(outcome[1, 2], 0.2, atol=1e-6)
+    assert np.isfinite(outcome[[0, 1, 3, 4]]).all()
+    res = res.replace(max_speed=np.full(5, 0.1))
+    outcome, _, valid = rollout.outcomes(res)
+    np.testing.assert_allclose(outcome[4, 3:], [np.sin(yaw), np.cos(yaw)], atol=1e-6)
+
+
+def test_contact_pair_mask_selects_gripper_object_pairs(cylinder_models):
+    m = cylinder_models[0]
+    g = {n: m.geom(n).id for n in ("palm", "finger_left_0", "obj_body", "table")}
+    pairs = np.array([[g["palm"], g["obj_body"]], [g["obj_body"], g["finger_left_0"]],
+                      [g["table"], g["obj_body"]], [g["palm"], g["table"]]])
+    assert rollout.contact_pair_mask(m, pairs).tolist() == [True, True, False, False]
+
+
+def test_collision_pairs_are_pruned(cylinder_models):
+    """Only gripper-object and object-table pairs exist (MJX computes every pair every step)."""
+    m = cylinder_models[0]
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    obj = m.body("object").id
+    solid = (m.geom_contype > 0) | (m.geom_conaffinity > 0)
+    role = np.where(~solid, "visual", np.where(m.geom_bodyid == obj, "object",
+                    np.where(m.geom_group == 2, "hand", "other")))
+    role[m.geom("table").id] = "table"
+    assert set(role[m.geom_group == 1]) == {"visual"}  # arm links never collide
+    for g1 in range(m.ngeom):
+        for g2 in range(g1 + 1, m.ngeom):
+            collide = (m.geom_contype[g1] & m.geom_conaffinity[g2]) or (
+                m.geom_contype[g2] & m.geom_conaffinity[g1])
+            pair = {role[g1], role[g2]}
+            allowed = pair in ({"object", "hand"}, {"object", "table"})
+            assert bool(collide) == allowed, (m.geom(g1).name, m.geom(g2).name)
+
+
+@pytest.fixture(scope="module")
+def mjx_cylinder_engine(cylinder_models, configs):
+    return rollout.make_mjx_engine(cylinder_models, configs.scene, configs.action)
+
+
+def test_mjx_matches_c(mjx_cylinder_engine, c_engines, make_plan, configs):
+    """MJX and C MuJoCo run the same interactions: pushes (closed) and grasps (open).
+
+    Tolerances come from a measurement of 144 cylinder interactions per engine (3 radii x 2 path
+    radii x 8 directions x 3 gripper states, CPU): the lifted flag agreed in 96.5% of them; where
+    both lifted, the position change differed by at most 1.6 cm in 90% of cases (median 4 mm).
+    Pushed objects slide and topple chaotically (a 6 cm cylinder toppled in one engine and not
+    the other), so for pushes only the physically allowed height change is checked in both:
+    upright (0) or on its side (-(h/2 - r) = -1.5 cm). Contact handling differs between the engines (MJX's convex collision vs
+    C's), so bit-level agreement is not expected.
+    """
+    rows = [("cylinder", 0, SMALL_CYLINDER, 0.28, phi, 2) for phi in PHIS[::2]]
+    rows += [("cylinder", 1, 0.06, 0.28, phi, 0) for phi in PHIS[::2]]
+    plan = make_plan(rows)
+    res_m = jax.tree.map(np.asarray, mjx_cylinder_engine(plan))
+    res_c = c_engines["cylinder"][1](plan)
+    out_m, lift_m, valid_m = rollout.outcomes(res_m, configs.rollout)
+    out_c, lift_c, valid_c = rollout.outcomes(res_c, configs.rollout)
+    assert valid_m.all() and valid_c.all()
+    np.testing.assert_array_equal(res_m.touched, res_c.touched)
+    assert (lift_m == lift_c).mean() >= 7 / 8
+    both = lift_m & lift_c
+    assert both[:4].sum() >= 3  # the open-gripper grasps of the small cylinder
+    assert np.abs(out_m[both, :3] - out_c[both, :3]).max() < 0.03
+    for out in (out_m, out_c):
+        assert np.all(out[4:, 2] > -0.015 - 0.003) and np.all(out[4:, 2] < 0.005)
