@@ -133,8 +133,8 @@ def test_mjx_matches_c(mjx_cylinder_engine, c_engines, make_plan, configs):
     both lifted, the position change differed by at most 1.6 cm in 90% of cases (median 4 mm).
     Pushed objects slide and topple chaotically (a 6 cm cylinder toppled in one engine and not
     the other), so for pushes only the physically allowed height change is checked in both:
-    upright (0) or on its side (-(h/2 - r) = -1.5 cm). Contact handling differs between the engines (MJX's convex collision vs
-    C's), so bit-level agreement is not expected.
+    upright (0) or on its side (-(h/2 - r) = -1.5 cm). Contact handling differs between the
+    engines (MJX's convex collision vs C's), so bit-level agreement is not expected.
     """
     rows = [("cylinder", 0, SMALL_CYLINDER, 0.28, phi, 2) for phi in PHIS[::2]]
     rows += [("cylinder", 1, 0.06, 0.28, phi, 0) for phi in PHIS[::2]]
