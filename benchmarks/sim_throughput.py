@@ -2,13 +2,17 @@
 
 Prints a table and writes JSON. Compile time is reported apart from steady-state time.
 
-  python benchmarks/sim_throughput.py --out results/bench/sim.json [--batches 4096 16384]
-  [--chain-depth]  (also time MJX kinematics for hinge chains of depth 1-8)
+  python benchmarks/sim_throughput.py --out results/bench/sim.json
+      [--dataset-out PATH]   generate the paper dataset with MJX and report its stage times
+      [--batches 4096 16384] MJX rollouts of random interactions at these batch sizes
+      [--chain-depth]        MJX kinematics time for hinge chains of depth 1-8
+The C engine runs on every core of the same machine (threads), same scene, same steps.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -82,7 +86,9 @@ def chain_depth_sweep(batch=4096, depths=range(1, 9)):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results/bench/sim.json")
-    parser.add_argument("--batches", type=int, nargs="+", default=[4096, 16384])
+    parser.add_argument("--batches", type=int, nargs="*", default=[])
+    parser.add_argument("--dataset-out", default=None)
+    parser.add_argument("--dataset-preset", choices=sorted(dataset.PRESETS), default="paper")
     parser.add_argument("--types", nargs="+", default=list(scene.OBJECT_TYPES))
     parser.add_argument("--c-interactions", type=int, default=512)
     parser.add_argument("--chain-depth", action="store_true")
@@ -126,6 +132,39 @@ def main(argv=None):
             print(f"  {object_type:8s} MJX             batch {batch:6d}: {rate:10.0f} int/s "
                   f"{rate * steps / 1e6:7.3f} M steps/s  compile {first - best:5.1f} s  "
                   f"x{rate / c_rate:.2f} vs C")
+
+    c_rates = {r["object"]: r["interactions_per_s"] for r in report["rows"] if r["engine"] == "c"}
+    if args.dataset_out:
+        grid = dataclasses.replace(dataset.PRESETS[args.dataset_preset], engine="mjx")
+        cfg = dataset.StageConfigs(dataset=grid)
+        t0 = time.perf_counter()
+        data = dataset.generate(cfg, progress=False)
+        wall = time.perf_counter() - t0
+        dataset.save(data, args.dataset_out)
+        meta = data.metadata
+        timings = meta["timings_s"]
+        for object_type, sim_s in meta["simulate_s_by_type"].items():
+            n = int((data.object_type == scene.OBJECT_TYPES.index(object_type)).sum())
+            rate = n / sim_s
+            report["rows"].append({"object": object_type, "engine": "mjx", "batch": n,
+                                   "run_s": sim_s, "interactions_per_s": rate,
+                                   "env_steps_per_s": rate * steps,
+                                   "speedup_vs_c": rate / c_rates.get(object_type, np.nan)})
+            ratio = rate / c_rates.get(object_type, np.nan)
+            print(f"  {object_type:8s} MJX dataset     batch {n:6d}: {rate:10.0f} int/s "
+                  f"{rate * steps / 1e6:7.3f} M steps/s  x{ratio:.2f} vs C")
+        steady = timings["plan"] + timings["simulate"] + timings["render"]
+        c_total = sum(int((data.object_type == scene.OBJECT_TYPES.index(t)).sum()) / r
+                      for t, r in c_rates.items())
+        report["dataset"] = {"n": len(data), "wall_s": wall, "timings_s": timings,
+                             "steady_state_s": steady, "c_engine_estimate_s": c_total,
+                             "speedup_vs_c": c_total / timings["simulate"],
+                             "invalid": int((~data.valid).sum()),
+                             "lifted_fraction": float(data.lifted.mean())}
+        print(f"  paper dataset ({len(data)}): steady state {steady:.1f} s (plan "
+              f"{timings['plan']:.1f}, simulate {timings['simulate']:.1f}, render "
+              f"{timings['render']:.1f}), compile {timings['compile']:.1f} s, wall {wall:.1f} s;"
+              f" C on {os.cpu_count()} cores would take {c_total:.1f} s")
 
     # Depth rendering throughput (the dataset needs one image per distinct object only).
     m = dataset.object_models(configs, "cup", np.zeros(1))[0]

@@ -198,7 +198,9 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
     final_qpos = None  # [n, nq], allocated once nq is known
     ik_error = np.zeros(n, np.float32)
     images, image_index = [], np.zeros(n, np.int32)
-    timings = {"models": 0.0, "render": 0.0, "plan": 0.0, "simulate": 0.0}
+    # compile is apart from simulate: MJX engines are compiled ahead of time per batch shape
+    timings = {"models": 0.0, "render": 0.0, "plan": 0.0, "compile": 0.0, "simulate": 0.0}
+    simulate_by_type = {}
     bar = tqdm(total=n, desc=f"simulate ({engine_name})", disable=not progress, unit="int")
     for type_id in sorted(set(t_type.tolist())):
         object_type = scene.OBJECT_TYPES[type_id]
@@ -208,6 +210,7 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
         engine = (rollout.make_mjx_engine(models, configs.scene, configs.action)
                   if engine_name == "mjx" else
                   rollout.make_c_engine(models, configs.scene, configs.action))
+        compiled = {}  # batch length -> executable
         timings["models"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         image_base = sum(len(x) for x in images)
@@ -229,9 +232,18 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
                            jnp.asarray(phi_path[idx], jnp.float32), jnp.asarray(t_grip[idx]))
             jax.block_until_ready(plan)
             timings["plan"] += time.perf_counter() - t0
+            run = engine
+            if engine_name == "mjx":
+                if len(idx) not in compiled:
+                    t0 = time.perf_counter()
+                    compiled[len(idx)] = engine.lower(plan).compile()
+                    timings["compile"] += time.perf_counter() - t0
+                run = compiled[len(idx)]
             t0 = time.perf_counter()
-            res = jax.tree.map(np.asarray, engine(plan))
-            timings["simulate"] += time.perf_counter() - t0
+            res = jax.tree.map(np.asarray, run(plan))
+            elapsed = time.perf_counter() - t0
+            timings["simulate"] += elapsed
+            simulate_by_type[object_type] = simulate_by_type.get(object_type, 0.0) + elapsed
             qpos0[idx], qpos1[idx] = res.object_qpos0, res.object_qpos
             touched[idx], speed[idx], spin[idx] = res.touched, res.max_speed, res.max_spin
             if final_qpos is None:
@@ -254,6 +266,7 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
         "seed": cfg.seed,
         "versions": _package_versions(),
         "timings_s": timings,
+        "simulate_s_by_type": simulate_by_type,
         "n_steps_per_interaction": configs.action.n_ticks
         * int(round(configs.action.control_dt / configs.scene.timestep)),
     }
