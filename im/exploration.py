@@ -1,0 +1,155 @@
+"""The intrinsically motivated exploration of one run as a pure function: init, then `lax.scan`.
+
+A run sees a pool of interactions (model inputs and targets), a region label per interaction,
+and a test mask: test interactions are never sampled and only serve the evaluation. Growing
+per-region data live in fixed-shape index buffers [n_regions, initial_samples + steps * k], so
+that shapes are static under jit; `make_explorer(...)` returns functions to vmap over runs and
+methods.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from im import learning_progress as lp_mod
+from im import local_models
+from im.config import ExplorationConfig
+
+
+@struct.dataclass
+class ExplorationState:
+    params: dict  # stacked local models, leading axis = region
+    opt_state: tuple
+    buffer: jax.Array  # [R, cap] int32: pool rows each region has learnt from
+    count: jax.Array  # [R] filled buffer slots
+    seen: jax.Array  # [N] bool: pool rows already sampled
+    errors: jax.Array  # [R, steps] e_n per update cycle
+    cycles: jax.Array  # [R] update cycles recorded
+    lp: jax.Array  # [R] learning progress
+    test_sse: jax.Array  # [R] summed squared error of each region's model on its test rows
+    key: jax.Array
+
+
+@struct.dataclass
+class StepRecord:
+    """What one exploration step leaves behind (stacked over steps by the scan)."""
+
+    region: jax.Array  # selected region
+    lp: jax.Array  # [R] learning progress after the step
+    error: jax.Array  # [R] latest e_n of each region
+    mse: jax.Array  # weighted test MSE (paper eqs. 3-4) after the step
+    n_new: jax.Array  # interactions sampled this step (< k when the region ran out)
+    n_used: jax.Array  # interactions used so far, all regions
+
+
+def weighted_mse(test_sse, n_test, out_dim):
+    """Eqs. 3-4: sum_i n_i psi_i / sum_i n_i with psi_i the mean squared error of region i.
+
+    With psi_i = SSE_i / (n_i * out_dim) this is the mean over all test points of their own
+    region model's squared error.
+    """
+    return jnp.sum(test_sse) / (jnp.maximum(jnp.sum(n_test), 1) * out_dim)
+
+
+def region_test_counts(region, test, n_regions):
+    """n_i of eq. 3: test interactions per region."""
+    return jax.ops.segment_sum(test.astype(jnp.int32), region, num_segments=n_regions)
+
+
+class Explorer(NamedTuple):
+    """init(key, inputs, targets, region, test) -> state;
+    step(state, inputs, targets, region, test, n_test) -> (state, StepRecord);
+    run(key, inputs[N, in], targets[N, out], region[N], test[N])
+      -> (final state, StepRecord stacked over steps, MSE after the initial training)."""
+
+    init: callable
+    step: callable
+    run: callable
+
+
+def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer:
+    """The exploration of one run; vmap `run` over runs and methods, jit it whole."""
+    init_models, _, sq_error, train = local_models.make_local_models(cfg, in_dim, out_dim)
+    n_regions, cap = cfg.n_regions, cfg.buffer_size
+
+    def sample(key, avail, k):
+        """k rows of `avail` without replacement (fewer if fewer exist): (rows[k], valid[k])."""
+        scores = jnp.where(avail, jax.random.uniform(key, avail.shape), -1.0)
+        vals, rows = jax.lax.top_k(scores, k)
+        return rows.astype(jnp.int32), vals >= 0
+
+    def region_test_sse(params, r, inputs, targets, region, test):
+        err = sq_error(local_models.take(params, r), inputs, targets) * out_dim
+        return jnp.sum(jnp.where(test & (region == r), err, 0.0))
+
+    def init(key, inputs, targets, region, test):
+        key, k_models = jax.random.split(key)
+        params, opt_state = init_models(k_models)
+        buffer = jnp.full((n_regions, cap), 0, jnp.int32)
+        count = jnp.zeros((n_regions,), jnp.int32)
+        seen = jnp.zeros(region.shape, bool)
+        explorable = ~test
+        sse = jnp.zeros((n_regions,), inputs.dtype)
+        for r in range(n_regions):  # static: n_regions is small
+            key, k_sample, k_train = jax.random.split(key, 3)
+            rows, valid = sample(k_sample, explorable & (region == r), cfg.initial_samples)
+            n = jnp.sum(valid).astype(jnp.int32)
+            buffer = buffer.at[r, : cfg.initial_samples].set(jnp.where(valid, rows, 0))
+            count = count.at[r].set(n)
+            seen = seen.at[jnp.where(valid, rows, region.shape[0])].set(True, mode="drop")
+            params, opt_state = train(params, opt_state, r, inputs, targets, buffer[r], n,
+                                      k_train, cfg.initial_epochs)
+            sse = sse.at[r].set(region_test_sse(params, r, inputs, targets, region, test))
+        return ExplorationState(
+            params=params, opt_state=opt_state, buffer=buffer, count=count, seen=seen,
+            errors=jnp.zeros((n_regions, cfg.steps), inputs.dtype),
+            cycles=jnp.zeros((n_regions,), jnp.int32), lp=jnp.zeros((n_regions,), inputs.dtype),
+            test_sse=sse, key=key)
+
+    def step(s: ExplorationState, inputs, targets, region, test, n_test):
+        key, k_select, k_sample, k_train = jax.random.split(s.key, 4)
+        avail_rows = ~test & ~s.seen
+        available = jax.ops.segment_sum(avail_rows.astype(jnp.int32), region,
+                                        num_segments=n_regions) > 0
+        r = lp_mod.select_region(k_select, s.lp, available, cfg.epsilon)
+        rows, valid = sample(k_sample, avail_rows & (region == r), cfg.k)
+        n_new = jnp.sum(valid).astype(jnp.int32)
+        active = n_new > 0
+        # e_n: error on the fresh interactions before learning from them
+        err_rows = sq_error(local_models.take(s.params, r), inputs[rows], targets[rows])
+        e = jnp.sum(jnp.where(valid, err_rows, 0.0)) / jnp.maximum(n_new, 1)
+        slot = jnp.where(valid, s.count[r] + jnp.arange(cfg.k), cap)
+        buffer = s.buffer.at[r, slot].set(rows, mode="drop")
+        count = s.count.at[r].add(n_new)
+        seen = s.seen.at[jnp.where(valid, rows, region.shape[0])].set(True, mode="drop")
+        params, opt_state = train(s.params, s.opt_state, r, inputs, targets, buffer[r],
+                                  count[r], k_train, jnp.where(active, cfg.epochs, 0))
+        cyc = s.cycles[r]
+        errors = s.errors.at[r, jnp.where(active, cyc, cfg.steps)].set(e, mode="drop")
+        cycles = s.cycles.at[r].add(active.astype(jnp.int32))
+        lp = s.lp.at[r].set(lp_mod.learning_progress(errors[r], cycles[r], cfg.theta))
+        sse = s.test_sse.at[r].set(region_test_sse(params, r, inputs, targets, region, test))
+        new = ExplorationState(params=params, opt_state=opt_state, buffer=buffer, count=count,
+                               seen=seen, errors=errors, cycles=cycles, lp=lp, test_sse=sse,
+                               key=key)
+        latest = errors[jnp.arange(n_regions), jnp.maximum(cycles - 1, 0)]
+        record = StepRecord(region=r, lp=lp, error=latest,
+                            mse=weighted_mse(sse, n_test, out_dim), n_new=n_new,
+                            n_used=jnp.sum(count))
+        return new, record
+
+    def run(key, inputs, targets, region, test):
+        region = region.astype(jnp.int32)
+        n_test = region_test_counts(region, test, n_regions)
+        s = init(key, inputs, targets, region, test)
+        initial_mse = weighted_mse(s.test_sse, n_test, out_dim)
+        s, records = jax.lax.scan(
+            lambda s, _: step(s, inputs, targets, region, test, n_test), s, None,
+            length=cfg.steps)
+        return s, records, initial_mse
+
+    return Explorer(init=init, step=step, run=run)

@@ -1,0 +1,47 @@
+"""Learning progress (paper equations 1-2) and epsilon-greedy region selection.
+
+e_n(t) is the error of region n's model at its t-th update cycle: the mean squared error of its
+predictions for the k interactions just sampled from the region, measured before the model
+trains on them (the error on new experience). gamma_n(t) is the mean of e_n over the theta + 1
+cycles t - theta .. t, and
+
+    LP_n(t) = gamma_n(t - theta) - gamma_n(t),
+
+so that a positive LP means the model is improving. (The paper's equation 1 subtracts the other
+way round; its text says positive means improving, which is what we implement.) While fewer than
+2 theta + 1 cycles exist, windows are clipped at cycle 0, so a region with one cycle has LP 0.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def window_mean(errors, count, end, theta):
+    """Mean of errors[max(0, end - theta) .. end] (inclusive); errors beyond count are ignored."""
+    idx = jnp.arange(errors.shape[-1])
+    start = jnp.maximum(end - theta, 0)
+    mask = (idx >= start) & (idx <= end) & (idx < count)
+    return jnp.sum(jnp.where(mask, errors, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+
+
+def learning_progress(errors, count, theta):
+    """LP of one region from its error history errors[T] with `count` cycles recorded."""
+    t = count - 1
+    now = window_mean(errors, count, t, theta)
+    past = window_mean(errors, count, jnp.maximum(t - theta, 0), theta)
+    return jnp.where(count > 0, past - now, 0.0)
+
+
+def select_region(key, lp, available, epsilon):
+    """Epsilon-greedy: with probability epsilon a uniform region, else the highest LP; ties and
+    the uniform draw are broken by `key`. Regions not `available` (exhausted) are never chosen,
+    unless none is available, in which case region 0 is returned (the caller skips the step)."""
+    k_explore, k_uniform, k_tie = jax.random.split(key, 3)
+    noise = jax.random.uniform(k_tie, lp.shape)
+    uniform_pick = jnp.argmax(jnp.where(available, jax.random.uniform(k_uniform, lp.shape), -1.0))
+    best = jnp.max(jnp.where(available, lp, -jnp.inf))
+    greedy_pick = jnp.argmax(jnp.where(available & (lp == best), noise, -1.0))
+    explore = jax.random.uniform(k_explore) < epsilon
+    return jnp.where(explore, uniform_pick, greedy_pick)

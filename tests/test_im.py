@@ -1,0 +1,173 @@
+"""The intrinsic-motivation engine on small synthetic pools (same shapes as the real data)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from im import learning_progress as lp
+from im import local_models
+from im.config import ExplorationConfig
+from im.exploration import make_explorer, region_test_counts, weighted_mse
+
+IN, OUT, N = 13, 5, 1200
+CFG = ExplorationConfig(steps=12, hidden=32, initial_samples=16, k=8, theta=3, n_regions=4,
+                        batch_size=16)
+
+
+@pytest.fixture(scope="module")
+def pool():
+    """A learnable toy problem: outcome = tanh(linear map of the inputs), 4 regions, 20% test."""
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0, 1, (N, IN)).astype(np.float32)
+    y = np.tanh(x @ rng.normal(size=(IN, OUT))).astype(np.float32)
+    region = np.minimum((x[:, 0] * 4).astype(np.int32), 3)
+    test = rng.uniform(size=N) < 0.2
+    return jnp.asarray(x), jnp.asarray(y), jnp.asarray(region), jnp.asarray(test)
+
+
+@pytest.fixture(scope="module")
+def explorer():
+    return make_explorer(CFG, IN, OUT)
+
+
+@pytest.fixture(scope="module")
+def run(explorer):
+    return jax.jit(explorer.run)
+
+
+def test_learning_progress_hand_computed():
+    theta = 2
+    errors = jnp.array([10.0, 8.0, 6.0, 5.0, 4.0, 0, 0, 0])
+    # count 5: gamma(4) = mean(e2..e4) = 5; gamma(2) = mean(e0..e2) = 8; LP = 8 - 5 = 3
+    assert float(lp.learning_progress(errors, 5, theta)) == pytest.approx(3.0)
+    # count 3: gamma(2) = 8, gamma(0) = e0 = 10 (window clipped at cycle 0): LP = 2
+    assert float(lp.learning_progress(errors, 3, theta)) == pytest.approx(2.0)
+    assert float(lp.learning_progress(errors, 1, theta)) == 0.0  # one cycle: no progress yet
+    assert float(lp.learning_progress(errors, 0, theta)) == 0.0
+    rising = jnp.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert float(lp.learning_progress(rising, 5, theta)) < 0  # getting worse: negative
+
+
+def test_epsilon_zero_takes_highest_lp():
+    values = jnp.array([0.1, 0.5, -0.2, 0.3])
+    keys = jax.random.split(jax.random.key(0), 200)
+    picks = jax.vmap(lambda k: lp.select_region(k, values, jnp.ones(4, bool), 0.0))(keys)
+    assert set(np.asarray(picks).tolist()) == {1}
+    tied = jnp.array([0.5, 0.5, -0.2, 0.3])  # ties broken by the key, both get picked
+    picks = jax.vmap(lambda k: lp.select_region(k, tied, jnp.ones(4, bool), 0.0))(keys)
+    assert set(np.asarray(picks).tolist()) == {0, 1}
+    avail = jnp.array([True, False, True, True])  # exhausted regions are skipped
+    picks = jax.vmap(lambda k: lp.select_region(k, values, avail, 0.0))(keys)
+    assert set(np.asarray(picks).tolist()) == {3}
+
+
+def test_epsilon_one_is_uniform():
+    values = jnp.array([0.1, 0.5, -0.2, 0.3, 0.0])
+    keys = jax.random.split(jax.random.key(1), 5000)
+    picks = np.asarray(jax.vmap(lambda k: lp.select_region(k, values, jnp.ones(5, bool), 1.0))(
+        keys))
+    counts = np.bincount(picks, minlength=5)
+    chi2 = ((counts - 1000) ** 2 / 1000).sum()
+    assert chi2 < 18.5  # chi-square, 4 dof, p = 0.001
+
+
+def test_masked_update_leaves_other_regions_unchanged(pool):
+    x, y, region, _ = pool
+    init, _, _, train = local_models.make_local_models(CFG, IN, OUT)
+    params, opt = init(jax.random.key(0))
+    buffer = jnp.arange(CFG.buffer_size, dtype=jnp.int32)
+    new_params, new_opt = jax.jit(train, static_argnums=8)(params, opt, 2, x, y, buffer, 40,
+                                                           jax.random.key(1), 2)
+    for r in range(CFG.n_regions):
+        same = jax.tree.map(lambda a, b, r=r: bool(jnp.array_equal(a[r], b[r])), params,
+                            new_params)
+        assert all(jax.tree.leaves(same)) == (r != 2)
+        same_opt = jax.tree.map(lambda a, b, r=r: bool(jnp.array_equal(a[r], b[r])), opt,
+                                new_opt)
+        assert all(jax.tree.leaves(same_opt)) == (r != 2)
+
+
+def test_weighted_mse_formula():
+    # two regions: n = (3, 1) test points, psi = (2, 10) per-output MSE with 2 outputs
+    sse = jnp.array([3 * 2 * 2.0, 1 * 2 * 10.0])
+    got = float(weighted_mse(sse, jnp.array([3, 1]), 2))
+    assert got == pytest.approx((3 * 2.0 + 1 * 10.0) / 4)
+    region = jnp.array([0, 0, 1, 1, 1])
+    test = jnp.array([True, False, True, True, False])
+    np.testing.assert_array_equal(region_test_counts(region, test, 3), [1, 2, 0])
+
+
+def test_toy_problem_error_falls_and_bookkeeping(run, pool):
+    _, _, region, test = pool
+    state, rec, initial = run(jax.random.key(0), *pool)
+    mse = np.asarray(rec.mse)
+    assert mse[-1] < 0.8 * float(initial)
+    assert np.all(np.asarray(rec.n_new) == CFG.k)
+    used = CFG.n_regions * CFG.initial_samples + CFG.k * np.arange(1, CFG.steps + 1)
+    np.testing.assert_array_equal(np.asarray(rec.n_used), used)
+    seen = np.asarray(state.seen)
+    assert not (seen & np.asarray(test)).any()  # test rows are never sampled
+    assert seen.sum() == used[-1]
+    # buffers hold each region's own rows, no duplicates
+    for r in range(CFG.n_regions):
+        rows = np.asarray(state.buffer[r, : state.count[r]])
+        assert len(set(rows.tolist())) == len(rows)
+        assert np.all(np.asarray(region)[rows] == r)
+
+
+def test_same_key_same_run_other_key_other_run(run, pool):
+    _, a, _ = run(jax.random.key(3), *pool)
+    _, b, _ = run(jax.random.key(3), *pool)
+    _, c, _ = run(jax.random.key(4), *pool)
+    np.testing.assert_array_equal(np.asarray(a.mse), np.asarray(b.mse))
+    assert not np.array_equal(np.asarray(a.region), np.asarray(c.region))
+
+
+def test_scan_equals_python_loop(explorer, run, pool):
+    x, y, region, test = pool
+    state, rec, _ = run(jax.random.key(5), *pool)
+    s = jax.jit(explorer.init)(jax.random.key(5), x, y, region, test)
+    step = jax.jit(explorer.step)
+    n_test = region_test_counts(region, test, CFG.n_regions)
+    regions, mses = [], []
+    for _ in range(CFG.steps):
+        s, r = step(s, x, y, region, test, n_test)
+        regions.append(int(r.region))
+        mses.append(float(r.mse))
+    assert regions == np.asarray(rec.region).tolist()
+    np.testing.assert_allclose(mses, np.asarray(rec.mse), rtol=1e-5)
+
+
+def test_vmap_over_runs_matches_single_runs(run, pool):
+    keys = jax.random.split(jax.random.key(7), 3)
+    batched = jax.jit(jax.vmap(run, in_axes=(0, None, None, None, None)))(keys, *pool)[1]
+    for i in range(3):
+        single = run(keys[i], *pool)[1]
+        np.testing.assert_array_equal(np.asarray(batched.region[i]), np.asarray(single.region))
+        np.testing.assert_allclose(np.asarray(batched.mse[i]), np.asarray(single.mse),
+                                   rtol=1e-4)
+
+
+def test_exhausted_region_is_handled(pool):
+    """A region with fewer rows than it is asked for runs out; the run carries on."""
+    x, y, region, test = pool
+    small = jnp.where(jnp.arange(N) < 30, 3, jnp.minimum(region, 2))  # region 3: 30 rows
+    cfg = dataclasses.replace(CFG, epsilon=1.0)
+    state, rec, _ = jax.jit(make_explorer(cfg, IN, OUT).run)(jax.random.key(0), x, y, small,
+                                                             test)
+    count3 = int(state.count[3])
+    assert count3 == int(jnp.sum((small == 3) & ~test))  # everything it had, and no more
+    assert np.isfinite(np.asarray(rec.mse)).all()
+    assert np.all(np.asarray(rec.n_new) <= CFG.k)
+
+
+@pytest.mark.parametrize("kwargs", [dict(epsilon=1.5), dict(epsilon=-0.1), dict(theta=0),
+                                    dict(k=0), dict(steps=0), dict(activation="tanh"),
+                                    dict(model="sideways"), dict(optimizer="lbfgs"),
+                                    dict(learning_rate=0.0), dict(n_regions=0)])
+def test_bad_config(kwargs):
+    with pytest.raises(ValueError):
+        ExplorationConfig(**kwargs)
