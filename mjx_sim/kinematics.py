@@ -31,8 +31,8 @@ class IKConfig:
     """
 
     damping: float = 1e-4
-    iterations: int = 6
-    first_iterations: int = 100
+    iterations: int = 3
+    first_iterations: int = 60
     rot_weight: float = 0.3
     seed: tuple[float, ...] = (0.0, -2.0, -1.8, -0.9, 1.57, 0.0)
 

@@ -132,9 +132,11 @@ def test_mjx_matches_c(mjx_cylinder_engine, c_engines, make_plan, configs):
     radii x 8 directions x 3 gripper states, CPU): the lifted flag agreed in 96.5% of them; where
     both lifted, the position change differed by at most 1.6 cm in 90% of cases (median 4 mm).
     Pushed objects slide and topple chaotically (a 6 cm cylinder toppled in one engine and not
-    the other), so for pushes only the physically allowed height change is checked in both:
-    upright (0) or on its side (-(h/2 - r) = -1.5 cm). Contact handling differs between the
-    engines (MJX's convex collision vs C's), so bit-level agreement is not expected.
+    the other), so for pushes only the height change of a cylinder that touches the table is
+    checked in both: from lying on its side, -(h/2 - r) = -1.5 cm, to balancing on its rim,
+    sqrt(r^2 + (h/2)^2) - h/2 = +2.1 cm (it may still rock when the final pose is read).
+    Contact handling differs between the engines (MJX's convex collision vs C's), so bit-level
+    agreement is not expected.
     """
     rows = [("cylinder", 0, SMALL_CYLINDER, 0.28, phi, 2) for phi in PHIS[::2]]
     rows += [("cylinder", 1, 0.06, 0.28, phi, 0) for phi in PHIS[::2]]
@@ -149,5 +151,7 @@ def test_mjx_matches_c(mjx_cylinder_engine, c_engines, make_plan, configs):
     both = lift_m & lift_c
     assert both[:4].sum() >= 3  # the open-gripper grasps of the small cylinder
     assert np.abs(out_m[both, :3] - out_c[both, :3]).max() < 0.03
+    r, half_h = 0.06, configs.scene.objects.cylinder_height / 2
+    lo, hi = -(half_h - r), np.hypot(r, half_h) - half_h
     for out in (out_m, out_c):
-        assert np.all(out[4:, 2] > -0.015 - 0.003) and np.all(out[4:, 2] < 0.005)
+        assert np.all(out[4:, 2] > lo - 1e-3) and np.all(out[4:, 2] < hi + 1e-3)
