@@ -153,3 +153,28 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         return s, records, initial_mse
 
     return Explorer(init=init, step=step, run=run)
+
+
+def model_io(cfg: ExplorationConfig, object_codes, actions, outcomes):
+    """(inputs, targets) of the local models: forward [I_enc, A] -> O, inverse [I_enc, O] -> A."""
+    if cfg.model == "forward":
+        return jnp.concatenate([object_codes, actions], axis=-1), outcomes
+    return jnp.concatenate([object_codes, outcomes], axis=-1), actions
+
+
+def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: int | None = None):
+    """Runs vmapped over a leading run axis of keys, regions and tests (shared pool), in chunks
+    of `chunk` runs so that a batch that would not fit on the device is split; one compile."""
+    n = keys.shape[0]
+    chunk = n if chunk is None else max(1, min(chunk, n))
+    fn = jax.jit(jax.vmap(explorer.run, in_axes=(0, None, None, 0, 0)))
+    outs = []
+    for start in range(0, n, chunk):
+        sl = slice(start, start + chunk)
+        k, r, t = keys[sl], regions[sl], tests[sl]
+        pad = chunk - k.shape[0]
+        if pad:  # keep one shape, one compile: pad the last chunk by repeating its first run
+            k, r, t = (jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]) for a in (k, r, t))
+        out = fn(k, inputs, targets, r, t)
+        outs.append(jax.tree.map(lambda a, m=chunk - pad: a[:m], out))
+    return jax.tree.map(lambda *a: jnp.concatenate(a), *outs)

@@ -10,7 +10,7 @@ import pytest
 from im import learning_progress as lp
 from im import local_models
 from im.config import ExplorationConfig
-from im.exploration import make_explorer, region_test_counts, weighted_mse
+from im.exploration import make_explorer, model_io, region_test_counts, run_many, weighted_mse
 
 IN, OUT, N = 13, 5, 1200
 CFG = ExplorationConfig(steps=12, hidden=32, initial_samples=16, k=8, theta=3, n_regions=4,
@@ -171,3 +171,23 @@ def test_exhausted_region_is_handled(pool):
 def test_bad_config(kwargs):
     with pytest.raises(ValueError):
         ExplorationConfig(**kwargs)
+
+
+def test_chunked_runs_equal_one_batch(explorer, pool):
+    x, y, region, test = pool
+    keys = jax.random.split(jax.random.key(9), 3)
+    regions = jnp.stack([region, (region + 1) % CFG.n_regions, region])
+    tests = jnp.stack([test, test, ~test & (jnp.arange(N) % 5 == 0)])
+    whole = run_many(explorer, keys, x, y, regions, tests)
+    chunked = run_many(explorer, keys, x, y, regions, tests, chunk=2)
+    np.testing.assert_array_equal(np.asarray(whole[1].region), np.asarray(chunked[1].region))
+    np.testing.assert_allclose(np.asarray(whole[1].mse), np.asarray(chunked[1].mse), rtol=1e-5)
+    assert whole[1].mse.shape == (3, CFG.steps)
+
+
+def test_model_io_forward_and_inverse():
+    codes, act, out = jnp.ones((4, 8)), 2 * jnp.ones((4, 5)), 3 * jnp.ones((4, 5))
+    x, y = model_io(CFG, codes, act, out)
+    assert x.shape == (4, 13) and float(x[0, -1]) == 2.0 and float(y[0, 0]) == 3.0
+    x, y = model_io(dataclasses.replace(CFG, model="inverse"), codes, act, out)
+    assert x.shape == (4, 13) and float(x[0, -1]) == 3.0 and float(y[0, 0]) == 2.0
