@@ -1,0 +1,174 @@
+"""Regions as clusters: a Gaussian mixture (paper) or k-means (Appendix), fitted by scikit-learn.
+
+A fit returns `ClusterParams`, a pytree of arrays from which `assign` (pure JAX: jittable and
+vmappable over runs) gives every point its region. Both methods share one form: a point's region
+is argmax_k log w_k + log N(x; mu_k, P_k^-1) with P_k = L_k L_k^T. For a GMM these are
+scikit-learn's weights, means and precisions_cholesky_, so `assign` reproduces
+`GaussianMixture.predict`; k-means is the special case of equal weights and identity precisions
+(nearest centre).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+CLUSTER_METHODS = ("gmm", "kmeans")
+COVARIANCE_TYPES = ("full", "tied", "diag", "spherical")
+
+
+@dataclasses.dataclass(frozen=True)
+class ClusterConfig:
+    """How regions are found (paper Section III-C, Appendix).
+
+    method: "gmm" (paper: sklearn.mixture.GaussianMixture) or "kmeans" (sklearn.cluster.KMeans).
+    n_regions: number of regions (paper: 5; the Appendix sweeps 2-7).
+    covariance_type: GMM covariance form (scikit-learn's default "full").
+    n_init: restarts, the best kept (scikit-learn's defaults: 1 for both here).
+    max_iter: EM / Lloyd iterations; None: scikit-learn's default (GMM 100, k-means 300).
+    tol: convergence tolerance; None: scikit-learn's default (GMM 1e-3, k-means 1e-4).
+    reg_covar: added to the GMM covariances' diagonals (scikit-learn's default).
+    canonical_order: number the regions by decreasing bootstrap size (ties: fit order), so that
+      region 0 is the largest; the partition is unchanged.
+    blas_threads: BLAS threads during a fit (threadpoolctl); None leaves them as they are. On
+      bootstrap-sized data (hundreds of points, d <= 18) one thread is fastest: with OpenBLAS's
+      default of one per core, a 200-point GMM fit took 1 s instead of 0.03 s on a 2-core CPU.
+    """
+
+    method: str = "gmm"
+    n_regions: int = 5
+    covariance_type: str = "full"
+    n_init: int = 1
+    max_iter: int | None = None
+    tol: float | None = None
+    reg_covar: float = 1e-6
+    canonical_order: bool = True
+    blas_threads: int | None = 1
+
+    def __post_init__(self):
+        if self.method not in CLUSTER_METHODS:
+            raise ValueError(f"ClusterConfig.method must be one of {CLUSTER_METHODS}, "
+                             f"got {self.method!r}")
+        if self.covariance_type not in COVARIANCE_TYPES:
+            raise ValueError(f"ClusterConfig.covariance_type must be one of {COVARIANCE_TYPES}, "
+                             f"got {self.covariance_type!r}")
+        if self.n_regions < 1:
+            raise ValueError(f"ClusterConfig.n_regions must be >= 1, got {self.n_regions}")
+        if self.n_init < 1:
+            raise ValueError(f"ClusterConfig.n_init must be >= 1, got {self.n_init}")
+        if self.max_iter is not None and self.max_iter < 1:
+            raise ValueError(f"ClusterConfig.max_iter must be None or >= 1, got {self.max_iter}")
+        if self.tol is not None and not self.tol > 0:
+            raise ValueError(f"ClusterConfig.tol must be None or > 0, got {self.tol}")
+        if self.blas_threads is not None and self.blas_threads < 1:
+            raise ValueError(f"ClusterConfig.blas_threads must be None or >= 1, "
+                             f"got {self.blas_threads}")
+        if not self.reg_covar >= 0:
+            raise ValueError(f"ClusterConfig.reg_covar must be >= 0, got {self.reg_covar}")
+
+
+@struct.dataclass
+class ClusterParams:
+    """What assigns a point to a region (see the module docstring). K regions, d dimensions."""
+
+    log_weights: jax.Array  # [K]
+    means: jax.Array  # [K, d]
+    precisions_cholesky: jax.Array  # [K, d, d]
+
+
+def assign(params: ClusterParams, x):
+    """Region of each point of x [N, d] -> int32 [N]. Pure JAX; vmap over runs for [R, ...]."""
+    y = jnp.einsum("nd,kde->nke", x, params.precisions_cholesky) - jnp.einsum(
+        "kd,kde->ke", params.means, params.precisions_cholesky)[None]
+    log_det = jnp.sum(jnp.log(jnp.diagonal(params.precisions_cholesky, axis1=-2, axis2=-1)),
+                      axis=-1)
+    score = params.log_weights + log_det - 0.5 * jnp.sum(jnp.square(y), axis=-1)
+    return jnp.argmax(score, axis=-1).astype(jnp.int32)
+
+
+def check_points(x, n_regions: int, what: str = "points") -> np.ndarray:
+    """x as float64 [n, d], or a ValueError saying what is wrong with it."""
+    x = np.asarray(x)
+    if x.ndim != 2:
+        raise ValueError(f"{what} must be a 2-D array [n, d], got shape {x.shape}")
+    if x.shape[0] == 0 or x.shape[1] == 0:
+        raise ValueError(f"{what} is empty (shape {x.shape})")
+    if not np.issubdtype(x.dtype, np.number):
+        raise ValueError(f"{what} must be numeric, got dtype {x.dtype}")
+    bad = ~np.isfinite(x).all(axis=1)
+    if bad.any():
+        raise ValueError(f"{what} has {int(bad.sum())} rows with NaN or inf "
+                         f"(first: {np.flatnonzero(bad)[:5].tolist()})")
+    if x.shape[0] < n_regions:
+        raise ValueError(f"{what} has {x.shape[0]} rows, fewer than n_regions={n_regions}")
+    n_distinct = len(np.unique(x, axis=0))
+    if n_distinct < n_regions:
+        raise ValueError(f"{what} has {n_distinct} distinct rows, fewer than "
+                         f"n_regions={n_regions}")
+    return x.astype(np.float64)
+
+
+def _full_precisions_cholesky(gmm, k: int, d: int) -> np.ndarray:
+    """scikit-learn's precisions_cholesky_ of any covariance type as [K, d, d]."""
+    pc = gmm.precisions_cholesky_
+    return {"full": lambda: pc,
+            "tied": lambda: np.broadcast_to(pc, (k, d, d)),
+            "diag": lambda: np.stack([np.diag(p) for p in pc]),
+            "spherical": lambda: pc[:, None, None] * np.eye(d)[None],
+            }[gmm.covariance_type]()
+
+
+def _fit_gmm(x, cfg: ClusterConfig, seed: int) -> ClusterParams:
+    from sklearn.mixture import GaussianMixture
+
+    kw = {k: v for k, v in (("max_iter", cfg.max_iter), ("tol", cfg.tol)) if v is not None}
+    gmm = GaussianMixture(cfg.n_regions, covariance_type=cfg.covariance_type, n_init=cfg.n_init,
+                          reg_covar=cfg.reg_covar, random_state=seed, **kw).fit(x)
+    k, d = gmm.means_.shape
+    return ClusterParams(log_weights=np.log(gmm.weights_), means=gmm.means_,
+                         precisions_cholesky=_full_precisions_cholesky(gmm, k, d))
+
+
+def _fit_kmeans(x, cfg: ClusterConfig, seed: int) -> ClusterParams:
+    from sklearn.cluster import KMeans
+
+    kw = {k: v for k, v in (("max_iter", cfg.max_iter), ("tol", cfg.tol)) if v is not None}
+    km = KMeans(cfg.n_regions, n_init=cfg.n_init, random_state=seed, **kw).fit(x)
+    k, d = km.cluster_centers_.shape
+    return ClusterParams(log_weights=np.zeros(k), means=km.cluster_centers_,
+                         precisions_cholesky=np.broadcast_to(np.eye(d), (k, d, d)).copy())
+
+
+_FITTERS = {"gmm": _fit_gmm, "kmeans": _fit_kmeans}
+
+
+def fit_clusters(x, cfg: ClusterConfig = ClusterConfig(), seed: int = 0) -> ClusterParams:
+    """Fit cfg.method with cfg.n_regions clusters on x [n, d] (scikit-learn, float64).
+
+    Returns float32 ClusterParams (numpy leaves). `assign(params, x)` on the same points gives
+    scikit-learn's own labels up to floating-point ties.
+    """
+    from threadpoolctl import threadpool_limits
+
+    x = check_points(x, cfg.n_regions)
+    if cfg.blas_threads is None:
+        params = _FITTERS[cfg.method](x, cfg, int(seed))
+    else:
+        with threadpool_limits(limits=cfg.blas_threads, user_api="blas"):
+            params = _FITTERS[cfg.method](x, cfg, int(seed))
+    params = jax.tree.map(lambda a: np.asarray(a, np.float32), params)
+    if cfg.canonical_order:
+        counts = np.bincount(np.asarray(assign(params, x.astype(np.float32))),
+                             minlength=cfg.n_regions)
+        order = np.argsort(-counts, kind="stable")
+        params = jax.tree.map(lambda a: a[order], params)
+    return params
+
+
+def seed_from_key(key):
+    """A scikit-learn random_state drawn from a JAX key (an int32 array; jittable)."""
+    return jax.random.randint(key, (), 0, np.iinfo(np.int32).max)

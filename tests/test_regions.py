@@ -1,0 +1,332 @@
+"""Clustering, the five region methods and the region report, on a tiny synthetic pool."""
+
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from sklearn.metrics import adjusted_rand_score
+
+from latent import clustering, regions, report
+from latent.clustering import ClusterConfig
+from latent.regions import RegionConfig, RegionConfigs
+from latent.triplet import TripletConfig
+
+N, K, B = 600, 4, 200
+CFGS = RegionConfigs(region=RegionConfig(bootstrap_size=B),
+                     triplet=TripletConfig(epochs=20, batch_size=50),
+                     cluster=ClusterConfig(n_regions=K))
+METHODS = list(regions.METHODS)
+FEATURE_DIMS = {"latent": 3, "object": 8, "action": 5, "outcome": 5}
+
+
+def synthetic_pool(n, seed=0):
+    """Codes [n, 8], actions (r_path, phi_path, one-hot gripper) [n, 5], outcomes [n, 5]."""
+    rng = np.random.default_rng(seed)
+    codes = rng.normal(size=(n, 8)).astype(np.float32)
+    grip = rng.integers(0, 3, n)
+    actions = np.concatenate([rng.uniform(0.26, 0.31, (n, 1)), rng.uniform(0, 2 * np.pi, (n, 1)),
+                              np.eye(3)[grip]], axis=1).astype(np.float32)
+    lifted = (grip > 0) & (rng.uniform(size=n) < 0.4)
+    dyaw = rng.normal(0, 0.3, n)
+    outcomes = np.stack([rng.normal(0, 0.1, n), rng.normal(0, 0.1, n),
+                         np.where(lifted, 0.25, 0.0) + rng.normal(0, 0.01, n),
+                         np.sin(dyaw), np.cos(dyaw)], axis=1).astype(np.float32)
+    ann = report.Annotations(object_type=rng.integers(0, 3, n), gripper=grip, lifted=lifted)
+    return (codes, actions, outcomes), ann
+
+
+@pytest.fixture(scope="module")
+def pool():
+    return synthetic_pool(N)[0]
+
+
+@pytest.fixture(scope="module")
+def keys():
+    return jax.random.split(jax.random.key(7), 2)
+
+
+@pytest.fixture(scope="module")
+def batch(pool, keys):
+    """Two runs of every method: method -> (labels [2, N], RegionFit)."""
+    return {m: regions.form_regions_batch(keys, m, *pool, CFGS) for m in METHODS}
+
+
+# ---------------------------------------------------------------------------------------------
+# region methods
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_shapes_and_one_region_each(batch, method):
+    labels, fit = batch[method]
+    assert labels.shape == (2, N) and labels.dtype == np.int32
+    assert labels.min() >= 0 and labels.max() < K  # every interaction: exactly one valid region
+    for r in range(2):
+        assert np.bincount(labels[r], minlength=K).sum() == N
+    assert fit.bootstrap.shape == (2, B) and fit.method == method
+    for r in range(2):
+        boot = np.asarray(fit.bootstrap[r])
+        assert len(np.unique(boot)) == B and boot.min() >= 0 and boot.max() < N
+    if method in FEATURE_DIMS:
+        assert fit.clusters.means.shape == (2, K, FEATURE_DIMS[method])
+        assert fit.clusters.precisions_cholesky.shape == (2, K, FEATURE_DIMS[method],
+                                                          FEATURE_DIMS[method])
+    else:
+        assert fit.clusters is None and fit.embedding is None
+    np.testing.assert_array_equal(fit.refits, [0, 0])
+
+
+def test_latent_trains_one_vae_per_run(batch):
+    fit = batch["latent"][1]
+    losses = np.asarray(fit.embedding.losses)
+    assert losses.shape == (2, CFGS.triplet.epochs)
+    assert (losses[:, -3:].mean(1) < losses[:, 0]).all()  # each run's VAE learnt
+    assert not np.allclose(losses[0], losses[1])
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_same_key_same_labels_other_key_other_labels(batch, pool, keys, method):
+    labels, fit = batch[method]
+    again, fit2 = regions.form_regions_batch(keys, method, *pool, CFGS)
+    np.testing.assert_array_equal(again, labels)
+    np.testing.assert_array_equal(fit2.bootstrap, fit.bootstrap)
+    assert adjusted_rand_score(labels[0], labels[1]) < 0.99  # runs 0 and 1: other keys
+
+
+def test_methods_of_one_run_share_the_bootstrap(batch):
+    boot = np.asarray(batch["latent"][1].bootstrap)
+    for m in METHODS:
+        np.testing.assert_array_equal(batch[m][1].bootstrap, boot)
+
+
+@pytest.mark.parametrize("method", ["object", "random"])
+def test_single_run_is_a_batch_of_one(pool, keys, method):
+    labels, fit = regions.form_regions(keys[0], method, *pool, CFGS)
+    ref, ref_fit = regions.form_regions_batch(keys[:1], method, *pool, CFGS)
+    assert labels.shape == (N,)
+    np.testing.assert_array_equal(labels, ref[0])
+    np.testing.assert_array_equal(fit.bootstrap, ref_fit.bootstrap[0])
+    raw = jax.random.key_data(keys[0])  # raw uint32 key data works too
+    np.testing.assert_array_equal(regions.form_regions(raw, method, *pool, CFGS)[0], labels)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_fit_reproduces_labels(batch, pool, method):
+    labels, fit = batch[method]
+    for r in range(2):
+        np.testing.assert_array_equal(
+            regions.apply_regions(regions.unstack(fit, r), *pool, CFGS), labels[r])
+
+
+def test_a_collapsed_encoder_is_retrained_alone(batch, pool, keys, monkeypatch):
+    """Run 0's encoder 'collapses' once: it alone is retrained from a new key; run 1 is as it was.
+    """
+    calls = []
+    real = regions._collapsed
+
+    def fake(z_boot, cfgs):
+        calls.append(None)
+        return len(calls) == 1 or real(z_boot, cfgs)  # the first check (run 0, attempt 0)
+
+    monkeypatch.setattr(regions, "_collapsed", fake)
+    labels, fit = regions.form_regions_batch(keys, "latent", *pool, CFGS)
+    np.testing.assert_array_equal(fit.refits, [1, 0])
+    np.testing.assert_array_equal(labels[1], batch["latent"][0][1])
+    assert not np.array_equal(fit.embedding.losses[0], batch["latent"][1].embedding.losses[0])
+    np.testing.assert_array_equal(fit.embedding.losses[1], batch["latent"][1].embedding.losses[1])
+
+
+def test_an_encoder_that_keeps_collapsing_fails_clearly(pool, keys):
+    import dataclasses
+
+    cfgs = dataclasses.replace(CFGS, region=RegionConfig(bootstrap_size=B, collapse_std=1e9,
+                                                         max_refits=1))
+    with pytest.raises(ValueError, match=r"LatentIM: the encoder of runs \[0, 1\] collapsed"):
+        regions.form_regions_batch(keys, "latent", *pool, cfgs)
+
+
+def test_embed_points(batch, pool):
+    z = regions.embed_points(regions.unstack(batch["latent"][1], 0), *pool, CFGS)
+    assert z.shape == (N, 3) and np.isfinite(z).all()
+    x = regions.embed_points(regions.unstack(batch["action"][1], 0), *pool, CFGS)
+    boot = np.asarray(batch["action"][1].bootstrap[0])
+    assert x.shape == (N, 5)
+    np.testing.assert_allclose(x[boot].min(0), 0, atol=1e-6)  # scaled on the bootstrap
+    np.testing.assert_allclose(x[boot][:, :2].max(0), 1, atol=1e-6)
+    assert regions.embed_points(regions.unstack(batch["random"][1], 0), *pool, CFGS) is None
+
+
+def test_random_labels_are_uniform():
+    n = 20000
+    zeros5 = np.zeros((n, 5), np.float32)
+    labels, _ = regions.form_regions_batch(jax.random.split(jax.random.key(3), 3), "RandomIM",
+                                           np.zeros((n, 8), np.float32), zeros5, zeros5, CFGS)
+    for lab in labels:
+        counts = np.bincount(lab, minlength=K)
+        chi2 = ((counts - n / K) ** 2 / (n / K)).sum()
+        assert chi2 < 16.27, counts  # chi-square, 3 dof, p = 0.001
+    assert (labels[0] != labels[1]).mean() > 0.7  # independent runs: ~3/4 disagree
+
+
+def test_method_names():
+    assert regions.method_key("LatentIM") == "latent" == regions.method_key("latent")
+    assert [m.name for m in regions.METHODS.values()] == [
+        "LatentIM", "ObjectIM", "ActionIM", "OutcomeIM", "RandomIM"]
+    with pytest.raises(ValueError, match="unknown region method"):
+        regions.method_key("goalIM")
+
+
+# ---------------------------------------------------------------------------------------------
+# bad input
+
+
+def test_bad_pools_fail_clearly(pool, keys):
+    codes, actions, outcomes = pool
+    form = regions.form_regions_batch
+    with pytest.raises(ValueError, match="object_codes must be a 2-D array"):
+        form(keys, "object", codes[:, 0], actions, outcomes, CFGS)
+    with pytest.raises(ValueError, match="one row per interaction"):
+        form(keys, "object", codes[:-1], actions, outcomes, CFGS)
+    bad = outcomes.copy()
+    bad[5, 2] = np.nan
+    with pytest.raises(ValueError, match="outcomes has 1 rows with NaN"):
+        form(keys, "outcome", codes, actions, bad, CFGS)
+    with pytest.raises(ValueError, match="fewer than the 200 needed"):
+        form(keys, "object", codes[:150], actions[:150], outcomes[:150], CFGS)
+    with pytest.raises(ValueError, match="keys must be"):
+        form(np.arange(2), "object", codes, actions, outcomes, CFGS)
+    with pytest.raises(ValueError, match="1-D array of keys"):
+        form(keys[0], "object", codes, actions, outcomes, CFGS)
+
+
+def test_fewer_points_than_regions_fail_clearly():
+    with pytest.raises(ValueError, match="3 rows, fewer than n_regions=4"):
+        clustering.fit_clusters(np.random.default_rng(0).normal(size=(3, 2)),
+                                ClusterConfig(n_regions=4))
+    with pytest.raises(ValueError, match="2 distinct rows, fewer than n_regions=4"):
+        clustering.fit_clusters(np.repeat([[0.0, 1.0], [1.0, 0.0]], 10, axis=0),
+                                ClusterConfig(n_regions=4))
+    with pytest.raises(ValueError, match="NaN"):
+        clustering.fit_clusters(np.full((10, 2), np.nan), ClusterConfig(n_regions=4))
+    with pytest.raises(ValueError, match="smaller than n_regions"):
+        RegionConfigs(region=RegionConfig(bootstrap_size=3), cluster=ClusterConfig(n_regions=4))
+
+
+@pytest.mark.parametrize("kwargs", [{"method": "dbscan"}, {"n_regions": 0},
+                                    {"covariance_type": "big"}, {"n_init": 0}, {"tol": 0.0}])
+def test_bad_cluster_config(kwargs):
+    with pytest.raises(ValueError, match="ClusterConfig"):
+        ClusterConfig(**kwargs)
+
+
+# ---------------------------------------------------------------------------------------------
+# clustering
+
+
+@pytest.fixture(scope="module")
+def blobs():
+    rng = np.random.default_rng(1)
+    centres = rng.normal(0, 4, (K, 3))
+    return (centres[rng.integers(0, K, 400)] + rng.normal(0, 1, (400, 3))).astype(np.float32)
+
+
+@pytest.mark.parametrize("cov", clustering.COVARIANCE_TYPES)
+def test_assign_reproduces_sklearn_gmm(blobs, cov):
+    from sklearn.mixture import GaussianMixture
+
+    cfg = ClusterConfig(n_regions=K, covariance_type=cov, canonical_order=False)
+    params = clustering.fit_clusters(blobs, cfg, seed=5)
+    ref = GaussianMixture(K, covariance_type=cov, random_state=5).fit(blobs.astype(np.float64))
+    same = np.asarray(clustering.assign(params, blobs)) == ref.predict(blobs.astype(np.float64))
+    assert same.mean() > 0.995
+
+
+def test_assign_reproduces_sklearn_kmeans(blobs):
+    from sklearn.cluster import KMeans
+
+    cfg = ClusterConfig(method="kmeans", n_regions=K, canonical_order=False)
+    params = clustering.fit_clusters(blobs, cfg, seed=5)
+    ref = KMeans(K, n_init=1, random_state=5).fit(blobs.astype(np.float64))
+    same = np.asarray(clustering.assign(params, blobs)) == ref.predict(blobs.astype(np.float64))
+    assert same.mean() > 0.995
+
+
+@pytest.mark.parametrize("method", clustering.CLUSTER_METHODS)
+def test_canonical_order_is_by_size(blobs, method):
+    params = clustering.fit_clusters(blobs, ClusterConfig(method=method, n_regions=K), seed=0)
+    counts = np.bincount(np.asarray(clustering.assign(params, blobs)), minlength=K)
+    assert (np.diff(counts) <= 0).all(), counts
+
+
+# ---------------------------------------------------------------------------------------------
+# report
+
+
+def test_report_of_the_papers_regions():
+    _, ann = synthetic_pool(N)
+    rep = report.region_report(ann.category, ann, 5, "ideal")
+    assert rep["paper_match"] and rep["missing"] == []
+    assert rep["purity"]["category"] == pytest.approx(1.0)
+    assert rep["purity"]["gripper"] == pytest.approx(1.0)
+    assert rep["nmi"] == pytest.approx(1.0)
+    assert [r["reads_as"] for r in rep["regions"]] == [
+        "n_close", "n_pinch", "l_pinch", "n_power", "l_power"]
+    for r in rep["regions"]:
+        assert sum(r["objects"].values()) == pytest.approx(1.0)
+        assert sum(r["grippers"].values()) == pytest.approx(1.0)
+    table = report.format_report(rep)
+    assert table.count("\n| ") == 6 and "paper's five regions: yes" in table
+
+
+def test_report_of_random_regions(batch):
+    _, ann = synthetic_pool(N)
+    labels = batch["random"][0]
+    rep = report.region_report(labels[0], ann, K, "RandomIM")
+    assert not rep["paper_match"] and rep["purity"]["category"] < 0.5
+    assert sum(r["n"] for r in rep["regions"]) == N
+    st = report.stability(labels, ann, K, "RandomIM")
+    assert st["runs"] == 2 and abs(st["ari"]["mean"]) < 0.05
+    same = report.stability(np.stack([labels[0], (labels[0] + 1) % K]), ann, K)
+    assert same["ari"]["min"] == pytest.approx(1.0)  # a relabelling is the same partition
+    assert "over 2 runs" in report.format_stability(st)
+    with pytest.raises(ValueError, match="labels must have shape"):
+        report.region_report(labels[0][:-1], ann, K)
+    with pytest.raises(ValueError, match="beyond n_regions"):
+        report.region_report(labels[0], ann, 2)
+
+
+def test_plot_latent(tmp_path):
+    rng = np.random.default_rng(0)
+    path = report.plot_latent(rng.normal(size=(200, 3)), rng.integers(0, 3, 200),
+                              str(tmp_path / "z.png"), names=["a", "b", "c"], title="t")
+    with open(path, "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="latent must be"):
+        report.plot_latent(np.zeros((10, 2)), np.zeros(10, int), str(tmp_path / "bad.png"))
+
+
+def test_dataset_inputs_take_valid_rows_and_their_object_codes():
+    (codes, actions, outcomes), _ = synthetic_pool(10)
+    images = np.random.default_rng(0).uniform(0.6, 0.75, (9, 16, 16)).astype(np.float32)
+    valid = np.ones(10, bool)
+    valid[[2, 7]] = False
+    data = types.SimpleNamespace(images=images, image_index=np.arange(10) % 9, valid=valid,
+                                 action=actions, outcome=outcomes)
+    image_codes = regions.standin_image_codes(images)
+    assert image_codes.shape == (9, 8)
+    rows, c, a, o = regions.dataset_inputs(data, image_codes)
+    np.testing.assert_array_equal(rows, [0, 1, 3, 4, 5, 6, 8, 9])
+    np.testing.assert_array_equal(c, image_codes[rows % 9])
+    np.testing.assert_array_equal(a, actions[rows])
+    with pytest.raises(ValueError, match="image_codes must be"):
+        regions.dataset_inputs(data, image_codes[:-1])
+
+
+def test_configs_are_hashable_and_frozen():
+    assert hash(CFGS) == hash(RegionConfigs(region=RegionConfig(bootstrap_size=B),
+                                            triplet=TripletConfig(epochs=20, batch_size=50),
+                                            cluster=ClusterConfig(n_regions=K)))
+    with pytest.raises(AttributeError):
+        CFGS.region.bootstrap_size = 5
+    assert jnp.asarray(0).dtype  # jax imported before sklearn in this module
