@@ -1,0 +1,220 @@
+"""The object encoder (latent.cae) and the orbax checkpoints (latent.checkpoint), on tiny CPU
+configs: 16x16 synthetic depth images of discs, two narrow layers."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from latent import cae, checkpoint
+
+CFG = cae.CAEConfig(channels=(8, 4), image_size=16, code_dim=3, epochs=60, batch_size=16,
+                    bn_momentum=0.9, seed=0)
+
+
+def discs(n, size=16, seed=0):
+    """Depth images (m) of flat-topped discs of random radius, height and small offset on a
+    table at 0.75 m."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[:size, :size] + 0.5
+    r = rng.uniform(2.0, 6.0, n)
+    h = rng.uniform(0.05, 0.15, n)
+    cx, cy = (size / 2 + rng.uniform(-1.5, 1.5, (2, n)))
+    inside = ((xx - cx[:, None, None]) ** 2 + (yy - cy[:, None, None]) ** 2
+              < r[:, None, None] ** 2)
+    return np.where(inside, 0.75 - h[:, None, None], 0.75).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def images():
+    return discs(48)
+
+
+@pytest.fixture(scope="module")
+def trainer():
+    return cae.make_cae_trainer(CFG)
+
+
+@pytest.fixture(scope="module")
+def fitted(images):
+    return cae.fit_cae(images, CFG, progress=False)
+
+
+@pytest.fixture(scope="module")
+def state(fitted):
+    return fitted[0]
+
+
+def test_config_defaults_are_the_papers():
+    cfg = cae.CAEConfig()
+    assert cfg.channels == (512, 256, 128, 64, 32, 16, 8)
+    assert (cfg.image_size, cfg.code_dim, cfg.learning_rate) == (128, 8, 1.0)
+    assert cfg.bottleneck_size == 1 and cfg.bottleneck == "conv"
+    assert CFG.bottleneck == "dense" and CFG.bottleneck_size == 4
+    assert cae.CAEConfig.from_dict(cfg.to_dict()) == cfg
+    assert cae.CAEConfig(channels=[4, 2], image_size=8).channels == (4, 2)  # list -> tuple
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(channels=()), "non-empty"),
+    (dict(channels=(8, 0)), "non-empty positive"),
+    (dict(image_size=100), "divisible by 2\\*\\*len"),
+    (dict(kernel=2), "odd"),
+    (dict(depth_min=0.75, depth_max=0.6), "depth_min < depth_max"),
+    (dict(learning_rate=0.0), "learning_rate"),
+    (dict(batch_size=0), "batch_size"),
+])
+def test_bad_config_raises(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        cae.CAEConfig(**kwargs)
+
+
+def test_scaling_maps_table_to_0_and_near_to_1():
+    d = jnp.array([0.80, 0.75, 0.675, 0.60, 0.50])
+    np.testing.assert_allclose(cae.scale_depth(d, CFG), [0.0, 0.0, 0.5, 1.0, 1.0], atol=1e-6)
+    np.testing.assert_allclose(cae.unscale_depth(cae.scale_depth(d[1:4], CFG), CFG), d[1:4],
+                               atol=1e-6)
+
+
+def test_shapes(state, images):
+    codes = cae.encode(state, images)
+    assert codes.shape == (len(images), CFG.code_dim) and codes.dtype == jnp.float32
+    recon = np.asarray(cae.reconstruct(state, images[:5]))  # 5: not a multiple of the chunk
+    assert recon.shape == (5, 16, 16)
+    assert np.all((recon >= CFG.depth_min - 1e-6) & (recon <= CFG.depth_max + 1e-6))
+    assert int(state.step) == CFG.epochs * (len(images) // CFG.batch_size)
+
+
+def test_conv_bottleneck_has_no_dense():
+    cfg = cae.CAEConfig(channels=(4, 2), image_size=4, code_dim=2, batch_size=4)
+    assert cfg.bottleneck == "conv"
+    init = cae.make_cae_trainer(cfg).init
+    st = jax.eval_shape(lambda k: init(k, np.full((1, 4, 4), 0.7)), jax.random.PRNGKey(0))
+    assert "code" not in st.params["encoder"] and "uncode" not in st.params["decoder"]
+    assert st.params["encoder"]["conv1"]["kernel"].shape == (3, 3, 4, 2)
+
+
+def test_loss_falls_on_discs(fitted, images, trainer):
+    state, history = fitted
+    loss = history["loss"]
+    assert loss.shape == (CFG.epochs,) and np.all(np.isfinite(loss))
+    assert loss[-1] < 0.5 * loss[0]
+    init = trainer.init(jax.random.PRNGKey(0), images)
+    before, after = cae.reconstruction_error(init, images), history["final"]
+    floor = after["bce_floor"]
+    assert after["bce"] - floor < 0.25 * (before["bce"] - floor)
+    assert after["object_rmse_m"] < before["object_rmse_m"]
+    assert after["rmse_m"] < 0.5 * before["rmse_m"]
+
+
+def test_codes_separate_disc_sizes(state, images):
+    """The code must carry what the images differ by: the nearest codes are of similar discs."""
+    codes = np.asarray(cae.encode(state, images))
+    d = np.linalg.norm(codes[:, None] - codes[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    nearest = d.argmin(axis=1)
+    area = (images < 0.749).sum(axis=(1, 2))
+    typical = np.abs(area[:, None] - area[None]).mean()
+    assert np.abs(area - area[nearest]).mean() < 0.5 * typical
+
+
+def test_encode_is_deterministic(state, images):
+    a = np.asarray(cae.encode(state, images))
+    b = np.asarray(cae.encode(state, images[::-1]))[::-1]  # other chunking of the same images
+    np.testing.assert_array_equal(a, np.asarray(cae.encode(state, images)))
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_same_key_same_params(trainer, images):
+    a = trainer.init(jax.random.PRNGKey(3), images)
+    b = trainer.init(jax.random.PRNGKey(3), images[:1])
+    c = trainer.init(jax.random.PRNGKey(4), images)
+    assert jax.tree.all(jax.tree.map(lambda u, v: bool(jnp.array_equal(u, v)), a.params,
+                                     b.params))
+    assert not np.array_equal(a.params["encoder"]["conv0"]["kernel"],
+                              c.params["encoder"]["conv0"]["kernel"])
+
+
+def test_training_is_reproducible(trainer, images):
+    st = trainer.init(jax.random.PRNGKey(1), images)
+    key = jax.random.PRNGKey(7)
+    a, la = trainer.train_epoch(st, key, images)
+    b, lb = trainer.train_epoch(st, key, images)
+    assert float(la) == float(lb)
+    np.testing.assert_array_equal(a.params["decoder"]["out"]["kernel"],
+                                  b.params["decoder"]["out"]["kernel"])
+
+
+def test_recalibration_pools_exactly(trainer, state, images):
+    """Chunked recalibration (16 + 16 + 16) pools to the statistics of one pass over all 48 (in
+    the first BatchNorm; deeper ones see each chunk's own normalisation, so differ a little)."""
+    cfg48 = dataclasses.replace(CFG, batch_size=48)
+    a = trainer.recalibrate(state, images).batch_stats["encoder"]["bn0"]
+    b = cae.make_cae_trainer(cfg48).recalibrate(state.replace(cfg=cfg48), images)
+    b = b.batch_stats["encoder"]["bn0"]
+    np.testing.assert_allclose(a["mean"], b["mean"], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(a["var"], b["var"], rtol=1e-4, atol=1e-6)
+
+
+def test_interaction_codes(state, images):
+    index = np.array([3, 3, 0, 47, 5])
+    codes = cae.interaction_codes(state, images, index)
+    np.testing.assert_array_equal(codes, np.asarray(cae.encode(state, images))[index])
+    with pytest.raises(ValueError, match="image_index"):
+        cae.interaction_codes(state, images, np.array([48]))
+
+
+def test_save_restore_gives_identical_codes(state, images, tmp_path):
+    path = tmp_path / "cae"
+    cae.save_cae(str(path), state, {"note": "test"})
+    restored, meta = cae.load_cae(str(path))
+    assert meta == {"note": "test"} and restored.cfg == state.cfg
+    assert jax.tree.structure(restored) == jax.tree.structure(state)
+    for u, v in zip(jax.tree.leaves(state), jax.tree.leaves(restored), strict=True):
+        assert u.dtype == v.dtype
+        np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+    np.testing.assert_array_equal(np.asarray(cae.encode(state, images)),
+                                  np.asarray(cae.encode(restored, images)))
+    with pytest.raises(FileExistsError):
+        cae.save_cae(str(path), state)
+
+
+def test_checkpoint_generic(tmp_path):
+    tree = {"w": jnp.arange(6.0).reshape(2, 3), "n": np.int32(4), "l": [np.ones(2, np.float16)]}
+    path = checkpoint.save(tmp_path / "t", tree, {"a": (1, 2)})
+    got, meta = checkpoint.restore(path)
+    assert meta == {"a": [1, 2]} and checkpoint.read_metadata(path) == meta
+    assert isinstance(got["w"], jax.Array) and isinstance(got["l"][0], np.ndarray)
+    np.testing.assert_array_equal(got["w"], tree["w"])
+    assert got["n"].dtype == np.int32 and got["l"][0].dtype == np.float16
+    checkpoint.save(path, {"w": jnp.zeros(2)}, overwrite=True)
+    got, meta = checkpoint.restore(path, target={"w": jax.ShapeDtypeStruct((2,), jnp.float32)})
+    assert meta == {} and list(got) == ["w"]
+    with pytest.raises(ValueError, match="target wants"):
+        checkpoint.restore(path, target={"w": jnp.zeros(2, jnp.int32)})
+    with pytest.raises(FileNotFoundError):
+        checkpoint.restore(tmp_path / "missing")
+    with pytest.raises(TypeError, match="JSON"):
+        checkpoint.save(tmp_path / "u", tree, {"bad": object()})
+
+
+@pytest.mark.parametrize("bad, match", [
+    (np.full((2, 16, 15), 0.7), r"shape \[N, 16, 16\]"),
+    (np.full((16, 16), 0.7), r"shape \[N, 16, 16\]"),
+    (np.zeros((0, 16, 16)), "at least one"),
+    (np.where(np.eye(16, dtype=bool), np.nan, 0.7)[None], "non-finite"),
+    (np.full((1, 16, 16), "a"), "real numbers"),
+])
+def test_bad_images_raise(state, trainer, bad, match):
+    with pytest.raises(ValueError, match=match):
+        cae.encode(state, bad)
+    with pytest.raises(ValueError, match=match):
+        trainer.train_epoch(state, jax.random.PRNGKey(0), bad)
+
+
+def test_reconstruction_png(state, images, tmp_path):
+    path = cae.reconstruction_png(state, images[:8], str(tmp_path / "r.png"), columns=4)
+    with open(path, "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
