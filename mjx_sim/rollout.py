@@ -80,14 +80,15 @@ def make_planner(scene_cfg: scene.SceneConfig, action_cfg: actions.ActionConfig,
                                       ik_cfg or kinematics.IKConfig())
     half_gaps = jnp.asarray(scene_cfg.gripper.half_gaps, jnp.float32)
     centre = jnp.asarray(scene_cfg.object_xy, jnp.float32)
-    objects = scene_cfg.objects
+    # resting heights of the upright objects (the sphere's depends on its radius)
+    upright_heights = jnp.asarray([scene.object_rest_height(scene_cfg.objects, t, 0.0)
+                                   for t in scene.OBJECT_TYPES], jnp.float32)
 
     def plan(variant, object_type, radius, yaw, noise_xy, r_path, phi_path, gripper):
         pos, rot = actions.tool_path(action_cfg, centre, r_path, phi_path)
         qs, errs = solve(pos, rot)
         rest_z = jnp.where(object_type == scene.OBJECT_TYPES.index("sphere"), radius,
-                           jnp.where(object_type == 0, objects.cup_height, objects.cylinder_height)
-                           / 2)
+                           upright_heights[object_type])
         obj = jnp.concatenate([centre + noise_xy, rest_z[None], yaw_quat(yaw)])
         g = half_gaps[gripper]
         qpos0 = jnp.concatenate([qs[0], jnp.stack([g, g]), obj])
