@@ -50,17 +50,11 @@ def make_plans(configs, object_type, n, seed=0):
     values = scene.object_size_values(configs.scene.objects, object_type, 12)
     models = dataset.object_models(configs, object_type, values)
     vi = rng.integers(0, len(values), n)
-    type_id = scene.OBJECT_TYPES.index(object_type)
-    radius = (np.full(n, configs.scene.objects.cup_radius) if object_type == "cup" else values[vi])
-    yaw = values[vi] if object_type == "cup" else np.zeros(n)
-    variant = np.zeros(n, np.int32) if object_type == "cup" else vi.astype(np.int32)
     planner = jax.jit(jax.vmap(rollout.make_planner(configs.scene, configs.action)))
-    plan = planner(jnp.asarray(variant), jnp.full(n, type_id), jnp.asarray(radius, jnp.float32),
-                   jnp.asarray(yaw, jnp.float32), jnp.asarray(rng.normal(0, 0.005, (n, 2)),
-                                                              jnp.float32),
-                   jnp.asarray(rng.uniform(0.26, 0.31, n), jnp.float32),
-                   jnp.asarray(rng.uniform(0, 2 * np.pi, n), jnp.float32),
-                   jnp.asarray(rng.integers(0, 3, n)))
+    noise = np.c_[rng.normal(0, 0.005, (n, 2)), np.zeros(n)]
+    plan = rollout.plan_batch(planner, configs.scene.objects, object_type, values, vi, noise,
+                              rng.uniform(*configs.action.r_path_range, n),
+                              rng.uniform(0, 2 * np.pi, n), rng.integers(0, 3, n))
     return models, jax.block_until_ready(plan)
 
 

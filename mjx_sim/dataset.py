@@ -17,7 +17,6 @@ import zipfile
 from importlib import metadata
 
 import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 
@@ -221,15 +220,10 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
             idx = rows[start:start + cfg.batch_size]
             params[idx] = values[t_val[idx]]
             image_index[idx] = image_base + t_val[idx]
-            radius = (np.full(len(idx), configs.scene.objects.cup_radius) if object_type == "cup"
-                      else values[t_val[idx]])
-            yaw = (values[t_val[idx]] if object_type == "cup" else 0.0) + noise[idx, 2]
-            variant = np.zeros(len(idx), np.int32) if object_type == "cup" else t_val[idx]
             t0 = time.perf_counter()
-            plan = planner(jnp.asarray(variant), jnp.full(len(idx), type_id),
-                           jnp.asarray(radius, jnp.float32), jnp.asarray(yaw, jnp.float32),
-                           jnp.asarray(noise[idx, :2]), jnp.asarray(r_path[idx], jnp.float32),
-                           jnp.asarray(phi_path[idx], jnp.float32), jnp.asarray(t_grip[idx]))
+            plan = rollout.plan_batch(planner, configs.scene.objects, object_type, values,
+                                      t_val[idx], noise[idx], r_path[idx], phi_path[idx],
+                                      t_grip[idx])
             jax.block_until_ready(plan)
             timings["plan"] += time.perf_counter() - t0
             run = engine

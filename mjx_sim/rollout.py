@@ -98,6 +98,28 @@ def make_planner(scene_cfg: scene.SceneConfig, action_cfg: actions.ActionConfig,
     return plan
 
 
+def plan_batch(planner, objects: scene.ObjectConfig, object_type: str, values, value_index,
+               noise, r_path, phi_path, gripper) -> Plan:
+    """Plans for a batch of interactions with one object type.
+
+    planner: jit(vmap(make_planner(...))). values: the type's object values (cup yaws, else
+    radii), one engine model each except for the cup, whose yaw is a pose; value_index [n] picks
+    each interaction's value; noise [n, 3] = placement perturbation (dx, dy, dyaw).
+    """
+    value_index = np.asarray(value_index)
+    noise = np.asarray(noise, np.float32)
+    n = len(value_index)
+    value = np.asarray(values)[value_index]
+    cup = object_type == "cup"
+    radius = np.full(n, objects.cup_radius) if cup else value
+    yaw = (value if cup else 0.0) + noise[:, 2]
+    variant = np.zeros(n, np.int32) if cup else value_index.astype(np.int32)
+    return planner(jnp.asarray(variant), jnp.full(n, scene.OBJECT_TYPES.index(object_type)),
+                   jnp.asarray(radius, jnp.float32), jnp.asarray(yaw, jnp.float32),
+                   jnp.asarray(noise[:, :2]), jnp.asarray(r_path, jnp.float32),
+                   jnp.asarray(phi_path, jnp.float32), jnp.asarray(gripper))
+
+
 def contact_pair_mask(mj_model: mujoco.MjModel, geom_pairs: np.ndarray) -> np.ndarray:
     """True where a (geom1, geom2) pair is gripper-vs-object (gripper geoms live in group 2)."""
     obj = mj_model.body("object").id

@@ -25,24 +25,19 @@ def planner(configs):
 
 @pytest.fixture(scope="session")
 def make_plan(planner, configs):
-    """Plans for lists of (object_type, variant, radius_or_yaw, r_path, phi_path, gripper)."""
-    import jax.numpy as jnp
+    """Plans for lists of (object_type, variant, radius_or_yaw, r_path, phi_path, gripper) rows
+    of one object type; variant indexes the engine's models (value `radius_or_yaw`)."""
     import numpy as np
 
-    from mjx_sim import scene
-
     def make(rows, noise_xy=None):
-        cols = list(zip(*rows, strict=True))
-        types = np.array([scene.OBJECT_TYPES.index(t) for t in cols[0]])
-        value = np.asarray(cols[2], np.float32)
-        is_cup = types == 0
-        radius = np.where(is_cup, configs.scene.objects.cup_radius, value)
-        yaw = np.where(is_cup, value, 0.0)
-        n = len(rows)
-        noise = np.zeros((n, 2), np.float32) if noise_xy is None else noise_xy
-        return planner(jnp.asarray(cols[1], jnp.int32), jnp.asarray(types),
-                       jnp.asarray(radius, jnp.float32), jnp.asarray(yaw, jnp.float32),
-                       jnp.asarray(noise, jnp.float32), jnp.asarray(cols[3], jnp.float32),
-                       jnp.asarray(cols[4], jnp.float32), jnp.asarray(cols[5]))
+        types, variant, value, r_path, phi, gripper = zip(*rows, strict=True)
+        assert len(set(types)) == 1, "one object type per plan"
+        values = np.zeros(max(variant) + 1, np.float32)
+        values[list(variant)] = value
+        noise = np.zeros((len(rows), 3), np.float32)
+        if noise_xy is not None:
+            noise[:, :2] = noise_xy
+        return rollout.plan_batch(planner, configs.scene.objects, types[0], values, variant,
+                                  noise, r_path, phi, gripper)
 
     return make
