@@ -1,9 +1,13 @@
 """Exploration-scan throughput: many runs of the IM loop as one vmapped, jitted scan.
 
 Synthetic pool of the paper's shapes (46,656 interactions, 13 inputs, 5 outputs, 5 regions,
-20% test) until the real latent stage exists. Compile time is reported apart.
+20% test). Beside the vmapped scan, a sequential reference of the same algorithm runs one run at
+a time with one jitted call per exploration step from a Python loop (as the original Keras code
+did), and the ratio per run is reported. Compile time is reported apart; FLOP/s is estimated
+from the minibatch updates and test evaluations the runs actually performed.
 
-  python benchmarks/exploration_scan.py --runs 200 --steps 400 --out results/bench/scan.json
+  python benchmarks/exploration_scan.py --runs 200 --steps 400 --reference-runs 2 \
+      --out results/bench/scan.json
 """
 
 from __future__ import annotations
@@ -22,7 +26,27 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from im.config import ExplorationConfig  # noqa: E402
-from im.exploration import make_explorer  # noqa: E402
+from im.exploration import make_explorer, region_test_counts  # noqa: E402
+
+
+def estimated_flops(cfg, rec, pool):
+    """FLOPs of the work done: 6 P per sample per minibatch update (forward + backward), 2 P per
+    test row per evaluation (the updated region's model on all test rows), with P the
+    multiply-adds of one model. Counts come from the recorded region choices."""
+    p = 13 * cfg.hidden + cfg.hidden * 5
+    region = np.asarray(rec.region)  # [runs, steps]
+    runs, steps = region.shape
+    picks = np.zeros((runs, cfg.n_regions), np.int64)
+    updates = 0
+    for t in range(steps):
+        picks[np.arange(runs), region[:, t]] += 1
+        count = cfg.initial_samples + cfg.k * picks[np.arange(runs), region[:, t]]
+        batches = -(-count // cfg.batch_size)
+        if cfg.max_batches_per_epoch is not None:
+            batches = np.minimum(batches, cfg.max_batches_per_epoch)
+        updates += int(batches.sum()) * cfg.epochs
+    n_rows = pool[0].shape[0]
+    return 6.0 * p * cfg.batch_size * updates + 2.0 * p * n_rows * runs * steps
 
 
 def synthetic_pool(n, n_regions, seed=0):
@@ -40,6 +64,9 @@ def main(argv=None):
     parser.add_argument("--steps", type=int, default=400)
     parser.add_argument("--pool", type=int, default=46656)
     parser.add_argument("--max-batches", type=int, default=None)
+    parser.add_argument("--reference-runs", type=int, default=1)
+    parser.add_argument("--peak-tflops", type=float, default=None,
+                        help="device peak (dense fp32/tf32) for the utilisation estimate")
     parser.add_argument("--out", default="results/bench/scan.json")
     args = parser.parse_args(argv)
     cfg = dataclasses.replace(ExplorationConfig(), steps=args.steps,
@@ -53,12 +80,31 @@ def main(argv=None):
     t0 = time.perf_counter()
     _, rec, initial = jax.block_until_ready(compiled(keys, *pool))
     run_s = time.perf_counter() - t0
+    flops = estimated_flops(cfg, rec, pool)
+    explorer = make_explorer(cfg, 13, 5)
+    init, step = jax.jit(explorer.init), jax.jit(explorer.step)
+    n_test = region_test_counts(pool[2], pool[3], cfg.n_regions)
+    jax.block_until_ready(step(init(keys[0], *pool), *pool, n_test))  # compile apart
+    t0 = time.perf_counter()
+    for r in range(args.reference_runs):
+        s = init(keys[r], *pool)
+        for _ in range(cfg.steps):
+            s, _ = step(s, *pool, n_test)
+        jax.block_until_ready(s)
+    ref_per_run = (time.perf_counter() - t0) / args.reference_runs
     report = {"device": jax.devices()[0].device_kind, "runs": args.runs, "steps": args.steps,
               "pool": args.pool, "max_batches_per_epoch": args.max_batches,
               "compile_s": compile_s, "run_s": run_s, "per_run_s": run_s / args.runs,
+              "reference_per_run_s": ref_per_run,
+              "speedup_per_run": ref_per_run / (run_s / args.runs),
+              "estimated_flop": flops, "achieved_tflops": flops / run_s / 1e12,
+              "peak_tflops": args.peak_tflops,
               "initial_mse": float(jnp.mean(initial)),
               "final_mse": float(jnp.mean(rec.mse[:, -1]))}
-    print(json.dumps(report, indent=1))
+    print(f"device {report['device']}: {args.runs} runs x {args.steps} steps in {run_s:.2f} s "
+          f"(compile {compile_s:.1f} s); sequential reference {ref_per_run:.2f} s per run vs "
+          f"{run_s / args.runs:.4f} s per run vmapped: x{report['speedup_per_run']:.1f}; "
+          f"~{report['achieved_tflops']:.3f} TFLOP/s achieved")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump(report, f, indent=1)
