@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import sys
 import time
@@ -21,6 +20,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
+from bench_report import write_json  # noqa: E402
 
 from latent import cae  # noqa: E402
 from latent.triplet import TripletConfig, make_triplet_encoder  # noqa: E402
@@ -88,10 +88,7 @@ def main(argv=None):
     print(f"  VAE x{row['runs']} runs vmapped, {row['epochs']} epochs: "
           f"{row['steps_per_s']:10.0f} steps/s summed over runs, {row['run_s']:.2f} s "
           f"(compile {row['compile_s']:.1f} s)")
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(report, f, indent=1)
-    print(f"wrote {args.out}")
+    write_json(report, args.out)
 
 
 if __name__ == "__main__":

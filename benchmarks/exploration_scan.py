@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import sys
 import time
@@ -24,6 +23,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from bench_report import write_json  # noqa: E402
 
 from im.config import ExplorationConfig  # noqa: E402
 from im.exploration import make_explorer, region_test_counts  # noqa: E402
@@ -105,9 +105,7 @@ def main(argv=None):
           f"(compile {compile_s:.1f} s); sequential reference {ref_per_run:.2f} s per run vs "
           f"{run_s / args.runs:.4f} s per run vmapped: x{report['speedup_per_run']:.1f}; "
           f"~{report['achieved_tflops']:.3f} TFLOP/s achieved")
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(report, f, indent=1)
+    write_json(report, args.out)
 
 
 if __name__ == "__main__":

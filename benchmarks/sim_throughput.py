@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import platform
 import sys
@@ -25,6 +24,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+from bench_report import write_json  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
 import mjx_sim  # noqa: E402,F401  (sets XLA flags before jax loads)
@@ -172,10 +172,7 @@ def main(argv=None):
     report["depth_images_per_s"] = n_img / best
     print(f"  depth 128x128: {n_img / best:10.0f} images/s (compile {first - best:.1f} s)")
 
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(report, f, indent=1)
-    print(f"wrote {args.out}")
+    write_json(report, args.out)
 
 
 if __name__ == "__main__":

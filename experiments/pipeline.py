@@ -18,6 +18,7 @@ import numpy as np
 from im.config import ExplorationConfig
 from im.exploration import make_explorer, model_io, run_many
 from latent import regions as region_mod
+from latent.triplet import apply_scaler, fit_scaler
 
 METHOD_ORDER = ("latent", "object", "action", "outcome", "random")
 PAPER_NAMES = {"latent": "LatentIM", "object": "ObjectIM", "action": "ActionIM",
@@ -44,11 +45,6 @@ class ComparisonConfig:
             region_mod.method_key(m)  # raises on an unknown method
 
 
-def minmax(x):
-    lo, hi = x.min(axis=0), x.max(axis=0)
-    return (x - lo) / np.where(hi - lo > 1e-8, hi - lo, 1.0)
-
-
 def main_comparison(data, image_codes, cfg: ComparisonConfig | None = None,
                     explore: ExplorationConfig | None = None,
                     region_cfgs: region_mod.RegionConfigs | None = None, log=print):
@@ -61,7 +57,8 @@ def main_comparison(data, image_codes, cfg: ComparisonConfig | None = None,
         raise ValueError(f"region stage makes {region_cfgs.n_regions} regions, the exploration "
                          f"expects {explore.n_regions}")
     _, codes, actions, outcomes = region_mod.dataset_inputs(data, image_codes)
-    inputs, targets = model_io(explore, minmax(codes), minmax(actions), minmax(outcomes))
+    scaled = [apply_scaler(fit_scaler(x), x) for x in (codes, actions, outcomes)]
+    inputs, targets = model_io(explore, *scaled)
     n = inputs.shape[0]
     key = jax.random.key(cfg.seed)
     k_regions, k_split, k_explore = jax.random.split(key, 3)
