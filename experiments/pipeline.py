@@ -1,15 +1,19 @@
-"""The paper's main comparison, end to end: dataset -> object codes -> regions -> exploration.
+"""The pipeline's steps after the dataset: pool -> test splits -> regions -> exploration.
 
-A first slice of the sweep (issue 5): every method's runs share the pool; run r draws its own
-bootstrap (inside the region stage) and its own test split, the same for every method, while the
-exploration's random draws are independent per method and run (the statistics assume
-independent samples). Model inputs and targets are min-max scaled over the pool (the paper does
-not say how it scaled them; scaling makes the MSE comparable across outcome components).
+Every key is derived from one root seed by name and index (`RunKeys`), so run r of a method gets
+the same bootstrap, test split and regions whichever experiment asks for it and however many runs
+are computed together; only the exploration's own draws depend on the variant. Run r's test
+split is shared by every method (paired comparisons), while the exploration's random draws are
+independent per method and run (the statistics assume independent samples). Model inputs and
+targets are min-max scaled over the pool (the paper does not say how it scaled them; scaling
+makes the MSE comparable across outcome components).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import zlib
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -23,6 +27,72 @@ from latent.triplet import apply_scaler, fit_scaler
 METHOD_ORDER = ("latent", "object", "action", "outcome", "random")
 PAPER_NAMES = {"latent": "LatentIM", "object": "ObjectIM", "action": "ActionIM",
                "outcome": "OutcomeIM", "random": "RandomIM"}
+RECORD_FIELDS = ("mse", "region", "lp", "error", "n_used")
+
+
+class Pool(NamedTuple):
+    """The valid interactions: dataset rows, raw features, and their min-max scaled versions."""
+
+    rows: np.ndarray
+    codes: np.ndarray
+    actions: np.ndarray
+    outcomes: np.ndarray
+    scaled: tuple
+
+
+def make_pool(data, image_codes) -> Pool:
+    rows, codes, actions, outcomes = region_mod.dataset_inputs(data, image_codes)
+    scaled = tuple(np.asarray(apply_scaler(fit_scaler(x), x)) for x in (codes, actions, outcomes))
+    return Pool(rows, codes, actions, outcomes, scaled)
+
+
+class RunKeys:
+    """Named, indexed keys from one seed: keys(stream, run_ids) -> [R] keys, where stream is a
+    string such as "regions", "split" or "explore/main/latent"."""
+
+    def __init__(self, seed: int):
+        self.root = jax.random.key(seed)
+
+    def keys(self, stream: str, run_ids) -> jax.Array:
+        base = jax.random.fold_in(self.root, zlib.crc32(stream.encode()))
+        return jax.vmap(lambda r: jax.random.fold_in(base, r))(jnp.asarray(run_ids, jnp.uint32))
+
+
+def test_masks(keys: RunKeys, run_ids, n: int, fraction: float) -> np.ndarray:
+    """[R, n] bool: each run's held-out test split (never sampled by the exploration)."""
+    return np.asarray(jax.vmap(lambda k: jax.random.uniform(k, (n,)) < fraction)(
+        keys.keys("split", run_ids)))
+
+
+def region_labels(keys: RunKeys, run_ids, method: str, pool: Pool,
+                  cfgs: region_mod.RegionConfigs) -> tuple[np.ndarray, object]:
+    """(labels [R, N], RegionFit) of the given runs; run r's regions depend on r alone."""
+    return region_mod.form_regions_batch(keys.keys("regions", run_ids), method, pool.codes,
+                                         pool.actions, pool.outcomes, cfgs)
+
+
+def explore_methods(cfg: ExplorationConfig, pool: Pool, labels: dict, tests: np.ndarray,
+                    keys: RunKeys, stream: str, chunk: int | None = None) -> dict:
+    """Every method's runs of one exploration config as one vmapped batch (methods x runs).
+
+    labels: {method: [R, N]}; tests [R, N]. Returns {method: {"mse" [R, T], "initial_mse" [R],
+    "region" [R, T], "lp" [R, T, K], "error" [R, T, K], "n_used" [R, T]}} as numpy.
+    """
+    methods = list(labels)
+    n_runs = tests.shape[0]
+    inputs, targets = model_io(cfg, *pool.scaled)
+    explorer = make_explorer(cfg, inputs.shape[1], targets.shape[1])
+    run_keys = jnp.concatenate([keys.keys(f"{stream}/{m}", np.arange(n_runs)) for m in methods])
+    all_labels = jnp.asarray(np.concatenate([labels[m] for m in methods]).astype(np.int32))
+    all_tests = jnp.asarray(np.tile(tests, (len(methods), 1)))
+    _, rec, initial = run_many(explorer, run_keys, jnp.asarray(inputs), jnp.asarray(targets),
+                               all_labels, all_tests, chunk)
+    out = {}
+    for i, m in enumerate(methods):
+        sl = slice(i * n_runs, (i + 1) * n_runs)
+        out[m] = {f: np.asarray(getattr(rec, f))[sl] for f in RECORD_FIELDS}
+        out[m]["initial_mse"] = np.asarray(initial)[sl]
+    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,58 +118,31 @@ class ComparisonConfig:
 def main_comparison(data, image_codes, cfg: ComparisonConfig | None = None,
                     explore: ExplorationConfig | None = None,
                     region_cfgs: region_mod.RegionConfigs | None = None, log=print):
-    """Returns {method: {"mse": [R, steps], "initial_mse": [R], "region": [R, steps],
-    "lp": [R, steps, n_regions], "labels": [R, N]}} (numpy)."""
+    """The main comparison in one call. Returns {method: {"mse": [R, steps], "initial_mse": [R],
+    "region": [R, steps], "lp": [R, steps, n_regions], "labels": [R, N], ...}} (numpy)."""
     cfg = cfg or ComparisonConfig()
     explore = explore or ExplorationConfig()
     region_cfgs = region_cfgs or region_mod.RegionConfigs()
     if region_cfgs.n_regions != explore.n_regions:
         raise ValueError(f"region stage makes {region_cfgs.n_regions} regions, the exploration "
                          f"expects {explore.n_regions}")
-    _, codes, actions, outcomes = region_mod.dataset_inputs(data, image_codes)
-    scaled = [apply_scaler(fit_scaler(x), x) for x in (codes, actions, outcomes)]
-    inputs, targets = model_io(explore, *scaled)
-    n = inputs.shape[0]
-    key = jax.random.key(cfg.seed)
-    k_regions, k_split, k_explore = jax.random.split(key, 3)
-    tests = jax.vmap(lambda k: jax.random.uniform(k, (n,)) < cfg.test_fraction)(
-        jax.random.split(k_split, cfg.n_runs))
-    explorer = make_explorer(explore, inputs.shape[1], targets.shape[1])
-    out = {}
-    for index, method in enumerate(cfg.methods):
-        run_keys = jax.random.split(jax.random.fold_in(k_explore, index), cfg.n_runs)
-        labels, _ = region_mod.form_regions_batch(jax.random.split(k_regions, cfg.n_runs),
-                                                  method, codes, actions, outcomes, region_cfgs)
-        _, rec, initial = run_many(explorer, run_keys, jnp.asarray(inputs),
-                                   jnp.asarray(targets), jnp.asarray(labels), tests, cfg.chunk)
-        out[method] = {"mse": np.asarray(rec.mse), "initial_mse": np.asarray(initial),
-                       "region": np.asarray(rec.region), "lp": np.asarray(rec.lp),
-                       "labels": np.asarray(labels)}
+    pool = make_pool(data, image_codes)
+    keys = RunKeys(cfg.seed)
+    run_ids = np.arange(cfg.n_runs)
+    tests = test_masks(keys, run_ids, len(pool.rows), cfg.test_fraction)
+    labels = {m: region_labels(keys, run_ids, m, pool, region_cfgs)[0] for m in cfg.methods}
+    out = explore_methods(explore, pool, labels, tests, keys, "explore/main", cfg.chunk)
+    for m in cfg.methods:
+        out[m]["labels"] = labels[m]
         if log:
-            final = out[method]["mse"][:, -1]
-            log(f"{PAPER_NAMES[region_mod.method_key(method)]:>9}: final weighted MSE "
+            final = out[m]["mse"][:, -1]
+            log(f"{PAPER_NAMES[region_mod.method_key(m)]:>9}: final weighted MSE "
                 f"{final.mean():.5f} +- {final.std():.5f} (n={cfg.n_runs})")
     return out
 
 
 def plot_mse(results, path, title="Weighted MSE during exploration"):
     """Mean +- std of the weighted MSE over runs, one line per method (the paper's Fig. 4a)."""
-    import matplotlib
+    from experiments import figures
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for method, res in results.items():
-        mse = res["mse"]
-        t = np.arange(1, mse.shape[1] + 1)
-        mean, std = mse.mean(0), mse.std(0)
-        ax.plot(t, mean, label=PAPER_NAMES[region_mod.method_key(method)])
-        ax.fill_between(t, mean - std, mean + std, alpha=0.2)
-    ax.set_xlabel("exploration step")
-    ax.set_ylabel("weighted MSE (test split)")
-    ax.set_title(title)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return figures.mse_curves({m: r["mse"] for m, r in results.items()}, path, title=title)

@@ -1,0 +1,394 @@
+"""From a sweep's raw results to statistics, figures, summary.json and report.md.
+
+`analyse` runs the paper's tests on one experiment; `figures` draws it; `report` writes the
+summary and puts every table beside the paper's numbers. Runs whose MSE went NaN/inf are left
+out of every statistic (the explore stage reports them by run id and seed).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from experiments import figures as fig_mod
+from experiments import paper_numbers as paper
+from experiments import statistics as st
+from experiments.pipeline import PAPER_NAMES
+from experiments.store import write_json, write_text
+
+ANALYSIS_VERSION = 1
+STATS = st.StatsConfig()
+THREE = ("latent", "outcome", "random")
+
+
+def finals(res: dict) -> dict:
+    """{method: final weighted MSE of its finite runs}."""
+    return {m: r["mse"][np.isfinite(r["mse"]).all(axis=1), -1] for m, r in res.items()}
+
+
+def align_to_categories(labels, annotations, n_regions: int):
+    """Per run, the one-to-one match of regions to the paper's five gripper x lifted categories
+    that covers the most interactions (Hungarian on the region x category counts): [R, K]
+    category index per region, -1 where K > 5 leaves a region unmatched."""
+    from scipy.optimize import linear_sum_assignment
+
+    from latent.report import CATEGORIES
+
+    cat = annotations.category
+    out = np.full((len(labels), n_regions), -1, np.int64)
+    for r, lab in enumerate(np.asarray(labels)):
+        table = np.zeros((n_regions, len(CATEGORIES)), np.int64)
+        np.add.at(table, (lab.astype(np.int64), cat), 1)
+        rows, cols = linear_sum_assignment(-table)
+        out[r, rows] = cols
+    return out
+
+
+def aligned_lp(lp, mapping, n_categories: int):
+    """LP [R, T, K] of regions -> [R, T, C] of categories (NaN where no region matched)."""
+    out = np.full(lp.shape[:2] + (n_categories,), np.nan)
+    for r in range(lp.shape[0]):
+        for k, c in enumerate(mapping[r]):
+            if c >= 0:
+                out[r, :, c] = lp[r, :, k]
+    return out
+
+
+def _variant_stats(res: dict) -> dict:
+    f = finals(res)
+    table = st.summary_table(f)
+    out = {"table": table, "diverged": {m: int(len(r["mse"]) - len(f[m]))
+                                        for m, r in res.items()}}
+    if len(f) >= 2 and all(len(v) >= 2 for v in f.values()):
+        out["anova"] = st.compare_groups(f, STATS)
+    return out
+
+
+def analyse(experiment, results: dict, sweep) -> dict:
+    """Per variant: the final-MSE table and ANOVA + post-hoc; for the main comparison also the
+    per-step tests (Fig. 4b), the regions' reading and the exploration order (Section V-C)."""
+    from latent.report import CATEGORIES, Annotations, stability
+
+    stats = {"experiment": experiment.name, "title": experiment.title, "paper": experiment.paper,
+             "variants": {}}
+    for v in experiment.variants:
+        s = _variant_stats(results[v.name])
+        s.update(label=v.label, value=v.value, n_runs=v.n_runs, methods=list(v.methods))
+        stats["variants"][v.name] = s
+    if experiment.name != "main":
+        return stats
+    v = experiment.variants[0]
+    res = results[v.name]
+    three = {m: res[m]["mse"] for m in THREE if m in res}
+    if all(len(x) >= 2 for x in three.values()) and len(three) >= 2:
+        steps = st.per_step_tests(three, STATS)
+        stats["per_step"] = {
+            "steps": steps["steps"],
+            "post_hoc": [r["post_hoc"] for r in steps["results"]],
+            "anova_p": [r["p"] for r in steps["results"]],
+            "pairs": {f"{a}-{b}": [next(p["p"] for p in r["pairwise"] if (p["a"], p["b"]) ==
+                                        (a, b)) for r in steps["results"]]
+                      for a, b in _pairs(list(three))},
+            "significant_from": {f"{a}-{b}": st.first_step_significant_after(steps, a, b)
+                                 for a, b in _pairs(list(three))},
+        }
+    annotations = Annotations.from_dataset(sweep.dataset(), sweep.pool().rows)
+    stats["regions"] = {}
+    for m in v.methods:
+        labels = sweep.regions(v.regions, m, v.n_runs)
+        s = stability(labels, annotations, v.regions.n_regions, PAPER_NAMES[m])
+        s["first_run"] = s.pop("reports")[0]
+        stats["regions"][m] = s
+    mapping = align_to_categories(sweep.regions(v.regions, "latent", v.n_runs), annotations,
+                                  v.regions.n_regions)
+    lp = aligned_lp(res["latent"]["lp"], mapping, len(CATEGORIES))
+    present = [c for c in range(len(CATEGORIES)) if np.isfinite(lp[:, 0, c]).all()]
+    stats["order"] = None
+    if len(present) >= 2:
+        names = [paper_region_name(CATEGORIES[c]) for c in present]
+        stats["order"] = st.exploration_order(lp[:, :, present], STATS, region_names=names)
+        stats["order"]["categories_in_every_run"] = names
+    return stats
+
+
+def paper_region_name(category: str) -> str:
+    from latent.report import PAPER_NAMES as REGION_NAMES
+
+    return REGION_NAMES[category]
+
+
+def _pairs(names):
+    return [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+
+
+def _mean_std(s: dict) -> dict:
+    return {r["method"]: (r["mean"], r["std"] or 0.0) for r in s["table"]}
+
+
+def figures(experiment, results: dict, stats: dict, sweep) -> list:
+    """Every figure of one experiment under DIR/figures/."""
+    out = sweep.dir.path("figures")
+    made = []
+    name = experiment.name
+    if name in ("main", "inverse"):
+        v = experiment.variants[0]
+        res = results[v.name]
+        what = "inverse model ([I_enc, O] -> A)" if name == "inverse" else "forward model"
+        made += fig_mod.mse_curves({m: r["mse"] for m, r in res.items()},
+                                   f"{out}/{name}_mse", title=f"Weighted MSE, {what}")
+    if name == "main":
+        made += _main_figures(experiment, results, stats, sweep, out)
+    if name in ("epsilon", "regions"):
+        variants = experiment.variants
+        values = [v.value for v in variants]
+        per = {v.name: _mean_std(stats["variants"][v.name]) for v in variants}
+        methods = list(variants[0].methods)
+        ours = {m: ([per[v.name][m][0] for v in variants], [per[v.name][m][1] for v in variants])
+                for m in methods}
+        ref = paper.EPSILON if name == "epsilon" else paper.REGIONS
+        theirs = {m: [_paper_mean(ref.get(val if name == "epsilon" else int(val), {}).get(m))
+                      for val in values] for m in methods}
+        made += fig_mod.sweep_lines(values, ours, f"{out}/{name}",
+                                    xlabel="epsilon" if name == "epsilon" else "regions",
+                                    title=experiment.title, paper=theirs)
+    if name == "components":
+        rows = [(v.label, _mean_std(stats["variants"][v.name])) for v in experiment.variants]
+        made += fig_mod.grouped_bars(rows, f"{out}/components", experiment.title)
+    return made
+
+
+def _paper_mean(x):
+    if x is None:
+        return np.nan
+    return x[0] if isinstance(x, tuple) else x
+
+
+def _main_figures(experiment, results, stats, sweep, out) -> list:
+    from latent import regions as region_mod
+    from latent.report import CATEGORIES, Annotations, plot_latent
+    from mjx_sim import pictures
+
+    v = experiment.variants[0]
+    res = results[v.name]
+    made = []
+    ps = stats.get("per_step")
+    if ps:
+        sig = {f"{PAPER_NAMES[a]} vs {PAPER_NAMES[b]}": np.array(p) < 0.001
+               for (a, b), p in zip(_pairs([m for m in THREE if m in res]),
+                                    ps["pairs"].values(), strict=True)}
+        made += fig_mod.mse_curves({m: res[m]["mse"] for m in THREE if m in res},
+                                   f"{out}/main_mse_three", significance=sig,
+                                   title="Weighted MSE with per-step post-hoc significance")
+    annotations = Annotations.from_dataset(sweep.dataset(), sweep.pool().rows)
+    names = {}
+    for m in THREE:
+        if m in res and m != "random":
+            mapping = align_to_categories(sweep.regions(v.regions, m, 1), annotations,
+                                          v.regions.n_regions)[0]
+            names[m] = [f"R{k + 1} ({paper_region_name(CATEGORIES[c])})" if c >= 0 else
+                        f"R{k + 1}" for k, c in enumerate(mapping)]
+    made += fig_mod.lp_single_runs({m: res[m]["lp"][0] for m in THREE if m in res},
+                                   f"{out}/lp_single_run", STATS.smooth_window, names)
+    mapping = align_to_categories(sweep.regions(v.regions, "latent", v.n_runs), annotations,
+                                  v.regions.n_regions)
+    lp = aligned_lp(res["latent"]["lp"], mapping, len(CATEGORIES))
+    order = stats.get("order") or {}
+    made += fig_mod.lp_mean(lp, [paper_region_name(c) for c in CATEGORIES], f"{out}/lp_mean",
+                            STATS.smooth_window, [p["t"] for p in order.get("points", [])])
+    for m in ("latent", "outcome"):
+        if m in stats.get("regions", {}):
+            made += fig_mod.region_composition(stats["regions"][m]["first_run"],
+                                               f"{out}/regions_{m}",
+                                               f"{PAPER_NAMES[m]} regions, run 0")
+    # the latent space of LatentIM's run 0 (its encoder refitted: same key, same fit)
+    from experiments import pipeline
+
+    pool = sweep.pool()
+    labels, fit = pipeline.region_labels(pipeline.RunKeys(sweep.preset.seed), [0], "latent",
+                                         pool, v.regions)
+    z = region_mod.embed_points(region_mod.unstack(fit, 0), pool.codes, pool.actions,
+                                pool.outcomes, v.regions)
+    if z is not None and z.shape[1] == 3:
+        made.append(plot_latent(z, labels[0], f"{out}/latent_regions.png",
+                                names=[f"R{k + 1}" for k in range(v.regions.n_regions)],
+                                title="LatentIM run 0: latent space by region"))
+        made.append(plot_latent(z, annotations.category, f"{out}/latent_categories.png",
+                                names=list(CATEGORIES),
+                                title="LatentIM run 0: latent space by gripper x lifted"))
+    made.append(pictures.depth_contact_sheet(sweep.dataset(), f"{out}/depth_images.png"))
+    return made
+
+
+# ---------------------------------------------------------------------------------------------
+# summary.json and report.md
+
+
+def _fmt(x, f=".5f"):
+    return "-" if x is None or (isinstance(x, float) and np.isnan(x)) else format(x, f)
+
+
+def _stars_vs(s: dict, ref: str, m: str) -> str:
+    a = s.get("anova")
+    if not a or m == ref:
+        return ""
+    for p in a["pairwise"]:
+        if {p["a"], p["b"]} == {ref, m}:
+            return p["stars"]
+    return ""
+
+
+def _table(s: dict, paper_ref: dict | None) -> list[str]:
+    lines = ["| method | ours: mean | std | n | vs LatentIM | paper: mean | paper: std |",
+             "|---|---:|---:|---:|---|---:|---:|"]
+    for row in s["table"]:
+        m = row["method"]
+        ref = (paper_ref or {}).get(m)
+        pm, psd = (ref if isinstance(ref, tuple) else (ref, None)) if ref is not None else (
+            None, None)
+        lines.append(f"| {PAPER_NAMES[m]} | {_fmt(row['mean'])} | {_fmt(row['std'], '.6f')} | "
+                     f"{row['n']} | {_stars_vs(s, 'latent', m)} | {_fmt(pm)} | "
+                     f"{_fmt(psd, '.6f')} |")
+    a = s.get("anova")
+    if a:
+        lines.append("")
+        lines.append(f"One-way ANOVA F({a['df_between']}, {a['df_within']}) = {a['F']:.2f}, "
+                     f"p = {a['p']:.2g} ({a['stars']}); post-hoc: {a['post_hoc']} (Levene p = "
+                     f"{a['levene_p']:.2g}).")
+    return lines
+
+
+def _best(s: dict) -> str:
+    return min(s["table"], key=lambda r: r["mean"])["method"]
+
+
+def _verdicts(stats: dict) -> list[str]:
+    """The paper's claims, each with whether our numbers support it."""
+    out = []
+
+    def say(claim, holds, detail):
+        out.append(f"- **{claim}**: {'holds' if holds else 'does not hold'} here. {detail}")
+
+    if "main" in stats:
+        s = stats["main"]["variants"]["main"]
+        best = _best(s)
+        say(paper.CLAIMS["main_order"], best == "latent",
+            f"Lowest final MSE: {PAPER_NAMES[best]}; ranking " + ", ".join(
+                PAPER_NAMES[r["method"]] for r in sorted(s["table"], key=lambda r: r["mean"]))
+            + " (paper: LatentIM, ObjectIM, OutcomeIM, ActionIM, RandomIM).")
+        ps = stats["main"].get("per_step")
+        if ps:
+            t = ps["significant_from"].get("latent-outcome")
+            s_lat = {r["method"]: r["mean"] for r in s["table"]}
+            lower = s_lat.get("latent", np.inf) < s_lat.get("outcome", -np.inf)
+            say(paper.CLAIMS["main_significance"], t is not None and t <= 50 and lower,
+                f"LatentIM vs OutcomeIM significant (p < 0.001) from step "
+                f"{'never' if t is None else t + 1} to the end; LatentIM "
+                f"{'lower' if lower else 'higher'} at the end.")
+        order = stats["main"].get("order")
+        if order:
+            k = order["kruskal"]
+            top = order["ranking"][0]["region"]
+            say(paper.CLAIMS["exploration_order"], k["p"] < 0.01 and top.startswith("l_"),
+                f"Kruskal-Wallis H({k['df']}) = {k['H']:.1f}, p = {k['p']:.2g}; highest mean LP "
+                f"over the window: " + ", ".join(r["region"] for r in order["ranking"])
+                + " (paper: l_pinch, l_power, n_pinch, n_close, n_power).")
+    if "epsilon" in stats:
+        bests = {v["label"]: _best(v) for v in stats["epsilon"]["variants"].values()}
+        say(paper.CLAIMS["epsilon"], all(b == "latent" for b in bests.values()),
+            "Lowest per epsilon: " + ", ".join(f"{k}: {PAPER_NAMES[b]}"
+                                               for k, b in bests.items()) + ".")
+    if "regions" in stats:
+        bests = {int(v["value"]): _best(v) for v in stats["regions"]["variants"].values()}
+        holds = all(b == "latent" for n, b in bests.items() if n >= 5) and all(
+            b == "outcome" for n, b in bests.items() if n <= 3)
+        say(paper.CLAIMS["regions"], holds, "Lowest per region count: " + ", ".join(
+            f"{n}: {PAPER_NAMES[b]}" for n, b in sorted(bests.items())) + ".")
+    if "inverse" in stats:
+        s = stats["inverse"]["variants"]["inverse"]
+        top2 = [r["method"] for r in sorted(s["table"], key=lambda r: r["mean"])[:2]]
+        say(paper.CLAIMS["inverse"], set(top2) == {"latent", "action"},
+            f"Two lowest: {', '.join(PAPER_NAMES[m] for m in top2)}.")
+    if "components" in stats and "main" in stats:
+        var = stats["components"]["variants"]
+        main = {r["method"]: r["mean"] for r in stats["main"]["variants"]["main"]["table"]}
+        alt_best = {k: _best(var[k]) for k in ("pca", "ae", "kmeans") if k in var}
+        worse = ("linear" in var and all(
+            r["mean"] > main.get(r["method"], np.inf) for r in var["linear"]["table"]))
+        say(paper.CLAIMS["components"], all(b == "latent" for b in alt_best.values()) and worse,
+            "Lowest per row: " + ", ".join(f"{k}: {PAPER_NAMES[b]}" for k, b in
+                                           alt_best.items())
+            + f"; linear worse than ReLU for every method: {'yes' if worse else 'no'}.")
+    return out
+
+
+def report(sweep, stats: dict) -> dict:
+    """summary.json (per experiment, variant and method: final MSE mean, std, n) and report.md."""
+    summary = {"preset": sweep.preset.name, "seed": sweep.preset.seed, "experiments": {}}
+    for name, s in stats.items():
+        summary["experiments"][name] = {
+            vname: {r["method"]: {"mean": r["mean"], "std": r["std"], "n": r["n"]}
+                    for r in v["table"]} for vname, v in s["variants"].items()}
+    timing = sweep.timing_record()
+    summary["timings"] = timing
+    write_json(sweep.dir.path("summary.json"), summary)
+
+    lines = [f"# Sweep report: preset `{sweep.preset.name}`, seed {sweep.preset.seed}", "",
+             f"Device: {timing['device']} ({timing['n_devices']} device(s)). Final weighted MSE "
+             f"(eqs. 3-4) on each run's held-out test split, after "
+             f"{sweep.preset.explore.steps} exploration steps. Stars: post-hoc p against "
+             f"LatentIM (*** < 0.001, ** < 0.01, * < 0.05, ns). Paper numbers are from its "
+             f"Appendix tables; its MSE is on a different simulation and scaling, so compare "
+             f"orderings and significance, not absolute values.", "",
+             "## What the paper claims, and whether it holds here", ""]
+    lines += _verdicts(stats) or ["- (no experiment with a claim was run)"]
+    for name, s in stats.items():
+        lines += ["", f"## {s['title']} ({s['paper']})", ""]
+        for vname, v in s["variants"].items():
+            ref = {"main": paper.MAIN, "inverse": paper.INVERSE}.get(name)
+            if name == "epsilon":
+                ref = paper.EPSILON.get(v["value"])
+            elif name == "regions":
+                ref = paper.REGIONS.get(int(v["value"]))
+            elif name == "components":
+                ref = paper.COMPONENTS.get(vname)
+            lines += [f"### {v['label']}", ""] + _table(v, ref) + [""]
+            dv = {m: n for m, n in v["diverged"].items() if n}
+            if dv:
+                lines.append(f"Diverged runs left out: {dv}.")
+        if name == "main":
+            lines += _main_extras(s)
+    lines += ["", "## Stage times", "", "| stage | seconds | reused |", "|---|---:|---|"]
+    for stage, t in timing["stages"].items():
+        lines.append(f"| {stage} | {t['seconds']:.1f} | {'yes' if t['reused'] else 'no'} |")
+    ds_t = timing.get("dataset_stage_timings_s")
+    if ds_t:
+        lines += ["", "Dataset generation (when simulated): " + ", ".join(
+            f"{k} {v:.1f} s" for k, v in ds_t.items())]
+    write_text(sweep.dir.path("report.md"), "\n".join(lines) + "\n")
+    return summary
+
+
+def _main_extras(s: dict) -> list[str]:
+    lines = []
+    ps = s.get("per_step")
+    if ps:
+        lines += ["Per-step post-hoc (Fig. 4b): first step from which each pair stays "
+                  "significant at p < 0.001: " + ", ".join(
+                      f"{k}: {'never' if t is None else t + 1}"
+                      for k, t in ps["significant_from"].items()) + ".", ""]
+    for r in s.get("regions", {}).values():
+        lines.append(f"- Regions of {r['method']}: the paper's five categories in "
+                     f"{r['paper_match']}/{r['runs']} runs; category purity "
+                     f"{r['purity']['mean']:.3f} +- {r['purity']['std']:.3f}; ARI between runs "
+                     f"{r['ari']['mean']:.3f}.")
+    order = s.get("order")
+    if order:
+        k = order["kruskal"]
+        lines += ["", f"Exploration order (LatentIM, regions matched to categories; runs where "
+                      f"every category has a region): Kruskal-Wallis over t in "
+                      f"{order['window']}: H({k['df']}) = {k['H']:.2f}, p = {k['p']:.2g}. "
+                      f"Mean LP ranking: " + ", ".join(
+                          f"{r['region']} {r['mean_lp']:.2e}" for r in order["ranking"]) + "."]
+    else:
+        lines += ["", "Exploration order: fewer than two categories had a LatentIM region in "
+                      "every run; no test."]
+    return lines

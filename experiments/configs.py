@@ -1,0 +1,208 @@
+"""The sweep's presets: one config object per stage, and the paper's experiments as a registry.
+
+A preset fixes the dataset grid, the CAE, the base region and exploration configs, and the list
+of experiments. An experiment is a list of variants; a variant is a set of methods run under one
+exploration config and one region config for n_runs runs. Everything is a frozen dataclass so
+that a stage's config hashes to a stable key (`config_hash`), which decides whether an earlier
+output in the sweep directory can be reused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+
+from im.config import ExplorationConfig
+from latent.cae import CAEConfig
+from latent.clustering import ClusterConfig
+from latent.regions import RegionConfig, RegionConfigs
+from latent.triplet import TripletConfig
+from mjx_sim.dataset import DatasetConfig
+
+ALL_METHODS = ("latent", "object", "action", "outcome", "random")
+THREE_METHODS = ("latent", "outcome", "random")  # the paper's Appendix sweeps
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """One row of an experiment. name: file-safe id; label: what tables and plots call it;
+    value: the swept value (epsilon, region count, ...) where there is one."""
+
+    name: str
+    label: str
+    methods: tuple[str, ...]
+    n_runs: int
+    explore: ExplorationConfig
+    regions: RegionConfigs
+    value: float | None = None
+
+    def __post_init__(self):
+        if self.n_runs < 1:
+            raise ValueError(f"variant {self.name}: n_runs must be >= 1, got {self.n_runs}")
+        if self.regions.n_regions != self.explore.n_regions:
+            raise ValueError(f"variant {self.name}: the region stage makes "
+                             f"{self.regions.n_regions} regions, the exploration expects "
+                             f"{self.explore.n_regions}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    """name: id used by --only and in file names; title: for reports; paper: where it is in
+    the paper."""
+
+    name: str
+    title: str
+    paper: str
+    variants: tuple[Variant, ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepPreset:
+    """Every stage's config.
+
+    dataset: the simulated grid (mjx_sim). cae: the object encoder; cae_image_size: images are
+    block-averaged down to this side before the CAE (None: as rendered; the smoke preset uses
+    small images so that the CAE trains in seconds on a CPU). test_fraction: share of the pool
+    each run holds out for the weighted MSE. chunk: runs per device call in the exploration
+    (None: all runs of a variant at once). seed: the root of every key.
+    """
+
+    name: str
+    dataset: DatasetConfig
+    cae: CAEConfig
+    regions: RegionConfigs
+    explore: ExplorationConfig
+    experiments: tuple[Experiment, ...]
+    cae_image_size: int | None = None
+    test_fraction: float = 0.2
+    chunk: int | None = None
+    seed: int = 0
+
+    def __post_init__(self):
+        if not 0.0 < self.test_fraction < 1.0:
+            raise ValueError(f"test_fraction must be in (0, 1), got {self.test_fraction}")
+        names = [e.name for e in self.experiments]
+        if len(set(names)) != len(names):
+            raise ValueError(f"experiment names repeat: {names}")
+        if self.chunk is not None and self.chunk < 1:
+            raise ValueError(f"chunk must be None or >= 1, got {self.chunk}")
+
+    def experiment(self, name: str) -> Experiment:
+        for e in self.experiments:
+            if e.name == name:
+                return e
+        raise KeyError(f"unknown experiment {name!r}; this preset has "
+                       f"{', '.join(e.name for e in self.experiments)}")
+
+
+@dataclasses.dataclass(frozen=True)
+class RunCounts:
+    """Runs per method in each experiment (paper: 40 main, 30 for the sweeps and the inverse
+    model, 10 per component row) and the values swept."""
+
+    main: int = 40
+    epsilon: int = 30
+    regions: int = 30
+    inverse: int = 30
+    components: int = 10
+    epsilons: tuple[float, ...] = (0.0, 0.5, 0.7, 1.0)
+    region_counts: tuple[int, ...] = (2, 3, 4, 5, 6, 7)
+
+
+def with_regions(explore: ExplorationConfig, regions: RegionConfigs, n: int):
+    """The two configs with n regions."""
+    return (dataclasses.replace(explore, n_regions=n),
+            dataclasses.replace(regions, cluster=dataclasses.replace(regions.cluster,
+                                                                     n_regions=n)))
+
+
+def paper_experiments(explore: ExplorationConfig, regions: RegionConfigs,
+                      runs: RunCounts = RunCounts()) -> tuple[Experiment, ...]:
+    """The paper's main comparison and its Appendix, around base configs."""
+
+    def variant(name, label, methods, n_runs, value=None, explore=explore, regions=regions):
+        return Variant(name, label, methods, n_runs, explore, regions, value)
+
+    def triplet(**kw):
+        return dataclasses.replace(regions, triplet=dataclasses.replace(regions.triplet, **kw))
+
+    main = Experiment("main", "Comparison of the five region methods", "Fig. 4, Section V-B",
+                      (variant("main", "VAE / GMM / ReLU", ALL_METHODS, runs.main),))
+    epsilon = Experiment(
+        "epsilon", "Effect of epsilon", "Appendix, Table I",
+        tuple(variant(f"eps_{e:g}", f"epsilon = {e:g}", THREE_METHODS, runs.epsilon, e,
+                      explore=dataclasses.replace(explore, epsilon=e))
+              for e in runs.epsilons))
+    counts = []
+    for n in runs.region_counts:
+        ex, rg = with_regions(explore, regions, n)
+        counts.append(variant(f"regions_{n}", f"{n} regions", THREE_METHODS, runs.regions, n,
+                              explore=ex, regions=rg))
+    region_count = Experiment("regions", "Effect of the number of regions",
+                              "Appendix, Table II", tuple(counts))
+    inverse = Experiment("inverse", "Inverse models ([I_enc, O] -> A)", "Appendix, Fig. 8",
+                         (variant("inverse", "inverse model", ALL_METHODS, runs.inverse,
+                                  explore=dataclasses.replace(explore, model="inverse")),))
+    components = Experiment("components", "Other implementations of the components",
+                            "Appendix, Table III", (
+        variant("pca", "PCA / GMM / ReLU", ALL_METHODS, runs.components,
+                regions=triplet(encoder="pca")),
+        variant("ae", "AE / GMM / ReLU", ALL_METHODS, runs.components,
+                regions=triplet(encoder="ae")),
+        variant("linear", "VAE / GMM / linear", ALL_METHODS, runs.components,
+                explore=dataclasses.replace(explore, activation="linear")),
+        variant("kmeans", "VAE / k-means / ReLU", ALL_METHODS, runs.components,
+                regions=dataclasses.replace(regions, cluster=dataclasses.replace(
+                    regions.cluster, method="kmeans"))),
+    ))
+    return (main, epsilon, region_count, inverse, components)
+
+
+def _paper() -> SweepPreset:
+    explore, regions = ExplorationConfig(), RegionConfigs()
+    return SweepPreset(name="paper", dataset=DatasetConfig(), cae=CAEConfig(), regions=regions,
+                       explore=explore, experiments=paper_experiments(explore, regions))
+
+
+def _smoke() -> SweepPreset:
+    """Every experiment end to end on a 2-core CPU in minutes: a 288-interaction grid, a narrow
+    CAE on 32x32 images, tiny local models, 2-3 runs and 12 steps."""
+    explore = ExplorationConfig(steps=12, k=4, initial_samples=8, hidden=32, theta=3,
+                                batch_size=16, epochs=2, initial_epochs=2)
+    regions = RegionConfigs(region=RegionConfig(bootstrap_size=120),
+                            triplet=TripletConfig(epochs=60), cluster=ClusterConfig())
+    runs = RunCounts(main=3, epsilon=2, regions=2, inverse=2, components=2,
+                     epsilons=(0.0, 1.0), region_counts=(3, 5))
+    return SweepPreset(
+        name="smoke",
+        dataset=DatasetConfig(n_object_values=2, n_path_radii=2, n_directions=8, batch_size=288),
+        cae=CAEConfig(channels=(8, 8, 8, 8, 8), image_size=32, epochs=40, batch_size=8),
+        cae_image_size=32, regions=regions, explore=explore,
+        experiments=paper_experiments(explore, regions, runs))
+
+
+PRESETS = {"smoke": _smoke, "paper": _paper}
+
+
+def get_preset(name: str) -> SweepPreset:
+    if name not in PRESETS:
+        raise KeyError(f"unknown preset {name!r}; choose from {', '.join(sorted(PRESETS))}")
+    return PRESETS[name]()
+
+
+def to_jsonable(obj):
+    """Dataclasses (nested), tuples and scalars as JSON-ready values."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, list | tuple):
+        return [to_jsonable(x) for x in obj]
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    return obj
+
+
+def config_hash(*parts) -> str:
+    """A stable short hash of configs (dataclasses, dicts, scalars)."""
+    text = json.dumps([to_jsonable(p) for p in parts], sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]

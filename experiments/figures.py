@@ -1,0 +1,167 @@
+"""The paper's figures from sweep results. Each function draws one figure and saves it as
+stem.png and stem.pdf (atomically); inputs are plain numpy arrays and dicts."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from experiments.statistics import smooth
+from experiments.store import save_figure
+
+NAMES = {"latent": "LatentIM", "object": "ObjectIM", "action": "ActionIM",
+         "outcome": "OutcomeIM", "random": "RandomIM"}
+COLOURS = {"latent": "tab:blue", "object": "tab:green", "action": "tab:purple",
+           "outcome": "tab:orange", "random": "tab:grey"}
+
+
+def _figure(w=7.0, h=4.0, **subplots):
+    fig = Figure(figsize=(w, h))
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(**subplots)
+
+
+def _stem(path) -> str:
+    path = os.fspath(path)
+    return os.path.splitext(path)[0] if path.endswith((".png", ".pdf")) else path
+
+
+def mse_curves(curves: dict, path, title: str = "Weighted MSE during exploration",
+               significance: dict | None = None, ylabel: str = "weighted MSE (test split)"):
+    """Mean +- std over runs of each method's curve [R, T] (the paper's Fig. 4a). significance:
+    {"LatentIM vs OutcomeIM": bool [T], ...} drawn as marks under the curves where p < 0.001
+    (its Fig. 4b)."""
+    rows = 2 if significance else 1
+    fig, axes = _figure(7.5, 4.2 + (1.2 if significance else 0), nrows=rows, squeeze=False,
+                        gridspec_kw={"height_ratios": [4, 1.2] if significance else [1]})
+    ax = axes[0, 0]
+    for m, mse in curves.items():
+        mse = np.asarray(mse, float)
+        t = np.arange(1, mse.shape[1] + 1)
+        mean, std = np.nanmean(mse, 0), np.nanstd(mse, 0)
+        ax.plot(t, mean, label=f"{NAMES.get(m, m)} (n={mse.shape[0]})", color=COLOURS.get(m))
+        ax.fill_between(t, mean - std, mean + std, alpha=0.2, color=COLOURS.get(m))
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    ax.set_xlabel("exploration step")
+    if significance:
+        sa = axes[1, 0]
+        for i, mask in enumerate(significance.values()):
+            t = np.flatnonzero(np.asarray(mask)) + 1
+            sa.scatter(t, np.full(len(t), i), marker="|", s=40, color="black")
+        sa.set_yticks(range(len(significance)), list(significance), fontsize=7)
+        sa.set_ylim(-0.5, len(significance) - 0.5)
+        sa.set_xlim(ax.get_xlim())
+        sa.set_xlabel("exploration step (marks: p < 0.001, post-hoc)")
+    fig.tight_layout()
+    return save_figure(fig, _stem(path))
+
+
+def lp_single_runs(lps: dict, path, window: int = 16, region_names: dict | None = None):
+    """One run's LP per region [T, K] for each method, smoothed (the paper's Fig. 5)."""
+    fig, axes = _figure(4.2 * len(lps), 3.6, ncols=len(lps), squeeze=False)
+    for ax, (m, lp) in zip(axes[0], lps.items(), strict=True):
+        lp = smooth(np.asarray(lp, float), window, axis=0)
+        names = (region_names or {}).get(m) or [f"R{k + 1}" for k in range(lp.shape[1])]
+        for k in range(lp.shape[1]):
+            ax.plot(np.arange(1, len(lp) + 1), lp[:, k], label=names[k], lw=1.2)
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set_title(f"{NAMES.get(m, m)}, one run")
+        ax.set_xlabel("exploration step")
+        ax.legend(fontsize=7)
+    axes[0, 0].set_ylabel(f"learning progress (smoothed, window {window})")
+    fig.tight_layout()
+    return save_figure(fig, _stem(path))
+
+
+def lp_mean(lp: np.ndarray, names, path, window: int = 16, points=None,
+            title: str = "LatentIM: mean learning progress per region"):
+    """Mean +- std over runs of LP [R, T, C] (regions aligned to categories; NaN where a run
+    has no region of that category), smoothed; points: steps to mark (the paper's A-D)."""
+    lp = smooth(np.asarray(lp, float), window, axis=1)
+    fig, ax = _figure(7.5, 4.2)
+    t = np.arange(1, lp.shape[1] + 1)
+    for c, name in enumerate(names):
+        with np.errstate(invalid="ignore"):
+            mean, std = np.nanmean(lp[:, :, c], 0), np.nanstd(lp[:, :, c], 0)
+        n = int(np.isfinite(lp[:, 0, c]).sum())
+        ax.plot(t, mean, label=f"{name} (n={n})")
+        ax.fill_between(t, mean - std, mean + std, alpha=0.15)
+    for i, p in enumerate(points or []):
+        ax.axvline(p + 1, color="k", lw=0.5, ls=":")
+        ax.text(p + 1, ax.get_ylim()[1], "ABCDEFGH"[i % 8], fontsize=8, va="top")
+    ax.axhline(0, color="k", lw=0.5)
+    ax.set_xlabel("exploration step")
+    ax.set_ylabel(f"learning progress (smoothed, window {window})")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return save_figure(fig, _stem(path))
+
+
+def sweep_lines(values, stats: dict, path, xlabel: str, title: str, paper: dict | None = None):
+    """Final MSE mean +- std against a swept value, one line per method; paper: {method:
+    [means]} drawn dashed beside ours (on a second axis: its scale differs)."""
+    fig, ax = _figure(6.5, 4.0)
+    for m, (mean, std) in stats.items():
+        ax.errorbar(values, mean, yerr=std, marker="o", capsize=3, label=NAMES.get(m, m),
+                    color=COLOURS.get(m))
+    if paper:
+        ax2 = ax.twinx()
+        for m, means in paper.items():
+            ax2.plot(values, means, ls="--", marker="x", color=COLOURS.get(m), alpha=0.6,
+                     label=f"paper {NAMES.get(m, m)}")
+        ax2.set_ylabel("paper's MSE (dashed)")
+        ax2.legend(fontsize=7, loc="upper right")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("final weighted MSE (ours)")
+    ax.set_title(title)
+    ax.legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    return save_figure(fig, _stem(path))
+
+
+def grouped_bars(rows: list, path, title: str, ylabel: str = "final weighted MSE"):
+    """rows: [(label, {method: (mean, std)}), ...] as groups of bars."""
+    methods = list(dict.fromkeys(m for _, s in rows for m in s))
+    fig, ax = _figure(1.6 * len(rows) + 2.5, 4.0)
+    width = 0.8 / max(len(methods), 1)
+    for j, m in enumerate(methods):
+        x = [i + (j - (len(methods) - 1) / 2) * width for i in range(len(rows))]
+        mean = [s.get(m, (np.nan, np.nan))[0] for _, s in rows]
+        std = [s.get(m, (np.nan, np.nan))[1] for _, s in rows]
+        ax.bar(x, mean, width, yerr=std, capsize=2, label=NAMES.get(m, m), color=COLOURS.get(m))
+    ax.set_xticks(range(len(rows)), [label for label, _ in rows], fontsize=8)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return save_figure(fig, _stem(path))
+
+
+def region_composition(report: dict, path, title: str = ""):
+    """Stacked bars per region: shares of object types, gripper states and lifted."""
+    regions = report["regions"]
+    fig, axes = _figure(11, 3.6, ncols=3)
+    for ax, key, what in ((axes[0], "objects", "object type"), (axes[1], "grippers", "gripper"),
+                          (axes[2], "categories", "gripper x lifted")):
+        names = list(regions[0][key]) if regions else []
+        bottom = np.zeros(len(regions))
+        for name in names:
+            share = np.array([r[key][name] for r in regions])
+            ax.bar(range(len(regions)), share, bottom=bottom, label=name)
+            bottom += share
+        ax.set_xticks(range(len(regions)),
+                      [f"R{r['region'] + 1}\n{r['reads_as'] or '-'}\nn={r['n']}"
+                       for r in regions], fontsize=7)
+        ax.set_ylim(0, 1)
+        ax.set_title(what, fontsize=9)
+        ax.legend(fontsize=6, loc="lower right")
+    axes[0].set_ylabel("share within region")
+    fig.suptitle(title or f"{report.get('method', '')} regions", fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, _stem(path))

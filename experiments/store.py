@@ -1,0 +1,133 @@
+"""The sweep directory: atomic files, stage records, and the guard against mixing two sweeps.
+
+Every file is written to a temporary name in its folder and renamed into place, so a crash
+(even `kill -9`) leaves either the old file or the new one, never half of one. A stage's outputs
+count as done only once its record `<name>.stage.json` exists with the hash of the stage's config;
+the record is written last. Nothing here reads pickles: npz files are opened with
+allow_pickle=False.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+
+import numpy as np
+
+SWEEP_FORMAT = 1
+MANIFEST = "sweep.json"
+
+
+class SweepError(RuntimeError):
+    """A problem with the sweep's inputs or directory, reported in one line."""
+
+
+def _atomic(path: str, write) -> str:
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def write_json(path: str, obj) -> str:
+    return _atomic(path, lambda f: f.write(
+        (json.dumps(obj, indent=1, sort_keys=False, allow_nan=True) + "\n").encode()))
+
+
+def read_json(path: str):
+    with open(path) as f:
+        return json.load(f)
+
+
+def write_text(path: str, text: str) -> str:
+    return _atomic(path, lambda f: f.write(text.encode()))
+
+
+def write_npz(path: str, arrays: dict) -> str:
+    return _atomic(path, lambda f: np.savez_compressed(f, **arrays))
+
+
+def read_npz(path: str) -> dict:
+    with np.load(path, allow_pickle=False) as f:
+        return {k: f[k] for k in f.files}
+
+
+def save_figure(fig, stem: str, formats=("png", "pdf"), dpi: int = 120) -> list[str]:
+    """A matplotlib figure as stem.png and stem.pdf, each written atomically."""
+    paths = []
+    for fmt in formats:
+        paths.append(_atomic(f"{stem}.{fmt}", lambda f, fmt=fmt: fig.savefig(
+            f, format=fmt, dpi=dpi)))
+    return paths
+
+
+class SweepDir:
+    """DIR of one sweep. `claim` refuses a directory that holds another preset's or seed's
+    results (or anything that is not a sweep); stage records say what is done."""
+
+    def __init__(self, root: str):
+        self.root = os.fspath(root)
+
+    def path(self, *parts) -> str:
+        return os.path.join(self.root, *parts)
+
+    def claim(self, preset: str, seed: int) -> None:
+        manifest = self.path(MANIFEST)
+        if os.path.exists(manifest):
+            try:
+                m = read_json(manifest)
+            except (OSError, ValueError) as e:
+                raise SweepError(f"{manifest} is unreadable ({e}); use another --out") from None
+            if (m.get("preset"), m.get("seed"), m.get("format")) != (preset, seed, SWEEP_FORMAT):
+                raise SweepError(
+                    f"{self.root} holds another sweep (preset {m.get('preset')!r}, seed "
+                    f"{m.get('seed')}, format {m.get('format')}); use another --out")
+            return
+        if os.path.isdir(self.root) and os.listdir(self.root):
+            raise SweepError(f"{self.root} is not empty and holds no {MANIFEST}: not a sweep "
+                             f"directory; use another --out")
+        write_json(manifest, {"preset": preset, "seed": seed, "format": SWEEP_FORMAT,
+                              "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+
+    def _record(self, name: str) -> str:
+        return self.path(f"{name}.stage.json")
+
+    def done(self, name: str, key: str, files=()) -> dict | None:
+        """The record of stage `name` if it finished with config hash `key` and its files exist."""
+        rec = self._record(name)
+        if not os.path.exists(rec):
+            return None
+        try:
+            r = read_json(rec)
+        except (OSError, ValueError):
+            return None
+        if r.get("key") != key:
+            return None
+        if not all(os.path.exists(self.path(f)) for f in r.get("files", files)):
+            return None
+        return r
+
+    def finish(self, name: str, key: str, files, seconds: float, **info) -> dict:
+        r = {"key": key, "files": list(files), "seconds": seconds, **info,
+             "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        write_json(self._record(name), r)
+        return r
+
+    def forget(self, name: str) -> None:
+        """Drop a stage's record first when it is redone, so a crash mid-way is not 'done'."""
+        rec = self._record(name)
+        if os.path.exists(rec):
+            os.unlink(rec)

@@ -1,0 +1,376 @@
+"""Regenerate the paper: `python -m experiments.sweep --preset {smoke,paper} --out DIR`.
+
+Stages, in order, each reused from DIR when its config is unchanged (and redone otherwise):
+
+  dataset     simulate the interaction grid (mjx_sim)              dataset/dataset.npz
+  cae         train the object encoder, encode every image         cae/
+  regions     bootstrap + encoder + clusters per run and method    regions/
+  explore     the IM loop, vmapped over methods x runs             experiments/<name>/*.npz
+  statistics  ANOVA / post-hoc / Kruskal-Wallis / tables           statistics/*.json
+  figures     PNG + PDF                                            figures/
+  report      summary.json, report.md (ours beside the paper's)
+
+Every file is written atomically and a stage counts as done only once its record is written,
+so a killed sweep resumes where it stopped (run the same command again).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import os
+import sys
+import time
+
+import numpy as np
+
+from experiments import configs as cfg_mod
+from experiments.store import SweepDir, SweepError, read_json, read_npz, write_json, write_npz
+
+STAGES = ("dataset", "cae", "regions", "explore", "statistics", "figures", "report")
+
+
+class Sweep:
+    """One sweep over DIR; methods are the stages. log: a print-like function."""
+
+    def __init__(self, preset: cfg_mod.SweepPreset, out: str, progress: bool = True,
+                 log=print, dataset_path: str | None = None):
+        self.preset, self.dir, self.progress, self.log = preset, SweepDir(out), progress, log
+        self.dataset_path = dataset_path
+        self.timings: dict = {}
+        self._data = self._codes = self._pool = None
+
+    # -- helpers ------------------------------------------------------------------------------
+
+    @contextlib.contextmanager
+    def _timed(self, stage: str, reused: bool = False):
+        t0 = time.perf_counter()
+        yield
+        entry = self.timings.setdefault(stage, {"seconds": 0.0, "reused": True})
+        entry["seconds"] += time.perf_counter() - t0
+        entry["reused"] = entry["reused"] and reused
+
+    def _bar(self, items, desc):
+        if not self.progress:
+            return items
+        from tqdm.auto import tqdm
+
+        return tqdm(items, desc=desc, leave=False)
+
+    # -- stages -------------------------------------------------------------------------------
+
+    def dataset(self):
+        """The simulated grid: generated, or read from --dataset, or reused from DIR."""
+        from mjx_sim import dataset as ds
+
+        if self._data is not None:
+            return self._data
+        if self.dataset_path:
+            with self._timed("dataset", reused=True):
+                self._data = ds.load(self.dataset_path)
+            self.log(f"dataset: {len(self._data)} interactions from {self.dataset_path}")
+            return self._data
+        key = cfg_mod.config_hash(self.preset.dataset, ds.StageConfigs())
+        path = self.dir.path("dataset", "dataset.npz")
+        if self.dir.done("dataset", key):
+            with self._timed("dataset", reused=True):
+                self._data = ds.load(path)
+            self.log(f"dataset: reused {path} ({len(self._data)} interactions)")
+            return self._data
+        self.dir.forget("dataset")
+        t0 = time.perf_counter()
+        with self._timed("dataset"):
+            data = ds.generate(ds.StageConfigs(dataset=self.preset.dataset),
+                               progress=self.progress, log=self.log)
+            ds.save(data, path)
+        self.dir.finish("dataset", key, ["dataset/dataset.npz"], time.perf_counter() - t0,
+                        device=data.metadata["device"], timings_s=data.metadata["timings_s"])
+        self._data = ds.load(path)  # what later stages see is what the file holds
+        return self._data
+
+    def _dataset_key(self) -> str:
+        return self.dataset().metadata["checksum"]
+
+    def cae(self):
+        """I_enc of every distinct image [n_images, code_dim]."""
+        from latent import cae
+
+        if self._codes is not None:
+            return self._codes
+        data = self.dataset()
+        key = cfg_mod.config_hash(self._dataset_key(), self.preset.cae,
+                                  self.preset.cae_image_size)
+        codes_path = self.dir.path("cae", "codes.npz")
+        if self.dir.done("cae", key):
+            with self._timed("cae", reused=True):
+                self._codes = read_npz(codes_path)["codes"]
+            self.log(f"cae: reused {codes_path}")
+            return self._codes
+        self.dir.forget("cae")
+        t0 = time.perf_counter()
+        with self._timed("cae"):
+            images = downsample(data.images, self.preset.cae_image_size)
+            state, history = cae.fit_cae(images, self.preset.cae, progress=self.progress)
+            codes = np.asarray(cae.encode(state, images), np.float32)
+            if not np.isfinite(codes).all():
+                raise SweepError("cae: the encoder produced NaN/inf codes (training diverged)")
+            write_npz(codes_path, {"codes": codes, "loss": history["loss"]})
+            cae.save_cae(self.dir.path("cae", "checkpoint"), state, overwrite=True)
+            cae.reconstruction_png(state, images, self.dir.path("cae", "reconstruction.png"))
+            write_json(self.dir.path("cae", "reconstruction.json"), history["final"])
+        self.log(f"cae: {len(images)} images, final BCE {history['final']['bce']:.4f} "
+                 f"(floor {history['final']['bce_floor']:.4f}), object RMSE "
+                 f"{history['final']['object_rmse_m'] * 1e3:.1f} mm")
+        self.dir.finish("cae", key, ["cae/codes.npz"], time.perf_counter() - t0,
+                        reconstruction=history["final"])
+        self._codes = codes
+        return codes
+
+    def pool(self):
+        from experiments import pipeline
+
+        if self._pool is None:
+            self._pool = pipeline.make_pool(self.dataset(), self.cae())
+        return self._pool
+
+    def regions(self, region_cfgs, method: str, n_runs: int) -> np.ndarray:
+        """Labels [n_runs, N] of runs 0..n_runs-1; runs already in DIR are reused, only the
+        missing ones computed (run r's regions depend on r alone)."""
+        from experiments import pipeline
+
+        key = cfg_mod.config_hash(self._dataset_key(), self.preset.cae, region_cfgs,
+                                  self.preset.seed)
+        name = f"regions/{key}-{method}"
+        path = self.dir.path(f"{name}.npz")
+        have = np.zeros((0, len(self.pool().rows)), np.int8)
+        if self.dir.done(name, key):
+            have = read_npz(path)["labels"]
+            if len(have) >= n_runs:
+                with self._timed("regions", reused=True):
+                    pass
+                return have[:n_runs]
+        t0 = time.perf_counter()
+        with self._timed("regions"):
+            ids = np.arange(len(have), n_runs)
+            labels, fit = pipeline.region_labels(pipeline.RunKeys(self.preset.seed), ids,
+                                                 method, self.pool(), region_cfgs)
+            labels = np.concatenate([have, labels.astype(np.int8)])
+            refits = np.asarray(fit.refits)
+            self.dir.forget(name)
+            write_npz(path, {"labels": labels})
+        self.dir.finish(name, key, [f"{name}.npz"], time.perf_counter() - t0, runs=n_runs,
+                        refits=int(refits.sum()))
+        return labels
+
+    def tests(self, n_runs: int) -> np.ndarray:
+        from experiments import pipeline
+
+        return pipeline.test_masks(pipeline.RunKeys(self.preset.seed), np.arange(n_runs),
+                                   len(self.pool().rows), self.preset.test_fraction)
+
+    def variant_key(self, variant) -> str:
+        return cfg_mod.config_hash(self._dataset_key(), self.preset.cae,
+                                   self.preset.cae_image_size, variant, self.preset.seed,
+                                   self.preset.test_fraction)
+
+    def explore(self, experiment: cfg_mod.Experiment) -> dict:
+        """{variant name: {method: arrays}} of one experiment, computed or reused."""
+        from experiments import pipeline
+
+        out = {}
+        for v in self._bar(experiment.variants, f"explore {experiment.name}"):
+            name = f"experiments/{experiment.name}/{v.name}"
+            key = self.variant_key(v)
+            path = self.dir.path(f"{name}.npz")
+            if self.dir.done(name, key):
+                with self._timed("explore", reused=True):
+                    out[v.name] = unflatten(read_npz(path))
+                continue
+            labels = {m: self.regions(v.regions, m, v.n_runs) for m in v.methods}
+            t0 = time.perf_counter()
+            with self._timed("explore"):
+                res = pipeline.explore_methods(v.explore, self.pool(), labels,
+                                               self.tests(v.n_runs),
+                                               pipeline.RunKeys(self.preset.seed),
+                                               f"explore/{experiment.name}/{v.name}",
+                                               self.preset.chunk)
+                diverged = check_finite(res, experiment.name, v.name, self.preset.seed,
+                                        self.log)
+                self.dir.forget(name)
+                write_npz(path, flatten(res))
+            self.dir.finish(name, key, [f"{name}.npz"], time.perf_counter() - t0,
+                            diverged=diverged)
+            out[v.name] = res
+            finals = ", ".join(f"{cfg_mod_name(m)} {np.nanmean(r['mse'][:, -1]):.5f}"
+                               for m, r in res.items())
+            self.log(f"explore {experiment.name}/{v.name}: {finals} "
+                     f"({time.perf_counter() - t0:.1f} s)")
+        return out
+
+    def statistics(self, experiment: cfg_mod.Experiment, results: dict) -> dict:
+        from experiments import analysis
+
+        key = cfg_mod.config_hash([self.variant_key(v) for v in experiment.variants],
+                                  analysis.ANALYSIS_VERSION)
+        name = f"statistics/{experiment.name}"
+        if self.dir.done(name, key):
+            with self._timed("statistics", reused=True):
+                return read_json(self.dir.path(f"{name}.json"))
+        t0 = time.perf_counter()
+        with self._timed("statistics"):
+            stats = analysis.analyse(experiment, results, self)
+            write_json(self.dir.path(f"{name}.json"), stats)
+        self.dir.finish(name, key, [f"{name}.json"], time.perf_counter() - t0)
+        return stats
+
+    def run(self, only: str | None = None) -> dict:
+        """Every stage (or one experiment's); returns the summary."""
+        from experiments import analysis
+
+        self.dir.claim(self.preset.name, self.preset.seed)
+        experiments = ([self.preset.experiment(only)] if only else
+                       list(self.preset.experiments))
+        self.dataset()
+        self.cae()
+        stats = {}
+        for e in experiments:
+            results = self.explore(e)
+            stats[e.name] = self.statistics(e, results)
+            with self._timed("figures"):
+                analysis.figures(e, results, stats[e.name], self)
+        with self._timed("report"):
+            summary = analysis.report(self, stats)
+        write_json(self.dir.path("timings.json"), self.timing_record())
+        return summary
+
+    def timing_record(self) -> dict:
+        import jax
+
+        dev = jax.devices()[0]
+        return {"device": f"{dev.platform}:{dev.device_kind}", "n_devices": jax.device_count(),
+                "stages": self.timings, "dataset_stage_timings_s":
+                (self._data.metadata.get("timings_s") if self._data is not None else None)}
+
+
+def cfg_mod_name(method: str) -> str:
+    from experiments.pipeline import PAPER_NAMES
+
+    return PAPER_NAMES.get(method, method)
+
+
+def downsample(images, size: int | None) -> np.ndarray:
+    """Block-average square images [N, S, S] to [N, size, size] (S divisible by size)."""
+    images = np.asarray(images, np.float32)
+    if size is None or images.shape[1] == size:
+        return images
+    s = images.shape[1]
+    if s % size:
+        raise SweepError(f"cae_image_size {size} does not divide the images' side {s}")
+    f = s // size
+    return images.reshape(len(images), size, f, size, f).mean(axis=(2, 4))
+
+
+def flatten(res: dict) -> dict:
+    return {f"{m}__{k}": v for m, r in res.items() for k, v in r.items()}
+
+
+def unflatten(arrays: dict) -> dict:
+    out: dict = {}
+    for k, v in arrays.items():
+        m, field = k.split("__", 1)
+        out.setdefault(m, {})[field] = v
+    return out
+
+
+def check_finite(res: dict, experiment: str, variant: str, seed: int, log) -> list:
+    """Runs whose MSE curve holds NaN/inf: reported (id, seed) and returned; the statistics
+    leave them out."""
+    bad = []
+    for m, r in res.items():
+        for run in np.flatnonzero(~np.isfinite(r["mse"]).all(axis=1)):
+            bad.append({"method": m, "run": int(run), "seed": seed})
+    if bad:
+        log(f"WARNING {experiment}/{variant}: {len(bad)} runs diverged (NaN/inf MSE), left out "
+            f"of the statistics: " + ", ".join(f"{b['method']} run {b['run']}" for b in bad[:10])
+            + f" (seed {seed})")
+    return bad
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.sweep",
+        description="Regenerate the paper's experiments, statistics, figures and report. "
+                    "Each stage's output in --out is reused when its config is unchanged, so an "
+                    "interrupted sweep resumes by running the same command again.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="experiments: main (5 methods), epsilon, regions (count 2-7), inverse, "
+               "components (PCA/AE/linear/k-means)\n" + __doc__.split("\n\n")[1])
+    p.add_argument("--preset", default="smoke",
+                   help=f"one of {', '.join(sorted(cfg_mod.PRESETS))}: smoke runs everything on a "
+                        f"2-core CPU in minutes; paper is the full study (GPU)")
+    p.add_argument("--out", required=True, help="sweep directory (created; reused on resume)")
+    p.add_argument("--only", default=None,
+                   help="run one experiment: main, epsilon, regions, inverse or components")
+    p.add_argument("--dataset", default=None,
+                   help="use this dataset .npz instead of simulating (checksum verified)")
+    p.add_argument("--seed", type=int, default=None, help="root seed (default: the preset's, 0)")
+    p.add_argument("--runs", type=int, default=None,
+                   help="override every experiment's runs per method (quick looks)")
+    p.add_argument("--chunk", type=int, default=None,
+                   help="runs per device call in the exploration (default: all at once)")
+    p.add_argument("--distributed", action="store_true",
+                   help="call jax.distributed.initialize() first (multi-host; docs/multi_host.md)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def resolve_preset(args) -> cfg_mod.SweepPreset:
+    try:
+        preset = cfg_mod.get_preset(args.preset)
+    except KeyError as e:
+        raise SweepError(e.args[0]) from None
+    changes = {}
+    if args.seed is not None:
+        changes["seed"] = args.seed
+    if args.chunk is not None:
+        if args.chunk < 1:
+            raise SweepError(f"--chunk must be >= 1, got {args.chunk}")
+        changes["chunk"] = args.chunk
+    if args.runs is not None:
+        if args.runs < 1:
+            raise SweepError(f"--runs must be >= 1, got {args.runs}")
+        changes["experiments"] = tuple(dataclasses.replace(e, variants=tuple(
+            dataclasses.replace(v, n_runs=args.runs) for v in e.variants))
+            for e in preset.experiments)
+    if args.only is not None:
+        try:
+            preset.experiment(args.only)
+        except KeyError as e:
+            raise SweepError(e.args[0]) from None
+    return dataclasses.replace(preset, **changes)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        preset = resolve_preset(args)
+        if args.distributed:
+            import jax
+
+            jax.distributed.initialize()
+        sweep = Sweep(preset, args.out, progress=not args.no_progress,
+                      dataset_path=args.dataset)
+        t0 = time.perf_counter()
+        sweep.run(args.only)
+    except (SweepError, ValueError, KeyError, FileNotFoundError) as e:
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"error: {msg}", file=sys.stderr)
+        return 2
+    print(f"sweep {preset.name} done in {time.perf_counter() - t0:.1f} s: "
+          f"{os.path.join(args.out, 'report.md')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
