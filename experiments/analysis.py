@@ -13,7 +13,7 @@ from experiments import figures as fig_mod
 from experiments import paper_numbers as paper
 from experiments import statistics as st
 from experiments.pipeline import PAPER_NAMES
-from experiments.store import write_json, write_text
+from experiments.store import stage_records, write_json, write_text
 
 ANALYSIS_VERSION = 1
 STATS = st.StatsConfig()
@@ -356,9 +356,23 @@ def report(sweep, stats: dict) -> dict:
                 lines.append(f"Diverged runs left out: {dv}.")
         if name == "main":
             lines += _main_extras(s)
-    lines += ["", "## Stage times", "", "| stage | seconds | reused |", "|---|---:|---|"]
-    for stage, t in timing["stages"].items():
-        lines.append(f"| {stage} | {t['seconds']:.1f} | {'yes' if t['reused'] else 'no'} |")
+    lines += ["", "## Stage times", "", "Where and how long each output was computed (from "
+              "the stage records; a resumed sweep keeps the original times):", "",
+              "| output | seconds | device | finished |", "|---|---:|---|---|"]
+    records = stage_records(sweep.dir.root)
+    for name, r in records.items():
+        lines.append(f"| {name} | {r.get('seconds', float('nan')):.1f} | {r.get('device', '?')} "
+                     f"| {r.get('finished', '?')} |")
+    by_stage: dict = {}
+    for name, r in records.items():
+        stage = name.split("/")[0].split("-")[0]
+        by_stage[stage] = by_stage.get(stage, 0.0) + r.get("seconds", 0.0)
+    summary["compute_seconds_by_stage"] = by_stage
+    write_json(sweep.dir.path("summary.json"), summary)
+    lines += ["", "Total per stage: " + ", ".join(f"{k} {v:.1f} s" for k, v in by_stage.items())
+              + "; this invocation: " + ", ".join(
+                  f"{k} {t['seconds']:.1f} s{' (reused)' if t['reused'] else ''}"
+                  for k, t in timing["stages"].items()) + "."]
     ds_t = timing.get("dataset_stage_timings_s")
     if ds_t:
         lines += ["", "Dataset generation (when simulated): " + ", ".join(

@@ -74,6 +74,27 @@ def save_figure(fig, stem: str, formats=("png", "pdf"), dpi: int = 120) -> list[
     return paths
 
 
+def device_name() -> str:
+    import jax
+
+    dev = jax.devices()[0]
+    return f"{dev.platform}:{dev.device_kind} x{jax.device_count()}"
+
+
+def stage_records(root: str) -> dict:
+    """Every stage record under root: {relative name: record}."""
+    out = {}
+    for folder, _, files in os.walk(root):
+        for f in sorted(files):
+            if f.endswith(".stage.json"):
+                rel = os.path.relpath(os.path.join(folder, f), root)[: -len(".stage.json")]
+                try:
+                    out[rel] = read_json(os.path.join(folder, f))
+                except (OSError, ValueError):
+                    continue
+    return dict(sorted(out.items()))
+
+
 class SweepDir:
     """DIR of one sweep. `claim` refuses a directory that holds another preset's or seed's
     results (or anything that is not a sweep); stage records say what is done."""
@@ -121,7 +142,10 @@ class SweepDir:
         return r
 
     def finish(self, name: str, key: str, files, seconds: float, **info) -> dict:
-        r = {"key": key, "files": list(files), "seconds": seconds, **info,
+        """Record a stage as done (last, after its files): hash, files, compute seconds, the
+        device that computed it."""
+        r = {"key": key, "files": list(files), "seconds": seconds, "device": device_name(),
+             **info,
              "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         write_json(self._record(name), r)
         return r

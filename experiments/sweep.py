@@ -224,15 +224,25 @@ class Sweep:
         self.dir.finish(name, key, [f"{name}.json"], time.perf_counter() - t0)
         return stats
 
-    def run(self, only: str | None = None) -> dict:
-        """Every stage (or one experiment's); returns the summary."""
+    def run(self, only: str | None = None, until: str = "report") -> dict | None:
+        """Every stage (or one experiment's) up to `until`; returns the summary (None when
+        stopped before the report)."""
         from experiments import analysis
 
+        last = STAGES.index(until)
         self.dir.claim(self.preset.name, self.preset.seed)
         experiments = ([self.preset.experiment(only)] if only else
                        list(self.preset.experiments))
         self.dataset()
-        self.cae()
+        if last >= STAGES.index("cae"):
+            self.cae()
+        if last < STAGES.index("explore"):
+            return None
+        if last == STAGES.index("explore"):  # e.g. on a GPU machine without pingouin
+            for e in experiments:
+                self.explore(e)
+            write_json(self.dir.path("timings.json"), self.timing_record())
+            return None
         stats = {}
         for e in experiments:
             results = self.explore(e)
@@ -312,6 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="sweep directory (created; reused on resume)")
     p.add_argument("--only", default=None,
                    help="run one experiment: main, epsilon, regions, inverse or components")
+    p.add_argument("--until", default="report", choices=STAGES,
+                   help="stop after this stage (the regions stage runs inside explore)")
     p.add_argument("--dataset", default=None,
                    help="use this dataset .npz instead of simulating (checksum verified)")
     p.add_argument("--seed", type=int, default=None, help="root seed (default: the preset's, 0)")
@@ -362,7 +374,7 @@ def main(argv=None) -> int:
         sweep = Sweep(preset, args.out, progress=not args.no_progress,
                       dataset_path=args.dataset)
         t0 = time.perf_counter()
-        sweep.run(args.only)
+        sweep.run(args.only, args.until)
     except (SweepError, ValueError, KeyError, FileNotFoundError) as e:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
         print(f"error: {msg}", file=sys.stderr)
