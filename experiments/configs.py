@@ -182,7 +182,24 @@ def _smoke() -> SweepPreset:
         experiments=paper_experiments(explore, regions, runs))
 
 
-PRESETS = {"smoke": _smoke, "paper": _paper}
+def _tiny() -> SweepPreset:
+    """Seconds on a CPU, for tests: a 72-interaction grid, 3 regions, 4 steps, the main
+    comparison and one epsilon variant."""
+    explore = ExplorationConfig(steps=4, k=2, initial_samples=4, hidden=8, theta=2,
+                                batch_size=8, epochs=1, initial_epochs=1, n_regions=3)
+    regions = RegionConfigs(region=RegionConfig(bootstrap_size=40),
+                            triplet=TripletConfig(epochs=10), cluster=ClusterConfig(n_regions=3))
+    runs = RunCounts(main=2, epsilon=2, epsilons=(1.0,))
+    main, epsilon = paper_experiments(explore, regions, runs)[:2]
+    return SweepPreset(
+        name="tiny",
+        dataset=DatasetConfig(n_object_values=2, n_path_radii=1, n_directions=4, batch_size=72,
+                              engine="c"),
+        cae=CAEConfig(channels=(4, 4, 8), image_size=8, epochs=3, batch_size=8),
+        cae_image_size=8, regions=regions, explore=explore, experiments=(main, epsilon))
+
+
+PRESETS = {"tiny": _tiny, "smoke": _smoke, "paper": _paper}
 
 
 def get_preset(name: str) -> SweepPreset:

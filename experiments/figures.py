@@ -4,6 +4,7 @@ stem.png and stem.pdf (atomically); inputs are plain numpy arrays and dicts."""
 from __future__ import annotations
 
 import os
+import warnings
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -86,7 +87,8 @@ def lp_mean(lp: np.ndarray, names, path, window: int = 16, points=None,
     fig, ax = _figure(7.5, 4.2)
     t = np.arange(1, lp.shape[1] + 1)
     for c, name in enumerate(names):
-        with np.errstate(invalid="ignore"):
+        with warnings.catch_warnings():  # a category no run has a region for: all NaN
+            warnings.simplefilter("ignore", RuntimeWarning)
             mean, std = np.nanmean(lp[:, :, c], 0), np.nanstd(lp[:, :, c], 0)
         n = int(np.isfinite(lp[:, 0, c]).sum())
         ax.plot(t, mean, label=f"{name} (n={n})")

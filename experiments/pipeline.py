@@ -12,6 +12,7 @@ makes the MSE comparable across outcome components).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import zlib
 from typing import NamedTuple
 
@@ -80,8 +81,19 @@ def explore_methods(cfg: ExplorationConfig, pool: Pool, labels: dict, tests: np.
     """
     methods = list(labels)
     n_runs = tests.shape[0]
+    explorable = (~np.asarray(tests)).sum(axis=1)
+    if cfg.k > explorable.min():
+        r = int(np.argmin(explorable))
+        raise ValueError(f"k = {cfg.k} interactions per step is larger than run {r}'s whole "
+                         f"explorable pool ({int(explorable[r])} interactions)")
+    for m, lab in labels.items():
+        if np.asarray(lab).shape != tests.shape:
+            raise ValueError(f"{m}: labels have shape {np.asarray(lab).shape}, the test masks "
+                             f"{tests.shape}")
+        if np.asarray(lab).min() < 0 or np.asarray(lab).max() >= cfg.n_regions:
+            raise ValueError(f"{m}: region labels outside [0, {cfg.n_regions})")
     inputs, targets = model_io(cfg, *pool.scaled)
-    explorer = make_explorer(cfg, inputs.shape[1], targets.shape[1])
+    explorer = _explorer(cfg, inputs.shape[1], targets.shape[1])
     run_keys = jnp.concatenate([keys.keys(f"{stream}/{m}", np.arange(n_runs)) for m in methods])
     all_labels = jnp.asarray(np.concatenate([labels[m] for m in methods]).astype(np.int32))
     all_tests = jnp.asarray(np.tile(tests, (len(methods), 1)))
@@ -93,6 +105,13 @@ def explore_methods(cfg: ExplorationConfig, pool: Pool, labels: dict, tests: np.
         out[m] = {f: np.asarray(getattr(rec, f))[sl] for f in RECORD_FIELDS}
         out[m]["initial_mse"] = np.asarray(initial)[sl]
     return out
+
+
+@functools.lru_cache(maxsize=32)
+def _explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int):
+    """One Explorer per config, so that run_many's compiled program is shared between variants
+    and calls with the same config and shapes."""
+    return make_explorer(cfg, in_dim, out_dim)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -36,7 +36,8 @@ class Sweep:
 
     def __init__(self, preset: cfg_mod.SweepPreset, out: str, progress: bool = True,
                  log=print, dataset_path: str | None = None):
-        self.preset, self.dir, self.progress, self.log = preset, SweepDir(out), progress, log
+        self.preset, self.dir, self.progress = preset, SweepDir(out), progress
+        self.log = log or (lambda *args, **kwargs: None)
         self.dataset_path = dataset_path
         self.timings: dict = {}
         self._data = self._codes = self._pool = None

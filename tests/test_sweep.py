@@ -1,0 +1,202 @@
+"""The sweep command end to end on the `tiny` preset: outputs, reuse, crash and resume,
+determinism, and one-line errors on bad input."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from experiments import sweep as sweep_mod
+from experiments.store import SweepDir, read_npz
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ENV = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
+ENV["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"),
+                                           "--xla_cpu_use_fusion_emitters=false"]))
+
+
+def cli(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "experiments.sweep", *args], cwd=ROOT, env=ENV,
+                          capture_output=True, text=True, **kw)
+
+
+@pytest.fixture(scope="module")
+def tiny_sweep(tmp_path_factory):
+    """One uninterrupted tiny sweep (in this process, sharing compiled programs)."""
+    out = tmp_path_factory.mktemp("tiny") / "sweep"
+    preset = sweep_mod.cfg_mod.get_preset("tiny")
+    summary = sweep_mod.Sweep(preset, str(out), progress=False, log=None).run()
+    return out, summary
+
+
+def test_sweep_writes_every_output(tiny_sweep):
+    out, summary = tiny_sweep
+    for f in ("sweep.json", "summary.json", "report.md", "timings.json", "dataset/dataset.npz",
+              "cae/codes.npz", "cae/reconstruction.png", "statistics/main.json",
+              "experiments/main/main.npz", "experiments/epsilon/eps_1.npz",
+              "figures/main_mse.png", "figures/main_mse.pdf", "figures/lp_mean.png",
+              "figures/epsilon.png", "figures/latent_regions.png"):
+        assert (out / f).stat().st_size > 0, f
+    main = summary["experiments"]["main"]["main"]
+    assert list(main) == ["latent", "object", "action", "outcome", "random"]
+    for m, row in main.items():
+        assert row["n"] == 2 and np.isfinite(row["mean"]), m
+    res = sweep_mod.unflatten(read_npz(out / "experiments/main/main.npz"))
+    assert res["latent"]["mse"].shape == (2, 4)
+    assert res["latent"]["lp"].shape == (2, 4, 3)
+    # the summary's mean is the mean of the stored curves' last step
+    assert main["latent"]["mean"] == pytest.approx(float(res["latent"]["mse"][:, -1].mean()))
+    report = (out / "report.md").read_text()
+    assert "LatentIM" in report and "paper: mean" in report and "Stage times" in report
+    stats = json.loads((out / "statistics/main.json").read_text())
+    assert "anova" in stats["variants"]["main"] and "per_step" in stats
+
+
+def test_rerun_reuses_every_stage(tiny_sweep):
+    out, summary = tiny_sweep
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*.npz")}
+    preset = sweep_mod.cfg_mod.get_preset("tiny")
+    sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
+    again = sw.run()
+    assert again["experiments"] == summary["experiments"]
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*.npz")} == before
+    assert all(t["reused"] for k, t in sw.timings.items() if k not in ("figures", "report"))
+
+
+def test_kill_and_resume_equals_uninterrupted(tiny_sweep, tmp_path):
+    """kill -9 the CLI once the main experiment is written, resume, compare bit for bit."""
+    ref, _ = tiny_sweep
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.sweep", "--preset", "tiny",
+                             "--out", str(out), "--no-progress"], cwd=ROOT, env=ENV,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    record = out / "experiments/main/main.stage.json"
+    deadline = time.time() + 300
+    while not record.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.2)
+    assert record.exists(), "the sweep never finished its first experiment"
+    assert proc.poll() is None, "the sweep finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "experiments/epsilon/eps_1.stage.json").exists()
+    for f in out.rglob("*.npz"):  # every file in place is whole (temporaries have other names)
+        read_npz(f)
+    r = cli("--preset", "tiny", "--out", str(out), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    for f in ("experiments/main/main.npz", "experiments/epsilon/eps_1.npz", "cae/codes.npz"):
+        a, b = read_npz(ref / f), read_npz(out / f)
+        assert a.keys() == b.keys(), f
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=f"{f}:{k}")
+    s_ref = json.loads((ref / "summary.json").read_text())["experiments"]
+    assert json.loads((out / "summary.json").read_text())["experiments"] == s_ref
+
+
+def test_different_seed_gives_different_runs(tiny_sweep, tmp_path):
+    ref, _ = tiny_sweep
+    preset = sweep_mod.cfg_mod.get_preset("tiny")
+    preset = sweep_mod.dataclasses.replace(preset, seed=1)
+    sw = sweep_mod.Sweep(preset, str(tmp_path / "seed1"), progress=False, log=None,
+                         dataset_path=str(ref / "dataset/dataset.npz"))
+    sw.run(only="main", until="explore")
+    a = read_npz(ref / "experiments/main/main.npz")
+    b = read_npz(tmp_path / "seed1/experiments/main/main.npz")
+    assert not np.array_equal(a["latent__mse"], b["latent__mse"])
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--preset", "huge"], "unknown preset"),
+    (["--preset", "tiny", "--only", "telepathy"], "unknown experiment"),
+    (["--preset", "tiny", "--runs", "0"], "--runs must be >= 1"),
+    (["--preset", "tiny", "--chunk", "0"], "--chunk must be >= 1"),
+])
+def test_bad_arguments_give_one_line(args, message, tmp_path):
+    r = cli(*args, "--out", str(tmp_path / "x"))
+    assert r.returncode == 2
+    assert message in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not (tmp_path / "x").exists()
+
+
+def test_other_sweeps_directory_is_refused_and_untouched(tiny_sweep, tmp_path):
+    ref, _ = tiny_sweep
+    before = {p: p.read_bytes() for p in ref.rglob("*") if p.is_file()}
+    r = cli("--preset", "tiny", "--seed", "7", "--out", str(ref))
+    assert r.returncode == 2 and "holds another sweep" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert {p: p.read_bytes() for p in ref.rglob("*") if p.is_file()} == before
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes/mine.txt").write_text("keep")
+    r = cli("--preset", "tiny", "--out", str(tmp_path / "notes"))
+    assert r.returncode == 2 and "not a sweep directory" in r.stderr
+    assert (tmp_path / "notes/mine.txt").read_text() == "keep"
+
+
+def _tampered(src, dst, edit):
+    data = dict(np.load(src, allow_pickle=False))
+    edit(data)
+    np.savez_compressed(dst, **data)
+    return dst
+
+
+@pytest.mark.parametrize("kind", ["truncated", "tampered", "version"])
+def test_bad_dataset_file_is_refused(tiny_sweep, tmp_path, kind):
+    ref, _ = tiny_sweep
+    src = ref / "dataset/dataset.npz"
+    bad = tmp_path / "bad.npz"
+    if kind == "truncated":
+        bad.write_bytes(src.read_bytes()[: src.stat().st_size // 2])
+        message = "not a readable dataset"
+    elif kind == "tampered":
+        _tampered(src, bad, lambda d: d.__setitem__("outcome", d["outcome"] + 1e-3))
+        message = "checksum mismatch"
+    else:
+        def bump(d):
+            meta = json.loads(str(d["metadata"]))
+            meta["format_version"] = 999
+            d["metadata"] = np.array(json.dumps(meta))
+        _tampered(src, bad, bump)
+        message = "format version"
+    r = cli("--preset", "tiny", "--out", str(tmp_path / "out"), "--dataset", str(bad))
+    assert r.returncode == 2 and message in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_diverged_runs_are_reported_and_left_out():
+    res = {"latent": {"mse": np.array([[0.2, 0.1], [0.3, np.nan], [0.2, 0.15]])}}
+    lines = []
+    bad = sweep_mod.check_finite(res, "main", "main", 5, lines.append)
+    assert bad == [{"method": "latent", "run": 1, "seed": 5}]
+    assert "latent run 1" in lines[0] and "seed 5" in lines[0]
+    from experiments import analysis
+
+    np.testing.assert_array_equal(analysis.finals(res)["latent"], [0.1, 0.15])
+
+
+def test_k_larger_than_the_pool_is_refused(tiny_sweep):
+    import dataclasses
+
+    from experiments import pipeline
+
+    ref, _ = tiny_sweep
+    preset = sweep_mod.cfg_mod.get_preset("tiny")
+    sw = sweep_mod.Sweep(preset, str(ref), progress=False, log=None)
+    pool = sw.pool()
+    n = len(pool.rows)
+    tests = np.zeros((1, n), bool)
+    cfg = dataclasses.replace(preset.explore, k=n + 1)
+    with pytest.raises(ValueError, match="larger than run 0's whole explorable pool"):
+        pipeline.explore_methods(cfg, pool, {"random": np.zeros((1, n), np.int32)}, tests,
+                                 pipeline.RunKeys(0), "x")
+
+
+def test_sweep_dir_claim_guards(tmp_path):
+    d = SweepDir(str(tmp_path / "a"))
+    d.claim("tiny", 0)
+    d.claim("tiny", 0)  # the same sweep again is fine
+    with pytest.raises(sweep_mod.SweepError, match="holds another sweep"):
+        d.claim("smoke", 0)
