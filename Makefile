@@ -1,4 +1,4 @@
-# Targets: run (smoke dataset), test, lint, clean.
+# Targets: run (the smoke sweep: every experiment, statistics, figures, report), test, lint, clean.
 # The virtual environment is built once, on first use, and rebuilt when pyproject.toml changes.
 
 PYTHON ?= python3
@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 	touch $@
 
 run: $(STAMP)
-	$(VPY) -m experiments.dataset --preset smoke --out results/smoke/dataset.npz
+	$(VPY) -m experiments.sweep --preset smoke --out results/smoke_sweep
 
 test: $(STAMP)
 	$(VPY) -m pytest
@@ -28,5 +28,5 @@ lint: $(STAMP)
 	$(VPY) -m ruff check .
 
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache results/smoke
+	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache results/smoke results/smoke_sweep
 	find . -path ./$(VENV) -prune -o -name __pycache__ -type d -exec rm -rf {} +

@@ -65,7 +65,9 @@ class SweepPreset:
     block-averaged down to this side before the CAE (None: as rendered; the smoke preset uses
     small images so that the CAE trains in seconds on a CPU). test_fraction: share of the pool
     each run holds out for the weighted MSE. chunk: runs per device call in the exploration
-    (None: all runs of a variant at once). seed: the root of every key.
+    (None: all runs of a variant at once). seed: the root of every key. matmul_precision: JAX's
+    default matmul precision for the whole sweep: "highest" (full float32, also on GPUs, whose
+    default would use TF32 for float32 matmuls) or "default"; part of every stage's hash.
     """
 
     name: str
@@ -78,8 +80,12 @@ class SweepPreset:
     test_fraction: float = 0.2
     chunk: int | None = None
     seed: int = 0
+    matmul_precision: str = "highest"
 
     def __post_init__(self):
+        if self.matmul_precision not in ("highest", "high", "default"):
+            raise ValueError(f"matmul_precision must be highest, high or default, got "
+                             f"{self.matmul_precision!r}")
         if not 0.0 < self.test_fraction < 1.0:
             raise ValueError(f"test_fraction must be in (0, 1), got {self.test_fraction}")
         names = [e.name for e in self.experiments]

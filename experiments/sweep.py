@@ -51,6 +51,9 @@ class Sweep:
         entry = self.timings.setdefault(stage, {"seconds": 0.0, "reused": True})
         entry["seconds"] += time.perf_counter() - t0
         entry["reused"] = entry["reused"] and reused
+        peak = peak_device_bytes()
+        if peak is not None:  # the process's peak so far (JAX cannot reset it per stage)
+            entry["peak_device_bytes"] = peak
 
     def _bar(self, items, desc):
         if not self.progress:
@@ -101,7 +104,7 @@ class Sweep:
             return self._codes
         data = self.dataset()
         key = cfg_mod.config_hash(self._dataset_key(), self.preset.cae,
-                                  self.preset.cae_image_size)
+                                  self.preset.cae_image_size, self.preset.matmul_precision)
         codes_path = self.dir.path("cae", "codes.npz")
         if self.dir.done("cae", key):
             with self._timed("cae", reused=True):
@@ -141,7 +144,7 @@ class Sweep:
         from experiments import pipeline
 
         key = cfg_mod.config_hash(self._dataset_key(), self.preset.cae, region_cfgs,
-                                  self.preset.seed)
+                                  self.preset.seed, self.preset.matmul_precision)
         name = f"regions/{key}-{method}"
         path = self.dir.path(f"{name}.npz")
         have = np.zeros((0, len(self.pool().rows)), np.int8)
@@ -173,7 +176,7 @@ class Sweep:
     def variant_key(self, variant) -> str:
         return cfg_mod.config_hash(self._dataset_key(), self.preset.cae,
                                    self.preset.cae_image_size, variant, self.preset.seed,
-                                   self.preset.test_fraction)
+                                   self.preset.test_fraction, self.preset.matmul_precision)
 
     def explore(self, experiment: cfg_mod.Experiment) -> dict:
         """{variant name: {method: arrays}} of one experiment, computed or reused."""
@@ -231,6 +234,7 @@ class Sweep:
         from experiments import analysis
 
         last = STAGES.index(until)
+        set_precision(self.preset.matmul_precision)
         self.dir.claim(self.preset.name, self.preset.seed)
         experiments = ([self.preset.experiment(only)] if only else
                        list(self.preset.experiments))
@@ -262,6 +266,22 @@ class Sweep:
         return {"device": f"{dev.platform}:{dev.device_kind}", "n_devices": jax.device_count(),
                 "stages": self.timings, "dataset_stage_timings_s":
                 (self._data.metadata.get("timings_s") if self._data is not None else None)}
+
+
+def peak_device_bytes() -> int | None:
+    """Peak device memory in use so far (GPU/TPU allocators report it; CPU: None)."""
+    import jax
+
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use")
+
+
+def set_precision(precision: str) -> None:
+    """Matmul precision for every stage: "highest" (full float32; on GPUs no TF32) or "default"
+    (TF32 allowed on Ampere/Hopper: faster, not bit-comparable with CPU results)."""
+    import jax
+
+    jax.config.update("jax_default_matmul_precision", precision)
 
 
 def cfg_mod_name(method: str) -> str:
