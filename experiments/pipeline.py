@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 import zlib
 from typing import NamedTuple
 
@@ -22,6 +23,7 @@ import numpy as np
 
 from im.config import ExplorationConfig
 from im.exploration import make_explorer, model_io, run_many
+from latent import checkpoint as checkpoint_mod
 from latent import regions as region_mod
 from latent.triplet import apply_scaler, fit_scaler
 
@@ -73,8 +75,13 @@ def region_labels(keys: RunKeys, run_ids, method: str, pool: Pool,
 
 
 def explore_methods(cfg: ExplorationConfig, pool: Pool, labels: dict, tests: np.ndarray,
-                    keys: RunKeys, stream: str, chunk: int | None = None) -> dict:
+                    keys: RunKeys, stream: str, chunk: int | None = None,
+                    checkpoint: str | None = None) -> dict:
     """Every method's runs of one exploration config as one vmapped batch (methods x runs).
+
+    chunk: runs per device call (None: all); checkpoint: a folder where each finished chunk is
+    saved with orbax and from which a rerun restores it instead of recomputing (resume after a
+    crash in the middle of a long exploration).
 
     labels: {method: [R, N]}; tests [R, N]. Returns {method: {"mse" [R, T], "initial_mse" [R],
     "region" [R, T], "lp" [R, T, K], "error" [R, T, K], "n_used" [R, T]}} as numpy.
@@ -95,16 +102,34 @@ def explore_methods(cfg: ExplorationConfig, pool: Pool, labels: dict, tests: np.
     inputs, targets = model_io(cfg, *pool.scaled)
     explorer = _explorer(cfg, inputs.shape[1], targets.shape[1])
     run_keys = jnp.concatenate([keys.keys(f"{stream}/{m}", np.arange(n_runs)) for m in methods])
-    all_labels = jnp.asarray(np.concatenate([labels[m] for m in methods]).astype(np.int32))
-    all_tests = jnp.asarray(np.tile(tests, (len(methods), 1)))
-    _, rec, initial = run_many(explorer, run_keys, jnp.asarray(inputs), jnp.asarray(targets),
-                               all_labels, all_tests, chunk)
-    out = {}
-    for i, m in enumerate(methods):
-        sl = slice(i * n_runs, (i + 1) * n_runs)
-        out[m] = {f: np.asarray(getattr(rec, f))[sl] for f in RECORD_FIELDS}
-        out[m]["initial_mse"] = np.asarray(initial)[sl]
-    return out
+    all_labels = np.concatenate([labels[m] for m in methods]).astype(np.int32)
+    all_tests = np.tile(tests, (len(methods), 1))
+    total = len(all_labels)
+    chunk = total if chunk is None else max(1, min(chunk, total))
+    inputs, targets = jnp.asarray(inputs), jnp.asarray(targets)
+    parts = []
+    for i, start in enumerate(range(0, total, chunk)):
+        rows = np.arange(start, start + chunk) % total  # the last chunk is padded: one shape
+        n_real = min(chunk, total - start)
+        path = os.path.join(checkpoint, f"chunk-{i:04d}") if checkpoint else None
+        if path and os.path.isdir(path):
+            part, meta = checkpoint_mod.restore(path)
+            if meta.get("rows") != [start, start + n_real]:
+                raise ValueError(f"{path} holds runs {meta.get('rows')}, expected "
+                                 f"{[start, start + n_real]}")
+        else:
+            _, rec, initial = run_many(explorer, run_keys[rows], inputs, targets,
+                                       jnp.asarray(all_labels[rows]),
+                                       jnp.asarray(all_tests[rows]))
+            part = {f: np.asarray(getattr(rec, f))[:n_real] for f in RECORD_FIELDS}
+            part["initial_mse"] = np.asarray(initial)[:n_real]
+            if path:  # orbax writes to a temporary directory and renames it when complete
+                checkpoint_mod.save(path, part, {"rows": [start, start + n_real]},
+                                    overwrite=True)
+        parts.append(part)
+    rec = {f: np.concatenate([np.asarray(p[f]) for p in parts]) for f in parts[0]}
+    return {m: {f: v[i * n_runs:(i + 1) * n_runs] for f, v in rec.items()}
+            for i, m in enumerate(methods)}
 
 
 @functools.lru_cache(maxsize=32)

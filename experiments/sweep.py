@@ -20,6 +20,7 @@ import argparse
 import contextlib
 import dataclasses
 import os
+import shutil
 import sys
 import time
 
@@ -194,17 +195,19 @@ class Sweep:
             labels = {m: self.regions(v.regions, m, v.n_runs) for m in v.methods}
             t0 = time.perf_counter()
             with self._timed("explore"):
+                chunks = self.dir.path(f"{name}.chunks-{key}")
                 res = pipeline.explore_methods(v.explore, self.pool(), labels,
                                                self.tests(v.n_runs),
                                                pipeline.RunKeys(self.preset.seed),
                                                f"explore/{experiment.name}/{v.name}",
-                                               self.preset.chunk)
+                                               self.preset.chunk, checkpoint=chunks)
                 diverged = check_finite(res, experiment.name, v.name, self.preset.seed,
                                         self.log)
                 self.dir.forget(name)
                 write_npz(path, flatten(res))
             self.dir.finish(name, key, [f"{name}.npz"], time.perf_counter() - t0,
                             diverged=diverged)
+            shutil.rmtree(chunks, ignore_errors=True)  # the variant's file holds it all now
             out[v.name] = res
             finals = ", ".join(f"{cfg_mod_name(m)} {np.nanmean(r['mse'][:, -1]):.5f}"
                                for m, r in res.items())

@@ -200,3 +200,34 @@ def test_sweep_dir_claim_guards(tmp_path):
     d.claim("tiny", 0)  # the same sweep again is fine
     with pytest.raises(sweep_mod.SweepError, match="holds another sweep"):
         d.claim("smoke", 0)
+
+
+def test_chunk_checkpoints_resume_a_long_exploration(tiny_sweep, tmp_path, monkeypatch):
+    """Chunks of runs are saved with orbax; a rerun restores the finished ones (bit for bit)
+    and computes only the missing one."""
+    import shutil
+
+    from experiments import pipeline
+
+    ref, _ = tiny_sweep
+    preset = sweep_mod.cfg_mod.get_preset("tiny")
+    sw = sweep_mod.Sweep(preset, str(ref), progress=False, log=None)
+    labels = {m: sw.regions(preset.regions, m, 2) for m in ("latent", "random")}
+    args = (preset.explore, sw.pool(), labels, sw.tests(2), pipeline.RunKeys(0), "ck")
+    ck = tmp_path / "chunks"
+    first = pipeline.explore_methods(*args, chunk=3, checkpoint=str(ck))
+    assert sorted(p.name for p in ck.iterdir()) == ["chunk-0000", "chunk-0001"]
+    shutil.rmtree(ck / "chunk-0001")
+    calls = []
+    real = pipeline.run_many
+    monkeypatch.setattr(pipeline, "run_many", lambda *a, **k: calls.append(1) or real(*a, **k))
+    again = pipeline.explore_methods(*args, chunk=3, checkpoint=str(ck))
+    assert len(calls) == 1
+    for m in labels:
+        for f, v in first[m].items():
+            np.testing.assert_array_equal(v, again[m][f], err_msg=f"{m}:{f}")
+        assert first[m]["mse"].shape == (2, preset.explore.steps)
+    whole = pipeline.explore_methods(*args)  # unchunked: the same runs
+    for m in labels:
+        np.testing.assert_allclose(whole[m]["mse"], first[m]["mse"], rtol=1e-5)
+        np.testing.assert_array_equal(whole[m]["region"], first[m]["region"])
