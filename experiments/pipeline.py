@@ -76,12 +76,13 @@ def region_labels(keys: RunKeys, run_ids, method: str, pool: Pool,
 
 def explore_methods(cfg: ExplorationConfig, pool: Pool, labels: dict, tests: np.ndarray,
                     keys: RunKeys, stream: str, chunk: int | None = None,
-                    checkpoint: str | None = None) -> dict:
+                    checkpoint: str | None = None, log=None) -> dict:
     """Every method's runs of one exploration config as one vmapped batch (methods x runs).
 
-    chunk: runs per device call (None: all); checkpoint: a folder where each finished chunk is
-    saved with orbax and from which a rerun restores it instead of recomputing (resume after a
-    crash in the middle of a long exploration).
+    chunk: runs per device call (None: all); halved automatically while a call runs out of
+    device memory. checkpoint: a folder where each finished chunk is saved with orbax and from
+    which a rerun restores it instead of recomputing (resume after a crash in the middle of a
+    long exploration), whatever chunk size the rerun uses.
 
     labels: {method: [R, N]}; tests [R, N]. Returns {method: {"mse" [R, T], "initial_mse" [R],
     "region" [R, T], "lp" [R, T, K], "error" [R, T, K], "n_used" [R, T]}} as numpy.
@@ -107,29 +108,53 @@ def explore_methods(cfg: ExplorationConfig, pool: Pool, labels: dict, tests: np.
     total = len(all_labels)
     chunk = total if chunk is None else max(1, min(chunk, total))
     inputs, targets = jnp.asarray(inputs), jnp.asarray(targets)
-    parts = []
-    for i, start in enumerate(range(0, total, chunk)):
-        rows = np.arange(start, start + chunk) % total  # the last chunk is padded: one shape
-        n_real = min(chunk, total - start)
-        path = os.path.join(checkpoint, f"chunk-{i:04d}") if checkpoint else None
-        if path and os.path.isdir(path):
-            part, meta = checkpoint_mod.restore(path)
-            if meta.get("rows") != [start, start + n_real]:
-                raise ValueError(f"{path} holds runs {meta.get('rows')}, expected "
-                                 f"{[start, start + n_real]}")
+    parts, start = [], 0
+    while start < total:
+        found = _find_chunk(checkpoint, start)
+        if found:
+            path, stop = found
+            part, _ = checkpoint_mod.restore(path)
         else:
-            _, rec, initial = run_many(explorer, run_keys[rows], inputs, targets,
-                                       jnp.asarray(all_labels[rows]),
-                                       jnp.asarray(all_tests[rows]))
-            part = {f: np.asarray(getattr(rec, f))[:n_real] for f in RECORD_FIELDS}
-            part["initial_mse"] = np.asarray(initial)[:n_real]
-            if path:  # orbax writes to a temporary directory and renames it when complete
-                checkpoint_mod.save(path, part, {"rows": [start, start + n_real]},
-                                    overwrite=True)
+            stop = min(start + chunk, total)
+            rows = np.arange(start, start + chunk) % total  # the last chunk is padded: one shape
+            try:
+                _, rec, initial = run_many(explorer, run_keys[rows], inputs, targets,
+                                           jnp.asarray(all_labels[rows]),
+                                           jnp.asarray(all_tests[rows]))
+            except Exception as e:  # noqa: BLE001  (XLA raises its own runtime error type)
+                if not _out_of_memory(e) or chunk == 1:
+                    raise
+                chunk = max(1, chunk // 2)
+                if log:
+                    log(f"out of device memory with {len(rows)} runs per call; retrying with "
+                        f"{chunk}")
+                continue
+            part = {f: np.asarray(getattr(rec, f))[:stop - start] for f in RECORD_FIELDS}
+            part["initial_mse"] = np.asarray(initial)[:stop - start]
+            if checkpoint:  # orbax writes to a temporary directory and renames it when complete
+                checkpoint_mod.save(os.path.join(checkpoint, f"runs-{start:06d}-{stop:06d}"),
+                                    part, {"rows": [start, stop]}, overwrite=True)
         parts.append(part)
+        start = stop
     rec = {f: np.concatenate([np.asarray(p[f]) for p in parts]) for f in parts[0]}
     return {m: {f: v[i * n_runs:(i + 1) * n_runs] for f, v in rec.items()}
             for i, m in enumerate(methods)}
+
+
+def _out_of_memory(e: Exception) -> bool:
+    text = str(e)
+    return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
+
+
+def _find_chunk(checkpoint: str | None, start: int):
+    """(path, stop) of a finished chunk checkpoint that begins at run `start`, if any."""
+    if not checkpoint or not os.path.isdir(checkpoint):
+        return None
+    prefix = f"runs-{start:06d}-"
+    for name in sorted(os.listdir(checkpoint)):
+        if name.startswith(prefix) and name[len(prefix):].isdigit():
+            return os.path.join(checkpoint, name), int(name[len(prefix):])
+    return None
 
 
 @functools.lru_cache(maxsize=32)

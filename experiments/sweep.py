@@ -200,7 +200,8 @@ class Sweep:
                                                self.tests(v.n_runs),
                                                pipeline.RunKeys(self.preset.seed),
                                                f"explore/{experiment.name}/{v.name}",
-                                               self.preset.chunk, checkpoint=chunks)
+                                               self.preset.chunk, checkpoint=chunks,
+                                               log=self.log)
                 diverged = check_finite(res, experiment.name, v.name, self.preset.seed,
                                         self.log)
                 self.dir.forget(name)

@@ -216,8 +216,8 @@ def test_chunk_checkpoints_resume_a_long_exploration(tiny_sweep, tmp_path, monke
     args = (preset.explore, sw.pool(), labels, sw.tests(2), pipeline.RunKeys(0), "ck")
     ck = tmp_path / "chunks"
     first = pipeline.explore_methods(*args, chunk=3, checkpoint=str(ck))
-    assert sorted(p.name for p in ck.iterdir()) == ["chunk-0000", "chunk-0001"]
-    shutil.rmtree(ck / "chunk-0001")
+    assert sorted(p.name for p in ck.iterdir()) == ["runs-000000-000003", "runs-000003-000004"]
+    shutil.rmtree(ck / "runs-000003-000004")
     calls = []
     real = pipeline.run_many
     monkeypatch.setattr(pipeline, "run_many", lambda *a, **k: calls.append(1) or real(*a, **k))
@@ -231,3 +231,29 @@ def test_chunk_checkpoints_resume_a_long_exploration(tiny_sweep, tmp_path, monke
     for m in labels:
         np.testing.assert_allclose(whole[m]["mse"], first[m]["mse"], rtol=1e-5)
         np.testing.assert_array_equal(whole[m]["region"], first[m]["region"])
+
+
+def test_out_of_memory_halves_the_chunk(tiny_sweep, monkeypatch):
+    from experiments import pipeline
+
+    ref, _ = tiny_sweep
+    preset = sweep_mod.cfg_mod.get_preset("tiny")
+    sw = sweep_mod.Sweep(preset, str(ref), progress=False, log=None)
+    labels = {"random": sw.regions(preset.regions, "random", 2)}
+    args = (preset.explore, sw.pool(), labels, sw.tests(2), pipeline.RunKeys(0), "oom")
+    whole = pipeline.explore_methods(*args)
+    sizes = []
+    real = pipeline.run_many
+
+    def small_device(explorer, keys, *a, **k):
+        sizes.append(len(keys))
+        if len(keys) > 1:
+            raise RuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate")
+        return real(explorer, keys, *a, **k)
+
+    monkeypatch.setattr(pipeline, "run_many", small_device)
+    lines = []
+    got = pipeline.explore_methods(*args, log=lines.append)
+    assert sizes == [2, 1, 1] and "retrying with 1" in lines[0]
+    np.testing.assert_allclose(got["random"]["mse"], whole["random"]["mse"], rtol=1e-5)
+    np.testing.assert_array_equal(got["random"]["region"], whole["random"]["region"])
