@@ -392,10 +392,10 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         preset = resolve_preset(args)
-        if args.distributed:
-            import jax
+        if args.distributed:  # before anything touches a device: docs/multi_host.md
+            from mjx_sim.devices import maybe_initialize_distributed
 
-            jax.distributed.initialize()
+            maybe_initialize_distributed(True)
         sweep = Sweep(preset, args.out, progress=not args.no_progress,
                       dataset_path=args.dataset)
         t0 = time.perf_counter()

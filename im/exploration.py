@@ -9,6 +9,7 @@ methods.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -18,6 +19,7 @@ from flax import struct
 from im import learning_progress as lp_mod
 from im import local_models
 from im.config import ExplorationConfig
+from mjx_sim import devices as devices_mod
 
 
 @struct.dataclass
@@ -162,19 +164,35 @@ def model_io(cfg: ExplorationConfig, object_codes, actions, outcomes):
     return jnp.concatenate([object_codes, outcomes], axis=-1), actions
 
 
-def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: int | None = None):
+def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: int | None = None,
+             devices=None):
     """Runs vmapped over a leading run axis of keys, regions and tests (shared pool), in chunks
-    of `chunk` runs so that a batch that would not fit on the device is split; one compile."""
+    of `chunk` runs so that a batch that would not fit on the device is split; one compile.
+
+    The run axis of each chunk is sharded over `devices` (None: all of `jax.devices()`) on a
+    1-D mesh with axis "runs"; the pool (inputs, targets) is replicated. A chunk is rounded up to
+    a multiple of the device count, padded by repeating its first run, and the padding dropped,
+    so any number of runs works. Results equal one device's to float32 rounding (XLA compiles a
+    multi-device program through other passes; region choices match: tests/test_sharding.py).
+    """
+    mesh = devices_mod.runs_mesh(devices)
     n = keys.shape[0]
     chunk = n if chunk is None else max(1, min(chunk, n))
-    fn = jax.jit(jax.vmap(explorer.run, in_axes=(0, None, None, 0, 0)))
+    chunk = devices_mod.padded_size(chunk, mesh.size)  # every device gets chunk / size runs
+    fn = _sharded_run(explorer.run, mesh)
     outs = []
     for start in range(0, n, chunk):
         sl = slice(start, start + chunk)
         k, r, t = keys[sl], regions[sl], tests[sl]
-        pad = chunk - k.shape[0]
-        if pad:  # keep one shape, one compile: pad the last chunk by repeating its first run
-            k, r, t = (jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]) for a in (k, r, t))
-        out = fn(k, inputs, targets, r, t)
-        outs.append(jax.tree.map(lambda a, m=chunk - pad: a[:m], out))
-    return jax.tree.map(lambda *a: jnp.concatenate(a), *outs)
+        m = k.shape[0]
+        # keep one shape, one compile: pad the chunk by repeating its first run
+        k, r, t = devices_mod.pad_batch((k, r, t), chunk)
+        outs.append(devices_mod.unpad(fn(k, inputs, targets, r, t), m))
+    out = outs[0] if len(outs) == 1 else jax.tree.map(lambda *a: jnp.concatenate(a), *outs)
+    return devices_mod.gather_to_host(out)
+
+
+@functools.lru_cache(maxsize=16)
+def _sharded_run(run, mesh):
+    """jit(shard_map(vmap(run))) per (explorer, mesh): repeated run_many calls reuse the compile."""
+    return devices_mod.jit_sharded_vmap(run, mesh, in_axes=(0, None, None, 0, 0))

@@ -21,6 +21,7 @@ from flax import struct
 from mujoco import mjx
 
 from mjx_sim import actions, kinematics, scene
+from mjx_sim import devices as devices_mod
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,12 +148,14 @@ def _object_dofs(mj_model: mujoco.MjModel):
 
 
 def make_mjx_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
-                    action_cfg: actions.ActionConfig):
+                    action_cfg: actions.ActionConfig, devices=None):
     """Returns run(plan: Plan batch) -> Result batch, jitted, vmapped over interactions.
 
     `variants` are the compiled models of one object type (one per size); they must share their
     structure. Fields that differ (sizes, masses, inertias, bounding radii) are gathered per
     interaction, so mass and inertia stay right for every size (see shared/notes/mjx.md).
+    The interaction batch is split over `devices` (None: all of `jax.devices()`), padded inside
+    the jitted function to a multiple of their count; any batch size works, one compile each.
     """
     mx = [mjx.put_model(m) for m in variants]
     treedef, stacked, varying = _stack_varying(mx)
@@ -188,7 +191,11 @@ def make_mjx_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig
         return Result(object_qpos0=p.qpos0[qadr:qadr + 7], object_qpos=d.qpos[qadr:qadr + 7],
                       touched=touched, max_speed=vmax[0], max_spin=vmax[1], final_qpos=d.qpos)
 
-    return jax.jit(jax.vmap(run_one))
+    # Data parallel over devices: inside jit the batch is padded (repeating its first plan) to
+    # a multiple of the device count, each device runs vmap(run_one) on its slice (shard_map),
+    # the padding is dropped. Plans in and results out are replicated, so callers keep the
+    # unsharded interface (`engine(plan)`, `engine.lower(plan).compile()`).
+    return devices_mod.jit_sharded_batch(run_one, devices_mod.runs_mesh(devices))
 
 
 def make_c_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
