@@ -174,8 +174,10 @@ def _paper() -> SweepPreset:
 def _smoke() -> SweepPreset:
     """Every experiment end to end on a 2-core CPU in minutes: a 288-interaction grid, a narrow
     CAE on 32x32 images, tiny local models, 2-3 runs and 12 steps."""
+    # few rows per region: a larger step size and more epochs than the paper's, so that the
+    # tiny models learn something in 12 steps (with Adam at 1e-3 and 2 epochs they barely move)
     explore = ExplorationConfig(steps=12, k=4, initial_samples=8, hidden=32, theta=3,
-                                batch_size=16, epochs=2, initial_epochs=2)
+                                batch_size=16, epochs=10, initial_epochs=20, learning_rate=1e-2)
     regions = RegionConfigs(region=RegionConfig(bootstrap_size=120),
                             triplet=TripletConfig(epochs=60), cluster=ClusterConfig())
     runs = RunCounts(main=3, epsilon=2, regions=2, inverse=2, components=2,
