@@ -280,8 +280,9 @@ def _verdicts(stats: dict) -> list[str]:
             s_lat = {r["method"]: r["mean"] for r in s["table"]}
             lower = s_lat.get("latent", np.inf) < s_lat.get("outcome", -np.inf)
             say(paper.CLAIMS["main_significance"], t is not None and t <= 50 and lower,
-                f"LatentIM vs OutcomeIM significant (p < 0.001) from step "
-                f"{'never' if t is None else t + 1} to the end; LatentIM "
+                ("LatentIM vs OutcomeIM not significant (p < 0.001) at the last step"
+                 if t is None else f"LatentIM vs OutcomeIM significant (p < 0.001) from step "
+                 f"{t + 1} to the end") + "; LatentIM "
                 f"{'lower' if lower else 'higher'} at the end.")
         order = stats["main"].get("order")
         if order:
