@@ -53,6 +53,15 @@ def aligned_lp(lp, mapping, n_categories: int):
     return out
 
 
+def latent_lp_by_category(variant, res: dict, sweep, annotations):
+    """LatentIM's LP [R, T, 5] with each run's regions matched to the five categories."""
+    from latent.report import CATEGORIES
+
+    mapping = align_to_categories(sweep.regions(variant.regions, "latent", variant.n_runs),
+                                  annotations, variant.regions.n_regions)
+    return aligned_lp(res["latent"]["lp"], mapping, len(CATEGORIES))
+
+
 def _variant_stats(res: dict) -> dict:
     f = finals(res)
     table = st.summary_table(f)
@@ -98,9 +107,7 @@ def analyse(experiment, results: dict, sweep) -> dict:
         s = stability(labels, annotations, v.regions.n_regions, PAPER_NAMES[m])
         s["first_run"] = s.pop("reports")[0]
         stats["regions"][m] = s
-    mapping = align_to_categories(sweep.regions(v.regions, "latent", v.n_runs), annotations,
-                                  v.regions.n_regions)
-    lp = aligned_lp(res["latent"]["lp"], mapping, len(CATEGORIES))
+    lp = latent_lp_by_category(v, res, sweep, annotations)
     present = [c for c in range(len(CATEGORIES)) if np.isfinite(lp[:, 0, c]).all()]
     stats["order"] = None
     if len(present) >= 2:
@@ -188,9 +195,7 @@ def _main_figures(experiment, results, stats, sweep, out) -> list:
                         f"R{k + 1}" for k, c in enumerate(mapping)]
     made += fig_mod.lp_single_runs({m: res[m]["lp"][0] for m in THREE if m in res},
                                    f"{out}/lp_single_run", STATS.smooth_window, names)
-    mapping = align_to_categories(sweep.regions(v.regions, "latent", v.n_runs), annotations,
-                                  v.regions.n_regions)
-    lp = aligned_lp(res["latent"]["lp"], mapping, len(CATEGORIES))
+    lp = latent_lp_by_category(v, res, sweep, annotations)
     order = stats.get("order") or {}
     made += fig_mod.lp_mean(lp, [paper_region_name(c) for c in CATEGORIES], f"{out}/lp_mean",
                             STATS.smooth_window, [p["t"] for p in order.get("points", [])])
@@ -330,10 +335,9 @@ def report(sweep, stats: dict) -> dict:
                     for r in v["table"]} for vname, v in s["variants"].items()}
     timing = sweep.timing_record()
     summary["timings"] = timing
-    write_json(sweep.dir.path("summary.json"), summary)
 
     lines = [f"# Sweep report: preset `{sweep.preset.name}`, seed {sweep.preset.seed}", "",
-             f"Device: {timing['device']} ({timing['n_devices']} device(s)). Final weighted MSE "
+             f"Device: {timing['device']}. Final weighted MSE "
              f"(eqs. 3-4) on each run's held-out test split, after "
              f"{sweep.preset.explore.steps} exploration steps. Stars: post-hoc p against "
              f"LatentIM (*** < 0.001, ** < 0.01, * < 0.05, ns). Paper numbers are from its "

@@ -16,11 +16,11 @@ import json
 from im.config import ExplorationConfig
 from latent.cae import CAEConfig
 from latent.clustering import ClusterConfig
-from latent.regions import RegionConfig, RegionConfigs
+from latent.regions import METHODS, RegionConfig, RegionConfigs
 from latent.triplet import TripletConfig
 from mjx_sim.dataset import DatasetConfig
 
-ALL_METHODS = ("latent", "object", "action", "outcome", "random")
+ALL_METHODS = tuple(METHODS)  # the registry's order: latent, object, action, outcome, random
 THREE_METHODS = ("latent", "outcome", "random")  # the paper's Appendix sweeps
 
 
@@ -210,24 +210,19 @@ def _tiny() -> SweepPreset:
 PRESETS = {"tiny": _tiny, "smoke": _smoke, "paper": _paper}
 
 
+def _dataclass_or_str(obj):
+    """json.dumps fallback: dataclasses inside lists (e.g. a list of variants) as dicts."""
+    return dataclasses.asdict(obj) if dataclasses.is_dataclass(obj) else str(obj)
+
+
 def get_preset(name: str) -> SweepPreset:
     if name not in PRESETS:
         raise KeyError(f"unknown preset {name!r}; choose from {', '.join(sorted(PRESETS))}")
     return PRESETS[name]()
 
 
-def to_jsonable(obj):
-    """Dataclasses (nested), tuples and scalars as JSON-ready values."""
-    if dataclasses.is_dataclass(obj):
-        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, list | tuple):
-        return [to_jsonable(x) for x in obj]
-    if isinstance(obj, dict):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
-    return obj
-
-
 def config_hash(*parts) -> str:
-    """A stable short hash of configs (dataclasses, dicts, scalars)."""
-    text = json.dumps([to_jsonable(p) for p in parts], sort_keys=True, default=str)
+    """A stable short hash of configs (dataclasses, nested or in lists, dicts, scalars)."""
+    text = json.dumps([dataclasses.asdict(p) if dataclasses.is_dataclass(p) else p
+                       for p in parts], sort_keys=True, default=_dataclass_or_str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]

@@ -10,11 +10,10 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from experiments.pipeline import PAPER_NAMES as NAMES
 from experiments.statistics import smooth
 from experiments.store import save_figure
 
-NAMES = {"latent": "LatentIM", "object": "ObjectIM", "action": "ActionIM",
-         "outcome": "OutcomeIM", "random": "RandomIM"}
 COLOURS = {"latent": "tab:blue", "object": "tab:green", "action": "tab:purple",
            "outcome": "tab:orange", "random": "tab:grey"}
 

@@ -27,9 +27,8 @@ from latent import checkpoint as checkpoint_mod
 from latent import regions as region_mod
 from latent.triplet import apply_scaler, fit_scaler
 
-METHOD_ORDER = ("latent", "object", "action", "outcome", "random")
-PAPER_NAMES = {"latent": "LatentIM", "object": "ObjectIM", "action": "ActionIM",
-               "outcome": "OutcomeIM", "random": "RandomIM"}
+METHOD_ORDER = tuple(region_mod.METHODS)  # latent, object, action, outcome, random
+PAPER_NAMES = {k: m.name for k, m in region_mod.METHODS.items()}
 RECORD_FIELDS = ("mse", "region", "lp", "error", "n_used")
 
 

@@ -27,7 +27,15 @@ import time
 import numpy as np
 
 from experiments import configs as cfg_mod
-from experiments.store import SweepDir, SweepError, read_json, read_npz, write_json, write_npz
+from experiments.store import (
+    SweepDir,
+    SweepError,
+    device_name,
+    read_json,
+    read_npz,
+    write_json,
+    write_npz,
+)
 
 STAGES = ("dataset", "cae", "regions", "explore", "statistics", "figures", "report")
 
@@ -210,7 +218,7 @@ class Sweep:
                             diverged=diverged)
             shutil.rmtree(chunks, ignore_errors=True)  # the variant's file holds it all now
             out[v.name] = res
-            finals = ", ".join(f"{cfg_mod_name(m)} {np.nanmean(r['mse'][:, -1]):.5f}"
+            finals = ", ".join(f"{pipeline.PAPER_NAMES[m]} {np.nanmean(r['mse'][:, -1]):.5f}"
                                for m, r in res.items())
             self.log(f"explore {experiment.name}/{v.name}: {finals} "
                      f"({time.perf_counter() - t0:.1f} s)")
@@ -266,8 +274,7 @@ class Sweep:
     def timing_record(self) -> dict:
         import jax
 
-        dev = jax.devices()[0]
-        return {"device": f"{dev.platform}:{dev.device_kind}", "n_devices": jax.device_count(),
+        return {"device": device_name(), "n_devices": jax.device_count(),
                 "stages": self.timings, "dataset_stage_timings_s":
                 (self._data.metadata.get("timings_s") if self._data is not None else None)}
 
@@ -286,12 +293,6 @@ def set_precision(precision: str) -> None:
     import jax
 
     jax.config.update("jax_default_matmul_precision", precision)
-
-
-def cfg_mod_name(method: str) -> str:
-    from experiments.pipeline import PAPER_NAMES
-
-    return PAPER_NAMES.get(method, method)
 
 
 def downsample(images, size: int | None) -> np.ndarray:

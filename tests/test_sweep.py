@@ -1,6 +1,7 @@
 """The sweep command end to end on the `tiny` preset: outputs, reuse, crash and resume,
 determinism, and one-line errors on bad input."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -11,6 +12,7 @@ import time
 import numpy as np
 import pytest
 
+from experiments import configs
 from experiments import sweep as sweep_mod
 from experiments.store import SweepDir, read_npz
 
@@ -29,7 +31,7 @@ def cli(*args, **kw):
 def tiny_sweep(tmp_path_factory):
     """One uninterrupted tiny sweep (in this process, sharing compiled programs)."""
     out = tmp_path_factory.mktemp("tiny") / "sweep"
-    preset = sweep_mod.cfg_mod.get_preset("tiny")
+    preset = configs.get_preset("tiny")
     summary = sweep_mod.Sweep(preset, str(out), progress=False, log=None).run()
     return out, summary
 
@@ -60,7 +62,7 @@ def test_sweep_writes_every_output(tiny_sweep):
 def test_rerun_reuses_every_stage(tiny_sweep):
     out, summary = tiny_sweep
     before = {p: p.stat().st_mtime_ns for p in out.rglob("*.npz")}
-    preset = sweep_mod.cfg_mod.get_preset("tiny")
+    preset = configs.get_preset("tiny")
     sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
     again = sw.run()
     assert again["experiments"] == summary["experiments"]
@@ -99,8 +101,8 @@ def test_kill_and_resume_equals_uninterrupted(tiny_sweep, tmp_path):
 
 def test_different_seed_gives_different_runs(tiny_sweep, tmp_path):
     ref, _ = tiny_sweep
-    preset = sweep_mod.cfg_mod.get_preset("tiny")
-    preset = sweep_mod.dataclasses.replace(preset, seed=1)
+    preset = configs.get_preset("tiny")
+    preset = dataclasses.replace(preset, seed=1)
     sw = sweep_mod.Sweep(preset, str(tmp_path / "seed1"), progress=False, log=None,
                          dataset_path=str(ref / "dataset/dataset.npz"))
     sw.run(only="main", until="explore")
@@ -178,12 +180,10 @@ def test_diverged_runs_are_reported_and_left_out():
 
 
 def test_k_larger_than_the_pool_is_refused(tiny_sweep):
-    import dataclasses
-
     from experiments import pipeline
 
     ref, _ = tiny_sweep
-    preset = sweep_mod.cfg_mod.get_preset("tiny")
+    preset = configs.get_preset("tiny")
     sw = sweep_mod.Sweep(preset, str(ref), progress=False, log=None)
     pool = sw.pool()
     n = len(pool.rows)
@@ -210,7 +210,7 @@ def test_chunk_checkpoints_resume_a_long_exploration(tiny_sweep, tmp_path, monke
     from experiments import pipeline
 
     ref, _ = tiny_sweep
-    preset = sweep_mod.cfg_mod.get_preset("tiny")
+    preset = configs.get_preset("tiny")
     sw = sweep_mod.Sweep(preset, str(ref), progress=False, log=None)
     labels = {m: sw.regions(preset.regions, m, 2) for m in ("latent", "random")}
     args = (preset.explore, sw.pool(), labels, sw.tests(2), pipeline.RunKeys(0), "ck")
@@ -237,7 +237,7 @@ def test_out_of_memory_halves_the_chunk(tiny_sweep, monkeypatch):
     from experiments import pipeline
 
     ref, _ = tiny_sweep
-    preset = sweep_mod.cfg_mod.get_preset("tiny")
+    preset = configs.get_preset("tiny")
     sw = sweep_mod.Sweep(preset, str(ref), progress=False, log=None)
     labels = {"random": sw.regions(preset.regions, "random", 2)}
     args = (preset.explore, sw.pool(), labels, sw.tests(2), pipeline.RunKeys(0), "oom")
