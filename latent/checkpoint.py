@@ -123,15 +123,40 @@ def restore(path: str | os.PathLike, target: Any = None) -> tuple[Any, dict]:
     path = os.path.abspath(os.fspath(path))
     _check_exists(path)
     if target is None:
-        state_args = ocp.args.StandardRestore()
+        abstract = _stored_abstract(path)
     else:
-        abstract = jax.tree.map(_abstract, target)
+        abstract = jax.tree.map(_on_this_host, jax.tree.map(_abstract, target))
         _check_target(path, abstract)
-        state_args = ocp.args.StandardRestore(abstract)
+    state_args = ocp.args.StandardRestore(abstract)
     args = ocp.args.Composite(**{_STATE: state_args, _METADATA: ocp.args.JsonRestore()})
     with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
         restored = ckptr.restore(path, args)
     return restored[_STATE], dict(restored[_METADATA] or {})
+
+
+def _on_this_host(leaf):
+    """A ShapeDtypeStruct without sharding gets this process's first device.
+
+    Without it orbax falls back to the sharding recorded at save time and refuses a checkpoint
+    written on other devices (a GPU sweep restored on a CPU: "Topology mismatch")."""
+    if isinstance(leaf, jax.ShapeDtypeStruct) and leaf.sharding is None:
+        return jax.ShapeDtypeStruct(leaf.shape, leaf.dtype,
+                                    sharding=jax.sharding.SingleDeviceSharding(jax.devices()[0]))
+    return leaf
+
+
+def _stored_abstract(path: str):
+    """The stored tree as restore targets: jax.Array leaves onto this host's first device,
+    numpy leaves (saved without sharding) as numpy."""
+    handler = ocp.StandardCheckpointHandler()
+    stored = handler.metadata(epath.Path(path) / _STATE).tree
+
+    def leaf(m):
+        if getattr(m, "sharding", None) is None:
+            return np.empty(m.shape, m.dtype)
+        return _on_this_host(jax.ShapeDtypeStruct(m.shape, m.dtype))
+
+    return jax.tree.map(leaf, stored, is_leaf=lambda x: hasattr(x, "shape") and hasattr(x, "dtype"))
 
 
 def _check_target(path: str, abstract) -> None:

@@ -2,6 +2,8 @@
 configs: 16x16 synthetic depth images of discs, two narrow layers."""
 
 import dataclasses
+import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -198,6 +200,26 @@ def test_checkpoint_generic(tmp_path):
         checkpoint.restore(tmp_path / "missing")
     with pytest.raises(TypeError, match="JSON"):
         checkpoint.save(tmp_path / "u", tree, {"bad": object()})
+
+
+def test_checkpoint_written_on_another_device_restores_here(tmp_path):
+    """A GPU sweep's checkpoints must restore on a CPU: orbax records each jax.Array's device,
+    and without an explicit target sharding it refuses another topology."""
+    tree = {"w": jnp.arange(3.0), "n": np.arange(2)}
+    path = checkpoint.save(tmp_path / "t", tree)
+    sharding_file = os.path.join(path, "state", "_sharding")
+    with open(sharding_file) as f:
+        recorded = json.load(f)
+    platform = jax.devices()[0].platform
+    assert recorded and all(f"{platform}:0" in v for v in recorded.values())
+    with open(sharding_file, "w") as f:  # as written on a GPU machine
+        json.dump({k: v.replace(f"{platform}:0", "cuda:0") for k, v in recorded.items()}, f)
+    for target in (None, {"w": jax.ShapeDtypeStruct((3,), jnp.float32),
+                          "n": jax.ShapeDtypeStruct((2,), np.asarray(tree["n"]).dtype)}):
+        got, _ = checkpoint.restore(path, target=target)
+        np.testing.assert_array_equal(got["w"], tree["w"])
+        np.testing.assert_array_equal(got["n"], tree["n"])
+        assert isinstance(got["w"], jax.Array)
 
 
 @pytest.mark.parametrize("bad, match", [
