@@ -100,7 +100,9 @@ def explore_methods(cfg: ExplorationConfig, pool: Pool, labels: dict, tests: np.
         if np.asarray(lab).min() < 0 or np.asarray(lab).max() >= cfg.n_regions:
             raise ValueError(f"{m}: region labels outside [0, {cfg.n_regions})")
     inputs, targets = model_io(cfg, *pool.scaled)
-    explorer = _explorer(cfg, inputs.shape[1], targets.shape[1])
+    # epsilon is a run input: variants that differ only in it share one compiled program
+    explorer = _explorer(dataclasses.replace(cfg, epsilon=ExplorationConfig.epsilon),
+                         inputs.shape[1], targets.shape[1])
     run_keys = jnp.concatenate([keys.keys(f"{stream}/{m}", np.arange(n_runs)) for m in methods])
     all_labels = np.concatenate([labels[m] for m in methods]).astype(np.int32)
     all_tests = np.tile(tests, (len(methods), 1))
@@ -119,7 +121,8 @@ def explore_methods(cfg: ExplorationConfig, pool: Pool, labels: dict, tests: np.
             try:
                 _, rec, initial = run_many(explorer, run_keys[rows], inputs, targets,
                                            jnp.asarray(all_labels[rows]),
-                                           jnp.asarray(all_tests[rows]))
+                                           jnp.asarray(all_tests[rows]),
+                                           epsilons=jnp.full((len(rows),), cfg.epsilon))
             except Exception as e:  # noqa: BLE001  (XLA raises its own runtime error type)
                 if not _out_of_memory(e) or chunk == 1:
                     raise

@@ -33,6 +33,7 @@ class ExplorationState:
     cycles: jax.Array  # [R] update cycles recorded
     lp: jax.Array  # [R] learning progress
     test_sse: jax.Array  # [R] summed squared error of each region's model on its test rows
+    epsilon: jax.Array  # the run's exploration rate (an input, so one compile serves all rates)
     key: jax.Array
 
 
@@ -63,14 +64,17 @@ def region_test_counts(region, test, n_regions):
 
 
 class Explorer(NamedTuple):
-    """init(key, inputs, targets, region, test) -> state;
+    """init(key, inputs, targets, region, test, epsilon=None) -> state;
     step(state, inputs, targets, region, test, n_test) -> (state, StepRecord);
-    run(key, inputs[N, in], targets[N, out], region[N], test[N])
-      -> (final state, StepRecord stacked over steps, MSE after the initial training)."""
+    run(key, inputs[N, in], targets[N, out], region[N], test[N], epsilon=None)
+      -> (final state, StepRecord stacked over steps, MSE after the initial training).
+    epsilon None: cfg.epsilon. It is traced, not compiled in, so runs of different rates can
+    share one program and one batch."""
 
     init: callable
     step: callable
     run: callable
+    cfg: ExplorationConfig
 
 
 def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer:
@@ -88,7 +92,8 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         err = sq_error(local_models.take(params, r), inputs, targets) * out_dim
         return jnp.sum(jnp.where(test & (region == r), err, 0.0))
 
-    def init(key, inputs, targets, region, test):
+    def init(key, inputs, targets, region, test, epsilon=None):
+        epsilon = jnp.asarray(cfg.epsilon if epsilon is None else epsilon, inputs.dtype)
         key, k_models = jax.random.split(key)
         params, opt_state = init_models(k_models)
         buffer = jnp.full((n_regions, cap), 0, jnp.int32)
@@ -110,14 +115,14 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
             params=params, opt_state=opt_state, buffer=buffer, count=count, seen=seen,
             errors=jnp.zeros((n_regions, cfg.steps), inputs.dtype),
             cycles=jnp.zeros((n_regions,), jnp.int32), lp=jnp.zeros((n_regions,), inputs.dtype),
-            test_sse=sse, key=key)
+            test_sse=sse, epsilon=epsilon, key=key)
 
     def step(s: ExplorationState, inputs, targets, region, test, n_test):
         key, k_select, k_sample, k_train = jax.random.split(s.key, 4)
         avail_rows = ~test & ~s.seen
         available = jax.ops.segment_sum(avail_rows.astype(jnp.int32), region,
                                         num_segments=n_regions) > 0
-        r = lp_mod.select_region(k_select, s.lp, available, cfg.epsilon)
+        r = lp_mod.select_region(k_select, s.lp, available, s.epsilon)
         rows, valid = sample(k_sample, avail_rows & (region == r), cfg.k)
         n_new = jnp.sum(valid).astype(jnp.int32)
         active = n_new > 0
@@ -137,24 +142,24 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         sse = s.test_sse.at[r].set(region_test_sse(params, r, inputs, targets, region, test))
         new = ExplorationState(params=params, opt_state=opt_state, buffer=buffer, count=count,
                                seen=seen, errors=errors, cycles=cycles, lp=lp, test_sse=sse,
-                               key=key)
+                               epsilon=s.epsilon, key=key)
         latest = errors[jnp.arange(n_regions), jnp.maximum(cycles - 1, 0)]
         record = StepRecord(region=r, lp=lp, error=latest,
                             mse=weighted_mse(sse, n_test, out_dim), n_new=n_new,
                             n_used=jnp.sum(count))
         return new, record
 
-    def run(key, inputs, targets, region, test):
+    def run(key, inputs, targets, region, test, epsilon=None):
         region = region.astype(jnp.int32)
         n_test = region_test_counts(region, test, n_regions)
-        s = init(key, inputs, targets, region, test)
+        s = init(key, inputs, targets, region, test, epsilon)
         initial_mse = weighted_mse(s.test_sse, n_test, out_dim)
         s, records = jax.lax.scan(
             lambda s, _: step(s, inputs, targets, region, test, n_test), s, None,
             length=cfg.steps)
         return s, records, initial_mse
 
-    return Explorer(init=init, step=step, run=run)
+    return Explorer(init=init, step=step, run=run, cfg=cfg)
 
 
 def model_io(cfg: ExplorationConfig, object_codes, actions, outcomes):
@@ -165,9 +170,10 @@ def model_io(cfg: ExplorationConfig, object_codes, actions, outcomes):
 
 
 def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: int | None = None,
-             devices=None):
-    """Runs vmapped over a leading run axis of keys, regions and tests (shared pool), in chunks
-    of `chunk` runs so that a batch that would not fit on the device is split; one compile.
+             devices=None, epsilons=None):
+    """Runs vmapped over a leading run axis of keys, regions, tests and epsilons (shared pool),
+    in chunks of `chunk` runs so that a batch that would not fit on the device is split; one
+    compile. epsilons: [R] exploration rates (None: the explorer's cfg.epsilon for all).
 
     The run axis of each chunk is sharded over `devices` (None: all of `jax.devices()`) on a
     1-D mesh with axis "runs"; the pool (inputs, targets) is replicated. A chunk is rounded up to
@@ -177,17 +183,22 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
     """
     mesh = devices_mod.runs_mesh(devices)
     n = keys.shape[0]
+    if epsilons is None:
+        epsilons = jnp.full((n,), explorer.cfg.epsilon, inputs.dtype)
+    epsilons = jnp.asarray(epsilons, inputs.dtype)
+    if epsilons.shape != (n,):
+        raise ValueError(f"epsilons must have shape ({n},), got {epsilons.shape}")
     chunk = n if chunk is None else max(1, min(chunk, n))
     chunk = devices_mod.padded_size(chunk, mesh.size)  # every device gets chunk / size runs
     fn = _sharded_run(explorer.run, mesh)
     outs = []
     for start in range(0, n, chunk):
         sl = slice(start, start + chunk)
-        k, r, t = keys[sl], regions[sl], tests[sl]
+        k, r, t, eps = keys[sl], regions[sl], tests[sl], epsilons[sl]
         m = k.shape[0]
         # keep one shape, one compile: pad the chunk by repeating its first run
-        k, r, t = devices_mod.pad_batch((k, r, t), chunk)
-        outs.append(devices_mod.unpad(fn(k, inputs, targets, r, t), m))
+        k, r, t, eps = devices_mod.pad_batch((k, r, t, eps), chunk)
+        outs.append(devices_mod.unpad(fn(k, inputs, targets, r, t, eps), m))
     out = outs[0] if len(outs) == 1 else jax.tree.map(lambda *a: jnp.concatenate(a), *outs)
     return devices_mod.gather_to_host(out)
 
@@ -195,4 +206,4 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
 @functools.lru_cache(maxsize=16)
 def _sharded_run(run, mesh):
     """jit(shard_map(vmap(run))) per (explorer, mesh): repeated run_many calls reuse the compile."""
-    return devices_mod.jit_sharded_vmap(run, mesh, in_axes=(0, None, None, 0, 0))
+    return devices_mod.jit_sharded_vmap(run, mesh, in_axes=(0, None, None, 0, 0, 0))

@@ -151,6 +151,28 @@ def test_vmap_over_runs_matches_single_runs(run, pool):
                                    rtol=1e-4)
 
 
+def test_epsilon_as_run_input_equals_epsilon_in_config(run, pool):
+    """epsilon is traced (one compile serves every rate): passing it equals building the
+    explorer with it, and run_many takes one rate per run."""
+    key = jax.random.key(11)
+    given = run(key, *pool, 1.0)[1]
+    built = jax.jit(make_explorer(dataclasses.replace(CFG, epsilon=1.0), IN, OUT).run)(
+        key, *pool)[1]
+    for a, b in zip(jax.tree.leaves(given), jax.tree.leaves(built), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    default = run(key, *pool)[1]
+    assert not np.array_equal(np.asarray(default.region), np.asarray(given.region))
+    x, y, region, test = pool
+    keys = jnp.stack([key, key])
+    both = run_many(make_explorer(CFG, IN, OUT), keys, x, y, jnp.stack([region, region]),
+                    jnp.stack([test, test]), epsilons=jnp.array([CFG.epsilon, 1.0]))[1]
+    np.testing.assert_array_equal(both.region[0], np.asarray(default.region))
+    np.testing.assert_array_equal(both.region[1], np.asarray(given.region))
+    with pytest.raises(ValueError, match="epsilons must have shape"):
+        run_many(make_explorer(CFG, IN, OUT), keys, x, y, jnp.stack([region, region]),
+                 jnp.stack([test, test]), epsilons=jnp.array([0.3]))
+
+
 def test_exhausted_region_is_handled(pool):
     """A region with fewer rows than it is asked for runs out; the run carries on."""
     x, y, region, test = pool

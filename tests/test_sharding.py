@@ -99,7 +99,8 @@ def worker(n_devices: int, out: str):
         # the compiled chunk really is split over the 4 devices
         mesh = devices.runs_mesh()
         k, r, t = devices.pad_batch((keys, regions, tests), 8)
-        raw = exploration._sharded_run(explorer.run, mesh)(k, x, y, r, t)
+        eps = jnp.full((8,), explorer.cfg.epsilon)
+        raw = exploration._sharded_run(explorer.run, mesh)(k, x, y, r, t, eps)
         mse = raw[1].mse
         assert mse.sharding.spec == PartitionSpec("runs") and len(mse.sharding.device_set) == 4
         assert [s.data.shape[0] for s in mse.addressable_shards] == [2, 2, 2, 2]
