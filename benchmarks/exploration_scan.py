@@ -23,7 +23,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from bench_report import write_json  # noqa: E402
+from bench_report import peak_device_bytes, write_json  # noqa: E402
 
 from im.config import ExplorationConfig  # noqa: E402
 from im.exploration import make_explorer, region_test_counts  # noqa: E402
@@ -80,6 +80,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     _, rec, initial = jax.block_until_ready(compiled(keys, *pool))
     run_s = time.perf_counter() - t0
+    scan_peak = peak_device_bytes()
     flops = estimated_flops(cfg, rec, pool)
     explorer = make_explorer(cfg, 13, 5)
     init, step = jax.jit(explorer.init), jax.jit(explorer.step)
@@ -98,13 +99,14 @@ def main(argv=None):
               "reference_per_run_s": ref_per_run,
               "speedup_per_run": ref_per_run / (run_s / args.runs),
               "estimated_flop": flops, "achieved_tflops": flops / run_s / 1e12,
-              "peak_tflops": args.peak_tflops,
+              "peak_tflops": args.peak_tflops, "scan_peak_device_bytes": scan_peak,
               "initial_mse": float(jnp.mean(initial)),
               "final_mse": float(jnp.mean(rec.mse[:, -1]))}
     print(f"device {report['device']}: {args.runs} runs x {args.steps} steps in {run_s:.2f} s "
           f"(compile {compile_s:.1f} s); sequential reference {ref_per_run:.2f} s per run vs "
           f"{run_s / args.runs:.4f} s per run vmapped: x{report['speedup_per_run']:.1f}; "
-          f"~{report['achieved_tflops']:.3f} TFLOP/s achieved")
+          f"~{report['achieved_tflops']:.3f} TFLOP/s achieved"
+          + (f"; peak device memory {scan_peak / 2**30:.2f} GiB" if scan_peak else ""))
     write_json(report, args.out)
 
 
