@@ -26,7 +26,12 @@ import numpy as np  # noqa: E402
 from bench_report import peak_device_bytes, write_json  # noqa: E402
 
 from im.config import ExplorationConfig  # noqa: E402
-from im.exploration import make_explorer, region_test_counts  # noqa: E402
+from im.exploration import (  # noqa: E402
+    eval_set,
+    evaluation_rows,
+    make_explorer,
+    region_test_counts,
+)
 
 
 def estimated_flops(cfg, rec, pool):
@@ -45,7 +50,7 @@ def estimated_flops(cfg, rec, pool):
         if cfg.max_batches_per_epoch is not None:
             batches = np.minimum(batches, cfg.max_batches_per_epoch)
         updates += int(batches.sum()) * cfg.epochs
-    n_rows = pool[0].shape[0]
+    n_rows = int(np.asarray(pool[3]).sum())  # test rows evaluated
     return 6.0 * p * cfg.batch_size * updates + 2.0 * p * n_rows * runs * steps
 
 
@@ -72,7 +77,11 @@ def main(argv=None):
     cfg = dataclasses.replace(ExplorationConfig(), steps=args.steps,
                               max_batches_per_epoch=args.max_batches)
     pool = synthetic_pool(args.pool, cfg.n_regions)
-    run = jax.jit(jax.vmap(make_explorer(cfg, 13, 5).run, in_axes=(0, None, None, None, None)))
+    # as run_many does: the weighted MSE on the gathered test rows only
+    rows = jnp.asarray(evaluation_rows(np.asarray(pool[3])[None])[0])
+    explorer = make_explorer(cfg, 13, 5)
+    run = jax.jit(jax.vmap(lambda k, *a: explorer.run(k, *a, None, rows),
+                           in_axes=(0, None, None, None, None)))
     keys = jax.random.split(jax.random.key(0), args.runs)
     t0 = time.perf_counter()
     compiled = run.lower(keys, *pool).compile()
@@ -82,30 +91,36 @@ def main(argv=None):
     run_s = time.perf_counter() - t0
     scan_peak = peak_device_bytes()
     flops = estimated_flops(cfg, rec, pool)
-    explorer = make_explorer(cfg, 13, 5)
-    init, step = jax.jit(explorer.init), jax.jit(explorer.step)
+    # the reference evaluates the same test rows
+    ev = eval_set(*pool, rows)
+    init = jax.jit(lambda k, *a: explorer.init(k, *a, None, ev))
+    step = jax.jit(lambda s, *a: explorer.step(s, *a, ev))
     n_test = region_test_counts(pool[2], pool[3], cfg.n_regions)
-    jax.block_until_ready(step(init(keys[0], *pool), *pool, n_test))  # compile apart
-    t0 = time.perf_counter()
-    for r in range(args.reference_runs):
-        s = init(keys[r], *pool)
-        for _ in range(cfg.steps):
-            s, _ = step(s, *pool, n_test)
-        jax.block_until_ready(s)
-    ref_per_run = (time.perf_counter() - t0) / args.reference_runs
+    ref_per_run = None
+    if args.reference_runs > 0:
+        jax.block_until_ready(step(init(keys[0], *pool), *pool, n_test))  # compile apart
+        t0 = time.perf_counter()
+        for r in range(args.reference_runs):
+            s = init(keys[r], *pool)
+            for _ in range(cfg.steps):
+                s, _ = step(s, *pool, n_test)
+            jax.block_until_ready(s)
+        ref_per_run = (time.perf_counter() - t0) / args.reference_runs
+    per_run = run_s / args.runs
     report = {"device": jax.devices()[0].device_kind, "runs": args.runs, "steps": args.steps,
               "pool": args.pool, "max_batches_per_epoch": args.max_batches,
               "compile_s": compile_s, "run_s": run_s, "per_run_s": run_s / args.runs,
               "reference_per_run_s": ref_per_run,
-              "speedup_per_run": ref_per_run / (run_s / args.runs),
+              "speedup_per_run": ref_per_run / per_run if ref_per_run else None,
               "estimated_flop": flops, "achieved_tflops": flops / run_s / 1e12,
               "peak_tflops": args.peak_tflops, "scan_peak_device_bytes": scan_peak,
               "initial_mse": float(jnp.mean(initial)),
               "final_mse": float(jnp.mean(rec.mse[:, -1]))}
     print(f"device {report['device']}: {args.runs} runs x {args.steps} steps in {run_s:.2f} s "
-          f"(compile {compile_s:.1f} s); sequential reference {ref_per_run:.2f} s per run vs "
-          f"{run_s / args.runs:.4f} s per run vmapped: x{report['speedup_per_run']:.1f}; "
-          f"~{report['achieved_tflops']:.3f} TFLOP/s achieved"
+          f"(compile {compile_s:.1f} s, {per_run:.4f} s per run); "
+          + (f"sequential reference {ref_per_run:.2f} s per run: "
+             f"x{report['speedup_per_run']:.1f}; " if ref_per_run else "")
+          + f"~{report['achieved_tflops']:.3f} TFLOP/s achieved"
           + (f"; peak device memory {scan_peak / 2**30:.2f} GiB" if scan_peak else ""))
     write_json(report, args.out)
 

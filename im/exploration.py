@@ -14,6 +14,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from im import learning_progress as lp_mod
@@ -63,13 +64,48 @@ def region_test_counts(region, test, n_regions):
     return jax.ops.segment_sum(test.astype(jnp.int32), region, num_segments=n_regions)
 
 
+class EvalSet(NamedTuple):
+    """The rows the weighted MSE is computed on: inputs, targets, region and a mask of the rows
+    that count. Either the whole pool with the test mask, or only the test rows (gathered once
+    per run, ~5x less work and memory per step with a 20% test split)."""
+
+    inputs: jax.Array
+    targets: jax.Array
+    region: jax.Array
+    mask: jax.Array
+
+
+def eval_set(inputs, targets, region, test, test_rows=None) -> EvalSet:
+    """test_rows: None (evaluate the whole pool under the mask) or [M] int32 row indices of the
+    test rows, padded with -1 (see `evaluation_rows`)."""
+    if test_rows is None:
+        return EvalSet(inputs, targets, region, test)
+    valid = test_rows >= 0
+    rows = jnp.maximum(test_rows, 0)
+    return EvalSet(inputs[rows], targets[rows], region[rows], valid & test[rows])
+
+
+def evaluation_rows(tests, multiple: int = 512):
+    """[R, M] int32 indices of each run's test rows, padded with -1; M is the largest count
+    rounded up to `multiple` so that runs with slightly different splits share one shape."""
+    tests = np.asarray(tests, bool)
+    counts = tests.sum(axis=1)
+    m = max(int(-(-max(int(counts.max()), 1) // multiple) * multiple), 1)
+    out = np.full((tests.shape[0], min(m, tests.shape[1])), -1, np.int32)
+    for i, t in enumerate(tests):
+        idx = np.flatnonzero(t)
+        out[i, : len(idx)] = idx
+    return out
+
+
 class Explorer(NamedTuple):
-    """init(key, inputs, targets, region, test, epsilon=None) -> state;
-    step(state, inputs, targets, region, test, n_test) -> (state, StepRecord);
-    run(key, inputs[N, in], targets[N, out], region[N], test[N], epsilon=None)
+    """init(key, inputs, targets, region, test, epsilon=None, evaluation=None) -> state;
+    step(state, inputs, targets, region, test, n_test, evaluation=None) -> (state, StepRecord);
+    run(key, inputs[N, in], targets[N, out], region[N], test[N], epsilon=None, test_rows=None)
       -> (final state, StepRecord stacked over steps, MSE after the initial training).
     epsilon None: cfg.epsilon. It is traced, not compiled in, so runs of different rates can
-    share one program and one batch."""
+    share one program and one batch. test_rows (see `evaluation_rows`): evaluate on the
+    gathered test rows only instead of the whole pool under the mask (same value)."""
 
     init: callable
     step: callable
@@ -88,11 +124,12 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         vals, rows = jax.lax.top_k(scores, k)
         return rows.astype(jnp.int32), vals >= 0
 
-    def region_test_sse(params, r, inputs, targets, region, test):
-        err = sq_error(local_models.take(params, r), inputs, targets) * out_dim
-        return jnp.sum(jnp.where(test & (region == r), err, 0.0))
+    def region_test_sse(params, r, ev: EvalSet):
+        err = sq_error(local_models.take(params, r), ev.inputs, ev.targets) * out_dim
+        return jnp.sum(jnp.where(ev.mask & (ev.region == r), err, 0.0))
 
-    def init(key, inputs, targets, region, test, epsilon=None):
+    def init(key, inputs, targets, region, test, epsilon=None, evaluation=None):
+        ev = eval_set(inputs, targets, region, test) if evaluation is None else evaluation
         epsilon = jnp.asarray(cfg.epsilon if epsilon is None else epsilon, inputs.dtype)
         key, k_models = jax.random.split(key)
         params, opt_state = init_models(k_models)
@@ -110,14 +147,15 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
             seen = seen.at[jnp.where(valid, rows, region.shape[0])].set(True, mode="drop")
             params, opt_state = train(params, opt_state, r, inputs, targets, buffer[r], n,
                                       k_train, cfg.initial_epochs)
-            sse = sse.at[r].set(region_test_sse(params, r, inputs, targets, region, test))
+            sse = sse.at[r].set(region_test_sse(params, r, ev))
         return ExplorationState(
             params=params, opt_state=opt_state, buffer=buffer, count=count, seen=seen,
             errors=jnp.zeros((n_regions, cfg.steps), inputs.dtype),
             cycles=jnp.zeros((n_regions,), jnp.int32), lp=jnp.zeros((n_regions,), inputs.dtype),
             test_sse=sse, epsilon=epsilon, key=key)
 
-    def step(s: ExplorationState, inputs, targets, region, test, n_test):
+    def step(s: ExplorationState, inputs, targets, region, test, n_test, evaluation=None):
+        ev = eval_set(inputs, targets, region, test) if evaluation is None else evaluation
         key, k_select, k_sample, k_train = jax.random.split(s.key, 4)
         avail_rows = ~test & ~s.seen
         available = jax.ops.segment_sum(avail_rows.astype(jnp.int32), region,
@@ -139,7 +177,7 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         errors = s.errors.at[r, jnp.where(active, cyc, cfg.steps)].set(e, mode="drop")
         cycles = s.cycles.at[r].add(active.astype(jnp.int32))
         lp = s.lp.at[r].set(lp_mod.learning_progress(errors[r], cycles[r], cfg.theta))
-        sse = s.test_sse.at[r].set(region_test_sse(params, r, inputs, targets, region, test))
+        sse = s.test_sse.at[r].set(region_test_sse(params, r, ev))
         new = ExplorationState(params=params, opt_state=opt_state, buffer=buffer, count=count,
                                seen=seen, errors=errors, cycles=cycles, lp=lp, test_sse=sse,
                                epsilon=s.epsilon, key=key)
@@ -149,13 +187,14 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
                             n_used=jnp.sum(count))
         return new, record
 
-    def run(key, inputs, targets, region, test, epsilon=None):
+    def run(key, inputs, targets, region, test, epsilon=None, test_rows=None):
         region = region.astype(jnp.int32)
         n_test = region_test_counts(region, test, n_regions)
-        s = init(key, inputs, targets, region, test, epsilon)
+        ev = eval_set(inputs, targets, region, test, test_rows)
+        s = init(key, inputs, targets, region, test, epsilon, ev)
         initial_mse = weighted_mse(s.test_sse, n_test, out_dim)
         s, records = jax.lax.scan(
-            lambda s, _: step(s, inputs, targets, region, test, n_test), s, None,
+            lambda s, _: step(s, inputs, targets, region, test, n_test, ev), s, None,
             length=cfg.steps)
         return s, records, initial_mse
 
@@ -188,17 +227,19 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
     epsilons = jnp.asarray(epsilons, inputs.dtype)
     if epsilons.shape != (n,):
         raise ValueError(f"epsilons must have shape ({n},), got {epsilons.shape}")
+    test_rows = jnp.asarray(evaluation_rows(tests))  # evaluate on the test rows only
     chunk = n if chunk is None else max(1, min(chunk, n))
     chunk = devices_mod.padded_size(chunk, mesh.size)  # every device gets chunk / size runs
     fn = _sharded_run(explorer.run, mesh)
     outs = []
     for start in range(0, n, chunk):
         sl = slice(start, start + chunk)
-        k, r, t, eps = keys[sl], regions[sl], tests[sl], epsilons[sl]
+        k, r, t, eps, rows = (keys[sl], regions[sl], tests[sl], epsilons[sl],
+                              test_rows[sl])
         m = k.shape[0]
         # keep one shape, one compile: pad the chunk by repeating its first run
-        k, r, t, eps = devices_mod.pad_batch((k, r, t, eps), chunk)
-        outs.append(devices_mod.unpad(fn(k, inputs, targets, r, t, eps), m))
+        k, r, t, eps, rows = devices_mod.pad_batch((k, r, t, eps, rows), chunk)
+        outs.append(devices_mod.unpad(fn(k, inputs, targets, r, t, eps, rows), m))
     out = outs[0] if len(outs) == 1 else jax.tree.map(lambda *a: jnp.concatenate(a), *outs)
     return devices_mod.gather_to_host(out)
 
@@ -206,4 +247,4 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
 @functools.lru_cache(maxsize=16)
 def _sharded_run(run, mesh):
     """jit(shard_map(vmap(run))) per (explorer, mesh): repeated run_many calls reuse the compile."""
-    return devices_mod.jit_sharded_vmap(run, mesh, in_axes=(0, None, None, 0, 0, 0))
+    return devices_mod.jit_sharded_vmap(run, mesh, in_axes=(0, None, None, 0, 0, 0, 0))

@@ -10,7 +10,14 @@ import pytest
 from im import learning_progress as lp
 from im import local_models
 from im.config import ExplorationConfig
-from im.exploration import make_explorer, model_io, region_test_counts, run_many, weighted_mse
+from im.exploration import (
+    evaluation_rows,
+    make_explorer,
+    model_io,
+    region_test_counts,
+    run_many,
+    weighted_mse,
+)
 
 IN, OUT, N = 13, 5, 1200
 CFG = ExplorationConfig(steps=12, hidden=32, initial_samples=16, k=8, theta=3, n_regions=4,
@@ -171,6 +178,20 @@ def test_epsilon_as_run_input_equals_epsilon_in_config(run, pool):
     with pytest.raises(ValueError, match="epsilons must have shape"):
         run_many(make_explorer(CFG, IN, OUT), keys, x, y, jnp.stack([region, region]),
                  jnp.stack([test, test]), epsilons=jnp.array([0.3]))
+
+
+def test_evaluating_gathered_test_rows_equals_the_masked_pool(run, pool):
+    x, y, region, test = pool
+    rows = evaluation_rows(np.asarray(test)[None], multiple=64)[0]
+    assert len(rows) % 64 == 0 and (rows >= 0).sum() == int(test.sum())
+    assert np.all(np.asarray(test)[rows[rows >= 0]]) and np.all(rows[(rows >= 0).sum():] == -1)
+    key = jax.random.key(12)
+    masked = run(key, *pool)
+    gathered = run(key, *pool, None, jnp.asarray(rows))
+    np.testing.assert_array_equal(np.asarray(masked[1].region), np.asarray(gathered[1].region))
+    np.testing.assert_allclose(np.asarray(masked[1].mse), np.asarray(gathered[1].mse),
+                               rtol=1e-5)
+    np.testing.assert_allclose(float(masked[2]), float(gathered[2]), rtol=1e-5)
 
 
 def test_exhausted_region_is_handled(pool):

@@ -100,7 +100,8 @@ def worker(n_devices: int, out: str):
         mesh = devices.runs_mesh()
         k, r, t = devices.pad_batch((keys, regions, tests), 8)
         eps = jnp.full((8,), explorer.cfg.epsilon)
-        raw = exploration._sharded_run(explorer.run, mesh)(k, x, y, r, t, eps)
+        rows = jnp.asarray(exploration.evaluation_rows(t))
+        raw = exploration._sharded_run(explorer.run, mesh)(k, x, y, r, t, eps, rows)
         mse = raw[1].mse
         assert mse.sharding.spec == PartitionSpec("runs") and len(mse.sharding.device_set) == 4
         assert [s.data.shape[0] for s in mse.addressable_shards] == [2, 2, 2, 2]
