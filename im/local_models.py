@@ -89,12 +89,12 @@ def make_local_models(cfg: ExplorationConfig, in_dim: int, out_dim: int):
             order = jnp.argsort(jnp.where(pos < count_r,
                                           jax.random.uniform(jax.random.fold_in(key, e), (cap,)),
                                           2.0))
+            # padded once per epoch, so that the last (partial) minibatch's slice stays in range
+            padded = jnp.concatenate([order, jnp.full((batch,), cap, order.dtype)])
 
             def minibatch(b, carry):
                 p, o = carry
-                slots = jax.lax.dynamic_slice_in_dim(
-                    jnp.concatenate([order, jnp.full((batch,), cap, order.dtype)]), b * batch,
-                    batch)
+                slots = jax.lax.dynamic_slice_in_dim(padded, b * batch, batch)
                 w = (slots < count_r).astype(x_all.dtype)
                 rows = buffer_r[jnp.minimum(slots, cap - 1)]
                 g = grad(p, x_all[rows], y_all[rows], w)
