@@ -15,15 +15,15 @@ left() { echo $(( BUDGET - ($(date +%s) - T0) )); }
 stamp() { echo "$1 rc=$2 t=$(( $(date +%s) - T0 ))s"; }
 cd "$(dirname "$0")/.."
 { nvidia-smi -L; nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; } > $OUT/scan.log
-timeout 120 python3 benchmarks/exploration_scan.py --runs 200 --steps 400 --reference-runs 1 \
+timeout $(( $(left) < 120 ? $(left) : 120 )) python3 benchmarks/exploration_scan.py --runs 200 --steps 400 --reference-runs 1 \
    --out $OUT/scan.json >> $OUT/scan.log 2>&1; stamp scan $? | tee -a $OUT/scan.log
 mkdir -p ../results/gpu
-timeout 170 python3 benchmarks/sim_throughput.py --out $OUT/sim.json --c-interactions 512 \
+timeout $(( $(left) - 10 < 170 ? $(left) - 10 : 170 )) python3 benchmarks/sim_throughput.py --out $OUT/sim.json --c-interactions 512 \
    --dataset-out ../results/gpu/paper.npz > $OUT/sim.log 2>&1; stamp sim $? | tee -a $OUT/sim.log
-timeout 60 python3 benchmarks/encoder_training.py --cae-steps 20 \
+[ $(left) -gt 40 ] && timeout 60 python3 benchmarks/encoder_training.py --cae-steps 20 \
    --out $OUT/enc.json > $OUT/enc.log 2>&1; stamp enc $? | tee -a $OUT/enc.log
 DS=../results/gpu/paper.npz; [ -f $DS ] || DS=../results/paper_cpu/dataset.npz
-timeout $(( $(left) - 15 )) python3 -m experiments.sweep --preset paper --only main \
+[ $(left) -gt 40 ] && timeout $(( $(left) - 15 )) python3 -m experiments.sweep --preset paper --only main \
    --out ../results/gpu/sweep --dataset $DS --until explore --no-progress > $OUT/sweep.log 2>&1
 stamp sweep $? | tee -a $OUT/sweep.log
 cd .. && tar czf - results/gpu | split -b 15M - $OUT/gpu.tgz.part-; ls -la $OUT
