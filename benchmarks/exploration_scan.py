@@ -34,15 +34,20 @@ from im.exploration import (  # noqa: E402
 )
 
 
-def estimated_flops(cfg, rec, pool):
-    """FLOPs of the work done: 6 P per sample per minibatch update (forward + backward), 2 P per
-    test row per evaluation (the updated region's model on all test rows), with P the
-    multiply-adds of one model. Counts come from the recorded region choices."""
+def estimated_work(cfg, rec, pool):
+    """(FLOPs, sequential minibatch updates) of the work done.
+
+    FLOPs: 6 P per sample per minibatch update (forward + backward), 2 P per test row per
+    evaluation (the updated region's model on all test rows), with P the multiply-adds of one
+    model. Sequential updates: under vmap each step's minibatch loop runs as long as its
+    longest run, so the scan performs sum over steps of max over runs of the updates; SGD's
+    updates depend on each other, so this count bounds the run time from below on any device.
+    Counts come from the recorded region choices."""
     p = 13 * cfg.hidden + cfg.hidden * 5
     region = np.asarray(rec.region)  # [runs, steps]
     runs, steps = region.shape
     picks = np.zeros((runs, cfg.n_regions), np.int64)
-    updates = 0
+    updates = sequential = 0
     for t in range(steps):
         picks[np.arange(runs), region[:, t]] += 1
         count = cfg.initial_samples + cfg.k * picks[np.arange(runs), region[:, t]]
@@ -50,8 +55,9 @@ def estimated_flops(cfg, rec, pool):
         if cfg.max_batches_per_epoch is not None:
             batches = np.minimum(batches, cfg.max_batches_per_epoch)
         updates += int(batches.sum()) * cfg.epochs
+        sequential += int(batches.max()) * cfg.epochs
     n_rows = int(np.asarray(pool[3]).sum())  # test rows evaluated
-    return 6.0 * p * cfg.batch_size * updates + 2.0 * p * n_rows * runs * steps
+    return 6.0 * p * cfg.batch_size * updates + 2.0 * p * n_rows * runs * steps, sequential
 
 
 def synthetic_pool(n, n_regions, seed=0):
@@ -90,7 +96,7 @@ def main(argv=None):
     _, rec, initial = jax.block_until_ready(compiled(keys, *pool))
     run_s = time.perf_counter() - t0
     scan_peak = peak_device_bytes()
-    flops = estimated_flops(cfg, rec, pool)
+    flops, sequential = estimated_work(cfg, rec, pool)
     # the reference evaluates the same test rows
     ev = eval_set(*pool, rows)
     init = jax.jit(lambda k, *a: explorer.init(k, *a, None, ev))
@@ -112,7 +118,9 @@ def main(argv=None):
               "compile_s": compile_s, "run_s": run_s, "per_run_s": run_s / args.runs,
               "reference_per_run_s": ref_per_run,
               "speedup_per_run": ref_per_run / per_run if ref_per_run else None,
-              "estimated_flop": flops, "achieved_tflops": flops / run_s / 1e12,
+              "estimated_flop": flops, "sequential_updates": sequential,
+              "us_per_sequential_update": run_s / max(sequential, 1) * 1e6,
+              "achieved_tflops": flops / run_s / 1e12,
               "peak_tflops": args.peak_tflops, "scan_peak_device_bytes": scan_peak,
               "initial_mse": float(jnp.mean(initial)),
               "final_mse": float(jnp.mean(rec.mse[:, -1]))}
@@ -120,7 +128,8 @@ def main(argv=None):
           f"(compile {compile_s:.1f} s, {per_run:.4f} s per run); "
           + (f"sequential reference {ref_per_run:.2f} s per run: "
              f"x{report['speedup_per_run']:.1f}; " if ref_per_run else "")
-          + f"~{report['achieved_tflops']:.3f} TFLOP/s achieved"
+          + f"~{report['achieved_tflops']:.3f} TFLOP/s achieved; {sequential} sequential "
+          f"minibatch updates, {report['us_per_sequential_update']:.1f} us each"
           + (f"; peak device memory {scan_peak / 2**30:.2f} GiB" if scan_peak else ""))
     write_json(report, args.out)
 
