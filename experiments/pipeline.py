@@ -73,6 +73,22 @@ def region_labels(keys: RunKeys, run_ids, method: str, pool: Pool,
                                          pool.actions, pool.outcomes, cfgs)
 
 
+class ExplorePart(NamedTuple):
+    """One variant's share of a batched exploration call: its config, {method: labels [R, N]},
+    test masks [R, N] and the key stream its runs draw from."""
+
+    cfg: ExplorationConfig
+    labels: dict
+    tests: np.ndarray
+    stream: str
+
+
+def program_config(cfg: ExplorationConfig) -> ExplorationConfig:
+    """The part of a config that shapes the compiled program: all of it but epsilon, which is
+    a run input. Variants with equal program configs can run in one batch."""
+    return dataclasses.replace(cfg, epsilon=ExplorationConfig.epsilon)
+
+
 def explore_methods(cfg: ExplorationConfig, pool: Pool, labels: dict, tests: np.ndarray,
                     keys: RunKeys, stream: str, chunk: int | None = None,
                     checkpoint: str | None = None, log=None) -> dict:
@@ -86,35 +102,66 @@ def explore_methods(cfg: ExplorationConfig, pool: Pool, labels: dict, tests: np.
     labels: {method: [R, N]}; tests [R, N]. Returns {method: {"mse" [R, T], "initial_mse" [R],
     "region" [R, T], "lp" [R, T, K], "error" [R, T, K], "n_used" [R, T]}} as numpy.
     """
-    methods = list(labels)
-    n_runs = tests.shape[0]
-    explorable = (~np.asarray(tests)).sum(axis=1)
+    return explore_parts([ExplorePart(cfg, labels, tests, stream)], pool, keys, chunk,
+                         checkpoint, log)[0]
+
+
+def _check_part(part: ExplorePart) -> None:
+    cfg, tests = part.cfg, np.asarray(part.tests)
+    explorable = (~tests).sum(axis=1)
     if cfg.k > explorable.min():
         r = int(np.argmin(explorable))
         raise ValueError(f"k = {cfg.k} interactions per step is larger than run {r}'s whole "
                          f"explorable pool ({int(explorable[r])} interactions)")
-    for m, lab in labels.items():
+    for m, lab in part.labels.items():
         if np.asarray(lab).shape != tests.shape:
             raise ValueError(f"{m}: labels have shape {np.asarray(lab).shape}, the test masks "
                              f"{tests.shape}")
         if np.asarray(lab).min() < 0 or np.asarray(lab).max() >= cfg.n_regions:
             raise ValueError(f"{m}: region labels outside [0, {cfg.n_regions})")
-    inputs, targets = model_io(cfg, *pool.scaled)
-    # epsilon is a run input: variants that differ only in it share one compiled program
-    explorer = _explorer(dataclasses.replace(cfg, epsilon=ExplorationConfig.epsilon),
-                         inputs.shape[1], targets.shape[1])
-    run_keys = jnp.concatenate([keys.keys(f"{stream}/{m}", np.arange(n_runs)) for m in methods])
-    all_labels = np.concatenate([labels[m] for m in methods]).astype(np.int32)
-    all_tests = np.tile(tests, (len(methods), 1))
+
+
+def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
+                  chunk: int | None = None, checkpoint: str | None = None,
+                  log=None) -> list[dict]:
+    """Several variants' explorations as one batch of runs (one program, as few device calls
+    as the chunk size allows). The exploration is a chain of small dependent updates, so a
+    device that the runs do not saturate (a GPU with the paper's small models) takes little
+    more time for a larger batch: batching the epsilon variants saves whole calls. (Expected,
+    not yet measured on a GPU.) Every part must have the same
+    `program_config`. Returns one `explore_methods` result per part, in order; each run's
+    numbers depend on its own inputs alone, not on what it was batched with (up to float32
+    rounding, which may differ between batch shapes)."""
+    if not parts:
+        return []
+    program = program_config(parts[0].cfg)
+    for part in parts:
+        if program_config(part.cfg) != program:
+            raise ValueError("explore_parts: the parts' configs differ in more than epsilon")
+        _check_part(part)
+    inputs, targets = model_io(program, *pool.scaled)
+    explorer = _explorer(program, inputs.shape[1], targets.shape[1])
+    run_keys, all_labels, all_tests, epsilons, spans = [], [], [], [], []
+    for part in parts:
+        n_runs = np.asarray(part.tests).shape[0]
+        for m in part.labels:
+            run_keys.append(keys.keys(f"{part.stream}/{m}", np.arange(n_runs)))
+            all_labels.append(np.asarray(part.labels[m]))
+            all_tests.append(np.asarray(part.tests))
+            epsilons.append(np.full(n_runs, part.cfg.epsilon, np.float32))
+        spans.append((list(part.labels), n_runs))
+    run_keys = jnp.concatenate(run_keys)
+    all_labels = np.concatenate(all_labels).astype(np.int32)
+    all_tests, epsilons = np.concatenate(all_tests), np.concatenate(epsilons)
     total = len(all_labels)
     chunk = total if chunk is None else max(1, min(chunk, total))
     inputs, targets = jnp.asarray(inputs), jnp.asarray(targets)
-    parts, start = [], 0
+    chunks, start = [], 0
     while start < total:
         found = _find_chunk(checkpoint, start)
         if found:
             path, stop = found
-            part, _ = checkpoint_mod.restore(path)
+            piece, _ = checkpoint_mod.restore(path)
         else:
             stop = min(start + chunk, total)
             rows = np.arange(start, start + chunk) % total  # the last chunk is padded: one shape
@@ -122,7 +169,7 @@ def explore_methods(cfg: ExplorationConfig, pool: Pool, labels: dict, tests: np.
                 _, rec, initial = run_many(explorer, run_keys[rows], inputs, targets,
                                            jnp.asarray(all_labels[rows]),
                                            jnp.asarray(all_tests[rows]),
-                                           epsilons=jnp.full((len(rows),), cfg.epsilon))
+                                           epsilons=jnp.asarray(epsilons[rows]))
             except Exception as e:  # noqa: BLE001  (XLA raises its own runtime error type)
                 if not _out_of_memory(e) or chunk == 1:
                     raise
@@ -131,16 +178,22 @@ def explore_methods(cfg: ExplorationConfig, pool: Pool, labels: dict, tests: np.
                     log(f"out of device memory with {len(rows)} runs per call; retrying with "
                         f"{chunk}")
                 continue
-            part = {f: np.asarray(getattr(rec, f))[:stop - start] for f in RECORD_FIELDS}
-            part["initial_mse"] = np.asarray(initial)[:stop - start]
+            piece = {f: np.asarray(getattr(rec, f))[:stop - start] for f in RECORD_FIELDS}
+            piece["initial_mse"] = np.asarray(initial)[:stop - start]
             if checkpoint:  # orbax writes to a temporary directory and renames it when complete
                 checkpoint_mod.save(os.path.join(checkpoint, f"runs-{start:06d}-{stop:06d}"),
-                                    part, {"rows": [start, stop]}, overwrite=True)
-        parts.append(part)
+                                    piece, {"rows": [start, stop]}, overwrite=True)
+        chunks.append(piece)
         start = stop
-    rec = {f: np.concatenate([np.asarray(p[f]) for p in parts]) for f in parts[0]}
-    return {m: {f: v[i * n_runs:(i + 1) * n_runs] for f, v in rec.items()}
-            for i, m in enumerate(methods)}
+    rec = {f: np.concatenate([np.asarray(c[f]) for c in chunks]) for f in chunks[0]}
+    out, row = [], 0
+    for methods, n_runs in spans:
+        res = {}
+        for m in methods:
+            res[m] = {f: v[row:row + n_runs] for f, v in rec.items()}
+            row += n_runs
+        out.append(res)
+    return out
 
 
 def _out_of_memory(e: Exception) -> bool:

@@ -188,41 +188,56 @@ class Sweep:
                                    self.preset.test_fraction, self.preset.matmul_precision)
 
     def explore(self, experiment: cfg_mod.Experiment) -> dict:
-        """{variant name: {method: arrays}} of one experiment, computed or reused."""
+        """{variant name: {method: arrays}} of one experiment, computed or reused.
+
+        Pending variants whose configs differ only in epsilon (`pipeline.program_config`) run
+        as one batch; each variant's results are still written and recorded on their own."""
         from experiments import pipeline
 
-        out = {}
-        for v in self._bar(experiment.variants, f"explore {experiment.name}"):
+        out, groups = {}, {}
+        for v in experiment.variants:
             name = f"experiments/{experiment.name}/{v.name}"
-            key = self.variant_key(v)
-            path = self.dir.path(f"{name}.npz")
-            if self.dir.done(name, key):
+            if self.dir.done(name, self.variant_key(v)):
                 with self._timed("explore", reused=True):
-                    out[v.name] = unflatten(read_npz(path))
-                continue
-            labels = {m: self.regions(v.regions, m, v.n_runs) for m in v.methods}
+                    out[v.name] = unflatten(read_npz(self.dir.path(f"{name}.npz")))
+            else:
+                groups.setdefault(pipeline.program_config(v.explore), []).append(v)
+        for group in self._bar(list(groups.values()), f"explore {experiment.name}"):
+            keys = [self.variant_key(v) for v in group]
+            parts = [pipeline.ExplorePart(
+                v.explore, {m: self.regions(v.regions, m, v.n_runs) for m in v.methods},
+                self.tests(v.n_runs), f"explore/{experiment.name}/{v.name}") for v in group]
             t0 = time.perf_counter()
             with self._timed("explore"):
-                chunks = self.dir.path(f"{name}.chunks-{key}")
-                res = pipeline.explore_methods(v.explore, self.pool(), labels,
-                                               self.tests(v.n_runs),
-                                               pipeline.RunKeys(self.preset.seed),
-                                               f"explore/{experiment.name}/{v.name}",
-                                               self.preset.chunk, checkpoint=chunks,
-                                               log=self.log)
-                diverged = check_finite(res, experiment.name, v.name, self.preset.seed,
-                                        self.log)
-                self.dir.forget(name)
-                write_npz(path, flatten(res))
-            self.dir.finish(name, key, [f"{name}.npz"], time.perf_counter() - t0,
-                            diverged=diverged)
-            shutil.rmtree(chunks, ignore_errors=True)  # the variant's file holds it all now
-            out[v.name] = res
-            finals = ", ".join(f"{pipeline.PAPER_NAMES[m]} {np.nanmean(r['mse'][:, -1]):.5f}"
-                               for m, r in res.items())
-            self.log(f"explore {experiment.name}/{v.name}: {finals} "
-                     f"({time.perf_counter() - t0:.1f} s)")
-        return out
+                group_key = cfg_mod.config_hash(keys)
+                chunks = self.dir.path(f"experiments/{experiment.name}/"
+                                       f"{group[0].name}.chunks-{group_key}")
+                results = pipeline.explore_parts(parts, self.pool(),
+                                                 pipeline.RunKeys(self.preset.seed),
+                                                 self.preset.chunk, checkpoint=chunks,
+                                                 log=self.log)
+                seconds = (time.perf_counter() - t0) / len(group)  # shared evenly
+                for v, key, res in zip(group, keys, results, strict=True):
+                    name = f"experiments/{experiment.name}/{v.name}"
+                    diverged = check_finite(res, experiment.name, v.name, self.preset.seed,
+                                            self.log)
+                    self.dir.forget(name)
+                    write_npz(self.dir.path(f"{name}.npz"), flatten(res))
+                    self.dir.finish(name, key, [f"{name}.npz"], seconds, diverged=diverged,
+                                    batched_with=[u.name for u in group if u is not v])
+                    out[v.name] = res
+            shutil.rmtree(chunks, ignore_errors=True)  # the variants' files hold it all now
+            took = f"{time.perf_counter() - t0:.1f} s"
+            for v in group:
+                finals = ", ".join(f"{pipeline.PAPER_NAMES[m]} "
+                                   f"{np.nanmean(r['mse'][:, -1]):.5f}"
+                                   for m, r in out[v.name].items())
+                self.log(f"explore {experiment.name}/{v.name}: {finals}"
+                         + ("" if len(group) > 1 else f" ({took})"))
+            if len(group) > 1:
+                self.log(f"explore {experiment.name}: {', '.join(v.name for v in group)} "
+                         f"in one batch ({took})")
+        return {v.name: out[v.name] for v in experiment.variants}
 
     def statistics(self, experiment: cfg_mod.Experiment, results: dict) -> dict:
         from experiments import analysis

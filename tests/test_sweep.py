@@ -257,3 +257,32 @@ def test_out_of_memory_halves_the_chunk(tiny_sweep, monkeypatch):
     assert sizes == [2, 1, 1] and "retrying with 1" in lines[0]
     np.testing.assert_allclose(got["random"]["mse"], whole["random"]["mse"], rtol=1e-5)
     np.testing.assert_array_equal(got["random"]["region"], whole["random"]["region"])
+
+
+def test_variants_differing_in_epsilon_run_as_one_batch(tiny_sweep):
+    """explore_parts batches variants of one program (configs equal but for epsilon): each
+    part's results equal its own explore_methods call; other configs are refused."""
+    from experiments import pipeline
+
+    ref, _ = tiny_sweep
+    preset = configs.get_preset("tiny")
+    sw = sweep_mod.Sweep(preset, str(ref), progress=False, log=None)
+    keys = pipeline.RunKeys(0)
+    greedy = dataclasses.replace(preset.explore, epsilon=0.0)
+    uniform = dataclasses.replace(preset.explore, epsilon=1.0)
+    parts = [pipeline.ExplorePart(greedy, {"latent": sw.regions(preset.regions, "latent", 2)},
+                                  sw.tests(2), "a"),
+             pipeline.ExplorePart(uniform, {m: sw.regions(preset.regions, m, 1)
+                                            for m in ("random", "object")}, sw.tests(1), "b")]
+    batched = pipeline.explore_parts(parts, sw.pool(), keys)
+    assert [list(r) for r in batched] == [["latent"], ["random", "object"]]
+    for part, got in zip(parts, batched, strict=True):
+        alone = pipeline.explore_methods(part.cfg, sw.pool(), part.labels, part.tests, keys,
+                                         part.stream)
+        for m in part.labels:
+            np.testing.assert_array_equal(got[m]["region"], alone[m]["region"])
+            np.testing.assert_allclose(got[m]["mse"], alone[m]["mse"], rtol=1e-5)
+            assert got[m]["mse"].shape == (part.tests.shape[0], preset.explore.steps)
+    other = dataclasses.replace(preset.explore, k=preset.explore.k + 1)
+    with pytest.raises(ValueError, match="differ in more than epsilon"):
+        pipeline.explore_parts([parts[0], parts[1]._replace(cfg=other)], sw.pool(), keys)
