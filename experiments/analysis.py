@@ -362,12 +362,15 @@ def report(sweep, stats: dict) -> dict:
         if name == "main":
             lines += _main_extras(s)
     lines += ["", "## Stage times", "", "Where and how long each output was computed (from "
-              "the stage records; a resumed sweep keeps the original times):", "",
+              "the stage records; a resumed sweep keeps the original times; variants run as one "
+              "batch share its time evenly):", "",
               "| output | seconds | device | finished |", "|---|---:|---|---|"]
     records = stage_records(sweep.dir.root)
     for name, r in records.items():
-        lines.append(f"| {name} | {r.get('seconds', float('nan')):.1f} | {r.get('device', '?')} "
-                     f"| {r.get('finished', '?')} |")
+        shared = (f" (one batch with {', '.join(r['batched_with'])})"
+                  if r.get("batched_with") else "")
+        lines.append(f"| {name}{shared} | {r.get('seconds', float('nan')):.1f} | "
+                     f"{r.get('device', '?')} | {r.get('finished', '?')} |")
     by_stage: dict = {}
     for name, r in records.items():
         stage = name.split("/")[0].split("-")[0]
