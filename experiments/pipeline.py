@@ -30,6 +30,7 @@ from latent.triplet import apply_scaler, fit_scaler
 METHOD_ORDER = tuple(region_mod.METHODS)  # latent, object, action, outcome, random
 PAPER_NAMES = {k: m.name for k, m in region_mod.METHODS.items()}
 RECORD_FIELDS = ("mse", "region", "lp", "error", "n_used")
+PER_REGION = ("lp", "error")  # record fields with a trailing region axis
 
 
 class Pool(NamedTuple):
@@ -84,9 +85,11 @@ class ExplorePart(NamedTuple):
 
 
 def program_config(cfg: ExplorationConfig) -> ExplorationConfig:
-    """The part of a config that shapes the compiled program: all of it but epsilon, which is
-    a run input. Variants with equal program configs can run in one batch."""
-    return dataclasses.replace(cfg, epsilon=ExplorationConfig.epsilon)
+    """What must agree for variants to share one compiled program and batch: all of the config
+    but epsilon (a run input) and n_regions (a batch runs with the largest count, the other
+    runs padded with empty regions that are never available, which changes none of their
+    draws: `im.exploration`). Both are set to fixed values here."""
+    return dataclasses.replace(cfg, epsilon=ExplorationConfig.epsilon, n_regions=1)
 
 
 def explore_methods(cfg: ExplorationConfig, pool: Pool, labels: dict, tests: np.ndarray,
@@ -127,8 +130,8 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
     """Several variants' explorations as one batch of runs (one program, as few device calls
     as the chunk size allows). The exploration is a chain of small dependent updates, so a
     device that the runs do not saturate (a GPU with the paper's small models) takes little
-    more time for a larger batch: batching the epsilon variants saves whole calls. (Expected,
-    not yet measured on a GPU.) Every part must have the same
+    more time for a larger batch: batching the epsilon or region-count variants saves whole
+    calls and compiles. (Expected, not yet measured on a GPU.) Every part must have the same
     `program_config`. Returns one `explore_methods` result per part, in order; each run's
     numbers depend on its own inputs alone, not on what it was batched with (up to float32
     rounding, which may differ between batch shapes)."""
@@ -137,8 +140,11 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
     program = program_config(parts[0].cfg)
     for part in parts:
         if program_config(part.cfg) != program:
-            raise ValueError("explore_parts: the parts' configs differ in more than epsilon")
+            raise ValueError("explore_parts: the parts' configs differ in more than epsilon "
+                             "and n_regions")
         _check_part(part)
+    n_regions = max(part.cfg.n_regions for part in parts)
+    program = dataclasses.replace(program, n_regions=n_regions)
     inputs, targets = model_io(program, *pool.scaled)
     explorer = _explorer(program, inputs.shape[1], targets.shape[1])
     run_keys, all_labels, all_tests, epsilons, spans = [], [], [], [], []
@@ -149,7 +155,7 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
             all_labels.append(np.asarray(part.labels[m]))
             all_tests.append(np.asarray(part.tests))
             epsilons.append(np.full(n_runs, part.cfg.epsilon, np.float32))
-        spans.append((list(part.labels), n_runs))
+        spans.append((list(part.labels), n_runs, part.cfg.n_regions))
     run_keys = jnp.concatenate(run_keys)
     all_labels = np.concatenate(all_labels).astype(np.int32)
     all_tests, epsilons = np.concatenate(all_tests), np.concatenate(epsilons)
@@ -187,10 +193,12 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
         start = stop
     rec = {f: np.concatenate([np.asarray(c[f]) for c in chunks]) for f in chunks[0]}
     out, row = [], 0
-    for methods, n_runs in spans:
+    for methods, n_runs, k in spans:
         res = {}
         for m in methods:
-            res[m] = {f: v[row:row + n_runs] for f, v in rec.items()}
+            # per-region records back to the part's own regions (padding dropped)
+            res[m] = {f: v[row:row + n_runs, ..., :k] if f in PER_REGION else v[row:row + n_runs]
+                      for f, v in rec.items()}
             row += n_runs
         out.append(res)
     return out

@@ -190,8 +190,9 @@ class Sweep:
     def explore(self, experiment: cfg_mod.Experiment) -> dict:
         """{variant name: {method: arrays}} of one experiment, computed or reused.
 
-        Pending variants whose configs differ only in epsilon (`pipeline.program_config`) run
-        as one batch; each variant's results are still written and recorded on their own."""
+        Pending variants whose configs differ only in epsilon and n_regions
+        (`pipeline.program_config`) run as one batch; each variant's results are still written
+        and recorded on their own."""
         from experiments import pipeline
 
         out, groups = {}, {}

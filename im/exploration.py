@@ -131,7 +131,10 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
     def init(key, inputs, targets, region, test, epsilon=None, evaluation=None):
         ev = eval_set(inputs, targets, region, test) if evaluation is None else evaluation
         epsilon = jnp.asarray(cfg.epsilon if epsilon is None else epsilon, inputs.dtype)
-        key, k_models = jax.random.split(key)
+        # every region's draws come from fold_in(., r), so regions 0..k-1 of a run padded with
+        # empty regions (a k-region run in a program for more) draw exactly what they would
+        # unpadded
+        key, k_models, k_regions = jax.random.split(key, 3)
         params, opt_state = init_models(k_models)
         buffer = jnp.full((n_regions, cap), 0, jnp.int32)
         count = jnp.zeros((n_regions,), jnp.int32)
@@ -139,7 +142,7 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         explorable = ~test
         sse = jnp.zeros((n_regions,), inputs.dtype)
         for r in range(n_regions):  # static: n_regions is small
-            key, k_sample, k_train = jax.random.split(key, 3)
+            k_sample, k_train = jax.random.split(jax.random.fold_in(k_regions, r))
             rows, valid = sample(k_sample, explorable & (region == r), cfg.initial_samples)
             n = jnp.sum(valid).astype(jnp.int32)
             buffer = buffer.at[r, : cfg.initial_samples].set(jnp.where(valid, rows, 0))

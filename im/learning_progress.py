@@ -39,8 +39,12 @@ def select_region(key, lp, available, epsilon):
     the uniform draw are broken by `key`. Regions not `available` (exhausted) are never chosen,
     unless none is available, in which case region 0 is returned (the caller skips the step)."""
     k_explore, k_uniform, k_tie = jax.random.split(key, 3)
-    noise = jax.random.uniform(k_tie, lp.shape)
-    uniform_pick = jnp.argmax(jnp.where(available, jax.random.uniform(k_uniform, lp.shape), -1.0))
+    # one draw per region from fold_in(., r): the choice among regions 0..k-1 is the same when
+    # the program holds more (empty, never available) regions
+    per_region = jnp.arange(lp.shape[0])
+    noise = jax.vmap(lambda r: jax.random.uniform(jax.random.fold_in(k_tie, r)))(per_region)
+    scores = jax.vmap(lambda r: jax.random.uniform(jax.random.fold_in(k_uniform, r)))(per_region)
+    uniform_pick = jnp.argmax(jnp.where(available, scores, -1.0))
     best = jnp.max(jnp.where(available, lp, -jnp.inf))
     greedy_pick = jnp.argmax(jnp.where(available & (lp == best), noise, -1.0))
     explore = jax.random.uniform(k_explore) < epsilon

@@ -61,7 +61,9 @@ def make_local_models(cfg: ExplorationConfig, in_dim: int, out_dim: int):
     batch = cfg.batch_size
 
     def init(key):
-        keys = jax.random.split(key, cfg.n_regions)
+        # fold_in per region: region r's initial weights do not depend on how many regions
+        # the program holds
+        keys = jax.vmap(lambda r: jax.random.fold_in(key, r))(jnp.arange(cfg.n_regions))
         params = jax.vmap(lambda k: module.init(k, jnp.zeros((in_dim,))))(keys)
         return params, jax.vmap(tx.init)(params)
 

@@ -194,17 +194,38 @@ def test_evaluating_gathered_test_rows_equals_the_masked_pool(run, pool):
     np.testing.assert_allclose(float(masked[2]), float(gathered[2]), rtol=1e-5)
 
 
+def test_padding_with_empty_regions_changes_nothing(run, pool):
+    """A 4-region run in a 6-region program (regions 4 and 5 empty, never available) draws and
+    learns exactly as in the 4-region program, so region counts can share one batch."""
+    key = jax.random.key(13)
+    small = run(key, *pool)
+    padded_explorer = make_explorer(dataclasses.replace(CFG, n_regions=6), IN, OUT)
+    big = jax.jit(padded_explorer.run)(key, *pool)
+    np.testing.assert_array_equal(np.asarray(small[1].region), np.asarray(big[1].region))
+    np.testing.assert_allclose(np.asarray(small[1].mse), np.asarray(big[1].mse), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(small[1].lp), np.asarray(big[1].lp)[:, :4],
+                               rtol=1e-4, atol=1e-7)
+    assert np.all(np.asarray(big[1].lp)[:, 4:] == 0) and np.all(np.asarray(big[0].count)[4:] == 0)
+
+
 def test_exhausted_region_is_handled(pool):
     """A region with fewer rows than it is asked for runs out; the run carries on."""
     x, y, region, test = pool
     small = jnp.where(jnp.arange(N) < 30, 3, jnp.minimum(region, 2))  # region 3: 30 rows
     cfg = dataclasses.replace(CFG, epsilon=1.0)
-    state, rec, _ = jax.jit(make_explorer(cfg, IN, OUT).run)(jax.random.key(0), x, y, small,
-                                                             test)
-    count3 = int(state.count[3])
-    assert count3 == int(jnp.sum((small == 3) & ~test))  # everything it had, and no more
+    explorable = int(jnp.sum((small == 3) & ~test))
+    assert CFG.initial_samples < explorable <= CFG.initial_samples + CFG.k  # one pick empties it
+    run = jax.jit(jax.vmap(make_explorer(cfg, IN, OUT).run, in_axes=(0, None, None, None, None)))
+    state, rec, _ = run(jax.random.split(jax.random.key(0), 4), x, y, small, test)
+    picked = (np.asarray(rec.region) == 3).any(axis=1)
+    assert picked.any()  # the exhausted path is exercised
+    # everything it had once picked, and no more; the initial samples otherwise
+    np.testing.assert_array_equal(np.asarray(state.count[:, 3]),
+                                  np.where(picked, explorable, CFG.initial_samples))
     assert np.isfinite(np.asarray(rec.mse)).all()
     assert np.all(np.asarray(rec.n_new) <= CFG.k)
+    # once empty it is never chosen again
+    assert np.all((np.asarray(rec.region) == 3).sum(axis=1) <= 1)
 
 
 @pytest.mark.parametrize("kwargs", [dict(epsilon=1.5), dict(epsilon=-0.1), dict(theta=0),

@@ -259,9 +259,10 @@ def test_out_of_memory_halves_the_chunk(tiny_sweep, monkeypatch):
     np.testing.assert_array_equal(got["random"]["region"], whole["random"]["region"])
 
 
-def test_variants_differing_in_epsilon_run_as_one_batch(tiny_sweep):
-    """explore_parts batches variants of one program (configs equal but for epsilon): each
-    part's results equal its own explore_methods call; other configs are refused."""
+def test_variants_differing_in_epsilon_and_region_count_run_as_one_batch(tiny_sweep):
+    """explore_parts batches variants of one program (configs equal but for epsilon and
+    n_regions; fewer regions are padded): each part's results equal its own explore_methods
+    call; other configs are refused."""
     from experiments import pipeline
 
     ref, _ = tiny_sweep
@@ -273,9 +274,14 @@ def test_variants_differing_in_epsilon_run_as_one_batch(tiny_sweep):
     parts = [pipeline.ExplorePart(greedy, {"latent": sw.regions(preset.regions, "latent", 2)},
                                   sw.tests(2), "a"),
              pipeline.ExplorePart(uniform, {m: sw.regions(preset.regions, m, 1)
-                                            for m in ("random", "object")}, sw.tests(1), "b")]
+                                            for m in ("random", "object")}, sw.tests(1), "b"),
+             pipeline.ExplorePart(dataclasses.replace(preset.explore, n_regions=2),
+                                  {"latent": np.minimum(sw.regions(preset.regions, "latent", 1),
+                                                        1)}, sw.tests(1), "c")]
+    assert preset.explore.n_regions > 2
     batched = pipeline.explore_parts(parts, sw.pool(), keys)
-    assert [list(r) for r in batched] == [["latent"], ["random", "object"]]
+    assert [list(r) for r in batched] == [["latent"], ["random", "object"], ["latent"]]
+    assert batched[2]["latent"]["lp"].shape == (1, preset.explore.steps, 2)
     for part, got in zip(parts, batched, strict=True):
         alone = pipeline.explore_methods(part.cfg, sw.pool(), part.labels, part.tests, keys,
                                          part.stream)
@@ -284,5 +290,5 @@ def test_variants_differing_in_epsilon_run_as_one_batch(tiny_sweep):
             np.testing.assert_allclose(got[m]["mse"], alone[m]["mse"], rtol=1e-5)
             assert got[m]["mse"].shape == (part.tests.shape[0], preset.explore.steps)
     other = dataclasses.replace(preset.explore, k=preset.explore.k + 1)
-    with pytest.raises(ValueError, match="differ in more than epsilon"):
+    with pytest.raises(ValueError, match="differ in more than epsilon and n_regions"):
         pipeline.explore_parts([parts[0], parts[1]._replace(cfg=other)], sw.pool(), keys)
