@@ -195,16 +195,19 @@ class Sweep:
         and recorded on their own."""
         from experiments import pipeline
 
+        def stage_name(v):
+            return f"experiments/{experiment.name}/{v.name}"
+
         out, groups = {}, {}
         for v in experiment.variants:
-            name = f"experiments/{experiment.name}/{v.name}"
-            if self.dir.done(name, self.variant_key(v)):
+            key = self.variant_key(v)
+            if self.dir.done(stage_name(v), key):
                 with self._timed("explore", reused=True):
-                    out[v.name] = unflatten(read_npz(self.dir.path(f"{name}.npz")))
+                    out[v.name] = unflatten(read_npz(self.dir.path(f"{stage_name(v)}.npz")))
             else:
-                groups.setdefault(pipeline.program_config(v.explore), []).append(v)
-        for group in self._bar(list(groups.values()), f"explore {experiment.name}"):
-            keys = [self.variant_key(v) for v in group]
+                groups.setdefault(pipeline.program_config(v.explore), []).append((v, key))
+        for pending in self._bar(list(groups.values()), f"explore {experiment.name}"):
+            group, keys = [v for v, _ in pending], [key for _, key in pending]
             parts = [pipeline.ExplorePart(
                 v.explore, {m: self.regions(v.regions, m, v.n_runs) for m in v.methods},
                 self.tests(v.n_runs), f"explore/{experiment.name}/{v.name}") for v in group]
@@ -219,7 +222,7 @@ class Sweep:
                                                  log=self.log)
                 seconds = (time.perf_counter() - t0) / len(group)  # shared evenly
                 for v, key, res in zip(group, keys, results, strict=True):
-                    name = f"experiments/{experiment.name}/{v.name}"
+                    name = stage_name(v)
                     diverged = check_finite(res, experiment.name, v.name, self.preset.seed,
                                             self.log)
                     self.dir.forget(name)

@@ -41,10 +41,12 @@ def select_region(key, lp, available, epsilon):
     k_explore, k_uniform, k_tie = jax.random.split(key, 3)
     # one draw per region from fold_in(., r): the choice among regions 0..k-1 is the same when
     # the program holds more (empty, never available) regions
-    per_region = jnp.arange(lp.shape[0])
-    noise = jax.vmap(lambda r: jax.random.uniform(jax.random.fold_in(k_tie, r)))(per_region)
-    scores = jax.vmap(lambda r: jax.random.uniform(jax.random.fold_in(k_uniform, r)))(per_region)
-    uniform_pick = jnp.argmax(jnp.where(available, scores, -1.0))
+    def per_region(k):
+        return jax.vmap(lambda r: jax.random.uniform(jax.random.fold_in(k, r)))(
+            jnp.arange(lp.shape[0]))
+
+    noise = per_region(k_tie)
+    uniform_pick = jnp.argmax(jnp.where(available, per_region(k_uniform), -1.0))
     best = jnp.max(jnp.where(available, lp, -jnp.inf))
     greedy_pick = jnp.argmax(jnp.where(available & (lp == best), noise, -1.0))
     explore = jax.random.uniform(k_explore) < epsilon

@@ -134,6 +134,11 @@ def restore(path: str | os.PathLike, target: Any = None) -> tuple[Any, dict]:
     return restored[_STATE], dict(restored[_METADATA] or {})
 
 
+def _stored_tree(path: str):
+    """The stored state's tree of orbax array metadata (shape, dtype, sharding), arrays unread."""
+    return ocp.StandardCheckpointHandler().metadata(epath.Path(path) / _STATE).tree
+
+
 def _on_this_host(leaf):
     """A ShapeDtypeStruct without sharding gets this process's first device.
 
@@ -148,8 +153,7 @@ def _on_this_host(leaf):
 def _stored_abstract(path: str):
     """The stored tree as restore targets: jax.Array leaves onto this host's first device,
     numpy leaves (saved without sharding) as numpy."""
-    handler = ocp.StandardCheckpointHandler()
-    stored = handler.metadata(epath.Path(path) / _STATE).tree
+    stored = _stored_tree(path)
 
     def leaf(m):
         if getattr(m, "sharding", None) is None:
@@ -164,8 +168,7 @@ def _check_target(path: str, abstract) -> None:
 
     (Orbax would cast a stored array to a target's different dtype without a word.)
     """
-    handler = ocp.StandardCheckpointHandler()
-    stored = ocp.tree.to_flat_dict(handler.metadata(epath.Path(path) / _STATE).tree)
+    stored = ocp.tree.to_flat_dict(_stored_tree(path))
     wanted = ocp.tree.to_flat_dict(abstract)
     if set(stored) != set(wanted):
         missing = sorted("/".join(k) for k in set(wanted) - set(stored))
