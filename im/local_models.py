@@ -30,9 +30,42 @@ class LocalModel(nn.Module):
         return nn.Dense(self.outputs)(h)
 
 
+def adam(learning_rate: float, b1: float = 0.9, b2: float = 0.999,
+         eps: float = 1e-8) -> optax.GradientTransformation:
+    """optax.adam's update (same state, same defaults) with the bias corrections written as
+    products with the reciprocals 1 / (1 - b**t) instead of divisions by (1 - b**t).
+
+    Why: XLA's single-device compile rewrites `x / broadcast(c)` into `x * broadcast(1 / c)`,
+    its multi-device (SPMD) compile does not, so with optax.adam one device and several devices
+    differed in the last bits. Written as products, both compile to the same arithmetic and runs
+    are bit-identical on any device count (tests/test_sharding.py). Equal to optax.adam to
+    float32 rounding (tests/test_im.py).
+    """
+
+    def init(params):
+        zeros = jax.tree.map(jnp.zeros_like, params)
+        return optax.ScaleByAdamState(count=jnp.zeros([], jnp.int32), mu=zeros,
+                                      nu=jax.tree.map(jnp.zeros_like, params))
+
+    def update(grads, state, params=None):
+        del params
+        mu = jax.tree.map(lambda g, m: (1 - b1) * g + b1 * m, grads, state.mu)
+        nu = jax.tree.map(lambda g, v: (1 - b2) * (g * g) + b2 * v, grads, state.nu)
+        count = optax.safe_increment(state.count)
+        inv_c1, inv_c2 = 1 / (1 - b1 ** count), 1 / (1 - b2 ** count)
+        updates = jax.tree.map(
+            lambda m, v: (m * inv_c1.astype(m.dtype))
+            / (jnp.sqrt(v * inv_c2.astype(v.dtype)) + eps) * -learning_rate, mu, nu)
+        return updates, optax.ScaleByAdamState(count=count, mu=mu, nu=nu)
+
+    return optax.GradientTransformation(init, update)
+
+
+OPTIMIZER_FACTORIES = {"adam": adam, "sgd": optax.sgd, "rmsprop": optax.rmsprop}
+
+
 def make_optimizer(cfg: ExplorationConfig) -> optax.GradientTransformation:
-    return {"adam": optax.adam, "sgd": optax.sgd, "rmsprop": optax.rmsprop}[cfg.optimizer](
-        cfg.learning_rate)
+    return OPTIMIZER_FACTORIES[cfg.optimizer](cfg.learning_rate)
 
 
 def take(tree, r):

@@ -255,3 +255,28 @@ def test_model_io_forward_and_inverse():
     assert x.shape == (4, 13) and float(x[0, -1]) == 2.0 and float(y[0, 0]) == 3.0
     x, y = model_io(dataclasses.replace(CFG, model="inverse"), codes, act, out)
     assert x.shape == (4, 13) and float(x[0, -1]) == 3.0 and float(y[0, 0]) == 2.0
+
+
+def test_adam_matches_optax_adam():
+    """The reciprocal-form Adam (bit-identical across device counts) is optax.adam's update."""
+    import optax
+
+    from im.local_models import adam
+
+    rng = np.random.default_rng(3)
+    params = {"w": jnp.asarray(rng.normal(size=(13, 8)), jnp.float32),
+              "b": jnp.zeros(8, jnp.float32)}
+    ours, ref = adam(1e-3), optax.adam(1e-3)
+    s_ours, s_ref = ours.init(params), ref.init(params)
+    p_ours = p_ref = params
+    for i in range(30):
+        g = jax.tree.map(lambda a, i=i: jnp.sin(a * (i + 1)) + 0.1 * a, p_ref)
+        u_ours, s_ours = ours.update(g, s_ours)
+        u_ref, s_ref = ref.update(g, s_ref)
+        p_ours, p_ref = optax.apply_updates(p_ours, u_ours), optax.apply_updates(p_ref, u_ref)
+        for k in params:
+            np.testing.assert_allclose(u_ours[k], u_ref[k], rtol=1e-5, atol=1e-10)
+    assert int(s_ours.count) == 30
+    for k in params:
+        np.testing.assert_allclose(p_ours[k], p_ref[k], rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(s_ours.nu[k], s_ref[0].nu[k], rtol=1e-5, atol=1e-12)

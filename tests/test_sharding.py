@@ -2,12 +2,11 @@
 
 The device count is fixed when jax starts, so the multi-device checks run this file as a script
 in two subprocesses at once (4 host devices, 1 host device), which save their results for the
-tests here to compare. Numerics: a program compiled for several devices goes through XLA's SPMD
-pipeline, whose algebraic simplifier reassociates some float ops differently (for example
-`a / b / c` into `a / (b * c)` in Adam's bias correction) from the single-device compile, so
-4-device and 1-device results agree to float32 rounding, not bit for bit; discrete results
-(region choices, sampled rows, counts) are identical. Between multi-device meshes with the same
-runs per device (2 devices vs 4 devices) results are bit-identical, padding included.
+tests here to compare. Results are bit-identical across device counts, padding included. That
+needed one change: optax.adam divides by the scalar bias correction, which XLA's single-device
+compile rewrites into a product with its reciprocal and its multi-device (SPMD) compile does
+not; `im.local_models.adam` writes the products itself (with optax.adam, 4-device and 1-device
+results agreed only to float32 rounding).
 """
 
 from __future__ import annotations
@@ -144,10 +143,7 @@ def _compare(a, b, prefix):
     assert names and names == sorted(k for k in b if k.startswith(prefix + "["))
     for k in names:
         assert a[k].shape == b[k].shape, k
-        if np.issubdtype(a[k].dtype, np.floating):
-            np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-6, err_msg=k)
-        else:  # region choices, sampled rows, counts, keys: exactly equal
-            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # bit for bit, floats included
 
 
 @pytest.mark.parametrize("n_runs", [6, 3])  # 6: not a multiple of 4; 3: fewer than the devices
@@ -171,7 +167,7 @@ def test_sharded_batch_helper_matches_vmap(results, n):
     for name in ("['index']", "['trace']", "['value']"):
         a, b = four[f"helper{n}{name}"], four[f"plain{n}{name}"]
         assert a.shape[0] == n
-        np.testing.assert_allclose(a, b, rtol=1e-6, err_msg=name)
+        np.testing.assert_array_equal(a, b, err_msg=name)
     np.testing.assert_array_equal(four["helper1['value']"], four["helper1_aot['value']"])
 
 
