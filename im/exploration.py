@@ -220,8 +220,8 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
     The run axis of each chunk is sharded over `devices` (None: all of `jax.devices()`) on a
     1-D mesh with axis "runs"; the pool (inputs, targets) is replicated. A chunk is rounded up to
     a multiple of the device count, padded by repeating its first run, and the padding dropped,
-    so any number of runs works. Results equal one device's to float32 rounding (XLA compiles a
-    multi-device program through other passes; region choices match: tests/test_sharding.py).
+    so any number of runs works. Results are bit-identical to one device's, for any device
+    count (tests/test_sharding.py, default Adam; this rests on `local_models.adam`).
     """
     mesh = devices_mod.runs_mesh(devices)
     n = keys.shape[0]
