@@ -1,7 +1,8 @@
 #!/bin/bash
-# Second GPU call (after gpu_session.sh): the exploration-scan benchmark under XLA command-buffer
-# variants, then the rest of the paper preset (every experiment, resumed from a carried
-# results/gpu folder: dataset, CAE codes, finished experiments) up to the explore stage.
+# Second GPU call (after gpu_session.sh): the rest of the paper preset (every experiment, resumed
+# from a carried results/gpu folder: dataset, CAE codes, finished experiments) up to the explore
+# stage, the simulation benchmark again, then the exploration-scan benchmark under XLA
+# command-buffer variants with what is left.
 # Everything comes back as $OUT/gpu.tgz.part-* (one archive: the device returns few files).
 #   BUDGET=560 bash .gpu_src/benchmarks/gpu_paper_rest.sh   (results/gpu beside the repo copy)
 set -u
@@ -12,17 +13,23 @@ left() { echo $(( BUDGET - ($(date +%s) - T0) )); }
 cd "$(dirname "$0")/.."
 LOG=../results/gpu/logs; mkdir -p $LOG
 { nvidia-smi -L; python3 -c "import jax, jaxlib; print('jax', jax.__version__, jaxlib.__version__)"; } > $LOG/env.log 2>&1
+timeout $(( $(left) - 260 )) python3 -m experiments.sweep --preset paper --out ../results/gpu/sweep \
+  --dataset ../results/gpu/paper.npz --until explore --no-progress > $LOG/sweep.log 2>&1
+echo "sweep rc=$? t=$(( $(date +%s) - T0 ))s" | tee -a $LOG/env.log
+tail -5 $LOG/sweep.log
+# the simulation benchmark again: compile now apart from plan and render in the dataset's times
+timeout $(( $(left) - 70 < 170 ? $(left) - 70 : 170 )) python3 benchmarks/sim_throughput.py \
+  --out $LOG/sim.json --c-interactions 512 --dataset-out ../results/gpu/paper_v2.npz \
+  > $LOG/sim.log 2>&1
+echo "sim rc=$? t=$(( $(date +%s) - T0 ))s" | tee -a $LOG/env.log
 declare -A VARIANTS=(
   [graphs_off]="--xla_gpu_enable_command_buffer="
   [graphs_while]="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 )
-for name in graphs_off graphs_while; do
-  XLA_FLAGS="${VARIANTS[$name]}" timeout 60 python3 benchmarks/exploration_scan.py --runs 200 \
-    --steps 400 --reference-runs 0 --out $LOG/scan_$name.json > $LOG/scan_$name.log 2>&1
+for name in graphs_while graphs_off; do
+  [ $(left) -gt 50 ] && XLA_FLAGS="${VARIANTS[$name]}" timeout $(( $(left) - 20 < 60 ? $(left) - 20 : 60 )) \
+    python3 benchmarks/exploration_scan.py --runs 200 --steps 400 --reference-runs 0 \
+    --out $LOG/scan_$name.json > $LOG/scan_$name.log 2>&1
   echo "scan $name rc=$? t=$(( $(date +%s) - T0 ))s" | tee -a $LOG/env.log
 done
-timeout $(( $(left) - 25 )) python3 -m experiments.sweep --preset paper --out ../results/gpu/sweep \
-  --dataset ../results/gpu/paper.npz --until explore --no-progress > $LOG/sweep.log 2>&1
-echo "sweep rc=$? t=$(( $(date +%s) - T0 ))s" | tee -a $LOG/env.log
-tail -5 $LOG/sweep.log
 cd .. && tar czf - results/gpu | split -b 15M - $OUT/gpu.tgz.part-; ls -la $OUT

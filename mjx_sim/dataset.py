@@ -160,10 +160,12 @@ def object_models(configs: StageConfigs, object_type: str, values: np.ndarray):
 
 
 def render_objects(configs: StageConfigs, object_type: str, values: np.ndarray,
-                   models: list[mujoco.MjModel]) -> np.ndarray:
-    """Depth images [n_values, H, W] of each distinct object at its nominal pose."""
+                   models: list[mujoco.MjModel], timings: dict | None = None) -> np.ndarray:
+    """Depth images [n_values, H, W] of each distinct object at its nominal pose. With
+    `timings`, the renderer's compile time is added to timings["compile"] (compiled ahead of
+    time, so that the caller's render time is rendering alone)."""
     render = jax.jit(camera.make_depth_renderer(models[0], configs.camera))
-    images = []
+    poses = []
     for i, value in enumerate(values):
         m = models[0] if object_type == "cup" else models[i]
         d = mujoco.MjData(m)
@@ -171,8 +173,12 @@ def render_objects(configs: StageConfigs, object_type: str, values: np.ndarray,
         if object_type == "cup":
             d.qpos[qadr + 3:qadr + 7] = np.asarray(rollout.yaw_quat(value))
         mujoco.mj_forward(m, d)
-        images.append(np.asarray(render(d.geom_xpos, d.geom_xmat, m.geom_size)))
-    return np.stack(images).astype(np.float32)
+        poses.append((d.geom_xpos.copy(), d.geom_xmat.copy(), m.geom_size.copy()))
+    t0 = time.perf_counter()
+    render = render.lower(*poses[0]).compile()  # every object of a type has the same shapes
+    if timings is not None:
+        timings["compile"] += time.perf_counter() - t0
+    return np.stack([np.asarray(render(*pose)) for pose in poses]).astype(np.float32)
 
 
 def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset:
@@ -190,6 +196,7 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
     phi_values = np.arange(cfg.n_directions) * (2 * np.pi / cfg.n_directions)
     r_path, phi_path = r_values[t_r], phi_values[t_phi]
     planner = jax.jit(jax.vmap(rollout.make_planner(configs.scene, configs.action)))
+    planners = {}  # batch length -> compiled planner
 
     params = np.zeros(n, np.float32)
     qpos0, qpos1 = np.zeros((n, 7), np.float64), np.zeros((n, 7), np.float64)
@@ -197,7 +204,8 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
     final_qpos = None  # [n, nq], allocated once nq is known
     ik_error = np.zeros(n, np.float32)
     images, image_index = [], np.zeros(n, np.int32)
-    # compile is apart from simulate: MJX engines are compiled ahead of time per batch shape
+    # compile is apart from plan, render and simulate: the planner, the renderers and the MJX
+    # engines are compiled ahead of time per shape
     timings = {"models": 0.0, "render": 0.0, "plan": 0.0, "compile": 0.0, "simulate": 0.0}
     simulate_by_type = {}
     bar = tqdm(total=n, desc=f"simulate ({engine_name})", disable=not progress, unit="int")
@@ -211,20 +219,24 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
                   rollout.make_c_engine(models, configs.scene, configs.action))
         compiled = {}  # batch length -> executable
         timings["models"] += time.perf_counter() - t0
-        t0 = time.perf_counter()
+        t0, compile_before = time.perf_counter(), timings["compile"]
         image_base = sum(len(x) for x in images)
-        images.append(render_objects(configs, object_type, values, models))
-        timings["render"] += time.perf_counter() - t0
+        images.append(render_objects(configs, object_type, values, models, timings))
+        timings["render"] += time.perf_counter() - t0 - (timings["compile"] - compile_before)
         rows = np.flatnonzero(t_type == type_id)
         for start in range(0, len(rows), cfg.batch_size):
             idx = rows[start:start + cfg.batch_size]
             params[idx] = values[t_val[idx]]
             image_index[idx] = image_base + t_val[idx]
+            plan_args = rollout.plan_inputs(configs.scene.objects, object_type, values,
+                                            t_val[idx], noise[idx], r_path[idx],
+                                            phi_path[idx], t_grip[idx])
+            if len(idx) not in planners:  # compiled ahead of time, apart from plan
+                t0 = time.perf_counter()
+                planners[len(idx)] = planner.lower(*plan_args).compile()
+                timings["compile"] += time.perf_counter() - t0
             t0 = time.perf_counter()
-            plan = rollout.plan_batch(planner, configs.scene.objects, object_type, values,
-                                      t_val[idx], noise[idx], r_path[idx], phi_path[idx],
-                                      t_grip[idx])
-            jax.block_until_ready(plan)
+            plan = jax.block_until_ready(planners[len(idx)](*plan_args))
             timings["plan"] += time.perf_counter() - t0
             run = engine
             if engine_name == "mjx":

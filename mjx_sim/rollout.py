@@ -107,6 +107,14 @@ def plan_batch(planner, objects: scene.ObjectConfig, object_type: str, values, v
     radii), one engine model each except for the cup, whose yaw is a pose; value_index [n] picks
     each interaction's value; noise [n, 3] = placement perturbation (dx, dy, dyaw).
     """
+    return planner(*plan_inputs(objects, object_type, values, value_index, noise, r_path,
+                                phi_path, gripper))
+
+
+def plan_inputs(objects: scene.ObjectConfig, object_type: str, values, value_index, noise,
+                r_path, phi_path, gripper) -> tuple:
+    """The planner's arguments for `plan_batch` (apart, so that a caller can compile the
+    planner ahead of time: `planner.lower(*plan_inputs(...)).compile()`)."""
     value_index = np.asarray(value_index)
     noise = np.asarray(noise, np.float32)
     n = len(value_index)
@@ -115,10 +123,10 @@ def plan_batch(planner, objects: scene.ObjectConfig, object_type: str, values, v
     radius = np.full(n, objects.cup_radius) if cup else value
     yaw = (value if cup else 0.0) + noise[:, 2]
     variant = np.zeros(n, np.int32) if cup else value_index.astype(np.int32)
-    return planner(jnp.asarray(variant), jnp.full(n, scene.OBJECT_TYPES.index(object_type)),
-                   jnp.asarray(radius, jnp.float32), jnp.asarray(yaw, jnp.float32),
-                   jnp.asarray(noise[:, :2]), jnp.asarray(r_path, jnp.float32),
-                   jnp.asarray(phi_path, jnp.float32), jnp.asarray(gripper))
+    return (jnp.asarray(variant), jnp.full(n, scene.OBJECT_TYPES.index(object_type)),
+            jnp.asarray(radius, jnp.float32), jnp.asarray(yaw, jnp.float32),
+            jnp.asarray(noise[:, :2]), jnp.asarray(r_path, jnp.float32),
+            jnp.asarray(phi_path, jnp.float32), jnp.asarray(gripper))
 
 
 def contact_pair_mask(mj_model: mujoco.MjModel, geom_pairs: np.ndarray) -> np.ndarray:
