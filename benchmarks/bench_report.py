@@ -4,6 +4,22 @@ import json
 import os
 
 
+def add_precision_arg(parser) -> None:
+    """--matmul-precision, default "highest" like the sweep's preset (full float32 matmuls; a
+    GPU's "default" allows TF32), so that benchmarks time what the sweep runs."""
+    parser.add_argument("--matmul-precision", choices=("highest", "high", "default"),
+                        default="highest", help="jax_default_matmul_precision (default: highest,"
+                        " as the sweep)")
+
+
+def apply_precision(args) -> str:
+    """Sets jax_default_matmul_precision from the parsed args; returns it for the report."""
+    import jax
+
+    jax.config.update("jax_default_matmul_precision", args.matmul_precision)
+    return args.matmul_precision
+
+
 def peak_device_bytes():
     """The process's peak device memory so far (None where the backend does not track it, e.g.
     CPU). JAX cannot reset the peak, so a benchmark reads it after each phase."""

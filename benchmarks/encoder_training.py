@@ -20,7 +20,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from bench_report import write_json  # noqa: E402
+from bench_report import add_precision_arg, apply_precision, write_json  # noqa: E402
 
 from latent import cae  # noqa: E402
 from latent.triplet import TripletConfig, make_triplet_encoder  # noqa: E402
@@ -71,9 +71,11 @@ def main(argv=None):
     parser.add_argument("--vae-runs", type=int, default=40)
     parser.add_argument("--vae-epochs", type=int, default=200)
     parser.add_argument("--skip-paper-cae", action="store_true")
+    add_precision_arg(parser)
     args = parser.parse_args(argv)
+    precision = apply_precision(args)
     device = jax.devices()[0].device_kind
-    report = {"device": device, "cae": [], "vae": None}
+    report = {"device": device, "matmul_precision": precision, "cae": [], "vae": None}
     configs = [dataclasses.replace(cae.CAEConfig(), channels=(32, 32, 16, 16, 8, 8, 8))]
     if not args.skip_paper_cae:
         configs.append(cae.CAEConfig())

@@ -23,7 +23,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from bench_report import peak_device_bytes, write_json  # noqa: E402
+from bench_report import add_precision_arg, apply_precision, peak_device_bytes, write_json  # noqa: E402
 
 from im.config import ExplorationConfig  # noqa: E402
 from im.exploration import (  # noqa: E402
@@ -79,7 +79,9 @@ def main(argv=None):
     parser.add_argument("--peak-tflops", type=float, default=None,
                         help="device peak (dense fp32/tf32) for the utilisation estimate")
     parser.add_argument("--out", default="results/bench/scan.json")
+    add_precision_arg(parser)
     args = parser.parse_args(argv)
+    precision = apply_precision(args)
     cfg = dataclasses.replace(ExplorationConfig(), steps=args.steps,
                               max_batches_per_epoch=args.max_batches)
     pool = synthetic_pool(args.pool, cfg.n_regions)
@@ -113,7 +115,8 @@ def main(argv=None):
             jax.block_until_ready(s)
         ref_per_run = (time.perf_counter() - t0) / args.reference_runs
     per_run = run_s / args.runs
-    report = {"device": jax.devices()[0].device_kind, "runs": args.runs, "steps": args.steps,
+    report = {"device": jax.devices()[0].device_kind, "matmul_precision": precision,
+              "runs": args.runs, "steps": args.steps,
               "pool": args.pool, "max_batches_per_epoch": args.max_batches,
               "compile_s": compile_s, "run_s": run_s, "per_run_s": run_s / args.runs,
               "reference_per_run_s": ref_per_run,

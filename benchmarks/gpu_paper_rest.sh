@@ -22,13 +22,16 @@ timeout $(( $(left) - 70 < 170 ? $(left) - 70 : 170 )) python3 benchmarks/sim_th
   --out $LOG/sim.json --c-interactions 512 --dataset-out ../results/gpu/paper_v2.npz \
   > $LOG/sim.log 2>&1
 echo "sim rc=$? t=$(( $(date +%s) - T0 ))s" | tee -a $LOG/env.log
+# the scan at the sweep's precision (highest) beside its sequential reference, then with XLA
+# command buffers (CUDA graphs) for while loops too, if time is left
 declare -A VARIANTS=(
-  [graphs_off]="--xla_gpu_enable_command_buffer="
-  [graphs_while]="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+  [highest]="--reference-runs 1|"
+  [graphs_while]="--reference-runs 0|--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 )
-for name in graphs_while graphs_off; do
-  [ $(left) -gt 50 ] && XLA_FLAGS="${VARIANTS[$name]}" timeout $(( $(left) - 20 < 60 ? $(left) - 20 : 60 )) \
-    python3 benchmarks/exploration_scan.py --runs 200 --steps 400 --reference-runs 0 \
+for name in highest graphs_while; do
+  v=${VARIANTS[$name]}
+  [ $(left) -gt 45 ] && XLA_FLAGS="${v#*|}" timeout $(( $(left) - 20 < 70 ? $(left) - 20 : 70 )) \
+    python3 benchmarks/exploration_scan.py --runs 200 --steps 400 ${v%%|*} \
     --out $LOG/scan_$name.json > $LOG/scan_$name.log 2>&1
   echo "scan $name rc=$? t=$(( $(date +%s) - T0 ))s" | tee -a $LOG/env.log
 done

@@ -24,7 +24,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from bench_report import write_json  # noqa: E402
+from bench_report import add_precision_arg, apply_precision, write_json  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
 import mjx_sim  # noqa: E402,F401  (sets XLA flags before jax loads)
@@ -86,13 +86,16 @@ def main(argv=None):
     parser.add_argument("--types", nargs="+", default=list(scene.OBJECT_TYPES))
     parser.add_argument("--c-interactions", type=int, default=512)
     parser.add_argument("--chain-depth", action="store_true")
+    add_precision_arg(parser)
     args = parser.parse_args(argv)
+    precision = apply_precision(args)
 
     configs = dataset.StageConfigs()
     steps = configs.action.n_ticks * int(round(configs.action.control_dt
                                                / configs.scene.timestep))
     device = jax.devices()[0]
-    report = {"device": device.device_kind, "platform": device.platform,
+    report = {"device": device.device_kind, "matmul_precision": precision,
+              "platform": device.platform,
               "cpu_count": os.cpu_count(), "host": platform.node(),
               "steps_per_interaction": steps, "rows": []}
     print(f"device {device.device_kind}, {os.cpu_count()} CPU cores, {steps} steps/interaction")

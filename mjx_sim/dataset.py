@@ -271,6 +271,7 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
         "configs": dataclasses.asdict(configs),
         "seed": cfg.seed,
         "versions": _package_versions(),
+        "matmul_precision": str(jax.config.jax_default_matmul_precision),
         "timings_s": timings,
         "simulate_s_by_type": simulate_by_type,
         "n_steps_per_interaction": configs.action.n_ticks
