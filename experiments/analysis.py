@@ -336,8 +336,11 @@ def report(sweep, stats: dict) -> dict:
     timing = sweep.timing_record()
     summary["timings"] = timing
 
+    # a resumed sweep's stages may have run elsewhere (GPU explore, CPU statistics): name all
+    devices = sorted({r.get("device") for r in stage_records(sweep.dir.root).values()
+                      if r.get("device")} | {timing["device"]})
     lines = [f"# Sweep report: preset `{sweep.preset.name}`, seed {sweep.preset.seed}", "",
-             f"Device: {timing['device']}. Final weighted MSE "
+             f"Devices: {', '.join(devices)} (per output: Stage times). Final weighted MSE "
              f"(eqs. 3-4) on each run's held-out test split, after "
              f"{sweep.preset.explore.steps} exploration steps. Stars: post-hoc p against "
              f"LatentIM (*** < 0.001, ** < 0.01, * < 0.05, ns). Paper numbers are from its "
