@@ -47,7 +47,7 @@ def estimated_work(cfg, rec, pool):
     region = np.asarray(rec.region)  # [runs, steps]
     runs, steps = region.shape
     picks = np.zeros((runs, cfg.n_regions), np.int64)
-    updates = sequential = 0
+    updates = sequential = iterations = 0
     for t in range(steps):
         picks[np.arange(runs), region[:, t]] += 1
         count = cfg.initial_samples + cfg.k * picks[np.arange(runs), region[:, t]]
@@ -56,8 +56,10 @@ def estimated_work(cfg, rec, pool):
             batches = np.minimum(batches, cfg.max_batches_per_epoch)
         updates += int(batches.sum()) * cfg.epochs
         sequential += int(batches.max()) * cfg.epochs
+        iterations += int(-(-batches.max() // cfg.minibatches_per_iteration)) * cfg.epochs
     n_rows = int(np.asarray(pool[3]).sum())  # test rows evaluated
-    return 6.0 * p * cfg.batch_size * updates + 2.0 * p * n_rows * runs * steps, sequential
+    flop = 6.0 * p * cfg.batch_size * updates + 2.0 * p * n_rows * runs * steps
+    return flop, sequential, iterations
 
 
 def synthetic_pool(n, n_regions, seed=0):
@@ -78,12 +80,16 @@ def main(argv=None):
     parser.add_argument("--reference-runs", type=int, default=1)
     parser.add_argument("--peak-tflops", type=float, default=None,
                         help="device peak (dense fp32/tf32) for the utilisation estimate")
+    parser.add_argument("--minibatches-per-iteration", type=int, default=1,
+                        help="minibatch updates per training-loop iteration in the scan (the "
+                        "sequential reference keeps 1)")
     parser.add_argument("--out", default="results/bench/scan.json")
     add_precision_arg(parser)
     args = parser.parse_args(argv)
     precision = apply_precision(args)
     cfg = dataclasses.replace(ExplorationConfig(), steps=args.steps,
-                              max_batches_per_epoch=args.max_batches)
+                              max_batches_per_epoch=args.max_batches,
+                              minibatches_per_iteration=args.minibatches_per_iteration)
     pool = synthetic_pool(args.pool, cfg.n_regions)
     # as run_many does: the weighted MSE on the gathered test rows only
     rows = jnp.asarray(evaluation_rows(np.asarray(pool[3])[None])[0])
@@ -98,8 +104,10 @@ def main(argv=None):
     _, rec, initial = jax.block_until_ready(compiled(keys, *pool))
     run_s = time.perf_counter() - t0
     scan_peak = peak_device_bytes()
-    flops, sequential = estimated_work(cfg, rec, pool)
-    # the reference evaluates the same test rows
+    flops, sequential, iterations = estimated_work(cfg, rec, pool)
+    # the reference: the straightforward algorithm (one update per loop iteration), evaluating
+    # the same test rows
+    explorer = make_explorer(dataclasses.replace(cfg, minibatches_per_iteration=1), 13, 5)
     ev = eval_set(*pool, rows)
     init = jax.jit(lambda k, *a: explorer.init(k, *a, None, ev))
     step = jax.jit(lambda s, *a: explorer.step(s, *a, ev))
@@ -123,6 +131,8 @@ def main(argv=None):
               "speedup_per_run": ref_per_run / per_run if ref_per_run else None,
               "estimated_flop": flops, "sequential_updates": sequential,
               "us_per_sequential_update": run_s / max(sequential, 1) * 1e6,
+              "minibatches_per_iteration": cfg.minibatches_per_iteration,
+              "loop_iterations": iterations,
               "achieved_tflops": flops / run_s / 1e12,
               "peak_tflops": args.peak_tflops, "scan_peak_device_bytes": scan_peak,
               "initial_mse": float(jnp.mean(initial)),
@@ -132,7 +142,8 @@ def main(argv=None):
           + (f"sequential reference {ref_per_run:.2f} s per run: "
              f"x{report['speedup_per_run']:.1f}; " if ref_per_run else "")
           + f"~{report['achieved_tflops']:.3f} TFLOP/s achieved; {sequential} sequential "
-          f"minibatch updates, {report['us_per_sequential_update']:.1f} us each"
+          f"minibatch updates, {report['us_per_sequential_update']:.1f} us each, in "
+          f"{iterations} loop iterations"
           + (f"; peak device memory {scan_peak / 2**30:.2f} GiB" if scan_peak else ""))
     write_json(report, args.out)
 

@@ -1,8 +1,7 @@
 #!/bin/bash
 # Second GPU call (after gpu_session.sh): the rest of the paper preset (every experiment, resumed
 # from a carried results/gpu folder: dataset, CAE codes, finished experiments) up to the explore
-# stage, the simulation benchmark again, then the exploration-scan benchmark under XLA
-# command-buffer variants with what is left.
+# stage, the simulation benchmark again, then the exploration-scan benchmark in three variants.
 # Everything comes back as $OUT/gpu.tgz.part-* (one archive: the device returns few files).
 #   BUDGET=560 bash .gpu_src/benchmarks/gpu_paper_rest.sh   (results/gpu beside the repo copy)
 set -u
@@ -13,24 +12,26 @@ left() { echo $(( BUDGET - ($(date +%s) - T0) )); }
 cd "$(dirname "$0")/.."
 LOG=../results/gpu/logs; mkdir -p $LOG
 { nvidia-smi -L; python3 -c "import jax, jaxlib; print('jax', jax.__version__, jaxlib.__version__)"; } > $LOG/env.log 2>&1
-timeout $(( $(left) - 260 )) python3 -m experiments.sweep --preset paper --out ../results/gpu/sweep \
+timeout $(( $(left) - 330 )) python3 -m experiments.sweep --preset paper --out ../results/gpu/sweep \
   --dataset ../results/gpu/paper.npz --until explore --no-progress > $LOG/sweep.log 2>&1
 echo "sweep rc=$? t=$(( $(date +%s) - T0 ))s" | tee -a $LOG/env.log
 tail -5 $LOG/sweep.log
 # the simulation benchmark again: compile now apart from plan and render in the dataset's times
-timeout $(( $(left) - 70 < 170 ? $(left) - 70 : 170 )) python3 benchmarks/sim_throughput.py \
+timeout $(( $(left) - 25 < 170 ? $(left) - 25 : 170 )) python3 benchmarks/sim_throughput.py \
   --out $LOG/sim.json --c-interactions 512 --dataset-out ../results/gpu/paper_v2.npz \
   > $LOG/sim.log 2>&1
 echo "sim rc=$? t=$(( $(date +%s) - T0 ))s" | tee -a $LOG/env.log
-# the scan at the sweep's precision (highest) beside its sequential reference, then with XLA
-# command buffers (CUDA graphs) for while loops too, if time is left
+# the scan at the sweep's precision (highest) beside its sequential reference, then with 4
+# minibatch updates per loop iteration, then with XLA command buffers (CUDA graphs) for loops
+G="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 declare -A VARIANTS=(
   [highest]="--reference-runs 1|"
-  [graphs_while]="--reference-runs 0|--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+  [unroll4]="--reference-runs 0 --minibatches-per-iteration 4|"
+  [graphs_while]="--reference-runs 0|$G"
 )
-for name in highest graphs_while; do
+for name in highest unroll4 graphs_while; do
   v=${VARIANTS[$name]}
-  [ $(left) -gt 45 ] && XLA_FLAGS="${v#*|}" timeout $(( $(left) - 20 < 70 ? $(left) - 20 : 70 )) \
+  [ $(left) -gt 50 ] && XLA_FLAGS="${v#*|}" timeout $(( $(left) - 15 < 55 ? $(left) - 15 : 55 )) \
     python3 benchmarks/exploration_scan.py --runs 200 --steps 400 ${v%%|*} \
     --out $LOG/scan_$name.json > $LOG/scan_$name.log 2>&1
   echo "scan $name rc=$? t=$(( $(date +%s) - T0 ))s" | tee -a $LOG/env.log

@@ -29,6 +29,10 @@ class ExplorationConfig:
     initial_epochs: epochs of that first training.
     optimizer, learning_rate: optax optimiser per local model. Adam at 1e-3 is Keras' default
       optimiser setting and what an MLP regressor of this size trains well with.
+    minibatches_per_iteration: minibatch updates per iteration of the training loop (the loop
+      runs ceil(batches / this) times; updates past a pass's end are masked out). The same
+      training for any value, bit for bit; larger values trade a few wasted updates for fewer
+      loop iterations, whose fixed cost bounds the scan on a GPU (benchmarks/exploration_scan).
     """
 
     epsilon: float = 0.3
@@ -46,12 +50,13 @@ class ExplorationConfig:
     initial_epochs: int = 5
     optimizer: str = "adam"
     learning_rate: float = 1e-3
+    minibatches_per_iteration: int = 1
 
     def __post_init__(self):
         if not 0.0 <= self.epsilon <= 1.0:
             raise ValueError(f"epsilon must be in [0, 1], got {self.epsilon}")
         for name in ("theta", "k", "steps", "epochs", "batch_size", "hidden", "n_regions",
-                     "initial_samples"):
+                     "initial_samples", "minibatches_per_iteration"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.initial_epochs < 0:

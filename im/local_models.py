@@ -7,6 +7,8 @@ they were.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import optax
@@ -92,6 +94,7 @@ def make_local_models(cfg: ExplorationConfig, in_dim: int, out_dim: int):
     module = LocalModel(cfg.hidden, out_dim, cfg.activation)
     tx = make_optimizer(cfg)
     batch = cfg.batch_size
+    per_iteration = cfg.minibatches_per_iteration
 
     def init(key):
         # fold_in per region: region r's initial weights do not depend on how many regions
@@ -136,7 +139,18 @@ def make_local_models(cfg: ExplorationConfig, in_dim: int, out_dim: int):
                 updates, o = tx.update(g, o, p)
                 return optax.apply_updates(p, updates), o
 
-            return jax.lax.fori_loop(0, n_batches, minibatch, (p, o))
+            def iteration(i, carry):
+                # the first update of an iteration is always within the pass; later ones are
+                # kept only where they are (b past the end: the carry passes through unchanged)
+                carry = minibatch(i * per_iteration, carry)
+                for u in range(1, per_iteration):
+                    b = i * per_iteration + u
+                    carry = jax.tree.map(functools.partial(jnp.where, b < n_batches),
+                                         minibatch(b, carry), carry)
+                return carry
+
+            n_iterations = (n_batches + per_iteration - 1) // per_iteration
+            return jax.lax.fori_loop(0, n_iterations, iteration, (p, o))
 
         p_r, o_r = jax.lax.fori_loop(0, epochs, epoch, (take(params, r), take(opt_state, r)))
         return put(params, r, p_r), put(opt_state, r, o_r)

@@ -280,3 +280,18 @@ def test_adam_matches_optax_adam():
     for k in params:
         np.testing.assert_allclose(p_ours[k], p_ref[k], rtol=1e-5, atol=1e-7)
         np.testing.assert_allclose(s_ours.nu[k], s_ref[0].nu[k], rtol=1e-5, atol=1e-12)
+
+
+def test_minibatches_per_iteration_trains_identically(run, pool):
+    """Several minibatch updates per loop iteration (the last ones of a pass masked out) train
+    exactly as one per iteration: the same parameters and records, bit for bit."""
+    key = jax.random.key(21)
+    one = run(key, *pool)
+    three = jax.jit(make_explorer(dataclasses.replace(CFG, minibatches_per_iteration=3), IN,
+                                  OUT).run)(key, *pool)
+    for name, a, b in zip(("params", "records"), (one[0].params, one[1]),
+                          (three[0].params, three[1]), strict=True):
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=name)
+    with pytest.raises(ValueError, match="minibatches_per_iteration"):
+        ExplorationConfig(minibatches_per_iteration=0)
