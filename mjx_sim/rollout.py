@@ -170,7 +170,9 @@ def make_mjx_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig
     substeps = int(round(action_cfg.control_dt / scene_cfg.timestep))
     close = scene_cfg.gripper.close_target
     qadr, vadr = _object_dofs(variants[0])
-    d_probe = jax.jit(mjx.forward)(mx[0], mjx.make_data(mx[0]))  # fills the static pair list
+    # the static contact list (geom pairs, in MJX's order) is filled in by the collision
+    # pass; compiling mjx.collision alone costs a fraction of mjx.forward's compile
+    d_probe = jax.jit(mjx.collision)(mx[0], mjx.make_data(mx[0]))
     pair_mask = jnp.asarray(contact_pair_mask(variants[0], np.asarray(d_probe._impl.contact.geom)))
 
     def model_of(variant):
