@@ -7,6 +7,7 @@ sphere radius) x path radii x approach directions. Depth images are stored once 
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import hashlib
 import json
@@ -181,6 +182,29 @@ def render_objects(configs: StageConfigs, object_type: str, values: np.ndarray,
     return np.stack([np.asarray(render(*pose)) for pose in poses]).astype(np.float32)
 
 
+def _batches(rows: np.ndarray, batch_size: int):
+    return [rows[start:start + batch_size] for start in range(0, len(rows), batch_size)]
+
+
+def _compile_engines(configs: StageConfigs, prepared: dict, t_type, t_val, noise, r_path,
+                     phi_path, t_grip, planner) -> dict:
+    """Every object type's MJX engine, compiled for each of its batch lengths, concurrently:
+    XLA compiles outside the GIL, so the types' compiles overlap (lowering, in Python, does
+    not). Returns {(type id, batch length): executable}."""
+    jobs = {}
+    for type_id, (values, _, engine) in prepared.items():
+        object_type = scene.OBJECT_TYPES[type_id]
+        for idx in _batches(np.flatnonzero(t_type == type_id), configs.dataset.batch_size):
+            if (type_id, len(idx)) not in jobs:
+                args = rollout.plan_inputs(configs.scene.objects, object_type, values, t_val[idx],
+                                           noise[idx], r_path[idx], phi_path[idx], t_grip[idx])
+                jobs[type_id, len(idx)] = engine, jax.eval_shape(planner, *args)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=len(jobs)) as pool:
+        futures = {key: pool.submit(lambda e, plan: e.lower(plan).compile(), *job)
+                   for key, job in jobs.items()}
+        return {key: f.result() for key, f in futures.items()}
+
+
 def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset:
     """Simulate the whole grid. Invalid interactions are kept, flagged, and reported."""
     from tqdm.auto import tqdm
@@ -205,11 +229,12 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
     ik_error = np.zeros(n, np.float32)
     images, image_index = [], np.zeros(n, np.int32)
     # compile is apart from plan, render and simulate: the planner, the renderers and the MJX
-    # engines are compiled ahead of time per shape
+    # engines (all types at once, before simulating) are compiled ahead of time per shape
     timings = {"models": 0.0, "render": 0.0, "plan": 0.0, "compile": 0.0, "simulate": 0.0}
     simulate_by_type = {}
-    bar = tqdm(total=n, desc=f"simulate ({engine_name})", disable=not progress, unit="int")
-    for type_id in sorted(set(t_type.tolist())):
+    type_ids = sorted(set(t_type.tolist()))
+    prepared = {}  # type id -> (values, models, engine)
+    for type_id in type_ids:
         object_type = scene.OBJECT_TYPES[type_id]
         t0 = time.perf_counter()
         values = scene.object_size_values(configs.scene.objects, object_type, cfg.n_object_values)
@@ -217,15 +242,23 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
         engine = (rollout.make_mjx_engine(models, configs.scene, configs.action)
                   if engine_name == "mjx" else
                   rollout.make_c_engine(models, configs.scene, configs.action))
-        compiled = {}  # batch length -> executable
+        prepared[type_id] = values, models, engine
         timings["models"] += time.perf_counter() - t0
+    engines = {}  # (type id, batch length) -> compiled MJX engine
+    if engine_name == "mjx":
+        t0 = time.perf_counter()
+        engines = _compile_engines(configs, prepared, t_type, t_val, noise, r_path, phi_path,
+                                   t_grip, planner)
+        timings["compile"] += time.perf_counter() - t0
+    bar = tqdm(total=n, desc=f"simulate ({engine_name})", disable=not progress, unit="int")
+    for type_id in type_ids:
+        object_type = scene.OBJECT_TYPES[type_id]
+        values, models, engine = prepared[type_id]
         t0, compile_before = time.perf_counter(), timings["compile"]
         image_base = sum(len(x) for x in images)
         images.append(render_objects(configs, object_type, values, models, timings))
         timings["render"] += time.perf_counter() - t0 - (timings["compile"] - compile_before)
-        rows = np.flatnonzero(t_type == type_id)
-        for start in range(0, len(rows), cfg.batch_size):
-            idx = rows[start:start + cfg.batch_size]
+        for idx in _batches(np.flatnonzero(t_type == type_id), cfg.batch_size):
             params[idx] = values[t_val[idx]]
             image_index[idx] = image_base + t_val[idx]
             plan_args = rollout.plan_inputs(configs.scene.objects, object_type, values,
@@ -238,13 +271,7 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
             t0 = time.perf_counter()
             plan = jax.block_until_ready(planners[len(idx)](*plan_args))
             timings["plan"] += time.perf_counter() - t0
-            run = engine
-            if engine_name == "mjx":
-                if len(idx) not in compiled:
-                    t0 = time.perf_counter()
-                    compiled[len(idx)] = engine.lower(plan).compile()
-                    timings["compile"] += time.perf_counter() - t0
-                run = compiled[len(idx)]
+            run = engines[type_id, len(idx)] if engine_name == "mjx" else engine
             t0 = time.perf_counter()
             res = jax.tree.map(np.asarray, run(plan))
             elapsed = time.perf_counter() - t0
