@@ -3,7 +3,8 @@
 # from a carried results/gpu folder: dataset, CAE codes, finished experiments) up to the explore
 # stage, the simulation benchmark again, then the exploration-scan benchmark in three variants.
 # Everything comes back as $OUT/gpu.tgz.part-* (one archive: the device returns few files).
-#   BUDGET=560 bash .gpu_src/benchmarks/gpu_paper_rest.sh   (results/gpu beside the repo copy)
+#   BUDGET=560 [RESERVE=330: seconds kept for what follows the sweep] \
+#     bash .gpu_src/benchmarks/gpu_paper_rest.sh   (results/gpu beside the repo copy)
 set -u
 export PYTHONUNBUFFERED=1
 T0=$(date +%s)
@@ -12,7 +13,7 @@ left() { echo $(( BUDGET - ($(date +%s) - T0) )); }
 cd "$(dirname "$0")/.."
 LOG=../results/gpu/logs; mkdir -p $LOG
 { nvidia-smi -L; python3 -c "import jax, jaxlib; print('jax', jax.__version__, jaxlib.__version__)"; } > $LOG/env.log 2>&1
-timeout $(( $(left) - 330 )) python3 -m experiments.sweep --preset paper --out ../results/gpu/sweep \
+timeout $(( $(left) - ${RESERVE:-330} )) python3 -m experiments.sweep --preset paper --out ../results/gpu/sweep \
   --dataset ../results/gpu/paper.npz --until explore --no-progress > $LOG/sweep.log 2>&1
 echo "sweep rc=$? t=$(( $(date +%s) - T0 ))s" | tee -a $LOG/env.log
 tail -5 $LOG/sweep.log
