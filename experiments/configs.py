@@ -221,8 +221,22 @@ def get_preset(name: str) -> SweepPreset:
     return PRESETS[name]()
 
 
+def _hashed_fields(obj):
+    """Like dataclasses.asdict, but without fields marked metadata={"result_neutral": True}
+    (execution knobs that cannot change results), so that adding or changing one keeps every
+    stored result reusable."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: _hashed_fields(getattr(obj, f.name)) for f in dataclasses.fields(obj)
+                if not f.metadata.get("result_neutral")}
+    if isinstance(obj, (list, tuple)):
+        return [_hashed_fields(x) for x in obj]
+    if isinstance(obj, dict):
+        return {k: _hashed_fields(v) for k, v in obj.items()}
+    return obj
+
+
 def config_hash(*parts) -> str:
-    """A stable short hash of configs (dataclasses, nested or in lists, dicts, scalars)."""
-    text = json.dumps([dataclasses.asdict(p) if dataclasses.is_dataclass(p) else p
-                       for p in parts], sort_keys=True, default=_dataclass_or_str)
+    """A stable short hash of configs (dataclasses, nested or in lists, dicts, scalars);
+    result-neutral fields (`_hashed_fields`) are left out."""
+    text = json.dumps(_hashed_fields(list(parts)), sort_keys=True, default=_dataclass_or_str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]

@@ -50,7 +50,9 @@ class ExplorationConfig:
     initial_epochs: int = 5
     optimizer: str = "adam"
     learning_rate: float = 1e-3
-    minibatches_per_iteration: int = 1
+    # result-neutral: the same training bit for bit, so left out of the sweep's config hashes
+    minibatches_per_iteration: int = dataclasses.field(default=1,
+                                                       metadata={"result_neutral": True})
 
     def __post_init__(self):
         if not 0.0 <= self.epsilon <= 1.0:

@@ -292,3 +292,16 @@ def test_variants_differing_in_epsilon_and_region_count_run_as_one_batch(tiny_sw
     other = dataclasses.replace(preset.explore, k=preset.explore.k + 1)
     with pytest.raises(ValueError, match="differ in more than epsilon and n_regions"):
         pipeline.explore_parts([parts[0], parts[1]._replace(cfg=other)], sw.pool(), keys)
+
+
+def test_config_hash_leaves_out_result_neutral_fields():
+    """Execution knobs that cannot change results (minibatches_per_iteration: the same training
+    bit for bit, tests/test_im.py) do not invalidate stored results; real changes do."""
+    from im.config import ExplorationConfig
+
+    config_hash = configs.config_hash
+    cfg = ExplorationConfig()
+    same = dataclasses.replace(cfg, minibatches_per_iteration=4)
+    assert config_hash(cfg) == config_hash(same)
+    assert config_hash({"a": [cfg]}, "x") == config_hash({"a": [same]}, "x")
+    assert config_hash(cfg) != config_hash(dataclasses.replace(cfg, epsilon=0.5))

@@ -1,0 +1,24 @@
+#!/bin/bash
+# One GPU call: the whole paper preset from scratch (dataset simulated inside the sweep at the
+# preset's matmul precision, CAE, regions, every experiment's exploration), timed end to end,
+# up to the explore stage; statistics and figures follow on a CPU with pingouin. The sweep folder
+# comes back as $OUT/gpu.tgz.part-*, without the CAE checkpoint (too large to carry back in); if
+# BUDGET runs out first, carry results/gpu back in and run this again: the sweep resumes.
+#   BUDGET=560 bash .gpu_src/benchmarks/gpu_paper_full.sh   (results/gpu beside the repo copy)
+# Then, on the CPU: cat gpu.tgz.part-* | tar xz;
+#   python -m experiments.sweep --preset paper --out results/gpu/paper
+set -u
+export PYTHONUNBUFFERED=1
+T0=$(date +%s)
+BUDGET=${BUDGET:-560}
+left() { echo $(( BUDGET - ($(date +%s) - T0) )); }
+cd "$(dirname "$0")/.."
+mkdir -p ../results/gpu/logs
+LOG=../results/gpu/logs/paper_full.log
+{ nvidia-smi -L; python3 -c "import jax; print('jax', jax.__version__)"; } >> $LOG 2>&1
+timeout $(( $(left) - 25 )) python3 -m experiments.sweep --preset paper \
+  --out ../results/gpu/paper --until explore --no-progress >> $LOG 2>&1
+echo "sweep rc=$? t=$(( $(date +%s) - T0 ))s" | tee -a $LOG
+tail -4 $LOG
+cd .. && rm -rf results/gpu/paper/cae/checkpoint
+tar czf - results/gpu | split -b 15M - $OUT/gpu.tgz.part-; ls -la $OUT
