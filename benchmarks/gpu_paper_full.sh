@@ -15,7 +15,11 @@ left() { echo $(( BUDGET - ($(date +%s) - T0) )); }
 cd "$(dirname "$0")/.."
 mkdir -p ../results/gpu/logs
 LOG=../results/gpu/logs/paper_full.log
-{ nvidia-smi -L; python3 -c "import jax; print('jax', jax.__version__)"; } >> $LOG 2>&1
+{ nvidia-smi -L; python3 -c "import jax; print('jax', jax.__version__)"
+  # what the statistics stage would need here (pingouin and its dependencies), for later calls
+  for m in pingouin pandas statsmodels seaborn matplotlib scipy tabulate pandas_flavor; do
+    python3 -c "import $m; print('$m', getattr($m, '__version__', '?'))" 2>/dev/null || echo "$m missing"
+  done; } >> $LOG 2>&1
 timeout $(( $(left) - 25 )) python3 -m experiments.sweep --preset paper \
   --out ../results/gpu/paper --until explore --no-progress >> $LOG 2>&1
 echo "sweep rc=$? t=$(( $(date +%s) - T0 ))s" | tee -a $LOG
