@@ -7,12 +7,7 @@
 #   BUDGET=560 bash .gpu_src/benchmarks/gpu_paper_full.sh   (results/gpu beside the repo copy)
 # Then, on the CPU: cat gpu.tgz.part-* | tar xz;
 #   python -m experiments.sweep --preset paper --out results/gpu/paper
-set -u
-export PYTHONUNBUFFERED=1
-T0=$(date +%s)
-BUDGET=${BUDGET:-560}
-left() { echo $(( BUDGET - ($(date +%s) - T0) )); }
-cd "$(dirname "$0")/.."
+source "$(dirname "$0")/gpu_common.sh"
 mkdir -p ../results/gpu/logs
 LOG=../results/gpu/logs/paper_full.log
 { nvidia-smi -L; python3 -c "import jax; print('jax', jax.__version__)"
@@ -22,7 +17,7 @@ LOG=../results/gpu/logs/paper_full.log
   done; } >> $LOG 2>&1
 timeout $(( $(left) - 25 )) python3 -m experiments.sweep --preset paper \
   --out ../results/gpu/paper --until explore --no-progress >> $LOG 2>&1
-echo "sweep rc=$? t=$(( $(date +%s) - T0 ))s" | tee -a $LOG
+stamp sweep $? | tee -a $LOG
 tail -4 $LOG
-cd .. && rm -rf results/gpu/paper/cae/checkpoint
-tar czf - results/gpu | split -b 15M - $OUT/gpu.tgz.part-; ls -la $OUT
+rm -rf ../results/gpu/paper/cae/checkpoint
+pack_results

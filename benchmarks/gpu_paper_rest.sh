@@ -5,23 +5,18 @@
 # Everything comes back as $OUT/gpu.tgz.part-* (one archive: the device returns few files).
 #   BUDGET=560 [RESERVE=330: seconds kept for what follows the sweep] \
 #     bash .gpu_src/benchmarks/gpu_paper_rest.sh   (results/gpu beside the repo copy)
-set -u
-export PYTHONUNBUFFERED=1
-T0=$(date +%s)
-BUDGET=${BUDGET:-560}
-left() { echo $(( BUDGET - ($(date +%s) - T0) )); }
-cd "$(dirname "$0")/.."
+source "$(dirname "$0")/gpu_common.sh"
 LOG=../results/gpu/logs; mkdir -p $LOG
 { nvidia-smi -L; python3 -c "import jax, jaxlib; print('jax', jax.__version__, jaxlib.__version__)"; } > $LOG/env.log 2>&1
 timeout $(( $(left) - ${RESERVE:-330} )) python3 -m experiments.sweep --preset paper --out ../results/gpu/sweep \
   --dataset ../results/gpu/paper.npz --until explore --no-progress > $LOG/sweep.log 2>&1
-echo "sweep rc=$? t=$(( $(date +%s) - T0 ))s" | tee -a $LOG/env.log
+stamp sweep $? | tee -a $LOG/env.log
 tail -5 $LOG/sweep.log
 # the simulation benchmark again: compile now apart from plan and render in the dataset's times
 timeout $(( $(left) - 25 < 170 ? $(left) - 25 : 170 )) python3 benchmarks/sim_throughput.py \
   --out $LOG/sim.json --c-interactions 512 --dataset-out ../results/gpu/paper_v2.npz \
   > $LOG/sim.log 2>&1
-echo "sim rc=$? t=$(( $(date +%s) - T0 ))s" | tee -a $LOG/env.log
+stamp sim $? | tee -a $LOG/env.log
 # the scan at the sweep's precision (highest) beside its sequential reference, then with 4
 # minibatch updates per loop iteration, then with XLA command buffers (CUDA graphs) for loops
 G="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
@@ -35,6 +30,6 @@ for name in highest unroll4 graphs_while; do
   [ $(left) -gt 50 ] && XLA_FLAGS="${v#*|}" timeout $(( $(left) - 15 < 55 ? $(left) - 15 : 55 )) \
     python3 benchmarks/exploration_scan.py --runs 200 --steps 400 ${v%%|*} \
     --out $LOG/scan_$name.json > $LOG/scan_$name.log 2>&1
-  echo "scan $name rc=$? t=$(( $(date +%s) - T0 ))s" | tee -a $LOG/env.log
+  stamp "scan $name" $? | tee -a $LOG/env.log
 done
-cd .. && tar czf - results/gpu | split -b 15M - $OUT/gpu.tgz.part-; ls -la $OUT
+pack_results

@@ -7,13 +7,8 @@
 # pingouin:
 #   python -m experiments.sweep --preset paper --only main --out results/gpu/sweep \
 #       --dataset results/gpu/paper.npz
-set -u
-export PYTHONUNBUFFERED=1
-T0=$(date +%s)
 BUDGET=${BUDGET:-580}
-left() { echo $(( BUDGET - ($(date +%s) - T0) )); }
-stamp() { echo "$1 rc=$2 t=$(( $(date +%s) - T0 ))s"; }
-cd "$(dirname "$0")/.."
+source "$(dirname "$0")/gpu_common.sh"
 { nvidia-smi -L; nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; } > $OUT/scan.log
 timeout $(( $(left) < 120 ? $(left) : 120 )) python3 benchmarks/exploration_scan.py --runs 200 --steps 400 --reference-runs 1 \
    --out $OUT/scan.json >> $OUT/scan.log 2>&1; stamp scan $? | tee -a $OUT/scan.log
@@ -26,4 +21,4 @@ DS=../results/gpu/paper.npz; [ -f $DS ] || DS=../results/paper_cpu/dataset.npz
 [ $(left) -gt 40 ] && timeout $(( $(left) - 15 )) python3 -m experiments.sweep --preset paper --only main \
    --out ../results/gpu/sweep --dataset $DS --until explore --no-progress > $OUT/sweep.log 2>&1
 stamp sweep $? | tee -a $OUT/sweep.log
-cd .. && tar czf - results/gpu | split -b 15M - $OUT/gpu.tgz.part-; ls -la $OUT
+pack_results
