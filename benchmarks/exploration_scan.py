@@ -35,13 +35,14 @@ from im.exploration import (  # noqa: E402
 
 
 def estimated_work(cfg, rec, pool):
-    """(FLOPs, sequential minibatch updates) of the work done.
+    """(FLOPs, sequential minibatch updates, training-loop iterations) of the work done.
 
     FLOPs: 6 P per sample per minibatch update (forward + backward), 2 P per test row per
     evaluation (the updated region's model on all test rows), with P the multiply-adds of one
     model. Sequential updates: under vmap each step's minibatch loop runs as long as its
     longest run, so the scan performs sum over steps of max over runs of the updates; SGD's
     updates depend on each other, so this count bounds the run time from below on any device.
+    Loop iterations: the same with cfg.minibatches_per_iteration updates per iteration.
     Counts come from the recorded region choices."""
     p = 13 * cfg.hidden + cfg.hidden * 5
     region = np.asarray(rec.region)  # [runs, steps]
@@ -126,7 +127,7 @@ def main(argv=None):
     report = {"device": jax.devices()[0].device_kind, "matmul_precision": precision,
               "runs": args.runs, "steps": args.steps,
               "pool": args.pool, "max_batches_per_epoch": args.max_batches,
-              "compile_s": compile_s, "run_s": run_s, "per_run_s": run_s / args.runs,
+              "compile_s": compile_s, "run_s": run_s, "per_run_s": per_run,
               "reference_per_run_s": ref_per_run,
               "speedup_per_run": ref_per_run / per_run if ref_per_run else None,
               "estimated_flop": flops, "sequential_updates": sequential,

@@ -161,10 +161,10 @@ def object_models(configs: StageConfigs, object_type: str, values: np.ndarray):
 
 
 def render_objects(configs: StageConfigs, object_type: str, values: np.ndarray,
-                   models: list[mujoco.MjModel], timings: dict | None = None) -> np.ndarray:
-    """Depth images [n_values, H, W] of each distinct object at its nominal pose. With
-    `timings`, the renderer's compile time is added to timings["compile"] (compiled ahead of
-    time, so that the caller's render time is rendering alone)."""
+                   models: list[mujoco.MjModel]) -> tuple[np.ndarray, float]:
+    """(depth images [n_values, H, W] of each distinct object at its nominal pose, seconds
+    spent compiling the renderer): it is compiled ahead of time, so that a caller can time
+    rendering apart from the compile."""
     render = jax.jit(camera.make_depth_renderer(models[0], configs.camera))
     poses = []
     for i, value in enumerate(values):
@@ -177,9 +177,8 @@ def render_objects(configs: StageConfigs, object_type: str, values: np.ndarray,
         poses.append((d.geom_xpos.copy(), d.geom_xmat.copy(), m.geom_size.copy()))
     t0 = time.perf_counter()
     render = render.lower(*poses[0]).compile()  # every object of a type has the same shapes
-    if timings is not None:
-        timings["compile"] += time.perf_counter() - t0
-    return np.stack([np.asarray(render(*pose)) for pose in poses]).astype(np.float32)
+    compile_s = time.perf_counter() - t0
+    return np.stack([np.asarray(render(*pose)) for pose in poses]).astype(np.float32), compile_s
 
 
 def _batches(rows: np.ndarray, batch_size: int):
@@ -254,10 +253,12 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
     for type_id in type_ids:
         object_type = scene.OBJECT_TYPES[type_id]
         values, models, engine = prepared[type_id]
-        t0, compile_before = time.perf_counter(), timings["compile"]
+        t0 = time.perf_counter()
         image_base = sum(len(x) for x in images)
-        images.append(render_objects(configs, object_type, values, models, timings))
-        timings["render"] += time.perf_counter() - t0 - (timings["compile"] - compile_before)
+        type_images, compile_s = render_objects(configs, object_type, values, models)
+        images.append(type_images)
+        timings["compile"] += compile_s
+        timings["render"] += time.perf_counter() - t0 - compile_s
         for idx in _batches(np.flatnonzero(t_type == type_id), cfg.batch_size):
             params[idx] = values[t_val[idx]]
             image_index[idx] = image_base + t_val[idx]
