@@ -20,4 +20,6 @@ timeout $(( $(left) - 25 )) python3 -m experiments.sweep --preset paper \
 stamp sweep $? | tee -a $LOG
 tail -4 $LOG
 rm -rf ../results/gpu/paper/cae/checkpoint
+# time left over: the exploration-scan variants (issue 4's levers)
+[ $(left) -gt 120 ] && BUDGET=$(( $(left) - 20 )) PACK=0 bash benchmarks/gpu_scan_variants.sh
 pack_results

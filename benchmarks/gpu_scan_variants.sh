@@ -1,0 +1,26 @@
+#!/bin/bash
+# One GPU call: the exploration-scan benchmark (200 runs x 400 steps, paper sizes) in four
+# variants, each its own process: the sweep's precision (highest) beside the sequential
+# reference; 4 minibatch updates per loop iteration; XLA command buffers (CUDA graphs) for while
+# loops and conditionals; both levers together. Back as $OUT/gpu.tgz.part-*.
+#   BUDGET=300 bash .gpu_src/benchmarks/gpu_scan_variants.sh   (results/gpu beside the repo copy)
+# PACK=0: leave the packing to a calling script.
+source "$(dirname "$0")/gpu_common.sh"
+LOG=../results/gpu/scan; mkdir -p $LOG
+{ nvidia-smi -L; python3 -c "import jax, jaxlib; print('jax', jax.__version__, jaxlib.__version__)"; } > $LOG/env.log 2>&1
+G="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+declare -A VARIANTS=(
+  [highest]="--reference-runs 1|"
+  [unroll4]="--reference-runs 0 --minibatches-per-iteration 4|"
+  [graphs_while]="--reference-runs 0|$G"
+  [unroll4_graphs]="--reference-runs 0 --minibatches-per-iteration 4|$G"
+)
+for name in highest unroll4 graphs_while unroll4_graphs; do
+  v=${VARIANTS[$name]}
+  [ $(left) -gt 45 ] && XLA_FLAGS="${v#*|}" timeout $(( $(left) - 15 < 70 ? $(left) - 15 : 70 )) \
+    python3 benchmarks/exploration_scan.py --runs 200 --steps 400 ${v%%|*} \
+    --out $LOG/scan_$name.json > $LOG/scan_$name.log 2>&1
+  stamp "scan $name" $? | tee -a $LOG/env.log
+  tail -3 $LOG/scan_$name.log
+done
+[ "${PACK:-1}" = 1 ] && pack_results
