@@ -174,8 +174,11 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         buffer = s.buffer.at[r, slot].set(rows, mode="drop")
         count = s.count.at[r].add(n_new)
         seen = s.seen.at[jnp.where(valid, rows, region.shape[0])].set(True, mode="drop")
+        # a step without new data trains on nothing (count 0: no minibatches) rather than for 0
+        # epochs, so that the epoch loop's trip count stays static: on a GPU a loop of known
+        # trip count does not read its predicate back to the host every iteration
         params, opt_state = train(s.params, s.opt_state, r, inputs, targets, buffer[r],
-                                  count[r], k_train, jnp.where(active, cfg.epochs, 0))
+                                  jnp.where(active, count[r], 0), k_train, cfg.epochs)
         cyc = s.cycles[r]
         errors = s.errors.at[r, jnp.where(active, cyc, cfg.steps)].set(e, mode="drop")
         cycles = s.cycles.at[r].add(active.astype(jnp.int32))
