@@ -3,8 +3,10 @@
 Synthetic pool of the paper's shapes (46,656 interactions, 13 inputs, 5 outputs, 5 regions,
 20% test). Beside the vmapped scan, a sequential reference of the same algorithm runs one run at
 a time with one jitted call per exploration step from a Python loop (as the original Keras code
-did), and the ratio per run is reported. Compile time is reported apart; FLOP/s is estimated
-from the minibatch updates and test evaluations the runs actually performed.
+did), and the ratio per run is reported. Both evaluate the weighted MSE as run_many does: each
+step only on the updated region's test rows (`evaluation_rows(..., regions=, n_regions=)`).
+Compile time is reported apart; FLOP/s is estimated from the minibatch updates and test
+evaluations the runs actually performed.
 
   python benchmarks/exploration_scan.py --runs 200 --steps 400 --reference-runs 2 \
       --out results/bench/scan.json
@@ -34,14 +36,15 @@ from im.exploration import (  # noqa: E402
 )
 
 
-def estimated_work(cfg, rec, pool):
+def estimated_work(cfg, rec, rows):
     """(FLOPs, sequential minibatch updates, training-loop iterations) of the work done.
 
-    FLOPs: 6 P per sample per minibatch update (forward + backward), 2 P per test row per
-    evaluation (the updated region's model on all test rows), with P the multiply-adds of one
-    model. Sequential updates: under vmap each step's minibatch loop runs as long as its
-    longest run, so the scan performs sum over steps of max over runs of the updates; SGD's
-    updates depend on each other, so this count bounds the run time from below on any device.
+    FLOPs: 6 P per sample per minibatch update (forward + backward), 2 P per row of the updated
+    region's padded slice of the test rows per evaluation (rows: [n_regions, M_r]; the padding
+    is computed too, so M_r rows), with P the multiply-adds of one model. Sequential updates:
+    under vmap each step's minibatch loop runs as long as its longest run, so the scan performs
+    sum over steps of max over runs of the updates; SGD's updates depend on each other, so this
+    count bounds the run time from below on any device.
     Loop iterations: the same with cfg.minibatches_per_iteration updates per iteration.
     Counts come from the recorded region choices."""
     p = 13 * cfg.hidden + cfg.hidden * 5
@@ -58,8 +61,8 @@ def estimated_work(cfg, rec, pool):
         updates += int(batches.sum()) * cfg.epochs
         sequential += int(batches.max()) * cfg.epochs
         iterations += int(-(-batches.max() // cfg.minibatches_per_iteration)) * cfg.epochs
-    n_rows = int(np.asarray(pool[3]).sum())  # test rows evaluated
-    flop = 6.0 * p * cfg.batch_size * updates + 2.0 * p * n_rows * runs * steps
+    m_r = int(np.shape(rows)[-1])  # rows evaluated per step
+    flop = 6.0 * p * cfg.batch_size * updates + 2.0 * p * m_r * runs * steps
     return flop, sequential, iterations
 
 
@@ -92,8 +95,11 @@ def main(argv=None):
                               max_batches_per_epoch=args.max_batches,
                               minibatches_per_iteration=args.minibatches_per_iteration)
     pool = synthetic_pool(args.pool, cfg.n_regions)
-    # as run_many does: the weighted MSE on the gathered test rows only
-    rows = jnp.asarray(evaluation_rows(np.asarray(pool[3])[None])[0])
+    # as run_many does: each step evaluates the updated region's test rows only; the
+    # synthetic pool's labels are shared by all runs, so one [n_regions, M_r] array serves all
+    rows = jnp.asarray(evaluation_rows(np.asarray(pool[3])[None],
+                                       regions=np.asarray(pool[2])[None],
+                                       n_regions=cfg.n_regions)[0])
     explorer = make_explorer(cfg, 13, 5)
     run = jax.jit(jax.vmap(lambda k, *a: explorer.run(k, *a, None, rows),
                            in_axes=(0, None, None, None, None)))
@@ -105,11 +111,11 @@ def main(argv=None):
     _, rec, initial = jax.block_until_ready(compiled(keys, *pool))
     run_s = time.perf_counter() - t0
     scan_peak = peak_device_bytes()
-    flops, sequential, iterations = estimated_work(cfg, rec, pool)
+    flops, sequential, iterations = estimated_work(cfg, rec, rows)
     # the reference: the straightforward algorithm (one update per loop iteration), evaluating
-    # the same test rows
+    # the same test rows by region, so that both sides do the same work
     explorer = make_explorer(dataclasses.replace(cfg, minibatches_per_iteration=1), 13, 5)
-    ev = eval_set(*pool, rows)
+    ev = eval_set(*pool, rows)  # RegionTestRows: init and step take it as the evaluation
     init = jax.jit(lambda k, *a: explorer.init(k, *a, None, ev))
     step = jax.jit(lambda s, *a: explorer.step(s, *a, ev))
     n_test = region_test_counts(pool[2], pool[3], cfg.n_regions)

@@ -75,26 +75,78 @@ class EvalSet(NamedTuple):
     mask: jax.Array
 
 
-def eval_set(inputs, targets, region, test, test_rows=None) -> EvalSet:
-    """test_rows: None (evaluate the whole pool under the mask) or [M] int32 row indices of the
-    test rows, padded with -1 (see `evaluation_rows`)."""
+class RegionTestRows(NamedTuple):
+    """The alternative evaluation form: [n_regions, M_r] int32 pool rows of each region's test
+    rows, padded with -1 (see `evaluation_rows(..., regions=, n_regions=)`). A step retrains one
+    region, so only that region's M_r rows are evaluated, not every test row."""
+
+    rows: jax.Array
+
+
+def eval_set(inputs, targets, region, test, test_rows=None) -> EvalSet | RegionTestRows:
+    """test_rows: None (evaluate the whole pool under the mask), [M] int32 row indices of the
+    test rows, or [n_regions, M_r] row indices by region, padded with -1 (see
+    `evaluation_rows`). The form is chosen by test_rows.ndim (static)."""
     if test_rows is None:
         return EvalSet(inputs, targets, region, test)
+    if test_rows.ndim == 2:
+        return RegionTestRows(jnp.asarray(test_rows, jnp.int32))
+    if test_rows.ndim != 1:
+        raise ValueError(f"test_rows must be [M] or [n_regions, M_r], got {test_rows.shape}")
     valid = test_rows >= 0
     rows = jnp.maximum(test_rows, 0)
     return EvalSet(inputs[rows], targets[rows], region[rows], valid & test[rows])
 
 
-def evaluation_rows(tests, multiple: int = 512):
-    """[R, M] int32 indices of each run's test rows, padded with -1; M is the largest count
-    rounded up to `multiple` so that runs with slightly different splits share one shape."""
+def _round_up(n: int, multiple: int, cap: int) -> int:
+    return min(max(-(-max(n, 1) // multiple) * multiple, 1), cap)
+
+
+def evaluation_rows(tests, multiple: int = 512, regions=None, n_regions: int | None = None):
+    """Indices of each run's test rows, padded with -1, for `Explorer.run(test_rows=)`.
+
+    regions None: [runs, M] int32, M the largest test count rounded up to `multiple` (at most
+    N), so that runs with slightly different splits share one shape.
+    regions [runs, N] int labels and n_regions given: [runs, n_regions, M_r] int32, each run's
+    test rows of each region (ascending); M_r is the largest count over runs and regions,
+    rounded up the same way. A region without test rows is all -1.
+    """
     tests = np.asarray(tests, bool)
-    counts = tests.sum(axis=1)
-    m = max(int(-(-max(int(counts.max()), 1) // multiple) * multiple), 1)
-    out = np.full((tests.shape[0], min(m, tests.shape[1])), -1, np.int32)
-    for i, t in enumerate(tests):
-        idx = np.flatnonzero(t)
-        out[i, : len(idx)] = idx
+    if tests.ndim != 2:
+        raise ValueError(f"tests must be [runs, N], got shape {tests.shape}")
+    if (regions is None) != (n_regions is None):
+        raise ValueError("evaluation_rows: give both regions and n_regions, or neither")
+    if regions is None:
+        counts = tests.sum(axis=1)
+        out = np.full((tests.shape[0], _round_up(int(counts.max(initial=0)), multiple,
+                                                  tests.shape[1])), -1, np.int32)
+        for i, t in enumerate(tests):
+            idx = np.flatnonzero(t)
+            out[i, : len(idx)] = idx
+        return out
+    regions = np.asarray(regions)
+    if regions.shape != tests.shape or not np.issubdtype(regions.dtype, np.integer):
+        raise ValueError(f"regions ({regions.dtype} {regions.shape}) must be int labels of the "
+                         f"shape of tests {tests.shape}, [runs, N]")
+    n_regions = int(n_regions)
+    if n_regions < 1:
+        raise ValueError(f"n_regions must be >= 1, got {n_regions}")
+    labels = regions[tests]
+    if labels.size and (labels.min() < 0 or labels.max() >= n_regions):
+        # a test row outside 0..n_regions-1 would silently drop out of the weighted MSE
+        raise ValueError(f"test rows' region labels must lie in [0, {n_regions}), got "
+                         f"[{labels.min()}, {labels.max()}]")
+    per_run = []
+    for t, reg in zip(tests, regions, strict=True):
+        idx = np.flatnonzero(t)  # ascending; a stable sort by label keeps that within a region
+        per_run.append(np.split(idx[np.argsort(reg[idx], kind="stable")],
+                                np.cumsum(np.bincount(reg[idx], minlength=n_regions))[:-1]))
+    most = max((len(a) for run in per_run for a in run), default=0)
+    out = np.full((tests.shape[0], n_regions, _round_up(most, multiple, tests.shape[1])), -1,
+                  np.int32)
+    for i, run in enumerate(per_run):
+        for r, idx in enumerate(run):
+            out[i, r, : len(idx)] = idx
     return out
 
 
@@ -104,8 +156,10 @@ class Explorer(NamedTuple):
     run(key, inputs[N, in], targets[N, out], region[N], test[N], epsilon=None, test_rows=None)
       -> (final state, StepRecord stacked over steps, MSE after the initial training).
     epsilon None: cfg.epsilon. It is traced, not compiled in, so runs of different rates can
-    share one program and one batch. test_rows (see `evaluation_rows`): evaluate on the
-    gathered test rows only instead of the whole pool under the mask (same value)."""
+    share one program and one batch. test_rows (see `evaluation_rows`): [M] evaluate on the
+    gathered test rows only instead of the whole pool under the mask, or [n_regions, M_r] on
+    the updated region's test rows only (same value either way). evaluation: an EvalSet or a
+    RegionTestRows (see `eval_set`); None: the whole pool under the mask."""
 
     init: callable
     step: callable
@@ -124,12 +178,30 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         vals, rows = jax.lax.top_k(scores, k)
         return rows.astype(jnp.int32), vals >= 0
 
-    def region_test_sse(params, r, ev: EvalSet):
-        err = sq_error(local_models.take(params, r), ev.inputs, ev.targets) * out_dim
+    def region_test_sse(params, r, ev, inputs, targets, region, test):
+        """Summed squared error of region r's model on region r's test rows."""
+        model = local_models.take(params, r)
+        if isinstance(ev, RegionTestRows):
+            # only region r's M_r rows, not every test row: the other regions' models and so
+            # their SSE did not change
+            rows = ev.rows[r]
+            idx = jnp.maximum(rows, 0)
+            # the region and test checks are a gather beside the model's matmuls, and keep the
+            # value that of the masked pool even for rows that do not match the labels
+            valid = (rows >= 0) & test[idx] & (region[idx] == r)
+            err = sq_error(model, inputs[idx], targets[idx]) * out_dim
+            return jnp.sum(jnp.where(valid, err, 0.0))
+        err = sq_error(model, ev.inputs, ev.targets) * out_dim
         return jnp.sum(jnp.where(ev.mask & (ev.region == r), err, 0.0))
 
+    def check(ev):
+        if isinstance(ev, RegionTestRows) and ev.rows.shape[0] != n_regions:
+            raise ValueError(f"test rows by region must be [{n_regions}, M_r], got "
+                             f"{ev.rows.shape}")
+        return ev
+
     def init(key, inputs, targets, region, test, epsilon=None, evaluation=None):
-        ev = eval_set(inputs, targets, region, test) if evaluation is None else evaluation
+        ev = check(eval_set(inputs, targets, region, test) if evaluation is None else evaluation)
         epsilon = jnp.asarray(cfg.epsilon if epsilon is None else epsilon, inputs.dtype)
         # every region's draws come from fold_in(., r), so regions 0..k-1 of a run padded with
         # empty regions (a k-region run in a program for more) draw exactly what they would
@@ -150,7 +222,7 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
             seen = seen.at[jnp.where(valid, rows, region.shape[0])].set(True, mode="drop")
             params, opt_state = train(params, opt_state, r, inputs, targets, buffer[r], n,
                                       k_train, cfg.initial_epochs)
-            sse = sse.at[r].set(region_test_sse(params, r, ev))
+            sse = sse.at[r].set(region_test_sse(params, r, ev, inputs, targets, region, test))
         return ExplorationState(
             params=params, opt_state=opt_state, buffer=buffer, count=count, seen=seen,
             errors=jnp.zeros((n_regions, cfg.steps), inputs.dtype),
@@ -158,7 +230,7 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
             test_sse=sse, epsilon=epsilon, key=key)
 
     def step(s: ExplorationState, inputs, targets, region, test, n_test, evaluation=None):
-        ev = eval_set(inputs, targets, region, test) if evaluation is None else evaluation
+        ev = check(eval_set(inputs, targets, region, test) if evaluation is None else evaluation)
         key, k_select, k_sample, k_train = jax.random.split(s.key, 4)
         avail_rows = ~test & ~s.seen
         available = jax.ops.segment_sum(avail_rows.astype(jnp.int32), region,
@@ -183,7 +255,8 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         errors = s.errors.at[r, jnp.where(active, cyc, cfg.steps)].set(e, mode="drop")
         cycles = s.cycles.at[r].add(active.astype(jnp.int32))
         lp = s.lp.at[r].set(lp_mod.learning_progress(errors[r], cycles[r], cfg.theta))
-        sse = s.test_sse.at[r].set(region_test_sse(params, r, ev))
+        sse = s.test_sse.at[r].set(region_test_sse(params, r, ev, inputs, targets, region,
+                                                     test))
         new = ExplorationState(params=params, opt_state=opt_state, buffer=buffer, count=count,
                                seen=seen, errors=errors, cycles=cycles, lp=lp, test_sse=sse,
                                epsilon=s.epsilon, key=key)
@@ -233,7 +306,9 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
     epsilons = jnp.asarray(epsilons, inputs.dtype)
     if epsilons.shape != (n,):
         raise ValueError(f"epsilons must have shape ({n},), got {epsilons.shape}")
-    test_rows = jnp.asarray(evaluation_rows(tests))  # evaluate on the test rows only
+    # evaluate each step on the updated region's test rows only: [runs, n_regions, M_r]
+    test_rows = jnp.asarray(evaluation_rows(tests, regions=np.asarray(regions),
+                                            n_regions=explorer.cfg.n_regions))
     chunk = n if chunk is None else max(1, min(chunk, n))
     chunk = devices_mod.padded_size(chunk, mesh.size)  # every device gets chunk / size runs
     fn = _sharded_run(explorer.run, mesh)
@@ -252,5 +327,6 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
 
 @functools.lru_cache(maxsize=16)
 def _sharded_run(run, mesh):
-    """jit(shard_map(vmap(run))) per (explorer, mesh): repeated run_many calls reuse the compile."""
+    """jit(shard_map(vmap(run))) per (explorer, mesh): repeated run_many calls reuse the compile.
+    Axis 0 of keys, regions, tests, epsilons and test rows (by region too) is the run axis."""
     return devices_mod.jit_sharded_vmap(run, mesh, in_axes=(0, None, None, 0, 0, 0, 0))

@@ -11,6 +11,8 @@ from im import learning_progress as lp
 from im import local_models
 from im.config import ExplorationConfig
 from im.exploration import (
+    RegionTestRows,
+    eval_set,
     evaluation_rows,
     make_explorer,
     model_io,
@@ -192,6 +194,70 @@ def test_evaluating_gathered_test_rows_equals_the_masked_pool(run, pool):
     np.testing.assert_allclose(np.asarray(masked[1].mse), np.asarray(gathered[1].mse),
                                rtol=1e-5)
     np.testing.assert_allclose(float(masked[2]), float(gathered[2]), rtol=1e-5)
+
+
+def test_evaluating_test_rows_by_region_equals_the_masked_pool(explorer, run, pool):
+    """[n_regions, M_r] rows: each step evaluates only the updated region's test rows, with the
+    same choices and MSE as the masked pool (scan, and init/step given the rows directly)."""
+    x, y, region, test = pool
+    rows = evaluation_rows(np.asarray(test)[None], multiple=64, regions=np.asarray(region)[None],
+                           n_regions=CFG.n_regions)[0]
+    assert rows.shape[0] == CFG.n_regions and rows.shape[1] % 64 == 0
+    for r in range(CFG.n_regions):
+        want = np.flatnonzero(np.asarray(test) & (np.asarray(region) == r))
+        np.testing.assert_array_equal(rows[r, : len(want)], want)
+        assert np.all(rows[r, len(want):] == -1)
+    key = jax.random.key(12)
+    masked = run(key, *pool)
+    by_region = run(key, *pool, None, jnp.asarray(rows))
+    np.testing.assert_array_equal(np.asarray(masked[1].region), np.asarray(by_region[1].region))
+    np.testing.assert_allclose(np.asarray(masked[1].mse), np.asarray(by_region[1].mse),
+                               rtol=1e-5)
+    np.testing.assert_allclose(float(masked[2]), float(by_region[2]), rtol=1e-5)
+    # the step-by-step entry points take the rows as an evaluation form too
+    ev = eval_set(x, y, region, test, jnp.asarray(rows))
+    assert isinstance(ev, RegionTestRows)
+    s = jax.jit(lambda k: explorer.init(k, x, y, region, test, None, ev))(key)
+    step = jax.jit(lambda s: explorer.step(s, x, y, region, test,
+                                           region_test_counts(region, test, CFG.n_regions), ev))
+    for t in range(3):
+        s, rec = step(s)
+        assert int(rec.region) == int(masked[1].region[t])
+        np.testing.assert_allclose(float(rec.mse), float(masked[1].mse[t]), rtol=1e-5)
+    with pytest.raises(ValueError, match="by region"):
+        run(key, *pool, None, jnp.asarray(rows[:2]))  # not one row list per region
+
+
+def test_evaluation_rows_by_region_hand_made():
+    tests = np.array([[1, 1, 0, 1, 1, 0, 1],
+                      [0, 1, 1, 1, 0, 0, 0]], bool)
+    regions = np.array([[0, 2, 0, 0, 1, 2, 2],
+                        [1, 0, 2, 0, 1, 1, 0]])
+    rows = evaluation_rows(tests, multiple=1, regions=regions, n_regions=4)
+    assert rows.dtype == np.int32 and rows.shape == (2, 4, 2)  # most: run 0 regions 0 and 2
+    np.testing.assert_array_equal(rows[0], [[0, 3], [4, -1], [1, 6], [-1, -1]])
+    # region 1 of run 1 has rows but no test rows; region 3 has no rows at all
+    np.testing.assert_array_equal(rows[1], [[1, 3], [-1, -1], [2, -1], [-1, -1]])
+    # rounded up to `multiple`, but never past the pool size N = 7
+    assert evaluation_rows(tests, multiple=3, regions=regions, n_regions=4).shape == (2, 4, 3)
+    padded = evaluation_rows(tests, multiple=512, regions=regions, n_regions=4)
+    assert padded.shape == (2, 4, 7)
+    np.testing.assert_array_equal(padded[:, :, :2], rows)
+    assert np.all(padded[:, :, 2:] == -1)
+    # no test rows at all: one padded column
+    none = evaluation_rows(np.zeros_like(tests), multiple=4, regions=regions, n_regions=3)
+    assert none.shape == (2, 3, 4) and np.all(none == -1)
+    # the flat form is unchanged
+    np.testing.assert_array_equal(evaluation_rows(tests, multiple=1),
+                                  [[0, 1, 3, 4, 6], [1, 2, 3, -1, -1]])
+    with pytest.raises(ValueError, match="both regions and n_regions"):
+        evaluation_rows(tests, regions=regions)
+    with pytest.raises(ValueError, match="both regions and n_regions"):
+        evaluation_rows(tests, n_regions=4)
+    with pytest.raises(ValueError, match="shape of tests"):
+        evaluation_rows(tests, regions=regions[:, :5], n_regions=4)
+    with pytest.raises(ValueError, match="must lie in"):
+        evaluation_rows(tests, regions=regions, n_regions=2)  # label 2 has test rows
 
 
 def test_padding_with_empty_regions_changes_nothing(run, pool):

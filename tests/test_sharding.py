@@ -99,7 +99,9 @@ def worker(n_devices: int, out: str):
         mesh = devices.runs_mesh()
         k, r, t = devices.pad_batch((keys, regions, tests), 8)
         eps = jnp.full((8,), explorer.cfg.epsilon)
-        rows = jnp.asarray(exploration.evaluation_rows(t))
+        # the test rows by region, as run_many passes them
+        rows = jnp.asarray(exploration.evaluation_rows(t, regions=np.asarray(r),
+                                                       n_regions=explorer.cfg.n_regions))
         raw = exploration._sharded_run(explorer.run, mesh)(k, x, y, r, t, eps, rows)
         mse = raw[1].mse
         assert mse.sharding.spec == PartitionSpec("runs") and len(mse.sharding.device_set) == 4
