@@ -4,7 +4,8 @@ Synthetic pool of the paper's shapes (46,656 interactions, 13 inputs, 5 outputs,
 20% test). Beside the vmapped scan, a sequential reference of the same algorithm runs one run at
 a time with one jitted call per exploration step from a Python loop (as the original Keras code
 did), and the ratio per run is reported. Both evaluate the weighted MSE as run_many does: each
-step only on the updated region's test rows (`evaluation_rows(..., regions=, n_regions=)`).
+step only on the updated region's test rows (`evaluation_rows(..., regions=, n_regions=)`;
+`--evaluation gathered`: every test row of the run, the earlier form, for a side-by-side).
 Compile time is reported apart; FLOP/s is estimated from the minibatch updates and test
 evaluations the runs actually performed.
 
@@ -39,9 +40,9 @@ from im.exploration import (  # noqa: E402
 def estimated_work(cfg, rec, rows):
     """(FLOPs, sequential minibatch updates, training-loop iterations) of the work done.
 
-    FLOPs: 6 P per sample per minibatch update (forward + backward), 2 P per row of the updated
-    region's padded slice of the test rows per evaluation (rows: [n_regions, M_r]; the padding
-    is computed too, so M_r rows), with P the multiply-adds of one model. Sequential updates:
+    FLOPs: 6 P per sample per minibatch update (forward + backward), 2 P per evaluated row per
+    step (rows: [n_regions, M_r], the updated region's padded slice, or [M], all test rows; the
+    padding is computed too), with P the multiply-adds of one model. Sequential updates:
     under vmap each step's minibatch loop runs as long as its longest run, so the scan performs
     sum over steps of max over runs of the updates; SGD's updates depend on each other, so this
     count bounds the run time from below on any device.
@@ -87,6 +88,9 @@ def main(argv=None):
     parser.add_argument("--minibatches-per-iteration", type=int, default=1,
                         help="minibatch updates per training-loop iteration in the scan (the "
                         "sequential reference keeps 1)")
+    parser.add_argument("--evaluation", choices=("region", "gathered"), default="region",
+                        help="test rows evaluated per step: the updated region's (as run_many "
+                        "does) or all of the run's (the earlier form), for a side-by-side")
     parser.add_argument("--out", default="results/bench/scan.json")
     add_precision_arg(parser)
     args = parser.parse_args(argv)
@@ -96,10 +100,11 @@ def main(argv=None):
                               minibatches_per_iteration=args.minibatches_per_iteration)
     pool = synthetic_pool(args.pool, cfg.n_regions)
     # as run_many does: each step evaluates the updated region's test rows only; the
-    # synthetic pool's labels are shared by all runs, so one [n_regions, M_r] array serves all
-    rows = jnp.asarray(evaluation_rows(np.asarray(pool[3])[None],
-                                       regions=np.asarray(pool[2])[None],
-                                       n_regions=cfg.n_regions)[0])
+    # synthetic pool's labels are shared by all runs, so one [n_regions, M_r] array serves all.
+    # "gathered": every test row of the run each step ([M]), the form before
+    by_region = (dict(regions=np.asarray(pool[2])[None], n_regions=cfg.n_regions)
+                 if args.evaluation == "region" else {})
+    rows = jnp.asarray(evaluation_rows(np.asarray(pool[3])[None], **by_region)[0])
     explorer = make_explorer(cfg, 13, 5)
     run = jax.jit(jax.vmap(lambda k, *a: explorer.run(k, *a, None, rows),
                            in_axes=(0, None, None, None, None)))
@@ -115,7 +120,7 @@ def main(argv=None):
     # the reference: the straightforward algorithm (one update per loop iteration), evaluating
     # the same test rows by region, so that both sides do the same work
     explorer = make_explorer(dataclasses.replace(cfg, minibatches_per_iteration=1), 13, 5)
-    ev = eval_set(*pool, rows)  # RegionTestRows: init and step take it as the evaluation
+    ev = eval_set(*pool, rows)  # RegionTestRows or EvalSet: init and step take either
     init = jax.jit(lambda k, *a: explorer.init(k, *a, None, ev))
     step = jax.jit(lambda s, *a: explorer.step(s, *a, ev))
     n_test = region_test_counts(pool[2], pool[3], cfg.n_regions)
@@ -131,7 +136,8 @@ def main(argv=None):
         ref_per_run = (time.perf_counter() - t0) / args.reference_runs
     per_run = run_s / args.runs
     report = {"device": jax.devices()[0].device_kind, "matmul_precision": precision,
-              "runs": args.runs, "steps": args.steps,
+              "runs": args.runs, "steps": args.steps, "evaluation": args.evaluation,
+              "evaluated_rows_per_step": int(rows.shape[-1]),
               "pool": args.pool, "max_batches_per_epoch": args.max_batches,
               "compile_s": compile_s, "run_s": run_s, "per_run_s": per_run,
               "reference_per_run_s": ref_per_run,
