@@ -25,7 +25,7 @@ def peak_device_bytes():
     CPU). JAX cannot reset the peak, so a benchmark reads it after each phase."""
     import jax
 
-    stats = jax.devices()[0].memory_stats() or {}
+    stats = jax.local_devices()[0].memory_stats() or {}
     return stats.get("peak_bytes_in_use")
 
 

@@ -299,10 +299,11 @@ class Sweep:
 
 
 def peak_device_bytes() -> int | None:
-    """Peak device memory in use so far (GPU/TPU allocators report it; CPU: None)."""
+    """Peak memory in use so far on this process's first device (GPU/TPU allocators report it;
+    CPU: None). Its local device: with several processes jax.devices()[0] may be another host's."""
     import jax
 
-    stats = jax.devices()[0].memory_stats() or {}
+    stats = jax.local_devices()[0].memory_stats() or {}
     return stats.get("peak_bytes_in_use")
 
 

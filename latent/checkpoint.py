@@ -78,6 +78,12 @@ def save(path: str | os.PathLike, pytree: Any, metadata: dict | None = None,
     path = os.path.abspath(os.fspath(path))
     meta = _check_metadata(metadata)
     tree = jax.tree.map(_leaf_to_array, pytree)
+    several = jax.process_count() > 1
+    if several:
+        # multi-host: every process holds the same (replicated, host-local) values, which orbax
+        # refuses to write as jax.Arrays; as numpy they are written once, by the primary host.
+        # All processes still call save (orbax synchronises them), on a shared file system.
+        tree = jax.tree.map(np.asarray, tree)
     exists = os.path.exists(path)
     if exists and not overwrite:
         raise FileExistsError(f"checkpoint {path} exists; pass overwrite=True to replace it")
@@ -86,16 +92,22 @@ def save(path: str | os.PathLike, pytree: Any, metadata: dict | None = None,
     target = path
     if exists:
         # Write beside the old one, then swap, so there is always a complete checkpoint.
-        target = os.path.join(parent, f".{os.path.basename(path)}.new-{uuid.uuid4().hex[:8]}")
+        # (one name for all processes of a multi-host run, which must write the same place)
+        suffix = "multihost" if several else uuid.uuid4().hex[:8]
+        target = os.path.join(parent, f".{os.path.basename(path)}.new-{suffix}")
     args = ocp.args.Composite(**{_STATE: ocp.args.StandardSave(tree),
                                  _METADATA: ocp.args.JsonSave(meta)})
     with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
         ckptr.save(target, args)
-    if exists:
+    if exists and jax.process_index() == 0:  # the swap happens once, on the primary host
         old = os.path.join(parent, f".{os.path.basename(path)}.old-{uuid.uuid4().hex[:8]}")
         os.rename(path, old)
         os.rename(target, path)
         shutil.rmtree(old, ignore_errors=True)
+    if several:  # no process reads the checkpoint before it is in place
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(f"checkpoint saved: {path}")
     return path
 
 
@@ -146,7 +158,7 @@ def _on_this_host(leaf):
     written on other devices (a GPU sweep restored on a CPU: "Topology mismatch")."""
     if isinstance(leaf, jax.ShapeDtypeStruct) and leaf.sharding is None:
         return jax.ShapeDtypeStruct(leaf.shape, leaf.dtype,
-                                    sharding=jax.sharding.SingleDeviceSharding(jax.devices()[0]))
+                                    sharding=jax.sharding.SingleDeviceSharding(jax.local_devices()[0]))
     return leaf
 
 
