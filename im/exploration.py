@@ -116,14 +116,8 @@ def evaluation_rows(tests, multiple: int = 512, regions=None, n_regions: int | N
         raise ValueError(f"tests must be [runs, N], got shape {tests.shape}")
     if (regions is None) != (n_regions is None):
         raise ValueError("evaluation_rows: give both regions and n_regions, or neither")
-    if regions is None:
-        counts = tests.sum(axis=1)
-        out = np.full((tests.shape[0], _round_up(int(counts.max(initial=0)), multiple,
-                                                  tests.shape[1])), -1, np.int32)
-        for i, t in enumerate(tests):
-            idx = np.flatnonzero(t)
-            out[i, : len(idx)] = idx
-        return out
+    if regions is None:  # the flat form: all test rows as one region's
+        return evaluation_rows(tests, multiple, np.zeros(tests.shape, np.int32), 1)[:, 0]
     regions = np.asarray(regions)
     if regions.shape != tests.shape or not np.issubdtype(regions.dtype, np.integer):
         raise ValueError(f"regions ({regions.dtype} {regions.shape}) must be int labels of the "
@@ -180,18 +174,13 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
 
     def region_test_sse(params, r, ev, inputs, targets, region, test):
         """Summed squared error of region r's model on region r's test rows."""
-        model = local_models.take(params, r)
         if isinstance(ev, RegionTestRows):
-            # only region r's M_r rows, not every test row: the other regions' models and so
-            # their SSE did not change
-            rows = ev.rows[r]
-            idx = jnp.maximum(rows, 0)
-            # the region and test checks are a gather beside the model's matmuls, and keep the
-            # value that of the masked pool even for rows that do not match the labels
-            valid = (rows >= 0) & test[idx] & (region[idx] == r)
-            err = sq_error(model, inputs[idx], targets[idx]) * out_dim
-            return jnp.sum(jnp.where(valid, err, 0.0))
-        err = sq_error(model, ev.inputs, ev.targets) * out_dim
+            # only region r's M_r rows, gathered like a run's test rows, not every test row:
+            # the other regions' models and so their SSE did not change. The region and test
+            # masks below still apply, so the value is the masked pool's even for rows that do
+            # not match the labels.
+            ev = eval_set(inputs, targets, region, test, ev.rows[r])
+        err = sq_error(local_models.take(params, r), ev.inputs, ev.targets) * out_dim
         return jnp.sum(jnp.where(ev.mask & (ev.region == r), err, 0.0))
 
     def check(ev):

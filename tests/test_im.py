@@ -182,18 +182,23 @@ def test_epsilon_as_run_input_equals_epsilon_in_config(run, pool):
                  jnp.stack([test, test]), epsilons=jnp.array([0.3]))
 
 
+def _run_matches_the_masked_pool(run, pool, key, rows):
+    """run with test_rows=rows chooses the same regions as the whole pool under the test mask,
+    with the same MSEs (initial and per step) to float32 rounding. Returns the masked run."""
+    masked = run(key, *pool)
+    other = run(key, *pool, None, jnp.asarray(rows))
+    np.testing.assert_array_equal(np.asarray(masked[1].region), np.asarray(other[1].region))
+    np.testing.assert_allclose(np.asarray(masked[1].mse), np.asarray(other[1].mse), rtol=1e-5)
+    np.testing.assert_allclose(float(masked[2]), float(other[2]), rtol=1e-5)
+    return masked
+
+
 def test_evaluating_gathered_test_rows_equals_the_masked_pool(run, pool):
     x, y, region, test = pool
     rows = evaluation_rows(np.asarray(test)[None], multiple=64)[0]
     assert len(rows) % 64 == 0 and (rows >= 0).sum() == int(test.sum())
     assert np.all(np.asarray(test)[rows[rows >= 0]]) and np.all(rows[(rows >= 0).sum():] == -1)
-    key = jax.random.key(12)
-    masked = run(key, *pool)
-    gathered = run(key, *pool, None, jnp.asarray(rows))
-    np.testing.assert_array_equal(np.asarray(masked[1].region), np.asarray(gathered[1].region))
-    np.testing.assert_allclose(np.asarray(masked[1].mse), np.asarray(gathered[1].mse),
-                               rtol=1e-5)
-    np.testing.assert_allclose(float(masked[2]), float(gathered[2]), rtol=1e-5)
+    _run_matches_the_masked_pool(run, pool, jax.random.key(12), rows)
 
 
 def test_evaluating_test_rows_by_region_equals_the_masked_pool(explorer, run, pool):
@@ -208,12 +213,7 @@ def test_evaluating_test_rows_by_region_equals_the_masked_pool(explorer, run, po
         np.testing.assert_array_equal(rows[r, : len(want)], want)
         assert np.all(rows[r, len(want):] == -1)
     key = jax.random.key(12)
-    masked = run(key, *pool)
-    by_region = run(key, *pool, None, jnp.asarray(rows))
-    np.testing.assert_array_equal(np.asarray(masked[1].region), np.asarray(by_region[1].region))
-    np.testing.assert_allclose(np.asarray(masked[1].mse), np.asarray(by_region[1].mse),
-                               rtol=1e-5)
-    np.testing.assert_allclose(float(masked[2]), float(by_region[2]), rtol=1e-5)
+    masked = _run_matches_the_masked_pool(run, pool, key, rows)
     # the step-by-step entry points take the rows as an evaluation form too
     ev = eval_set(x, y, region, test, jnp.asarray(rows))
     assert isinstance(ev, RegionTestRows)
