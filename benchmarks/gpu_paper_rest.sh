@@ -1,7 +1,7 @@
 #!/bin/bash
 # Second GPU call (after gpu_session.sh): the rest of the paper preset (every experiment, resumed
 # from a carried results/gpu folder: dataset, CAE codes, finished experiments) up to the explore
-# stage, the simulation benchmark again, then the exploration-scan benchmark in three variants.
+# stage, the simulation benchmark again, then the exploration-scan variants (gpu_scan_variants.sh).
 # Everything comes back as $OUT/gpu.tgz.part-* (one archive: the device returns few files).
 #   BUDGET=560 [RESERVE=330: seconds kept for what follows the sweep] \
 #     bash .gpu_src/benchmarks/gpu_paper_rest.sh   (results/gpu beside the repo copy)
@@ -17,19 +17,6 @@ timeout $(( $(left) - 25 < 170 ? $(left) - 25 : 170 )) python3 benchmarks/sim_th
   --out $LOG/sim.json --c-interactions 512 --dataset-out ../results/gpu/paper_v2.npz \
   > $LOG/sim.log 2>&1
 stamp sim $? | tee -a $LOG/env.log
-# the scan at the sweep's precision (highest) beside its sequential reference, then with 4
-# minibatch updates per loop iteration, then with XLA command buffers (CUDA graphs) for loops
-G="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
-declare -A VARIANTS=(
-  [highest]="--reference-runs 1|"
-  [unroll4]="--reference-runs 0 --minibatches-per-iteration 4|"
-  [graphs_while]="--reference-runs 0|$G"
-)
-for name in highest unroll4 graphs_while; do
-  v=${VARIANTS[$name]}
-  [ $(left) -gt 50 ] && XLA_FLAGS="${v#*|}" timeout $(( $(left) - 15 < 55 ? $(left) - 15 : 55 )) \
-    python3 benchmarks/exploration_scan.py --runs 200 --steps 400 ${v%%|*} \
-    --out $LOG/scan_$name.json > $LOG/scan_$name.log 2>&1
-  stamp "scan $name" $? | tee -a $LOG/env.log
-done
+# the exploration-scan variants (results/gpu/scan)
+BUDGET=$(left) PACK=0 bash benchmarks/gpu_scan_variants.sh
 pack_results
