@@ -228,7 +228,8 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
     ik_error = np.zeros(n, np.float32)
     images, image_index = [], np.zeros(n, np.int32)
     # compile is apart from plan, render and simulate: the planner, the renderers and the MJX
-    # engines (all types at once, before simulating) are compiled ahead of time per shape
+    # engines (all types at once, before simulating) are compiled ahead of time per shape;
+    # models is building the MjModels from MJCF
     timings = {"models": 0.0, "render": 0.0, "plan": 0.0, "compile": 0.0, "simulate": 0.0}
     simulate_by_type = {}
     type_ids = sorted(set(t_type.tolist()))
@@ -238,11 +239,13 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
         t0 = time.perf_counter()
         values = scene.object_size_values(configs.scene.objects, object_type, cfg.n_object_values)
         models = object_models(configs, object_type, values)
+        timings["models"] += time.perf_counter() - t0
+        t0 = time.perf_counter()  # MJX: put_model and the collision probe's compile
         engine = (rollout.make_mjx_engine(models, configs.scene, configs.action)
                   if engine_name == "mjx" else
                   rollout.make_c_engine(models, configs.scene, configs.action))
+        timings["compile"] += time.perf_counter() - t0
         prepared[type_id] = values, models, engine
-        timings["models"] += time.perf_counter() - t0
     engines = {}  # (type id, batch length) -> compiled MJX engine
     if engine_name == "mjx":
         t0 = time.perf_counter()
