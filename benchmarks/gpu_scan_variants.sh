@@ -9,11 +9,12 @@ source "$(dirname "$0")/gpu_common.sh"
 LOG=../results/gpu/scan; mkdir -p $LOG
 { nvidia-smi -L; python3 -c "import jax, jaxlib; print('jax', jax.__version__, jaxlib.__version__)"; } > $LOG/env.log 2>&1
 G="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+# each beside its own sequential reference (one run, a few seconds), so every ratio is of one process
 declare -A VARIANTS=(
   [highest]="--reference-runs 1|"
-  [unroll4]="--reference-runs 0 --minibatches-per-iteration 4|"
-  [graphs_while]="--reference-runs 0|$G"
-  [unroll4_graphs]="--reference-runs 0 --minibatches-per-iteration 4|$G"
+  [unroll4]="--reference-runs 1 --minibatches-per-iteration 4|"
+  [graphs_while]="--reference-runs 1|$G"
+  [unroll4_graphs]="--reference-runs 1 --minibatches-per-iteration 4|$G"
 )
 # most telling first: the baseline, both levers together, then each alone
 for name in highest unroll4_graphs unroll4 graphs_while; do

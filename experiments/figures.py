@@ -107,21 +107,30 @@ def lp_mean(lp: np.ndarray, names, path, window: int = 16, points=None,
 def sweep_lines(values, stats: dict, path, xlabel: str, title: str, paper: dict | None = None):
     """Final MSE mean +- std against a swept value, one line per method; paper: {method:
     [means]} drawn dashed beside ours (on a second axis: its scale differs)."""
-    fig, ax = _figure(6.5, 4.0)
+    fig, ax = _figure(6.5, 4.6)
     for m, (mean, std) in stats.items():
         ax.errorbar(values, mean, yerr=std, marker="o", capsize=3, label=NAMES.get(m, m),
                     color=COLOURS.get(m))
+    handles, labels = ax.get_legend_handles_labels()
     if paper:
         ax2 = ax.twinx()
         for m, means in paper.items():
             ax2.plot(values, means, ls="--", marker="x", color=COLOURS.get(m), alpha=0.6,
                      label=f"paper {NAMES.get(m, m)}")
         ax2.set_ylabel("paper's MSE (dashed)")
-        ax2.legend(fontsize=7, loc="upper right")
+        more = ax2.get_legend_handles_labels()
+        if len(more[0]) == len(handles):  # one column per method: ours above the paper's
+            ours, theirs = zip(handles, labels, strict=True), zip(*more, strict=True)
+            pairs = [x for pair in zip(ours, theirs, strict=True) for x in pair]
+            handles, labels = [h for h, _ in pairs], [lb for _, lb in pairs]
+        else:
+            handles, labels = handles + more[0], labels + more[1]
     ax.set_xlabel(xlabel)
     ax.set_ylabel("final weighted MSE (ours)")
     ax.set_title(title)
-    ax.legend(fontsize=8, loc="upper left")
+    # one legend below the axes: inside, the two scales' lines leave it no free corner
+    ax.legend(handles, labels, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14),
+              ncol=len(stats) if paper else min(len(stats), 5), frameon=False)
     fig.tight_layout()
     return save_figure(fig, _stem(path))
 
@@ -147,7 +156,7 @@ def grouped_bars(rows: list, path, title: str, ylabel: str = "final weighted MSE
 def region_composition(report: dict, path, title: str = ""):
     """Stacked bars per region: shares of object types, gripper states and lifted."""
     regions = report["regions"]
-    fig, axes = _figure(11, 3.6, ncols=3)
+    fig, axes = _figure(11, 4.2, ncols=3)
     for ax, key, what in ((axes[0], "objects", "object type"), (axes[1], "grippers", "gripper"),
                           (axes[2], "categories", "gripper x lifted")):
         names = list(regions[0][key]) if regions else []
@@ -161,7 +170,9 @@ def region_composition(report: dict, path, title: str = ""):
                        for r in regions], fontsize=7)
         ax.set_ylim(0, 1)
         ax.set_title(what, fontsize=9)
-        ax.legend(fontsize=6, loc="lower right")
+        # below the region labels: a full bar leaves no free corner inside
+        ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.27), ncol=3,
+                  frameon=False)
     axes[0].set_ylabel("share within region")
     fig.suptitle(title or f"{report.get('method', '')} regions", fontsize=10)
     fig.tight_layout()
