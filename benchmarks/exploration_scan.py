@@ -91,9 +91,14 @@ def main(argv=None):
     parser.add_argument("--evaluation", choices=("region", "gathered"), default="region",
                         help="test rows evaluated per step: the updated region's (as run_many "
                         "does) or all of the run's (the earlier form), for a side-by-side")
+    parser.add_argument("--repeats", type=int, default=2,
+                        help="executions of the compiled scan: the first is the reported time, "
+                        "the rest give the best time and check that results are bit-identical")
     parser.add_argument("--out", default="results/bench/scan.json")
     add_precision_arg(parser)
     args = parser.parse_args(argv)
+    if args.repeats < 1:
+        parser.error("--repeats must be at least 1")
     precision = apply_precision(args)
     cfg = dataclasses.replace(ExplorationConfig(), steps=args.steps,
                               max_batches_per_epoch=args.max_batches,
@@ -112,9 +117,17 @@ def main(argv=None):
     t0 = time.perf_counter()
     compiled = run.lower(keys, *pool).compile()
     compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    _, rec, initial = jax.block_until_ready(compiled(keys, *pool))
-    run_s = time.perf_counter() - t0
+    run_times, outputs = [], []
+    for _ in range(args.repeats):  # later repeats: steady-state time and a determinism check
+        t0 = time.perf_counter()
+        _, rec, initial = jax.block_until_ready(compiled(keys, *pool))
+        run_times.append(time.perf_counter() - t0)
+        outputs.append(jax.tree.map(np.asarray, (rec, initial)))
+    run_s = run_times[0]
+    bit_identical = all(
+        all(np.array_equal(a, b, equal_nan=True) for a, b in zip(
+            jax.tree.leaves(outputs[0]), jax.tree.leaves(o), strict=True))
+        for o in outputs[1:]) if args.repeats > 1 else None
     scan_peak = peak_device_bytes()
     flops, sequential, iterations = estimated_work(cfg, rec, rows)
     # the reference: the straightforward algorithm (one update per loop iteration), evaluating
@@ -140,6 +153,7 @@ def main(argv=None):
               "evaluated_rows_per_step": int(rows.shape[-1]),
               "pool": args.pool, "max_batches_per_epoch": args.max_batches,
               "compile_s": compile_s, "run_s": run_s, "per_run_s": per_run,
+              "repeat_run_s": run_times, "repeats_bit_identical": bit_identical,
               "reference_per_run_s": ref_per_run,
               "speedup_per_run": ref_per_run / per_run if ref_per_run else None,
               "estimated_flop": flops, "sequential_updates": sequential,
@@ -157,7 +171,9 @@ def main(argv=None):
           + f"~{report['achieved_tflops']:.3f} TFLOP/s achieved; {sequential} sequential "
           f"minibatch updates, {report['us_per_sequential_update']:.1f} us each, in "
           f"{iterations} loop iterations"
-          + (f"; peak device memory {scan_peak / 2**30:.2f} GiB" if scan_peak else ""))
+          + (f"; peak device memory {scan_peak / 2**30:.2f} GiB" if scan_peak else "")
+          + (f"; {args.repeats} executions {', '.join(f'{t:.2f}' for t in run_times)} s, "
+             f"bit-identical: {bit_identical}" if args.repeats > 1 else ""))
     write_json(report, args.out)
 
 
