@@ -133,3 +133,36 @@ def test_cli_rejects_bad_arguments(tmp_path):
     with pytest.raises(SystemExit):
         dataset_cli.main(["--preset", "smoke", "--out", str(tmp_path / "x.npz"),
                           "--batch-size", "0"])
+
+
+def test_parity_of_a_dataset_with_itself_and_with_a_changed_copy(tiny):
+    from mjx_sim import parity
+
+    same = parity.agreement(tiny, tiny)
+    assert same["same_lifted_flag"] == 1.0 and same["max_lifted_fraction_gap"] == 0.0
+    assert all(v == 0.0 for v in same["outcome_abs_diff_median"].values())
+    # flip the lifted flag of every valid open-gripper interaction of one type: exactly
+    # that type's open share moves, by the whole of its complement
+    open_g = list(tiny.metadata["gripper_states"]).index("open")
+    sel = (tiny.object_type == 1) & (tiny.gripper == open_g) & tiny.valid
+    changed = dataclasses.replace(tiny, lifted=np.where(sel, ~tiny.lifted, tiny.lifted),
+                                  outcome=tiny.outcome + 0.01)
+    r = parity.agreement(tiny, changed)
+    key = f"{tiny.metadata['object_types'][1]}/open"
+    frac = tiny.lifted[sel].mean()
+    assert r["largest_gap"] == key
+    assert r["max_lifted_fraction_gap"] == pytest.approx(abs(1 - 2 * frac))
+    assert r["same_lifted_flag"] == pytest.approx(1 - sel.sum() / (tiny.valid).sum())
+    assert r["outcome_abs_diff_median"]["dx"] == pytest.approx(0.01, abs=1e-6)
+    assert "largest gap" in parity.format_agreement(r)
+
+
+def test_parity_refuses_other_grids(tiny):
+    from mjx_sim import parity
+
+    with pytest.raises(ValueError, match="length"):
+        parity.agreement(tiny, dataclasses.replace(
+            tiny, **{f.name: getattr(tiny, f.name)[:-1] for f in dataclasses.fields(tiny)
+                     if f.name not in ("images", "metadata")}))
+    with pytest.raises(ValueError, match="actions differ"):
+        parity.agreement(tiny, dataclasses.replace(tiny, action=tiny.action + 0.1))
