@@ -305,3 +305,30 @@ def test_config_hash_leaves_out_result_neutral_fields():
     assert config_hash(cfg) == config_hash(same)
     assert config_hash({"a": [cfg]}, "x") == config_hash({"a": [same]}, "x")
     assert config_hash(cfg) != config_hash(dataclasses.replace(cfg, epsilon=0.5))
+
+
+def test_compare_finds_a_changed_array_and_a_missing_file(tiny_sweep, tmp_path, capsys):
+    import shutil
+
+    from experiments import compare
+
+    ref, _ = tiny_sweep
+    assert compare.main([str(ref), str(ref)]) == 0
+    assert "all bit-identical" in capsys.readouterr().out
+    copy = tmp_path / "copy"
+    shutil.copytree(ref, copy)
+    main = read_npz(copy / "experiments/main/main.npz")
+    main["latent__mse"] = main["latent__mse"].copy()
+    main["latent__mse"][0, -1] = np.nextafter(main["latent__mse"][0, -1], np.float32(1))
+    np.savez(copy / "experiments/main/main.npz", **main)
+    (copy / "experiments/epsilon/eps_1.npz").unlink()
+    r = compare.compare_dirs(str(ref), str(copy))
+    assert not r["identical"]
+    assert list(r["differ"]) == ["experiments/main/main.npz:latent__mse"]
+    d = r["differ"]["experiments/main/main.npz:latent__mse"]
+    assert d["differing"] == 1 and 0 < d["max_rel"] < 1e-6
+    assert r["only_in_a"] == ["experiments/epsilon/eps_1.npz"] and r["only_in_b"] == []
+    assert compare.main([str(ref), str(copy), "--out", str(tmp_path / "c.json")]) == 1
+    assert "only in a" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        compare.main([str(ref), str(tmp_path / "nowhere")])
