@@ -4,8 +4,10 @@
 
 Compares the arrays of every `.npz` the two directories share (datasets, CAE codes, region
 labels, explorations), lists files present in only one, and for arrays that differ gives the
-largest absolute and relative difference. Exit status 0 when every shared array is
-bit-identical (NaN equal to NaN) and no file is missing from either side, 1 otherwise.
+largest absolute and relative difference. A dataset's `metadata` entry (stage times, package
+versions) is compared but only listed: it differs between any two runs. Exit status 0 when
+every shared array is bit-identical (NaN equal to NaN) and no file is missing from either side,
+1 otherwise.
 """
 
 from __future__ import annotations
@@ -17,6 +19,10 @@ import os
 import numpy as np
 
 from experiments.store import read_npz
+
+# entries that describe how a file was made (stage times, dates) rather than results: they
+# differ between any two runs, so they are listed apart and do not count against "identical"
+DESCRIPTIVE = ("metadata",)
 
 
 def _npz_files(root: str) -> set[str]:
@@ -50,12 +56,16 @@ def compare_dirs(a: str, b: str) -> dict:
         if not os.path.isdir(d):
             raise FileNotFoundError(f"not a directory: {d}")
     fa, fb = _npz_files(a), _npz_files(b)
-    differ, n = {}, 0
+    differ, notes, n = {}, [], 0
     for f in sorted(fa & fb):
         xa, xb = read_npz(os.path.join(a, f)), read_npz(os.path.join(b, f))
         for k in sorted(xa.keys() | xb.keys()):
             if k not in xa or k not in xb:
                 differ[f"{f}:{k}"] = {"missing_in": "a" if k not in xa else "b"}
+                continue
+            if k in DESCRIPTIVE:
+                if not np.array_equal(xa[k], xb[k]):
+                    notes.append(f"{f}:{k}")
                 continue
             n += 1
             if not np.array_equal(xa[k], xb[k], equal_nan=np.issubdtype(xa[k].dtype,
@@ -63,7 +73,8 @@ def compare_dirs(a: str, b: str) -> dict:
                 differ[f"{f}:{k}"] = _difference(xa[k], xb[k])
     only_a, only_b = sorted(fa - fb), sorted(fb - fa)
     return {"identical": not differ and not only_a and not only_b, "files": len(fa & fb),
-            "arrays": n, "only_in_a": only_a, "only_in_b": only_b, "differ": differ}
+            "arrays": n, "only_in_a": only_a, "only_in_b": only_b, "differ": differ,
+            "descriptive_differ": notes}
 
 
 def format_comparison(r: dict) -> str:
@@ -76,6 +87,9 @@ def format_comparison(r: dict) -> str:
                          f"{d['max_abs']:.3g}, max rel {d['max_rel']:.3g}")
         else:
             lines.append(f"  {name}: {d}")
+    if r["descriptive_differ"]:
+        lines.append("descriptive entries differ (not counted): "
+                     + ", ".join(r["descriptive_differ"]))
     for side in ("a", "b"):
         if r[f"only_in_{side}"]:
             lines.append(f"only in {side}: {', '.join(r[f'only_in_{side}'])}")

@@ -322,7 +322,11 @@ def test_compare_finds_a_changed_array_and_a_missing_file(tiny_sweep, tmp_path, 
     main["latent__mse"][0, -1] = np.nextafter(main["latent__mse"][0, -1], np.float32(1))
     np.savez(copy / "experiments/main/main.npz", **main)
     (copy / "experiments/epsilon/eps_1.npz").unlink()
+    data = read_npz(copy / "dataset/dataset.npz")  # stage times differ between any two runs
+    data["metadata"] = np.asarray(str(data["metadata"]) + " ")
+    np.savez(copy / "dataset/dataset.npz", **data)
     r = compare.compare_dirs(str(ref), str(copy))
+    assert r["descriptive_differ"] == ["dataset/dataset.npz:metadata"]
     assert not r["identical"]
     assert list(r["differ"]) == ["experiments/main/main.npz:latent__mse"]
     d = r["differ"]["experiments/main/main.npz:latent__mse"]
