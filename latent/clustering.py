@@ -17,6 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from latent import sklearn_fit
+
 CLUSTER_METHODS = ("gmm", "kmeans")
 COVARIANCE_TYPES = ("full", "tied", "diag", "spherical")
 
@@ -37,6 +39,13 @@ class ClusterConfig:
     blas_threads: BLAS threads during a fit (threadpoolctl); None leaves them as they are. On
       bootstrap-sized data (hundreds of points, d <= 18) one thread is fastest: with OpenBLAS's
       default of one per core, a 200-point GMM fit took 1 s instead of 0.03 s on a 2-core CPU.
+    workers: processes for a batch of runs' fits (`fit_clusters_many`): 1 fits them one after
+      another here; n > 1 in n joblib (loky) worker processes; 0 (default) one per core, at
+      most one per fit, when the batch has at least `parallel_min_fits` fits, else here. A GMM
+      fit on the paper's 700-point bootstraps takes ~75 ms, serial in Python (the paper run's
+      regions stage was mostly these). Each fit is seeded: the same results either way.
+    parallel_min_fits: the smallest batch that `workers=0` fits in parallel (the worker pool
+      costs a few seconds to start, once per process).
     """
 
     method: str = "gmm"
@@ -48,6 +57,8 @@ class ClusterConfig:
     reg_covar: float = 1e-6
     canonical_order: bool = True
     blas_threads: int | None = 1
+    workers: int = dataclasses.field(default=0, metadata={"result_neutral": True})
+    parallel_min_fits: int = dataclasses.field(default=16, metadata={"result_neutral": True})
 
     def __post_init__(self):
         if self.method not in CLUSTER_METHODS:
@@ -67,6 +78,11 @@ class ClusterConfig:
         if self.blas_threads is not None and self.blas_threads < 1:
             raise ValueError(f"ClusterConfig.blas_threads must be None or >= 1, "
                              f"got {self.blas_threads}")
+        if self.workers < 0:
+            raise ValueError(f"ClusterConfig.workers must be >= 0, got {self.workers}")
+        if self.parallel_min_fits < 1:
+            raise ValueError(f"ClusterConfig.parallel_min_fits must be >= 1, "
+                             f"got {self.parallel_min_fits}")
         if not self.reg_covar >= 0:
             raise ValueError(f"ClusterConfig.reg_covar must be >= 0, got {self.reg_covar}")
 
@@ -112,38 +128,19 @@ def check_points(x, n_regions: int, what: str = "points") -> np.ndarray:
     return x.astype(np.float64)
 
 
-def _full_precisions_cholesky(gmm, k: int, d: int) -> np.ndarray:
-    """scikit-learn's precisions_cholesky_ of any covariance type as [K, d, d]."""
-    pc = gmm.precisions_cholesky_
-    return {"full": lambda: pc,
-            "tied": lambda: np.broadcast_to(pc, (k, d, d)),
-            "diag": lambda: np.stack([np.diag(p) for p in pc]),
-            "spherical": lambda: pc[:, None, None] * np.eye(d)[None],
-            }[gmm.covariance_type]()
+def _fit_options(cfg: ClusterConfig) -> dict:
+    """What sklearn_fit needs of cfg, as plain values (a worker then need not import JAX)."""
+    return {f: getattr(cfg, f) for f in sklearn_fit.FIT_OPTIONS}
 
 
-def _fit_gmm(x, cfg: ClusterConfig, seed: int) -> ClusterParams:
-    from sklearn.mixture import GaussianMixture
-
-    kw = {k: v for k, v in (("max_iter", cfg.max_iter), ("tol", cfg.tol)) if v is not None}
-    gmm = GaussianMixture(cfg.n_regions, covariance_type=cfg.covariance_type, n_init=cfg.n_init,
-                          reg_covar=cfg.reg_covar, random_state=seed, **kw).fit(x)
-    k, d = gmm.means_.shape
-    return ClusterParams(log_weights=np.log(gmm.weights_), means=gmm.means_,
-                         precisions_cholesky=_full_precisions_cholesky(gmm, k, d))
-
-
-def _fit_kmeans(x, cfg: ClusterConfig, seed: int) -> ClusterParams:
-    from sklearn.cluster import KMeans
-
-    kw = {k: v for k, v in (("max_iter", cfg.max_iter), ("tol", cfg.tol)) if v is not None}
-    km = KMeans(cfg.n_regions, n_init=cfg.n_init, random_state=seed, **kw).fit(x)
-    k, d = km.cluster_centers_.shape
-    return ClusterParams(log_weights=np.zeros(k), means=km.cluster_centers_,
-                         precisions_cholesky=np.broadcast_to(np.eye(d), (k, d, d)).copy())
-
-
-_FITTERS = {"gmm": _fit_gmm, "kmeans": _fit_kmeans}
+def _finish(raw: tuple, x: np.ndarray, cfg: ClusterConfig) -> ClusterParams:
+    params = ClusterParams(*(np.asarray(a, np.float32) for a in raw))
+    if cfg.canonical_order:
+        counts = np.bincount(np.asarray(assign(params, x.astype(np.float32))),
+                             minlength=cfg.n_regions)
+        order = np.argsort(-counts, kind="stable")
+        params = jax.tree.map(lambda a: a[order], params)
+    return params
 
 
 def fit_clusters(x, cfg: ClusterConfig = ClusterConfig(), seed: int = 0) -> ClusterParams:
@@ -152,21 +149,38 @@ def fit_clusters(x, cfg: ClusterConfig = ClusterConfig(), seed: int = 0) -> Clus
     Returns float32 ClusterParams (numpy leaves). `assign(params, x)` on the same points gives
     scikit-learn's own labels up to floating-point ties.
     """
-    from threadpoolctl import threadpool_limits
-
     x = check_points(x, cfg.n_regions)
-    if cfg.blas_threads is None:
-        params = _FITTERS[cfg.method](x, cfg, int(seed))
+    return _finish(sklearn_fit.fit(x, _fit_options(cfg), int(seed)), x, cfg)
+
+
+def fit_workers(cfg: ClusterConfig, n_fits: int) -> int:
+    """How many processes `fit_clusters_many` uses for n_fits fits (1: this one)."""
+    import os
+
+    if cfg.workers:
+        return max(1, min(cfg.workers, n_fits))
+    if n_fits < cfg.parallel_min_fits:
+        return 1
+    return max(1, min(os.cpu_count() or 1, n_fits))
+
+
+def fit_clusters_many(xs, cfg: ClusterConfig, seeds) -> list[ClusterParams]:
+    """`fit_clusters(xs[i], cfg, seeds[i])` for every i, in worker processes when
+    `fit_workers` says so (joblib's reusable loky pool); the same results as one by one."""
+    xs = [check_points(x, cfg.n_regions) for x in xs]
+    seeds = [int(s) for s in seeds]
+    if len(xs) != len(seeds):
+        raise ValueError(f"fit_clusters_many: {len(xs)} point sets but {len(seeds)} seeds")
+    workers = fit_workers(cfg, len(xs))
+    options = _fit_options(cfg)
+    if workers == 1:
+        raws = [sklearn_fit.fit(x, options, s) for x, s in zip(xs, seeds, strict=True)]
     else:
-        with threadpool_limits(limits=cfg.blas_threads, user_api="blas"):
-            params = _FITTERS[cfg.method](x, cfg, int(seed))
-    params = jax.tree.map(lambda a: np.asarray(a, np.float32), params)
-    if cfg.canonical_order:
-        counts = np.bincount(np.asarray(assign(params, x.astype(np.float32))),
-                             minlength=cfg.n_regions)
-        order = np.argsort(-counts, kind="stable")
-        params = jax.tree.map(lambda a: a[order], params)
-    return params
+        from joblib import Parallel, delayed
+
+        raws = Parallel(n_jobs=workers, backend="loky")(
+            delayed(sklearn_fit.fit)(x, options, s) for x, s in zip(xs, seeds, strict=True))
+    return [_finish(raw, x, cfg) for raw, x in zip(raws, xs, strict=True)]
 
 
 def seed_from_key(key):

@@ -303,8 +303,8 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
             k_embed, attempt + 1)))
         raw_keys = np.where(bad[:, None], folded, raw_keys)
         refits = refits + bad
-    params = [clustering.fit_clusters(z_np[r, boot_np[r]], cfgs.cluster, int(seeds[r]))
-              for r in range(len(keys))]
+    params = clustering.fit_clusters_many([z_np[r, boot_np[r]] for r in range(len(keys))],
+                                          cfgs.cluster, np.asarray(seeds))
     params = jax.tree.map(lambda *a: jnp.stack(a), *params)
     labels = _assign_batch(params, z)
     fit = RegionFit(bootstrap=boot, embedding=emb, clusters=params, cluster_key=cluster_key,

@@ -214,7 +214,8 @@ def test_fewer_points_than_regions_fail_clearly():
 
 
 @pytest.mark.parametrize("kwargs", [{"method": "dbscan"}, {"n_regions": 0},
-                                    {"covariance_type": "big"}, {"n_init": 0}, {"tol": 0.0}])
+                                    {"covariance_type": "big"}, {"n_init": 0}, {"tol": 0.0},
+                                    {"workers": -1}, {"parallel_min_fits": 0}])
 def test_bad_cluster_config(kwargs):
     with pytest.raises(ValueError, match="ClusterConfig"):
         ClusterConfig(**kwargs)
@@ -250,6 +251,29 @@ def test_assign_reproduces_sklearn_kmeans(blobs):
     ref = KMeans(K, n_init=1, random_state=5).fit(blobs.astype(np.float64))
     same = np.asarray(clustering.assign(params, blobs)) == ref.predict(blobs.astype(np.float64))
     assert same.mean() > 0.995
+
+
+@pytest.mark.parametrize("method", clustering.CLUSTER_METHODS)
+def test_fits_in_worker_processes_equal_fits_here(blobs, method):
+    rng = np.random.default_rng(2)
+    xs = [blobs[rng.choice(len(blobs), 300, replace=False)] for _ in range(3)]
+    cfg = ClusterConfig(method=method, n_regions=K, workers=2)
+    many = clustering.fit_clusters_many(xs, cfg, [4, 5, 6])
+    for x, seed, got in zip(xs, [4, 5, 6], many, strict=True):
+        one = clustering.fit_clusters(x, cfg, seed)
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(one), strict=True):
+            np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="seeds"):
+        clustering.fit_clusters_many(xs, cfg, [1, 2])
+
+
+def test_fit_workers_by_batch_size(monkeypatch):
+    monkeypatch.setattr("os.cpu_count", lambda: 16)
+    auto = ClusterConfig(parallel_min_fits=16)
+    assert clustering.fit_workers(auto, 15) == 1  # small batches stay in this process
+    assert clustering.fit_workers(auto, 40) == 16 and clustering.fit_workers(auto, 20) == 16
+    assert clustering.fit_workers(ClusterConfig(workers=1), 40) == 1
+    assert clustering.fit_workers(ClusterConfig(workers=4), 3) == 3
 
 
 @pytest.mark.parametrize("method", clustering.CLUSTER_METHODS)
