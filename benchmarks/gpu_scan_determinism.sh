@@ -1,0 +1,11 @@
+#!/bin/bash
+# One GPU call for what the paper run left unmeasured: the exploration-scan variants
+# (gpu_scan_variants.sh, issue 4's levers, each beside its reference and executed twice), then
+# the smoke preset twice and compared bit for bit (gpu_determinism.sh). Back as
+# $OUT/gpu.tgz.part-*.
+#   BUDGET=480 bash .gpu_src/benchmarks/gpu_scan_determinism.sh   (results/gpu beside the repo copy)
+source "$(dirname "$0")/gpu_common.sh"
+DET_S=${DET_S:-220}  # kept for the determinism runs
+BUDGET=$(( $(left) - DET_S )) PACK=0 bash benchmarks/gpu_scan_variants.sh
+BUDGET=$(( $(left) - 10 )) PACK=0 bash benchmarks/gpu_determinism.sh
+pack_results
