@@ -13,12 +13,11 @@ every shared array is bit-identical (NaN equal to NaN) and no file is missing fr
 from __future__ import annotations
 
 import argparse
-import json
 import os
 
 import numpy as np
 
-from experiments.store import read_npz
+from experiments.store import read_npz, write_json
 
 # entries that describe how a file was made (stage times, dates) rather than results: they
 # differ between any two runs, so they are listed apart and do not count against "identical"
@@ -108,8 +107,7 @@ def main(argv=None) -> int:
         parser.exit(2, f"error: {e}\n")
     print(format_comparison(r))
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(r, f, indent=1)
+        write_json(args.out, r)
     return 0 if r["identical"] else 1
 
 

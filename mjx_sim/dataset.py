@@ -319,17 +319,27 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
     return data
 
 
+def lifted_fractions(data: Dataset) -> dict:
+    """{(object type, gripper state): lifted share of its valid interactions, None if none}."""
+    meta = data.metadata
+    out = {}
+    for t, name in enumerate(meta["object_types"]):
+        for g, grip in enumerate(meta["gripper_states"]):
+            sel = (data.object_type == t) & (data.gripper == g) & data.valid
+            out[name, grip] = float(data.lifted[sel].mean()) if sel.any() else None
+    return out
+
+
 def summary(data: Dataset) -> str:
     """Lifted fraction per object type x gripper state, invalid count, stage times."""
     meta = data.metadata
     lines = [f"{len(data)} interactions, engine {meta['engine']} on {meta['device']}",
              "lifted fraction (valid interactions):",
              "  " + "".join(f"{g:>11}" for g in meta["gripper_states"])]
-    for t, name in enumerate(meta["object_types"]):
-        row = []
-        for g in range(len(meta["gripper_states"])):
-            sel = (data.object_type == t) & (data.gripper == g) & data.valid
-            row.append(f"{data.lifted[sel].mean():11.3f}" if sel.any() else f"{'-':>11}")
+    fractions = lifted_fractions(data)
+    for name in meta["object_types"]:
+        row = [f"{'-':>11}" if fractions[name, g] is None else f"{fractions[name, g]:11.3f}"
+               for g in meta["gripper_states"]]
         lines.append(f"  {name:<9}" + "".join(row))
     n_bad = int((~data.valid).sum())
     lines.append(f"invalid: {n_bad} of {len(data)}"

@@ -21,13 +21,8 @@ OUTCOME_NAMES = ("dx", "dy", "dz", "sin_dyaw", "cos_dyaw")
 
 
 def _fractions(data: dataset_mod.Dataset) -> dict:
-    meta = data.metadata
-    out = {}
-    for t, name in enumerate(meta["object_types"]):
-        for g, grip in enumerate(meta["gripper_states"]):
-            sel = (data.object_type == t) & (data.gripper == g) & data.valid
-            out[f"{name}/{grip}"] = float(data.lifted[sel].mean()) if sel.any() else None
-    return out
+    """dataset.lifted_fractions keyed "type/gripper" (JSON keys)."""
+    return {f"{t}/{g}": v for (t, g), v in dataset_mod.lifted_fractions(data).items()}
 
 
 def agreement(a: dataset_mod.Dataset, b: dataset_mod.Dataset) -> dict:
