@@ -277,7 +277,7 @@ class Sweep:
         if last == STAGES.index("explore"):  # e.g. on a GPU machine without pingouin
             for e in experiments:
                 self.explore(e)
-            write_json(self.dir.path("timings.json"), self.timing_record())
+            self._write_timings()
             return None
         stats = {}
         for e in experiments:
@@ -287,13 +287,27 @@ class Sweep:
                 analysis.figures(e, results, stats[e.name], self)
         with self._timed("report"):
             summary = analysis.report(self, stats)
-        write_json(self.dir.path("timings.json"), self.timing_record())
+        self._write_timings()
         return summary
+
+    def _write_timings(self) -> None:
+        """timings.json: this invocation's record on top, earlier invocations' (say a GPU
+        explore before this CPU statistics run) kept under "earlier", oldest first."""
+        path = self.dir.path("timings.json")
+        earlier = []
+        if os.path.exists(path):
+            try:
+                old = read_json(path)
+                earlier = old.pop("earlier", []) + [old]
+            except (ValueError, OSError, AttributeError):  # a torn or foreign file: start anew
+                earlier = []
+        write_json(path, {**self.timing_record(), "earlier": earlier})
 
     def timing_record(self) -> dict:
         import jax
 
         return {"device": device_name(), "n_devices": jax.device_count(),
+                "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                 "stages": self.timings, "dataset_stage_timings_s":
                 (self._data.metadata.get("timings_s") if self._data is not None else None)}
 

@@ -68,6 +68,11 @@ def test_rerun_reuses_every_stage(tiny_sweep):
     assert again["experiments"] == summary["experiments"]
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*.npz")} == before
     assert all(t["reused"] for k, t in sw.timings.items() if k not in ("figures", "report"))
+    # the first invocation's timings (say a GPU's) are kept below this one's, not overwritten
+    timings = json.loads((out / "timings.json").read_text())
+    assert timings["stages"]["dataset"]["reused"]
+    assert len(timings["earlier"]) >= 1 and not timings["earlier"][0]["stages"]["dataset"]["reused"]
+    assert "earlier" not in timings["earlier"][0]
 
 
 def test_kill_and_resume_equals_uninterrupted(tiny_sweep, tmp_path):
