@@ -15,7 +15,7 @@ from experiments import statistics as st
 from experiments.pipeline import PAPER_NAMES
 from experiments.store import stage_records, write_json, write_text
 
-ANALYSIS_VERSION = 1
+ANALYSIS_VERSION = 2  # 2: the region-mean reference of the main comparison
 STATS = st.StatsConfig()
 THREE = ("latent", "outcome", "random")
 
@@ -62,6 +62,31 @@ def latent_lp_by_category(variant, res: dict, sweep, annotations):
     return aligned_lp(res["latent"]["lp"], mapping, len(CATEGORIES))
 
 
+def region_mean_mse(labels, tests, targets) -> np.ndarray:
+    """Per run, the weighted MSE (eqs. 3-4) of a predictor that ignores the input and answers
+    each test point with the mean target of its region's explorable (non-test) rows; a region
+    without such rows gets the mean of all of them. labels [R, N] int, tests [R, N] bool,
+    targets [N, D] -> [R].
+
+    How much of a method's error its regions alone remove: a method whose regions are cut by
+    the target itself (OutcomeIM) gets a low value here without learning anything."""
+    labels, tests = np.asarray(labels, np.int64), np.asarray(tests, bool)
+    y = np.asarray(targets, np.float64)
+    if labels.shape != tests.shape or labels.ndim != 2 or labels.shape[1] != len(y):
+        raise ValueError(f"labels {labels.shape} and tests {tests.shape} must both be [R, N] "
+                         f"with N = {len(y)} target rows")
+    k = int(labels.max()) + 1
+    out = np.empty(len(labels))
+    for r, (lab, test) in enumerate(zip(labels, tests, strict=True)):
+        train = ~test
+        counts = np.bincount(lab[train], minlength=k)[:, None]
+        sums = np.zeros((k, y.shape[1]))
+        np.add.at(sums, lab[train], y[train])
+        means = np.where(counts > 0, sums / np.maximum(counts, 1), y[train].mean(axis=0))
+        out[r] = ((y[test] - means[lab[test]]) ** 2).mean()
+    return out
+
+
 def _variant_stats(res: dict) -> dict:
     f = finals(res)
     table = st.summary_table(f)
@@ -102,8 +127,14 @@ def analyse(experiment, results: dict, sweep) -> dict:
         }
     annotations = Annotations.from_dataset(sweep.dataset(), sweep.pool().rows)
     stats["regions"] = {}
+    tests = sweep.tests(v.n_runs)
+    targets = sweep.pool().scaled[2]  # the forward models' targets: min-max scaled outcomes
+    stats["region_mean"] = {}
     for m in v.methods:
         labels = sweep.regions(v.regions, m, v.n_runs)
+        base = region_mean_mse(labels, tests, targets)
+        stats["region_mean"][m] = {"mean": float(base.mean()), "std": float(base.std(ddof=1))
+                                   if len(base) > 1 else 0.0, "n": len(base)}
         s = stability(labels, annotations, v.regions.n_regions, PAPER_NAMES[m])
         s["first_run"] = s.pop("reports")[0]
         stats["regions"][m] = s
@@ -400,6 +431,17 @@ def _main_extras(s: dict) -> list[str]:
                   "significant at p < 0.001: " + ", ".join(
                       f"{k}: {'never' if t is None else t + 1}"
                       for k, t in ps["significant_from"].items()) + ".", ""]
+    base = s.get("region_mean")
+    if base:
+        trained = {r["method"]: r["mean"] for r in s["variants"]["main"]["table"]}
+        lines += ["What the regions alone explain: the weighted MSE of answering each test point "
+                  "with the mean outcome of its region's explorable rows (no forward model, no "
+                  "exploration), beside the final MSE of the trained models:", "",
+                  "| method | region means | trained models (final) |", "|---|---:|---:|"]
+        for m, b in base.items():
+            lines.append(f"| {PAPER_NAMES[m]} | {b['mean']:.4f} +- {b['std']:.4f} | "
+                         f"{_fmt(trained.get(m, np.nan), '.4f')} |")
+        lines.append("")
     for r in s.get("regions", {}).values():
         lines.append(f"- Regions of {r['method']}: the paper's five categories in "
                      f"{r['paper_match']}/{r['runs']} runs; category purity "

@@ -437,3 +437,19 @@ def test_import_does_not_load_pandas_or_pingouin():
     code = ("import sys, experiments.statistics; "
             "assert 'pandas' not in sys.modules and 'pingouin' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_region_mean_mse_matches_hand_computation():
+    from experiments.analysis import region_mean_mse
+
+    y = np.array([[0.0, 0], [2, 0], [5, 0], [10, 0], [10, 0], [13, 0]])
+    labels = np.array([[0, 0, 0, 1, 1, 1],
+                       [0, 0, 0, 0, 0, 1]])  # run 1: region 1 has no explorable row
+    tests = np.array([[0, 0, 1, 0, 0, 1],
+                      [0, 0, 0, 0, 0, 1]], bool)
+    got = region_mean_mse(labels, tests, y)
+    # run 0: region means 1 and 10 -> (16 + 9) / 2 points, halved by the constant second column
+    # run 1: region 1 falls back to the explorable mean 5.4 -> (13 - 5.4)^2 / 2
+    assert got == pytest.approx([12.5 / 2, 7.6 ** 2 / 2])
+    with pytest.raises(ValueError, match="must both be"):
+        region_mean_mse(labels[:, :5], tests[:, :5], y)

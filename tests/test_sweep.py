@@ -57,6 +57,7 @@ def test_sweep_writes_every_output(tiny_sweep):
     assert "LatentIM" in report and "paper: mean" in report and "Stage times" in report
     stats = json.loads((out / "statistics/main.json").read_text())
     assert "anova" in stats["variants"]["main"] and "per_step" in stats
+    assert set(stats["region_mean"]) == set(main) and "What the regions alone explain" in report
 
 
 def test_rerun_reuses_every_stage(tiny_sweep):
