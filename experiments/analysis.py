@@ -296,6 +296,17 @@ def _best(s: dict) -> str:
     return min(s["table"], key=lambda r: r["mean"])["method"]
 
 
+def _region_mean_note(base: dict | None, best: str) -> str:
+    """Whether the best method's regions alone beat every other method's trained models."""
+    if not base or best not in base:
+        return ""
+    b = base[best]["mean"]
+    return (f" {PAPER_NAMES[best]}'s regions alone (each test point answered with its region's "
+            f"mean outcome, no model) give {b:.4f}; the other methods' regions alone: "
+            + ", ".join(f"{PAPER_NAMES[m]} {r['mean']:.4f}" for m, r in base.items()
+                        if m != best) + " (table below).")
+
+
 def _verdicts(stats: dict) -> list[str]:
     """The paper's claims, each with whether our numbers support it."""
     out = []
@@ -309,7 +320,8 @@ def _verdicts(stats: dict) -> list[str]:
         say(paper.CLAIMS["main_order"], best == "latent",
             f"Lowest final MSE: {PAPER_NAMES[best]}; ranking " + ", ".join(
                 PAPER_NAMES[r["method"]] for r in sorted(s["table"], key=lambda r: r["mean"]))
-            + " (paper: LatentIM, ObjectIM, OutcomeIM, ActionIM, RandomIM).")
+            + " (paper: LatentIM, ObjectIM, OutcomeIM, ActionIM, RandomIM)."
+            + _region_mean_note(stats["main"].get("region_mean"), best))
         ps = stats["main"].get("per_step")
         if ps:
             t = ps["significant_from"].get("latent-outcome")
