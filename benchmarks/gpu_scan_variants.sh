@@ -16,8 +16,8 @@ declare -A VARIANTS=(
   [graphs_while]="--reference-runs 1|$G"
   [unroll4_graphs]="--reference-runs 1 --minibatches-per-iteration 4|$G"
 )
-# most telling first: the baseline, both levers together, then each alone
-for name in highest unroll4_graphs unroll4 graphs_while; do
+# most telling first: the baseline, both levers together, then each alone (ORDER overrides)
+for name in ${ORDER:-highest unroll4_graphs unroll4 graphs_while}; do
   v=${VARIANTS[$name]}
   [ $(left) -gt 45 ] && XLA_FLAGS="${v#*|}" timeout $(( $(left) - 15 < 70 ? $(left) - 15 : 70 )) \
     python3 benchmarks/exploration_scan.py --runs 200 --steps 400 ${v%%|*} \
