@@ -297,7 +297,7 @@ def _best(s: dict) -> str:
 
 
 def _region_mean_note(base: dict | None, best: str) -> str:
-    """Whether the best method's regions alone beat every other method's trained models."""
+    """The best method's region-mean reference beside the other methods' (for its verdict)."""
     if not base or best not in base:
         return ""
     b = base[best]["mean"]

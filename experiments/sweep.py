@@ -299,7 +299,7 @@ class Sweep:
             try:
                 old = read_json(path)
                 earlier = old.pop("earlier", []) + [old]
-            except (ValueError, OSError, AttributeError):  # a torn or foreign file: start anew
+            except (ValueError, OSError, AttributeError, TypeError):  # torn or foreign: anew
                 earlier = []
         write_json(path, {**self.timing_record(), "earlier": earlier})
 
