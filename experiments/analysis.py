@@ -87,6 +87,18 @@ def region_mean_mse(labels, tests, targets) -> np.ndarray:
     return out
 
 
+def _region_means(variant, sweep) -> dict:
+    """{method: mean, std, n of `region_mean_mse`} on the labels the variant was scored with."""
+    tests = sweep.tests(variant.n_runs)
+    targets = sweep.pool().scaled[2]  # the forward models' targets: min-max scaled outcomes
+    out = {}
+    for m in variant.methods:
+        base = region_mean_mse(sweep.evaluation_labels(variant, m), tests, targets)
+        out[m] = {"mean": float(base.mean()),
+                  "std": float(base.std(ddof=1)) if len(base) > 1 else 0.0, "n": len(base)}
+    return out
+
+
 def _variant_stats(res: dict) -> dict:
     f = finals(res)
     table = st.summary_table(f)
@@ -108,6 +120,8 @@ def analyse(experiment, results: dict, sweep) -> dict:
         s = _variant_stats(results[v.name])
         s.update(label=v.label, value=v.value, n_runs=v.n_runs, methods=list(v.methods))
         stats["variants"][v.name] = s
+    if experiment.name == "routed":
+        stats["region_mean"] = _region_means(experiment.variants[0], sweep)
     if experiment.name != "main":
         return stats
     v = experiment.variants[0]
@@ -127,14 +141,9 @@ def analyse(experiment, results: dict, sweep) -> dict:
         }
     annotations = Annotations.from_dataset(sweep.dataset(), sweep.pool().rows)
     stats["regions"] = {}
-    tests = sweep.tests(v.n_runs)
-    targets = sweep.pool().scaled[2]  # the forward models' targets: min-max scaled outcomes
-    stats["region_mean"] = {}
+    stats["region_mean"] = _region_means(v, sweep)
     for m in v.methods:
         labels = sweep.regions(v.regions, m, v.n_runs)
-        base = region_mean_mse(labels, tests, targets)
-        stats["region_mean"][m] = {"mean": float(base.mean()), "std": float(base.std(ddof=1))
-                                   if len(base) > 1 else 0.0, "n": len(base)}
         s = stability(labels, annotations, v.regions.n_regions, PAPER_NAMES[m])
         s["first_run"] = s.pop("reports")[0]
         stats["regions"][m] = s
@@ -167,10 +176,12 @@ def figures(experiment, results: dict, stats: dict, sweep) -> list:
     out = sweep.dir.path("figures")
     made = []
     name = experiment.name
-    if name in ("main", "inverse"):
+    if name in ("main", "inverse", "routed"):
         v = experiment.variants[0]
         res = results[v.name]
-        what = "inverse model ([I_enc, O] -> A)" if name == "inverse" else "forward model"
+        what = {"inverse": "inverse model ([I_enc, O] -> A)",
+                "routed": "forward model, test points routed by their inputs"}.get(
+                    name, "forward model")
         made += fig_mod.mse_curves({m: r["mse"] for m, r in res.items()},
                                    f"{out}/{name}_mse", title=f"Weighted MSE, {what}")
     if name == "main":
@@ -332,6 +343,17 @@ def _verdicts(stats: dict) -> list[str]:
                  if t is None else f"LatentIM vs OutcomeIM significant (p < 0.001) from step "
                  f"{t + 1} to the end") + "; LatentIM "
                 f"{'lower' if lower else 'higher'} at the end.")
+        if "routed" in stats:
+            r = stats["routed"]["variants"]["main"]
+            out.append("- **Ours, not a claim of the paper: the main comparison with test points "
+                       "routed by their inputs** (`latent.routing`): lowest final MSE: "
+                       f"{PAPER_NAMES[_best(r)]}; ranking " + ", ".join(
+                           PAPER_NAMES[x["method"]] for x in sorted(r["table"],
+                                                                     key=lambda x: x["mean"]))
+                       + " (own regions above: " + ", ".join(
+                           PAPER_NAMES[x["method"]] for x in sorted(s["table"],
+                                                                     key=lambda x: x["mean"]))
+                       + ").")
         order = stats["main"].get("order")
         if order:
             k = order["kruskal"]
@@ -405,6 +427,7 @@ def report(sweep, stats: dict) -> dict:
             dv = {m: n for m, n in v["diverged"].items() if n}
             if dv:
                 lines.append(f"Diverged runs left out: {dv}.")
+        lines += _region_mean_lines(s)
         if name == "main":
             lines += _main_extras(s)
     lines += ["", "## Stage times", "", "Where and how long each output was computed (from "
@@ -435,6 +458,22 @@ def report(sweep, stats: dict) -> dict:
     return summary
 
 
+def _region_mean_lines(s: dict) -> list[str]:
+    base = s.get("region_mean")
+    if not base:
+        return []
+    variant = next(iter(s["variants"].values()))
+    trained = {r["method"]: r["mean"] for r in variant["table"]}
+    lines = ["What the regions alone explain: the weighted MSE of answering each test point "
+             "with the mean outcome of the explorable rows of the region it is scored in (no "
+             "forward model, no exploration), beside the final MSE of the trained models:", "",
+             "| method | region means | trained models (final) |", "|---|---:|---:|"]
+    for m, b in base.items():
+        lines.append(f"| {PAPER_NAMES[m]} | {b['mean']:.4f} +- {b['std']:.4f} | "
+                     f"{_fmt(trained.get(m, np.nan), '.4f')} |")
+    return lines + [""]
+
+
 def _main_extras(s: dict) -> list[str]:
     lines = []
     ps = s.get("per_step")
@@ -443,17 +482,6 @@ def _main_extras(s: dict) -> list[str]:
                   "significant at p < 0.001: " + ", ".join(
                       f"{k}: {'never' if t is None else t + 1}"
                       for k, t in ps["significant_from"].items()) + ".", ""]
-    base = s.get("region_mean")
-    if base:
-        trained = {r["method"]: r["mean"] for r in s["variants"]["main"]["table"]}
-        lines += ["What the regions alone explain: the weighted MSE of answering each test point "
-                  "with the mean outcome of its region's explorable rows (no forward model, no "
-                  "exploration), beside the final MSE of the trained models:", "",
-                  "| method | region means | trained models (final) |", "|---|---:|---:|"]
-        for m, b in base.items():
-            lines.append(f"| {PAPER_NAMES[m]} | {b['mean']:.4f} +- {b['std']:.4f} | "
-                         f"{_fmt(trained.get(m, np.nan), '.4f')} |")
-        lines.append("")
     for r in s.get("regions", {}).values():
         lines.append(f"- Regions of {r['method']}: the paper's five categories in "
                      f"{r['paper_match']}/{r['runs']} runs; category purity "

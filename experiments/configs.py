@@ -17,6 +17,7 @@ from im.config import ExplorationConfig
 from latent.cae import CAEConfig
 from latent.clustering import ClusterConfig
 from latent.regions import METHODS, RegionConfig, RegionConfigs
+from latent.routing import RoutingConfig
 from latent.triplet import TripletConfig
 from mjx_sim.dataset import DatasetConfig
 
@@ -27,7 +28,14 @@ THREE_METHODS = ("latent", "outcome", "random")  # the paper's Appendix sweeps
 @dataclasses.dataclass(frozen=True)
 class Variant:
     """One row of an experiment. name: file-safe id; label: what tables and plots call it;
-    value: the swept value (epsilon, region count, ...) where there is one."""
+    value: the swept value (epsilon, region count, ...) where there is one.
+
+    routing: None scores each test point with its own region's model (the paper's eqs. 3-4);
+    a RoutingConfig with the model of the region its inputs are routed to (`latent.routing`).
+    key_stream: None draws the runs' keys from the variant's own stream; another variant's
+    stream ("explore/<experiment>/<variant>") repeats that variant's runs, so that two variants
+    differing only in how they are scored explore identically. Both fields are left out of the
+    hash while at their defaults, so variants stored before they existed keep their keys."""
 
     name: str
     label: str
@@ -36,6 +44,10 @@ class Variant:
     explore: ExplorationConfig
     regions: RegionConfigs
     value: float | None = None
+    routing: RoutingConfig | None = dataclasses.field(
+        default=None, metadata={"omit_when_default": True})
+    key_stream: str | None = dataclasses.field(default=None,
+                                               metadata={"omit_when_default": True})
 
     def __post_init__(self):
         if self.n_runs < 1:
@@ -162,7 +174,14 @@ def paper_experiments(explore: ExplorationConfig, regions: RegionConfigs,
                 regions=dataclasses.replace(regions, cluster=dataclasses.replace(
                     regions.cluster, method="kmeans"))),
     ))
-    return (main, epsilon, region_count, inverse, components)
+    # ours, not the paper's: main's runs again, each test point scored by the model of the
+    # region its inputs route to instead of its own region (which may be cut by its outcome)
+    routed = Experiment(
+        "routed", "Main comparison, test points routed by their inputs (not in the paper)",
+        "ours; cf. Fig. 4", (Variant("main", "VAE / GMM / ReLU, routed", ALL_METHODS, runs.main,
+                                     explore, regions, routing=RoutingConfig(),
+                                     key_stream="explore/main/main"),))
+    return (main, epsilon, region_count, inverse, components, routed)
 
 
 def _paper() -> SweepPreset:
@@ -192,19 +211,21 @@ def _smoke() -> SweepPreset:
 
 def _tiny() -> SweepPreset:
     """Seconds on a CPU, for tests: a 72-interaction grid, 3 regions, 4 steps, the main
-    comparison and one epsilon variant."""
+    comparison, one epsilon variant and the routed comparison."""
     explore = ExplorationConfig(steps=4, k=2, initial_samples=4, hidden=8, theta=2,
                                 batch_size=8, epochs=1, initial_epochs=1, n_regions=3)
     regions = RegionConfigs(region=RegionConfig(bootstrap_size=40),
                             triplet=TripletConfig(epochs=10), cluster=ClusterConfig(n_regions=3))
     runs = RunCounts(main=2, epsilon=2, epsilons=(1.0,))
-    main, epsilon = paper_experiments(explore, regions, runs)[:2]
+    every = {e.name: e for e in paper_experiments(explore, regions, runs)}
+    main, epsilon, routed = every["main"], every["epsilon"], every["routed"]
     return SweepPreset(
         name="tiny",
         dataset=DatasetConfig(n_object_values=2, n_path_radii=1, n_directions=4, batch_size=72,
                               engine="c"),
         cae=CAEConfig(channels=(4, 4, 8), image_size=8, epochs=3, batch_size=8),
-        cae_image_size=8, regions=regions, explore=explore, experiments=(main, epsilon))
+        cae_image_size=8, regions=regions, explore=explore,
+        experiments=(main, epsilon, routed))
 
 
 PRESETS = {"tiny": _tiny, "smoke": _smoke, "paper": _paper}
@@ -224,10 +245,12 @@ def get_preset(name: str) -> SweepPreset:
 def _hashed_fields(obj):
     """Like dataclasses.asdict, but without fields marked metadata={"result_neutral": True}
     (execution knobs that cannot change results), so that adding or changing one keeps every
-    stored result reusable."""
+    stored result reusable, and without fields marked {"omit_when_default": True} while they
+    hold their default (fields added later whose default keeps the old behaviour)."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {f.name: _hashed_fields(getattr(obj, f.name)) for f in dataclasses.fields(obj)
-                if not f.metadata.get("result_neutral")}
+                if not f.metadata.get("result_neutral") and not (
+                    f.metadata.get("omit_when_default") and getattr(obj, f.name) == f.default)}
     if isinstance(obj, (list, tuple)):
         return [_hashed_fields(x) for x in obj]
     if isinstance(obj, dict):

@@ -50,6 +50,7 @@ class Sweep:
         self.dataset_path = dataset_path
         self.timings: dict = {}
         self._data = self._codes = self._pool = None
+        self._routed: dict = {}
 
     # -- helpers ------------------------------------------------------------------------------
 
@@ -176,6 +177,24 @@ class Sweep:
                         refits=int(refits.sum()))
         return labels
 
+    def evaluation_labels(self, variant, method: str) -> np.ndarray:
+        """The labels a variant's exploration runs on: its regions, with each run's test rows
+        routed by their inputs where the variant says so (`latent.routing`); the explorable
+        rows keep their regions."""
+        labels = self.regions(variant.regions, method, variant.n_runs)
+        if variant.routing is None:
+            return labels
+        cache_key = (self.variant_key(variant), method)
+        if cache_key not in self._routed:
+            from experiments import pipeline
+            from latent.routing import route_tests
+
+            with self._timed("regions"):
+                inputs, _ = pipeline.model_io(variant.explore, *self.pool().scaled)
+                self._routed[cache_key] = route_tests(labels, self.tests(variant.n_runs),
+                                                      inputs, variant.routing)
+        return self._routed[cache_key]
+
     def tests(self, n_runs: int) -> np.ndarray:
         from experiments import pipeline
 
@@ -209,8 +228,9 @@ class Sweep:
         for pending in self._bar(list(groups.values()), f"explore {experiment.name}"):
             group, keys = [v for v, _ in pending], [key for _, key in pending]
             parts = [pipeline.ExplorePart(
-                v.explore, {m: self.regions(v.regions, m, v.n_runs) for m in v.methods},
-                self.tests(v.n_runs), f"explore/{experiment.name}/{v.name}") for v in group]
+                v.explore, {m: self.evaluation_labels(v, m) for m in v.methods},
+                self.tests(v.n_runs), v.key_stream or f"explore/{experiment.name}/{v.name}")
+                for v in group]
             t0 = time.perf_counter()
             with self._timed("explore"):
                 group_key = cfg_mod.config_hash(keys)

@@ -354,3 +354,26 @@ def test_configs_are_hashable_and_frozen():
     with pytest.raises(AttributeError):
         CFGS.region.bootstrap_size = 5
     assert jnp.asarray(0).dtype  # jax imported before sklearn in this module
+
+
+def test_routing_gives_test_rows_their_neighbours_region_and_keeps_the_rest():
+    from latent.routing import RoutingConfig, route_tests
+
+    # inputs: two blobs; labels of run 0 follow the blobs except at the test rows, which carry
+    # a label their inputs cannot tell (as an outcome-cut region would)
+    x = np.array([[0.0, 0], [0.1, 0], [0, 0.1], [0.05, 0.05],
+                  [5, 5], [5.1, 5], [5, 5.1], [5.05, 5.05]])
+    labels = np.array([[0, 0, 0, 1, 1, 1, 1, 0],
+                       [2, 2, 2, 2, 1, 1, 1, 1]])
+    tests = np.array([[0, 0, 0, 1, 0, 0, 0, 1],
+                      [0, 0, 0, 0, 0, 0, 0, 0]], bool)
+    got = route_tests(labels, tests, x, RoutingConfig(neighbours=3))
+    assert got[0].tolist() == [0, 0, 0, 0, 1, 1, 1, 1]  # the test rows follow their blob
+    assert got[1].tolist() == labels[1].tolist()  # no test rows: unchanged
+    assert labels[0].tolist() == [0, 0, 0, 1, 1, 1, 1, 0]  # the input is not modified
+    with pytest.raises(ValueError, match="must both be"):
+        route_tests(labels[:, :7], tests[:, :7], x)
+    with pytest.raises(ValueError, match="no explorable rows"):
+        route_tests(labels, np.ones_like(tests), x)
+    with pytest.raises(ValueError, match="neighbours must be >= 1"):
+        RoutingConfig(neighbours=0)

@@ -300,6 +300,46 @@ def test_variants_differing_in_epsilon_and_region_count_run_as_one_batch(tiny_sw
         pipeline.explore_parts([parts[0], parts[1]._replace(cfg=other)], sw.pool(), keys)
 
 
+def test_routed_comparison_repeats_main_runs_and_scores_them_by_routed_regions(tiny_sweep):
+    """Only the test rows are routed, and exploration never samples them: with main's key
+    stream the routed variant makes the same choices; the test rows' labels differ."""
+    out, summary = tiny_sweep
+    main = sweep_mod.unflatten(read_npz(out / "experiments/main/main.npz"))
+    routed = sweep_mod.unflatten(read_npz(out / "experiments/routed/main.npz"))
+    for m in main:
+        for field in ("region", "lp", "error", "n_used"):
+            np.testing.assert_array_equal(routed[m][field], main[m][field], err_msg=m)
+    preset = configs.get_preset("tiny")
+    sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
+    v_main = preset.experiment("main").variants[0]
+    v_routed = preset.experiment("routed").variants[0]
+    tests = sw.tests(v_main.n_runs)
+    differ = False
+    for m in v_main.methods:
+        own, scored = sw.evaluation_labels(v_main, m), sw.evaluation_labels(v_routed, m)
+        np.testing.assert_array_equal(scored[~tests], own[~tests])
+        differ |= bool((scored[tests] != own[tests]).any())
+    assert differ  # some method's test rows were routed elsewhere (OutcomeIM's, at least)
+    report = (out / "report.md").read_text()
+    assert "routed by their inputs" in report and "routed" in summary["experiments"]
+    stats = json.loads((out / "statistics/routed.json").read_text())
+    assert set(stats["region_mean"]) == set(main)
+
+
+def test_fields_added_later_keep_old_hashes_at_their_defaults():
+    """Variant.routing and key_stream are left out of the hash while None, so results stored
+    before they existed stay reusable; set, they change it."""
+    preset = configs.get_preset("tiny")
+    v = preset.experiment("main").variants[0]
+    fields = configs._hashed_fields(v)
+    assert "routing" not in fields and "key_stream" not in fields
+    routed = dataclasses.replace(v, routing=configs.RoutingConfig())
+    assert "routing" in configs._hashed_fields(routed)
+    assert configs.config_hash(routed) != configs.config_hash(v)
+    assert configs.config_hash(dataclasses.replace(v, key_stream="explore/x/y")) != \
+        configs.config_hash(v)
+
+
 def test_config_hash_leaves_out_result_neutral_fields():
     """Execution knobs that cannot change results (minibatches_per_iteration: the same training
     bit for bit, tests/test_im.py) do not invalidate stored results; real changes do."""
