@@ -15,7 +15,7 @@ from experiments import statistics as st
 from experiments.pipeline import PAPER_NAMES
 from experiments.store import stage_records, write_json, write_text
 
-ANALYSIS_VERSION = 2  # 2: the region-mean reference of the main comparison
+ANALYSIS_VERSION = 3  # 2: the region-mean reference; 3: the routed agreement
 STATS = st.StatsConfig()
 THREE = ("latent", "outcome", "random")
 
@@ -99,6 +99,19 @@ def _region_means(variant, sweep) -> dict:
     return out
 
 
+def _routing_agreement(variant, sweep) -> dict:
+    """{method: mean, std over runs} of the share of test rows routed to their own region."""
+    tests = sweep.tests(variant.n_runs)
+    out = {}
+    for m in variant.methods:
+        own = sweep.regions(variant.regions, m, variant.n_runs)
+        routed = sweep.evaluation_labels(variant, m)
+        share = np.array([(routed[r][t] == own[r][t]).mean() for r, t in enumerate(tests)])
+        out[m] = {"mean": float(share.mean()),
+                  "std": float(share.std(ddof=1)) if len(share) > 1 else 0.0}
+    return out
+
+
 def _variant_stats(res: dict) -> dict:
     f = finals(res)
     table = st.summary_table(f)
@@ -121,7 +134,9 @@ def analyse(experiment, results: dict, sweep) -> dict:
         s.update(label=v.label, value=v.value, n_runs=v.n_runs, methods=list(v.methods))
         stats["variants"][v.name] = s
     if experiment.name == "routed":
-        stats["region_mean"] = _region_means(experiment.variants[0], sweep)
+        v = experiment.variants[0]
+        stats["region_mean"] = _region_means(v, sweep)
+        stats["routing_agreement"] = _routing_agreement(v, sweep)
     if experiment.name != "main":
         return stats
     v = experiment.variants[0]
@@ -462,12 +477,17 @@ def _region_mean_lines(s: dict) -> list[str]:
     base = s.get("region_mean")
     if not base:
         return []
+    agree = s.get("routing_agreement")
+    head = (["Test rows routed to their own region: " + ", ".join(
+        f"{PAPER_NAMES[m]} {a['mean']:.1%}" for m, a in agree.items()) + " (mean over runs).",
+        ""] if agree else [])
     variant = next(iter(s["variants"].values()))
     trained = {r["method"]: r["mean"] for r in variant["table"]}
-    lines = ["What the regions alone explain: the weighted MSE of answering each test point "
-             "with the mean outcome of the explorable rows of the region it is scored in (no "
-             "forward model, no exploration), beside the final MSE of the trained models:", "",
-             "| method | region means | trained models (final) |", "|---|---:|---:|"]
+    lines = head + [
+        "What the regions alone explain: the weighted MSE of answering each test point with the "
+        "mean outcome of the explorable rows of the region it is scored in (no forward model, "
+        "no exploration), beside the final MSE of the trained models:", "",
+        "| method | region means | trained models (final) |", "|---|---:|---:|"]
     for m, b in base.items():
         lines.append(f"| {PAPER_NAMES[m]} | {b['mean']:.4f} +- {b['std']:.4f} | "
                      f"{_fmt(trained.get(m, np.nan), '.4f')} |")

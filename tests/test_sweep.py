@@ -324,6 +324,8 @@ def test_routed_comparison_repeats_main_runs_and_scores_them_by_routed_regions(t
     assert "routed by their inputs" in report and "routed" in summary["experiments"]
     stats = json.loads((out / "statistics/routed.json").read_text())
     assert set(stats["region_mean"]) == set(main)
+    assert all(0.0 <= a["mean"] <= 1.0 for a in stats["routing_agreement"].values())
+    assert min(a["mean"] for a in stats["routing_agreement"].values()) < 1.0  # as `differ`
 
 
 def test_fields_added_later_keep_old_hashes_at_their_defaults():
