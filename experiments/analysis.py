@@ -322,6 +322,15 @@ def _best(s: dict) -> str:
     return min(s["table"], key=lambda r: r["mean"])["method"]
 
 
+def _ranking(s: dict) -> list[str]:
+    """A variant's methods from lowest to highest final MSE."""
+    return [r["method"] for r in sorted(s["table"], key=lambda r: r["mean"])]
+
+
+def _ranked_names(s: dict) -> str:
+    return ", ".join(PAPER_NAMES[m] for m in _ranking(s))
+
+
 def _region_mean_note(base: dict | None, best: str) -> str:
     """The best method's region-mean reference beside the other methods' (for its verdict)."""
     if not base or best not in base:
@@ -344,8 +353,7 @@ def _verdicts(stats: dict) -> list[str]:
         s = stats["main"]["variants"]["main"]
         best = _best(s)
         say(paper.CLAIMS["main_order"], best == "latent",
-            f"Lowest final MSE: {PAPER_NAMES[best]}; ranking " + ", ".join(
-                PAPER_NAMES[r["method"]] for r in sorted(s["table"], key=lambda r: r["mean"]))
+            f"Lowest final MSE: {PAPER_NAMES[best]}; ranking {_ranked_names(s)}"
             + " (paper: LatentIM, ObjectIM, OutcomeIM, ActionIM, RandomIM)."
             + _region_mean_note(stats["main"].get("region_mean"), best))
         ps = stats["main"].get("per_step")
@@ -362,13 +370,8 @@ def _verdicts(stats: dict) -> list[str]:
             r = stats["routed"]["variants"]["main"]
             out.append("- **Ours, not a claim of the paper: the main comparison with test points "
                        "routed by their inputs** (`latent.routing`): lowest final MSE: "
-                       f"{PAPER_NAMES[_best(r)]}; ranking " + ", ".join(
-                           PAPER_NAMES[x["method"]] for x in sorted(r["table"],
-                                                                     key=lambda x: x["mean"]))
-                       + " (own regions above: " + ", ".join(
-                           PAPER_NAMES[x["method"]] for x in sorted(s["table"],
-                                                                     key=lambda x: x["mean"]))
-                       + ").")
+                       f"{PAPER_NAMES[_best(r)]}; ranking {_ranked_names(r)} (own regions "
+                       f"above: {_ranked_names(s)}).")
         order = stats["main"].get("order")
         if order:
             k = order["kruskal"]
@@ -390,7 +393,7 @@ def _verdicts(stats: dict) -> list[str]:
             f"{n}: {PAPER_NAMES[b]}" for n, b in sorted(bests.items())) + ".")
     if "inverse" in stats:
         s = stats["inverse"]["variants"]["inverse"]
-        top2 = [r["method"] for r in sorted(s["table"], key=lambda r: r["mean"])[:2]]
+        top2 = _ranking(s)[:2]
         say(paper.CLAIMS["inverse"], set(top2) == {"latent", "action"},
             f"Two lowest: {', '.join(PAPER_NAMES[m] for m in top2)}.")
     if "components" in stats and "main" in stats:
