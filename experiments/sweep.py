@@ -394,14 +394,15 @@ def build_parser() -> argparse.ArgumentParser:
                     "Each stage's output in --out is reused when its config is unchanged, so an "
                     "interrupted sweep resumes by running the same command again.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="experiments: main (5 methods), epsilon, regions (count 2-7), inverse, "
-               "components (PCA/AE/linear/k-means)\n" + __doc__.split("\n\n")[1])
+        epilog="experiments of the paper preset:\n" + "".join(
+            f"  {e.name}: {e.title}\n" for e in cfg_mod.PRESETS["paper"]().experiments)
+        + __doc__.split("\n\n")[1])
     p.add_argument("--preset", default="smoke",
                    help=f"one of {', '.join(sorted(cfg_mod.PRESETS))}: smoke runs everything on a "
                         f"2-core CPU in minutes; paper is the full study (GPU)")
     p.add_argument("--out", required=True, help="sweep directory (created; reused on resume)")
     p.add_argument("--only", default=None,
-                   help="run one experiment: main, epsilon, regions, inverse or components")
+                   help="run one experiment of the preset (listed below)")
     p.add_argument("--until", default="report", choices=STAGES,
                    help="stop after this stage (the regions stage runs inside explore)")
     p.add_argument("--dataset", default=None,
