@@ -38,7 +38,8 @@ from im.exploration import (  # noqa: E402
 
 
 def estimated_work(cfg, rec, rows):
-    """(FLOPs, sequential minibatch updates, training-loop iterations) of the work done.
+    """(FLOPs, sequential minibatch updates, training-loop iterations, longest run's updates)
+    of the work done.
 
     FLOPs: 6 P per sample per minibatch update (forward + backward), 2 P per evaluated row per
     step (rows: [n_regions, M_r], the updated region's padded slice, or [M], all test rows; the
@@ -47,12 +48,15 @@ def estimated_work(cfg, rec, rows):
     sum over steps of max over runs of the updates; SGD's updates depend on each other, so this
     count bounds the run time from below on any device.
     Loop iterations: the same with cfg.minibatches_per_iteration updates per iteration.
+    Longest run's updates: max over runs of the sum over steps, what the runs would need if they
+    did not wait for each other at every step; sequential / this is the cost of vmap's lock-step.
     Counts come from the recorded region choices."""
     p = 13 * cfg.hidden + cfg.hidden * 5
     region = np.asarray(rec.region)  # [runs, steps]
     runs, steps = region.shape
     picks = np.zeros((runs, cfg.n_regions), np.int64)
     updates = sequential = iterations = 0
+    per_run = np.zeros(runs, np.int64)
     for t in range(steps):
         picks[np.arange(runs), region[:, t]] += 1
         count = cfg.initial_samples + cfg.k * picks[np.arange(runs), region[:, t]]
@@ -61,10 +65,11 @@ def estimated_work(cfg, rec, rows):
             batches = np.minimum(batches, cfg.max_batches_per_epoch)
         updates += int(batches.sum()) * cfg.epochs
         sequential += int(batches.max()) * cfg.epochs
+        per_run += batches * cfg.epochs
         iterations += int(-(-batches.max() // cfg.minibatches_per_iteration)) * cfg.epochs
     m_r = int(np.shape(rows)[-1])  # rows evaluated per step
     flop = 6.0 * p * cfg.batch_size * updates + 2.0 * p * m_r * runs * steps
-    return flop, sequential, iterations
+    return flop, sequential, iterations, int(per_run.max())
 
 
 def synthetic_pool(n, n_regions, seed=0):
@@ -129,7 +134,7 @@ def main(argv=None):
             jax.tree.leaves(outputs[0]), jax.tree.leaves(o), strict=True))
         for o in outputs[1:]) if args.repeats > 1 else None
     scan_peak = peak_device_bytes()
-    flops, sequential, iterations = estimated_work(cfg, rec, rows)
+    flops, sequential, iterations, longest = estimated_work(cfg, rec, rows)
     # the reference: the straightforward algorithm (one update per loop iteration), evaluating
     # the same test rows by region, so that both sides do the same work
     explorer = make_explorer(dataclasses.replace(cfg, minibatches_per_iteration=1), 13, 5)
@@ -160,6 +165,8 @@ def main(argv=None):
               "us_per_sequential_update": run_s / max(sequential, 1) * 1e6,
               "minibatches_per_iteration": cfg.minibatches_per_iteration,
               "loop_iterations": iterations,
+              "longest_run_updates": longest,
+              "lockstep_factor": sequential / max(longest, 1),
               "achieved_tflops": flops / run_s / 1e12,
               "peak_tflops": args.peak_tflops, "scan_peak_device_bytes": scan_peak,
               "initial_mse": float(jnp.mean(initial)),
@@ -170,7 +177,8 @@ def main(argv=None):
              f"x{report['speedup_per_run']:.1f}; " if ref_per_run else "")
           + f"~{report['achieved_tflops']:.3f} TFLOP/s achieved; {sequential} sequential "
           f"minibatch updates, {report['us_per_sequential_update']:.1f} us each, in "
-          f"{iterations} loop iterations"
+          f"{iterations} loop iterations (the longest run alone: {longest} updates, so "
+          f"lock-step x{report['lockstep_factor']:.2f})"
           + (f"; peak device memory {scan_peak / 2**30:.2f} GiB" if scan_peak else "")
           + (f"; {args.repeats} executions {', '.join(f'{t:.2f}' for t in run_times)} s, "
              f"bit-identical: {bit_identical}" if args.repeats > 1 else ""))
