@@ -117,6 +117,12 @@ def test_different_seed_gives_different_runs(tiny_sweep, tmp_path):
     assert not np.array_equal(a["latent__mse"], b["latent__mse"])
 
 
+def test_help_lists_every_experiment_of_the_paper_preset():
+    text = sweep_mod.build_parser().format_help()
+    for e in configs.PRESETS["paper"]().experiments:
+        assert f"  {e.name}: " in text, e.name
+
+
 @pytest.mark.parametrize("args, message", [
     (["--preset", "huge"], "unknown preset"),
     (["--preset", "tiny", "--only", "telepathy"], "unknown experiment"),
