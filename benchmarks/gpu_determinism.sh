@@ -13,9 +13,9 @@ for run in a b; do
     --out $LOG/${PRESET}_$run --until explore --no-progress > $LOG/${PRESET}_$run.log 2>&1
   stamp "$PRESET $run" $? | tee -a $LOG/env.log
 done
-python3 -m experiments.compare $LOG/${PRESET}_a $LOG/${PRESET}_b --out $LOG/compare.json \
-  > $LOG/compare.log 2>&1
-stamp compare $? | tee -a $LOG/env.log
-head -20 $LOG/compare.log
+python3 -m experiments.compare $LOG/${PRESET}_a $LOG/${PRESET}_b --out $LOG/compare_$PRESET.json \
+  > $LOG/compare_$PRESET.log 2>&1
+stamp "compare $PRESET" $? | tee -a $LOG/env.log
+head -20 $LOG/compare_$PRESET.log
 rm -rf $LOG/${PRESET}_*/cae/checkpoint
 [ "${PACK:-1}" = 1 ] && pack_results
