@@ -390,3 +390,22 @@ def test_compare_finds_a_changed_array_and_a_missing_file(tiny_sweep, tmp_path, 
     assert "only in a" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         compare.main([str(ref), str(tmp_path / "nowhere")])
+
+
+def test_routing_sensitivity_matches_the_routed_statistics_at_the_presets_k(tiny_sweep):
+    from experiments.routing_sensitivity import format_table, routing_sensitivity
+
+    out, _ = tiny_sweep
+    preset = configs.get_preset("tiny")
+    k = preset.experiment("routed").variants[0].routing.neighbours
+    sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
+    res = routing_sensitivity(sw, [1, k])
+    stats = json.loads((out / "statistics/routed.json").read_text())
+    for m, row in res["methods"].items():
+        assert row["agreement"][1] == pytest.approx(stats["routing_agreement"][m]["mean"])
+        assert row["region_mean"][1] == pytest.approx(stats["region_mean"][m]["mean"])
+        assert 0.0 <= row["agreement"][0] <= 1.0
+    # OutcomeIM's own regions are cut by the outcome: its reference is best on them
+    own = res["methods"]["outcome"]["region_mean_own"]
+    assert own < min(res["methods"]["outcome"]["region_mean"])
+    assert "k=1" in format_table(res)

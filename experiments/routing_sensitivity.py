@@ -1,0 +1,108 @@
+"""How much the routed comparison's choice of k (`RoutingConfig.neighbours`) matters, without
+rerunning any exploration: for each k, each method's share of test rows routed to their own
+region and the routed region-mean reference (`analysis.region_mean_mse` on the routed labels:
+no model, each test point answered with the mean outcome of the region it is routed to).
+
+Reads a finished sweep directory (dataset, CAE codes and the main comparison's regions; nothing
+is recomputed or written there) and writes a JSON and prints a table:
+
+  python -m experiments.routing_sensitivity results/gpu/paper --neighbours 1 5 15 50 \
+      --out results/paper/statistics/routing_sensitivity.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+
+import numpy as np
+
+from experiments import configs as cfg_mod
+from experiments.analysis import region_mean_mse
+from experiments.store import write_json
+
+
+def routing_sensitivity(sweep, neighbours, experiment: str = "routed", progress=None) -> dict:
+    """{"neighbours": [...], "methods": {method: {"agreement": [...], "region_mean": [...],
+    "region_mean_own": float}}}: per k, the mean over runs of the share of test rows routed to
+    their own region and of the routed region-mean MSE; region_mean_own: the same reference on
+    the rows' own regions (the paper's scoring). The runs and regions are the routed
+    experiment's (main's)."""
+    from experiments import pipeline
+    from latent.routing import RoutingConfig, route_tests
+
+    variant = sweep.preset.experiment(experiment).variants[0]
+    if variant.routing is None:
+        raise ValueError(f"experiment {experiment!r} does not route its test rows")
+    tests = sweep.tests(variant.n_runs)
+    inputs, _ = pipeline.model_io(variant.explore, *sweep.pool().scaled)
+    targets = sweep.pool().scaled[2]
+    out = {"neighbours": [int(k) for k in neighbours], "runs": int(variant.n_runs),
+           "methods": {}}
+    for m in variant.methods:
+        own = sweep.regions(variant.regions, m, variant.n_runs)
+        row = {"agreement": [], "region_mean": [],
+               "region_mean_own": float(region_mean_mse(own, tests, targets).mean())}
+        for k in neighbours:
+            routed = route_tests(own, tests, inputs, RoutingConfig(int(k)))
+            row["agreement"].append(float(np.mean(
+                [(routed[r][t] == own[r][t]).mean() for r, t in enumerate(tests)])))
+            row["region_mean"].append(float(region_mean_mse(routed, tests, targets).mean()))
+            if progress:
+                progress(f"{m} k={k}: agreement {row['agreement'][-1]:.3f}, routed region "
+                         f"mean {row['region_mean'][-1]:.4f}")
+        out["methods"][m] = row
+    return out
+
+
+def format_table(res: dict) -> str:
+    ks = res["neighbours"]
+    head = "| method | own regions | " + " | ".join(f"k={k}" for k in ks) + " |"
+    lines = ["routed region-mean MSE (share of test rows routed to their own region)", "",
+             head, "|---|---:|" + "---:|" * len(ks)]
+    for m, row in res["methods"].items():
+        cells = [f"{v:.4f} ({a:.1%})" for v, a in zip(row["region_mean"], row["agreement"],
+                                                       strict=True)]
+        lines.append(f"| {m} | {row['region_mean_own']:.4f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    from experiments.sweep import Sweep
+
+    p = argparse.ArgumentParser(prog="python -m experiments.routing_sensitivity",
+                                description=__doc__.splitlines()[0])
+    p.add_argument("dir", help="a finished sweep directory (its regions are read, not redone)")
+    p.add_argument("--preset", default="paper")
+    p.add_argument("--neighbours", type=int, nargs="+", default=[1, 5, 15, 50])
+    p.add_argument("--runs", type=int, default=None, help="only the first RUNS runs")
+    p.add_argument("--out", default=None, help="JSON to write")
+    args = p.parse_args(argv)
+    if min(args.neighbours) < 1:
+        print(f"error: --neighbours must be >= 1, got {args.neighbours}", file=sys.stderr)
+        return 2
+    try:
+        preset = cfg_mod.get_preset(args.preset)
+    except KeyError as e:
+        print(f"error: {e.args[0]}", file=sys.stderr)
+        return 2
+    if args.runs is not None:
+        preset = dataclasses.replace(preset, experiments=tuple(
+            dataclasses.replace(e, variants=tuple(dataclasses.replace(v, n_runs=args.runs)
+                                                  for v in e.variants))
+            for e in preset.experiments))
+    t0 = time.perf_counter()
+    res = routing_sensitivity(Sweep(preset, args.dir, progress=False, log=None),
+                              args.neighbours, progress=print)
+    res["seconds"] = time.perf_counter() - t0
+    print(format_table(res))
+    if args.out:
+        write_json(args.out, res)
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
