@@ -1,8 +1,9 @@
 #!/bin/bash
 # One GPU call: the paper preset's `routed` experiment on the GPU, in a copy of the carried H100
 # paper run (results/gpu/paper: dataset, CAE codes, regions, main's runs), so that its runs
-# repeat main's exactly (same device, same key stream) and the two compare run by run. Only the
-# new routed experiment comes back, as $OUT/gpu.tgz.part-* (results/gpu/paper_routed/...).
+# repeat main's exactly (same key stream; on an H100, as main's ran, the same rounding too) and
+# the two compare run by run. Only the new routed experiment comes back, as $OUT/gpu.tgz.part-*
+# (results/gpu/paper_routed/...). Not yet run.
 #   carry results/gpu/paper; BUDGET=200 bash .gpu_src/benchmarks/gpu_routed.sh
 source "$(dirname "$0")/gpu_common.sh"
 D=../results/gpu/paper_routed
