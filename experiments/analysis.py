@@ -87,6 +87,17 @@ def region_mean_mse(labels, tests, targets) -> np.ndarray:
     return out
 
 
+def routing_agreement(own, routed, tests) -> np.ndarray:
+    """Per run, the share of its test rows whose routed label is their own region's.
+    own, routed [R, N] int labels, tests [R, N] bool -> [R]."""
+    return np.array([(r[t] == o[t]).mean() for o, r, t in zip(own, routed, tests, strict=True)])
+
+
+def _over_runs(x: np.ndarray) -> dict:
+    """{mean, std (ddof=1; 0 for one run)} of a per-run value."""
+    return {"mean": float(x.mean()), "std": float(x.std(ddof=1)) if len(x) > 1 else 0.0}
+
+
 def _region_means(variant, sweep) -> dict:
     """{method: mean, std, n of `region_mean_mse`} on the labels the variant was scored with."""
     tests = sweep.tests(variant.n_runs)
@@ -94,22 +105,16 @@ def _region_means(variant, sweep) -> dict:
     out = {}
     for m in variant.methods:
         base = region_mean_mse(sweep.evaluation_labels(variant, m), tests, targets)
-        out[m] = {"mean": float(base.mean()),
-                  "std": float(base.std(ddof=1)) if len(base) > 1 else 0.0, "n": len(base)}
+        out[m] = {**_over_runs(base), "n": len(base)}
     return out
 
 
 def _routing_agreement(variant, sweep) -> dict:
     """{method: mean, std over runs} of the share of test rows routed to their own region."""
     tests = sweep.tests(variant.n_runs)
-    out = {}
-    for m in variant.methods:
-        own = sweep.regions(variant.regions, m, variant.n_runs)
-        routed = sweep.evaluation_labels(variant, m)
-        share = np.array([(routed[r][t] == own[r][t]).mean() for r, t in enumerate(tests)])
-        out[m] = {"mean": float(share.mean()),
-                  "std": float(share.std(ddof=1)) if len(share) > 1 else 0.0}
-    return out
+    return {m: _over_runs(routing_agreement(sweep.regions(variant.regions, m, variant.n_runs),
+                                           sweep.evaluation_labels(variant, m), tests))
+            for m in variant.methods}
 
 
 def _variant_stats(res: dict) -> dict:

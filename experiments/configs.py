@@ -231,6 +231,14 @@ def _tiny() -> SweepPreset:
 PRESETS = {"tiny": _tiny, "smoke": _smoke, "paper": _paper}
 
 
+def with_runs(preset: SweepPreset, n_runs: int) -> SweepPreset:
+    """The preset with every experiment's variants at n_runs runs per method."""
+    return dataclasses.replace(preset, experiments=tuple(
+        dataclasses.replace(e, variants=tuple(dataclasses.replace(v, n_runs=n_runs)
+                                              for v in e.variants))
+        for e in preset.experiments))
+
+
 def _dataclass_or_str(obj):
     """json.dumps fallback: dataclasses inside lists (e.g. a list of variants) as dicts."""
     return dataclasses.asdict(obj) if dataclasses.is_dataclass(obj) else str(obj)

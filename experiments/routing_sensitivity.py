@@ -17,10 +17,8 @@ import dataclasses
 import sys
 import time
 
-import numpy as np
-
 from experiments import configs as cfg_mod
-from experiments.analysis import region_mean_mse
+from experiments.analysis import region_mean_mse, routing_agreement
 from experiments.store import write_json
 
 
@@ -30,15 +28,13 @@ def routing_sensitivity(sweep, neighbours, experiment: str = "routed", progress=
     their own region and of the routed region-mean MSE; region_mean_own: the same reference on
     the rows' own regions (the paper's scoring). The runs and regions are the routed
     experiment's (main's)."""
-    from experiments import pipeline
-    from latent.routing import RoutingConfig, route_tests
+    from latent.routing import RoutingConfig
 
     variant = sweep.preset.experiment(experiment).variants[0]
     if variant.routing is None:
         raise ValueError(f"experiment {experiment!r} does not route its test rows")
     tests = sweep.tests(variant.n_runs)
-    inputs, _ = pipeline.model_io(variant.explore, *sweep.pool().scaled)
-    targets = sweep.pool().scaled[2]
+    targets = sweep.pool().scaled[2]  # as analysis' region-mean reference
     out = {"neighbours": [int(k) for k in neighbours], "runs": int(variant.n_runs),
            "methods": {}}
     for m in variant.methods:
@@ -46,9 +42,10 @@ def routing_sensitivity(sweep, neighbours, experiment: str = "routed", progress=
         row = {"agreement": [], "region_mean": [],
                "region_mean_own": float(region_mean_mse(own, tests, targets).mean())}
         for k in neighbours:
-            routed = route_tests(own, tests, inputs, RoutingConfig(int(k)))
-            row["agreement"].append(float(np.mean(
-                [(routed[r][t] == own[r][t]).mean() for r, t in enumerate(tests)])))
+            # the sweep's own routing of the variant, at k neighbours
+            routed = sweep.evaluation_labels(
+                dataclasses.replace(variant, routing=RoutingConfig(int(k))), m)
+            row["agreement"].append(float(routing_agreement(own, routed, tests).mean()))
             row["region_mean"].append(float(region_mean_mse(routed, tests, targets).mean()))
             if progress:
                 progress(f"{m} k={k}: agreement {row['agreement'][-1]:.3f}, routed region "
@@ -89,10 +86,7 @@ def main(argv=None) -> int:
         print(f"error: {e.args[0]}", file=sys.stderr)
         return 2
     if args.runs is not None:
-        preset = dataclasses.replace(preset, experiments=tuple(
-            dataclasses.replace(e, variants=tuple(dataclasses.replace(v, n_runs=args.runs)
-                                                  for v in e.variants))
-            for e in preset.experiments))
+        preset = cfg_mod.with_runs(preset, args.runs)
     t0 = time.perf_counter()
     res = routing_sensitivity(Sweep(preset, args.dir, progress=False, log=None),
                               args.neighbours, progress=print)

@@ -433,9 +433,7 @@ def resolve_preset(args) -> cfg_mod.SweepPreset:
     if args.runs is not None:
         if args.runs < 1:
             raise SweepError(f"--runs must be >= 1, got {args.runs}")
-        changes["experiments"] = tuple(dataclasses.replace(e, variants=tuple(
-            dataclasses.replace(v, n_runs=args.runs) for v in e.variants))
-            for e in preset.experiments)
+        changes["experiments"] = cfg_mod.with_runs(preset, args.runs).experiments
     if args.only is not None:
         try:
             preset.experiment(args.only)
