@@ -5,17 +5,24 @@
 #   BUDGET=240 bash .gpu_src/benchmarks/gpu_determinism.sh   (results/gpu beside the repo copy)
 # PACK=0: leave the packing to a calling script.
 # PRESET=tiny: the same check in seconds (its dataset comes from C MuJoCo, so MJX is not in it).
+# MODE=det: both runs with XLA's deterministic GPU ops (--xla_gpu_deterministic_ops=true: no
+# atomics in scatters and reductions, no timing-based autotuning); files tagged <preset>_det.
 source "$(dirname "$0")/gpu_common.sh"
 PRESET=${PRESET:-smoke}
+TAG=$PRESET
+if [ "${MODE:-}" = det ]; then
+  export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_deterministic_ops=true"; TAG=${PRESET}_det
+fi
 LOG=../results/gpu/determinism; mkdir -p $LOG
+echo "$TAG XLA_FLAGS=${XLA_FLAGS:-}" >> $LOG/env.log
 for run in a b; do
   [ $(left) -gt 30 ] && timeout $(( $(left) - 20 )) python3 -m experiments.sweep --preset $PRESET \
-    --out $LOG/${PRESET}_$run --until explore --no-progress > $LOG/${PRESET}_$run.log 2>&1
-  stamp "$PRESET $run" $? | tee -a $LOG/env.log
+    --out $LOG/${TAG}_$run --until explore --no-progress > $LOG/${TAG}_$run.log 2>&1
+  stamp "$TAG $run" $? | tee -a $LOG/env.log
 done
-python3 -m experiments.compare $LOG/${PRESET}_a $LOG/${PRESET}_b --out $LOG/compare_$PRESET.json \
-  > $LOG/compare_$PRESET.log 2>&1
-stamp "compare $PRESET" $? | tee -a $LOG/env.log
-head -20 $LOG/compare_$PRESET.log
-rm -rf $LOG/${PRESET}_*/cae/checkpoint
+python3 -m experiments.compare $LOG/${TAG}_a $LOG/${TAG}_b --out $LOG/compare_$TAG.json \
+  > $LOG/compare_$TAG.log 2>&1
+stamp "compare $TAG" $? | tee -a $LOG/env.log
+head -20 $LOG/compare_$TAG.log
+rm -rf $LOG/${TAG}_*/cae/checkpoint
 [ "${PACK:-1}" = 1 ] && pack_results
