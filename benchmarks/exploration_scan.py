@@ -38,7 +38,7 @@ from im.exploration import (  # noqa: E402
 
 
 def estimated_work(cfg, rec, rows):
-    """(FLOPs, sequential minibatch updates, training-loop iterations, longest run's updates)
+    """(FLOPs, sequential minibatch updates, training-loop iterations, each run's updates [runs])
     of the work done.
 
     FLOPs: 6 P per sample per minibatch update (forward + backward), 2 P per evaluated row per
@@ -48,9 +48,10 @@ def estimated_work(cfg, rec, rows):
     sum over steps of max over runs of the updates; SGD's updates depend on each other, so this
     count bounds the run time from below on any device.
     Loop iterations: the same with cfg.minibatches_per_iteration updates per iteration.
-    Longest run's updates: max over runs of the sum over steps, what the runs would need if they
-    did not wait for each other at every step; sequential / this is the cost of vmap's lock-step.
-    Counts come from the recorded region choices."""
+    Each run's updates: the sum over steps; their max is what the runs would need if they did
+    not wait for each other at every step (sequential / max is the cost of vmap's lock-step), and
+    run r's is what the sequential reference does for key r. Counts come from the recorded
+    region choices."""
     p = 13 * cfg.hidden + cfg.hidden * 5
     region = np.asarray(rec.region)  # [runs, steps]
     runs, steps = region.shape
@@ -69,7 +70,7 @@ def estimated_work(cfg, rec, rows):
         iterations += int(-(-batches.max() // cfg.minibatches_per_iteration)) * cfg.epochs
     m_r = int(np.shape(rows)[-1])  # rows evaluated per step
     flop = 6.0 * p * cfg.batch_size * updates + 2.0 * p * m_r * runs * steps
-    return flop, sequential, iterations, int(per_run.max())
+    return flop, sequential, iterations, per_run
 
 
 def synthetic_pool(n, n_regions, seed=0):
@@ -134,7 +135,8 @@ def main(argv=None):
             jax.tree.leaves(outputs[0]), jax.tree.leaves(o), strict=True))
         for o in outputs[1:]) if args.repeats > 1 else None
     scan_peak = peak_device_bytes()
-    flops, sequential, iterations, longest = estimated_work(cfg, rec, rows)
+    flops, sequential, iterations, run_updates = estimated_work(cfg, rec, rows)
+    longest = int(run_updates.max())
     # the reference: the straightforward algorithm (one update per loop iteration), evaluating
     # the same test rows by region, so that both sides do the same work
     explorer = make_explorer(dataclasses.replace(cfg, minibatches_per_iteration=1), 13, 5)
@@ -153,6 +155,14 @@ def main(argv=None):
             jax.block_until_ready(s)
         ref_per_run = (time.perf_counter() - t0) / args.reference_runs
     per_run = run_s / args.runs
+    # the reference runs keys[:reference_runs], so it makes the choices recorded for those runs
+    # (to float rounding); with the updates counted, its ratio to the scan splits into three
+    # factors: runs x (its updates / the scan's lock-step updates) x (its time per update /
+    # the scan's)
+    ref_updates = (float(run_updates[:args.reference_runs].mean())
+                   if args.reference_runs > 0 else None)
+    us_scan = run_s / max(sequential, 1) * 1e6
+    us_ref = ref_per_run / ref_updates * 1e6 if ref_per_run else None
     report = {"device": jax.devices()[0].device_kind, "matmul_precision": precision,
               "runs": args.runs, "steps": args.steps, "evaluation": args.evaluation,
               "evaluated_rows_per_step": int(rows.shape[-1]),
@@ -162,7 +172,11 @@ def main(argv=None):
               "reference_per_run_s": ref_per_run,
               "speedup_per_run": ref_per_run / per_run if ref_per_run else None,
               "estimated_flop": flops, "sequential_updates": sequential,
-              "us_per_sequential_update": run_s / max(sequential, 1) * 1e6,
+              "us_per_sequential_update": us_scan,
+              "mean_run_updates": float(run_updates.mean()),
+              "reference_run_updates": ref_updates, "us_per_reference_update": us_ref,
+              "speedup_factors": ({"runs": args.runs, "updates": ref_updates / sequential,
+                                   "time_per_update": us_ref / us_scan} if us_ref else None),
               "minibatches_per_iteration": cfg.minibatches_per_iteration,
               "loop_iterations": iterations,
               "longest_run_updates": longest,
@@ -179,6 +193,9 @@ def main(argv=None):
           f"minibatch updates, {report['us_per_sequential_update']:.1f} us each, in "
           f"{iterations} loop iterations (the longest run alone: {longest} updates, so "
           f"lock-step x{report['lockstep_factor']:.2f})"
+          + (f"; the ratio as {args.runs} runs x {ref_updates / sequential:.3f} (the "
+             f"reference's {ref_updates:.0f} updates / the scan's) x {us_ref / us_scan:.3f} "
+             f"(its {us_ref:.1f} us per update / the scan's)" if us_ref else "")
           + (f"; peak device memory {scan_peak / 2**30:.2f} GiB" if scan_peak else "")
           + (f"; {args.repeats} executions {', '.join(f'{t:.2f}' for t in run_times)} s, "
              f"bit-identical: {bit_identical}" if args.repeats > 1 else ""))
