@@ -51,7 +51,7 @@ def estimated_work(cfg, rec, rows):
     Each run's updates: the sum over steps; their max is what the runs would need if they did
     not wait for each other at every step (sequential / max is the cost of vmap's lock-step), and
     run r's is what the sequential reference does for key r. Counts come from the recorded
-    region choices."""
+    region choices; the first training of each region (init, about 100 updates) is not counted."""
     p = 13 * cfg.hidden + cfg.hidden * 5
     region = np.asarray(rec.region)  # [runs, steps]
     runs, steps = region.shape

@@ -6,7 +6,7 @@
 # PACK=0: leave the packing to a calling script.
 # PRESET=tiny: the same check in seconds (its dataset comes from C MuJoCo, so MJX is not in it).
 # MODE=det: both runs with XLA's deterministic GPU ops (--xla_gpu_deterministic_ops=true: no
-# atomics in scatters and reductions, no timing-based autotuning); files tagged <preset>_det.
+# atomics in scatters, no timing-based autotuning); files tagged <preset>_det.
 source "$(dirname "$0")/gpu_common.sh"
 PRESET=${PRESET:-smoke}
 TAG=$PRESET
