@@ -163,6 +163,8 @@ def main(argv=None):
                    if args.reference_runs > 0 else None)
     us_scan = run_s / max(sequential, 1) * 1e6
     us_ref = ref_per_run / ref_updates * 1e6 if ref_per_run else None
+    factors = ({"runs": args.runs, "updates": ref_updates / max(sequential, 1),
+                "time_per_update": us_ref / us_scan} if us_ref else None)
     report = {"device": jax.devices()[0].device_kind, "matmul_precision": precision,
               "runs": args.runs, "steps": args.steps, "evaluation": args.evaluation,
               "evaluated_rows_per_step": int(rows.shape[-1]),
@@ -175,8 +177,7 @@ def main(argv=None):
               "us_per_sequential_update": us_scan,
               "mean_run_updates": float(run_updates.mean()),
               "reference_run_updates": ref_updates, "us_per_reference_update": us_ref,
-              "speedup_factors": ({"runs": args.runs, "updates": ref_updates / sequential,
-                                   "time_per_update": us_ref / us_scan} if us_ref else None),
+              "speedup_factors": factors,
               "minibatches_per_iteration": cfg.minibatches_per_iteration,
               "loop_iterations": iterations,
               "longest_run_updates": longest,
@@ -193,9 +194,9 @@ def main(argv=None):
           f"minibatch updates, {report['us_per_sequential_update']:.1f} us each, in "
           f"{iterations} loop iterations (the longest run alone: {longest} updates, so "
           f"lock-step x{report['lockstep_factor']:.2f})"
-          + (f"; the ratio as {args.runs} runs x {ref_updates / sequential:.3f} (the "
-             f"reference's {ref_updates:.0f} updates / the scan's) x {us_ref / us_scan:.3f} "
-             f"(its {us_ref:.1f} us per update / the scan's)" if us_ref else "")
+          + (f"; the ratio as {args.runs} runs x {factors['updates']:.3f} (the reference's "
+             f"{ref_updates:.0f} updates / the scan's) x {factors['time_per_update']:.3f} "
+             f"(its {us_ref:.1f} us per update / the scan's)" if factors else "")
           + (f"; peak device memory {scan_peak / 2**30:.2f} GiB" if scan_peak else "")
           + (f"; {args.repeats} executions {', '.join(f'{t:.2f}' for t in run_times)} s, "
              f"bit-identical: {bit_identical}" if args.repeats > 1 else ""))

@@ -24,5 +24,5 @@ python3 -m experiments.compare $LOG/${TAG}_a $LOG/${TAG}_b --out $LOG/compare_$T
   > $LOG/compare_$TAG.log 2>&1
 stamp "compare $TAG" $? | tee -a $LOG/env.log
 head -20 $LOG/compare_$TAG.log
-rm -rf $LOG/${TAG}_*/cae/checkpoint
+rm -rf $LOG/${TAG}_[ab]/cae/checkpoint  # [ab]: not another tag's (tiny_* is tiny_det_* too)
 [ "${PACK:-1}" = 1 ] && pack_results

@@ -67,6 +67,7 @@ def format_table(res: dict) -> str:
 
 
 def main(argv=None) -> int:
+    from experiments.store import SweepError
     from experiments.sweep import Sweep
 
     p = argparse.ArgumentParser(prog="python -m experiments.routing_sensitivity",
@@ -85,11 +86,16 @@ def main(argv=None) -> int:
     except KeyError as e:
         print(f"error: {e.args[0]}", file=sys.stderr)
         return 2
-    if args.runs is not None:
-        preset = cfg_mod.with_runs(preset, args.runs)
     t0 = time.perf_counter()
-    res = routing_sensitivity(Sweep(preset, args.dir, progress=False, log=None),
-                              args.neighbours, progress=print)
+    try:
+        if args.runs is not None:
+            preset = cfg_mod.with_runs(preset, args.runs)
+        # reuse_only: a directory without the preset's regions is refused, not filled
+        res = routing_sensitivity(Sweep(preset, args.dir, progress=False, log=None,
+                                        reuse_only=True), args.neighbours, progress=print)
+    except (SweepError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     res["seconds"] = time.perf_counter() - t0
     print(format_table(res))
     if args.out:

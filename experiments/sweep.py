@@ -41,11 +41,14 @@ STAGES = ("dataset", "cae", "regions", "explore", "statistics", "figures", "repo
 
 
 class Sweep:
-    """One sweep over DIR; methods are the stages. log: a print-like function."""
+    """One sweep over DIR; methods are the stages. log: a print-like function. reuse_only:
+    read what DIR holds and compute nothing; a dataset, CAE or region stage it lacks (or holds
+    for another config) raises SweepError instead of being computed and written there."""
 
     def __init__(self, preset: cfg_mod.SweepPreset, out: str, progress: bool = True,
-                 log=print, dataset_path: str | None = None):
+                 log=print, dataset_path: str | None = None, reuse_only: bool = False):
         self.preset, self.dir, self.progress = preset, SweepDir(out), progress
+        self.reuse_only = reuse_only
         self.log = log or (lambda *args, **kwargs: None)
         self.dataset_path = dataset_path
         self.timings: dict = {}
@@ -64,6 +67,12 @@ class Sweep:
         peak = peak_device_bytes()
         if peak is not None:  # the process's peak so far (JAX cannot reset it per stage)
             entry["peak_device_bytes"] = peak
+
+    def _compute(self, what: str) -> None:
+        """Called before a stage is computed: refused under reuse_only."""
+        if self.reuse_only:
+            raise SweepError(f"{what} is not in {self.dir.root} for preset "
+                             f"{self.preset.name!r}; run the sweep there first")
 
     def _bar(self, items, desc):
         if not self.progress:
@@ -92,6 +101,7 @@ class Sweep:
                 self._data = ds.load(path)
             self.log(f"dataset: reused {path} ({len(self._data)} interactions)")
             return self._data
+        self._compute("the dataset")
         self.dir.forget("dataset")
         t0 = time.perf_counter()
         with self._timed("dataset"):
@@ -121,6 +131,7 @@ class Sweep:
                 self._codes = read_npz(codes_path)["codes"]
             self.log(f"cae: reused {codes_path}")
             return self._codes
+        self._compute("the CAE")
         self.dir.forget("cae")
         t0 = time.perf_counter()
         with self._timed("cae"):
@@ -164,6 +175,7 @@ class Sweep:
                 with self._timed("regions", reused=True):
                     pass
                 return have[:n_runs]
+        self._compute(f"{method}'s regions for {n_runs} runs")
         t0 = time.perf_counter()
         with self._timed("regions"):
             ids = np.arange(len(have), n_runs)

@@ -409,3 +409,23 @@ def test_routing_sensitivity_matches_the_routed_statistics_at_the_presets_k(tiny
     own = res["methods"]["outcome"]["region_mean_own"]
     assert own < min(res["methods"]["outcome"]["region_mean"])
     assert "k=1" in format_table(res)
+
+
+def test_routing_sensitivity_refuses_a_directory_without_the_regions(tiny_sweep, tmp_path,
+                                                                       capsys):
+    from experiments.routing_sensitivity import main
+
+    def listing(d):
+        return sorted((str(p), p.stat().st_mtime_ns) for p in d.rglob("*"))
+
+    empty = tmp_path / "empty"
+    assert main([str(empty), "--preset", "tiny"]) == 2
+    assert "the dataset is not in" in capsys.readouterr().err
+    assert not empty.exists() or not any(empty.iterdir())  # nothing computed there
+    out, _ = tiny_sweep
+    before = listing(out)
+    assert main([str(out), "--preset", "tiny", "--runs", "99"]) == 2  # more runs than it holds
+    assert "regions for 99 runs is not in" in capsys.readouterr().err
+    assert listing(out) == before
+    assert main([str(out), "--preset", "tiny", "--runs", "0"]) == 2
+    assert "n_runs must be >= 1" in capsys.readouterr().err
