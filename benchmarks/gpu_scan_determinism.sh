@@ -1,13 +1,21 @@
 #!/bin/bash
 # One GPU call for what the paper run left unmeasured: the exploration-scan variants
 # (gpu_scan_variants.sh, issue 4's levers, each beside its reference and executed twice), then
+# the minibatch loop's cost by run count (update_cost.py, UPDATE_S seconds, 0: skip), then
 # the smoke preset twice and compared bit for bit (gpu_determinism.sh). Back as
 # $OUT/gpu.tgz.part-*. PRESETS="tiny tiny:det smoke": the seconds-long checks first; ":det" runs
 # that preset with XLA's deterministic GPU ops (gpu_determinism.sh MODE=det).
 #   BUDGET=480 bash .gpu_src/benchmarks/gpu_scan_determinism.sh   (results/gpu beside the repo copy)
 source "$(dirname "$0")/gpu_common.sh"
 DET_S=${DET_S:-220}  # kept for the determinism runs
-BUDGET=$(( $(left) - DET_S )) PACK=0 bash benchmarks/gpu_scan_variants.sh
+UPDATE_S=${UPDATE_S:-60}  # kept for update_cost.py (0: skip it)
+BUDGET=$(( $(left) - DET_S - UPDATE_S )) PACK=0 bash benchmarks/gpu_scan_variants.sh
+# where the scan's time per update goes: the minibatch loop alone at 1, 25 and 200 runs
+if [ "$UPDATE_S" -gt 0 ]; then
+  timeout $UPDATE_S python3 benchmarks/update_cost.py --runs 1 25 200 \
+    --out ../results/gpu/scan/update_cost.json > ../results/gpu/scan/update_cost.log 2>&1
+  stamp "update_cost" $? | tee -a ../results/gpu/scan/env.log; tail -14 ../results/gpu/scan/update_cost.log
+fi
 # PRESETS: the determinism checks in turn, each with what is left then (default smoke)
 for check in ${PRESETS:-smoke}; do
   preset=${check%%:*}; mode=; [ "$check" != "$preset" ] && mode=${check#*:}

@@ -1,0 +1,123 @@
+"""Cost of one minibatch update of the local models, by number of vmapped runs: where the
+exploration scan's time per lock-step update goes.
+
+The scan spends nearly all its time in `local_models.train`'s minibatch loop. This times that
+loop alone (`train` under jit(vmap) over runs, paper sizes: 13 -> 512 -> 5, batch 32, the region
+holding `--count` interactions, `--epochs` passes), for several run counts and variants, so that
+a growth of the time per update with the number of runs can be told apart from a fixed cost per
+loop iteration:
+
+- adam: the sweep's setting;
+- sgd: no optimiser state, so about a third of the per-run state read and written per update;
+- unroll4: 4 minibatch updates per loop iteration (`minibatches_per_iteration`);
+- ragged: every run a different count (uniform in [count/2, count]): under vmap the loop runs
+  for the longest, the others pass through masked, as in the scan.
+
+Reported per variant and run count: us per update (one loop step of the vmapped loop), us per
+update and run, the trained region's state (parameters, plus Adam's two moments) summed over
+runs, and the bandwidth that state's traffic implies if an update reads and writes it once.
+
+  python benchmarks/update_cost.py --runs 1 25 200 --out results/bench/update_cost.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from bench_report import add_precision_arg, apply_precision, write_json  # noqa: E402
+
+from im import local_models  # noqa: E402
+from im.config import ExplorationConfig  # noqa: E402
+
+VARIANTS = {  # name -> (ExplorationConfig changes, ragged counts)
+    "adam": ({}, False),
+    "sgd": ({"optimizer": "sgd"}, False),
+    "unroll4": ({"minibatches_per_iteration": 4}, False),
+    "ragged": ({}, True),
+}
+
+
+def time_variant(name, runs, count, epochs, pool, repeats):
+    """(compile s, best run s, updates per call, state bytes) of one variant at `runs` runs."""
+    changes, ragged = VARIANTS[name]
+    cfg = dataclasses.replace(ExplorationConfig(), **changes)
+    init, _, _, train = local_models.make_local_models(cfg, 13, 5)
+    x, y = pool
+    cap = cfg.buffer_size
+    if count > cap:
+        raise ValueError(f"--count {count} exceeds a region's buffer ({cap})")
+    rng = np.random.default_rng(0)
+    buffers = jnp.asarray(rng.integers(0, x.shape[0], (runs, cap)), jnp.int32)
+    counts = (rng.integers(count // 2, count + 1, runs) if ragged
+              else np.full(runs, count)).astype(np.int32)
+    keys = jax.random.split(jax.random.key(0), runs)
+    params, opt = jax.vmap(init)(keys)
+    fn = jax.jit(jax.vmap(lambda p, o, b, c, k: train(p, o, 0, x, y, b, c, k, epochs)))
+    args = (params, opt, buffers, jnp.asarray(counts), keys)
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        best = min(best, time.perf_counter() - t0)
+    batches = -(-int(counts.max()) // cfg.batch_size)  # the vmapped loop runs the longest
+    region = jax.tree.map(lambda a: a[0, 0], (params, opt))  # one run's trained region
+    state_bytes = runs * sum(a.nbytes for a in jax.tree.leaves(region))
+    return compile_s, best, batches * epochs, state_bytes
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, nargs="+", default=[1, 25, 200])
+    parser.add_argument("--variants", nargs="+", choices=tuple(VARIANTS),
+                        default=list(VARIANTS))
+    parser.add_argument("--count", type=int, default=3200,
+                        help="interactions in the trained region (the paper run's mean over "
+                        "steps is about 1700; the end of a run about 3000)")
+    parser.add_argument("--epochs", type=int, default=5)
+    parser.add_argument("--pool", type=int, default=46656)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", default="results/bench/update_cost.json")
+    add_precision_arg(parser)
+    args = parser.parse_args(argv)
+    if min(args.runs) < 1 or args.count < 1 or args.epochs < 1 or args.repeats < 1:
+        parser.error("--runs, --count, --epochs and --repeats must be at least 1")
+    precision = apply_precision(args)
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.uniform(0, 1, (args.pool, 13)), jnp.float32)
+    y = jnp.tanh(x @ jnp.asarray(rng.normal(size=(13, 5)), jnp.float32))
+    rows = []
+    print(f"device {jax.devices()[0].device_kind}, matmul precision {precision}, region of "
+          f"{args.count} interactions, {args.epochs} epochs")
+    print(f"{'variant':>8} {'runs':>5} {'compile s':>9} {'updates':>7} {'us/update':>9} "
+          f"{'us/upd/run':>10} {'state MB':>8} {'GB/s':>6}")
+    for name in args.variants:
+        for runs in args.runs:
+            compile_s, run_s, updates, state = time_variant(name, runs, args.count, args.epochs,
+                                                            (x, y), args.repeats)
+            us = run_s / updates * 1e6
+            # state read and written once per update, in the time one update takes
+            gbps = 2 * state / (us * 1e-6) / 1e9
+            rows.append({"variant": name, "runs": runs, "compile_s": compile_s, "run_s": run_s,
+                         "updates": updates, "us_per_update": us,
+                         "us_per_update_per_run": us / runs, "state_bytes": state,
+                         "state_gb_per_s": gbps})
+            print(f"{name:>8} {runs:>5} {compile_s:>9.2f} {updates:>7} {us:>9.1f} "
+                  f"{us / runs:>10.2f} {state / 1e6:>8.2f} {gbps:>6.1f}")
+    write_json({"device": jax.devices()[0].device_kind, "matmul_precision": precision,
+                "count": args.count, "epochs": args.epochs, "rows": rows}, args.out)
+
+
+if __name__ == "__main__":
+    main()
