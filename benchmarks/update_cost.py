@@ -11,7 +11,10 @@ loop iteration:
 - sgd: no optimiser state, so about a third of the per-run state read and written per update;
 - unroll4: 4 minibatch updates per loop iteration (`minibatches_per_iteration`);
 - ragged: every run a different count (uniform in [count/2, count]): under vmap the loop runs
-  for the longest, the others pass through masked, as in the scan.
+  for the longest, the others pass through masked, as in the scan;
+- shared: one count for all runs, passed unbatched, so the loop's trip count is not batched and
+  vmap adds no per-run select of the carry to each iteration (the others batch the count, as the
+  scan does: the difference is that select's cost).
 
 Reported per variant and run count: us per update (one loop step of the vmapped loop), us per
 update and run, the trained region's state (parameters, plus Adam's two moments) summed over
@@ -38,17 +41,18 @@ from bench_report import add_precision_arg, apply_precision, write_json  # noqa:
 from im import local_models  # noqa: E402
 from im.config import ExplorationConfig  # noqa: E402
 
-VARIANTS = {  # name -> (ExplorationConfig changes, ragged counts)
-    "adam": ({}, False),
-    "sgd": ({"optimizer": "sgd"}, False),
-    "unroll4": ({"minibatches_per_iteration": 4}, False),
-    "ragged": ({}, True),
+VARIANTS = {  # name -> (ExplorationConfig changes, counts: "same", "ragged" or "shared")
+    "adam": ({}, "same"),
+    "sgd": ({"optimizer": "sgd"}, "same"),
+    "unroll4": ({"minibatches_per_iteration": 4}, "same"),
+    "ragged": ({}, "ragged"),
+    "shared": ({}, "shared"),
 }
 
 
 def time_variant(name, runs, count, epochs, pool, repeats):
     """(compile s, best run s, updates per call, state bytes) of one variant at `runs` runs."""
-    changes, ragged = VARIANTS[name]
+    changes, counts_kind = VARIANTS[name]
     cfg = dataclasses.replace(ExplorationConfig(), **changes)
     init, _, _, train = local_models.make_local_models(cfg, 13, 5)
     x, y = pool
@@ -57,12 +61,14 @@ def time_variant(name, runs, count, epochs, pool, repeats):
         raise ValueError(f"--count {count} exceeds a region's buffer ({cap})")
     rng = np.random.default_rng(0)
     buffers = jnp.asarray(rng.integers(0, x.shape[0], (runs, cap)), jnp.int32)
-    counts = (rng.integers(count // 2, count + 1, runs) if ragged
+    counts = (rng.integers(count // 2, count + 1, runs) if counts_kind == "ragged"
               else np.full(runs, count)).astype(np.int32)
     keys = jax.random.split(jax.random.key(0), runs)
     params, opt = jax.vmap(init)(keys)
-    fn = jax.jit(jax.vmap(lambda p, o, b, c, k: train(p, o, 0, x, y, b, c, k, epochs)))
-    args = (params, opt, buffers, jnp.asarray(counts), keys)
+    shared = counts_kind == "shared"
+    fn = jax.jit(jax.vmap(lambda p, o, b, c, k: train(p, o, 0, x, y, b, c, k, epochs),
+                          in_axes=(0, 0, 0, None if shared else 0, 0)))
+    args = (params, opt, buffers, jnp.asarray(counts[0] if shared else counts), keys)
     t0 = time.perf_counter()
     compiled = fn.lower(*args).compile()
     compile_s = time.perf_counter() - t0
