@@ -10,11 +10,11 @@ source "$(dirname "$0")/gpu_common.sh"
 DET_S=${DET_S:-220}  # kept for the determinism runs
 UPDATE_S=${UPDATE_S:-60}  # kept for update_cost.py (0: skip it)
 BUDGET=$(( $(left) - DET_S - UPDATE_S )) PACK=0 bash benchmarks/gpu_scan_variants.sh
-# where the scan's time per update goes: the minibatch loop alone at 1, 25 and 200 runs
+# where the scan's time per update goes: the minibatch loop alone at 200, 1 and 25 runs
 if [ "$UPDATE_S" -gt 0 ]; then
-  timeout $UPDATE_S python3 benchmarks/update_cost.py --runs 1 25 200 \
+  timeout $UPDATE_S python3 benchmarks/update_cost.py --runs 200 1 25 \
     --out ../results/gpu/scan/update_cost.json > ../results/gpu/scan/update_cost.log 2>&1
-  stamp "update_cost" $? | tee -a ../results/gpu/scan/env.log; tail -14 ../results/gpu/scan/update_cost.log
+  stamp "update_cost" $? | tee -a ../results/gpu/scan/env.log; grep -v "^wrote" ../results/gpu/scan/update_cost.log | tail -17
 fi
 # PRESETS: the determinism checks in turn, each with what is left then (default smoke)
 for check in ${PRESETS:-smoke}; do

@@ -20,7 +20,7 @@ Reported per variant and run count: us per update (one loop step of the vmapped 
 update and run, the trained region's state (parameters, plus Adam's two moments) summed over
 runs, and the bandwidth that state's traffic implies if an update reads and writes it once.
 
-  python benchmarks/update_cost.py --runs 1 25 200 --out results/bench/update_cost.json
+  python benchmarks/update_cost.py --runs 200 1 25 --out results/bench/update_cost.json
 """
 
 from __future__ import annotations
@@ -85,7 +85,7 @@ def time_variant(name, runs, count, epochs, pool, repeats):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--runs", type=int, nargs="+", default=[1, 25, 200])
+    parser.add_argument("--runs", type=int, nargs="+", default=[200, 1, 25])
     parser.add_argument("--variants", nargs="+", choices=tuple(VARIANTS),
                         default=list(VARIANTS))
     parser.add_argument("--count", type=int, default=3200,
@@ -108,8 +108,8 @@ def main(argv=None):
           f"{args.count} interactions, {args.epochs} epochs")
     print(f"{'variant':>8} {'runs':>5} {'compile s':>9} {'updates':>7} {'us/update':>9} "
           f"{'us/upd/run':>10} {'state MB':>8} {'GB/s':>6}")
-    for name in args.variants:
-        for runs in args.runs:
+    for runs in args.runs:  # run counts outer: a cut-short call still has every variant
+        for name in args.variants:
             compile_s, run_s, updates, state = time_variant(name, runs, args.count, args.epochs,
                                                             (x, y), args.repeats)
             us = run_s / updates * 1e6
@@ -121,9 +121,9 @@ def main(argv=None):
                          "state_gb_per_s": gbps})
             print(f"{name:>8} {runs:>5} {compile_s:>9.2f} {updates:>7} {us:>9.1f} "
                   f"{us / runs:>10.2f} {state / 1e6:>8.2f} {gbps:>6.1f}")
-    write_json({"device": jax.devices()[0].device_kind, "matmul_precision": precision,
-                "count": args.count, "epochs": args.epochs, "rows": rows}, args.out)
-
+            # rewritten after every row, so that a call cut short keeps what it measured
+            write_json({"device": jax.devices()[0].device_kind, "matmul_precision": precision,
+                        "count": args.count, "epochs": args.epochs, "rows": rows}, args.out)
 
 if __name__ == "__main__":
     main()
