@@ -11,7 +11,8 @@ DET_S=${DET_S:-220}  # kept for the determinism runs
 UPDATE_S=${UPDATE_S:-60}  # kept for update_cost.py (0: skip it)
 BUDGET=$(( $(left) - DET_S - UPDATE_S )) PACK=0 bash benchmarks/gpu_scan_variants.sh
 # where the scan's time per update goes: the minibatch loop alone at 200, 1 and 25 runs
-if [ "$UPDATE_S" -gt 0 ]; then
+if [ "$UPDATE_S" -gt 0 ] && [ $(left) -gt $(( UPDATE_S + 10 )) ]; then
+  mkdir -p ../results/gpu/scan
   timeout $UPDATE_S python3 benchmarks/update_cost.py --runs 200 1 25 \
     --out ../results/gpu/scan/update_cost.json > ../results/gpu/scan/update_cost.log 2>&1
   stamp "update_cost" $? | tee -a ../results/gpu/scan/env.log; grep -v "^wrote" ../results/gpu/scan/update_cost.log | tail -17
