@@ -37,6 +37,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from bench_report import add_precision_arg, apply_precision, write_json  # noqa: E402
+from exploration_scan import synthetic_pool  # noqa: E402
 
 from im import local_models  # noqa: E402
 from im.config import ExplorationConfig  # noqa: E402
@@ -100,9 +101,8 @@ def main(argv=None):
     if min(args.runs) < 1 or args.count < 1 or args.epochs < 1 or args.repeats < 1:
         parser.error("--runs, --count, --epochs and --repeats must be at least 1")
     precision = apply_precision(args)
-    rng = np.random.default_rng(1)
-    x = jnp.asarray(rng.uniform(0, 1, (args.pool, 13)), jnp.float32)
-    y = jnp.tanh(x @ jnp.asarray(rng.normal(size=(13, 5)), jnp.float32))
+    # the scan benchmark's pool, so that both time the same data
+    x, y = synthetic_pool(args.pool, ExplorationConfig().n_regions)[:2]
     rows = []
     print(f"device {jax.devices()[0].device_kind}, matmul precision {precision}, region of "
           f"{args.count} interactions, {args.epochs} epochs")
@@ -124,6 +124,7 @@ def main(argv=None):
             # rewritten after every row, so that a call cut short keeps what it measured
             write_json({"device": jax.devices()[0].device_kind, "matmul_precision": precision,
                         "count": args.count, "epochs": args.epochs, "rows": rows}, args.out)
+
 
 if __name__ == "__main__":
     main()
