@@ -94,6 +94,9 @@ def main(argv=None):
     parser.add_argument("--minibatches-per-iteration", type=int, default=1,
                         help="minibatch updates per training-loop iteration in the scan (the "
                         "sequential reference keeps 1)")
+    parser.add_argument("--train-kernel", choices=("xla", "fused"), default="xla",
+                        help="the scan's training loop: XLA's or the fused Pallas kernel "
+                        "(im/fused_training.py); the sequential reference keeps XLA's")
     parser.add_argument("--evaluation", choices=("region", "gathered"), default="region",
                         help="test rows evaluated per step: the updated region's (as run_many "
                         "does) or all of the run's (the earlier form), for a side-by-side")
@@ -108,7 +111,8 @@ def main(argv=None):
     precision = apply_precision(args)
     cfg = dataclasses.replace(ExplorationConfig(), steps=args.steps,
                               max_batches_per_epoch=args.max_batches,
-                              minibatches_per_iteration=args.minibatches_per_iteration)
+                              minibatches_per_iteration=args.minibatches_per_iteration,
+                              train_kernel=args.train_kernel)
     pool = synthetic_pool(args.pool, cfg.n_regions)
     # as run_many does: each step evaluates the updated region's test rows only; the
     # synthetic pool's labels are shared by all runs, so one [n_regions, M_r] array serves all.
@@ -139,7 +143,8 @@ def main(argv=None):
     longest = int(run_updates.max())
     # the reference: the straightforward algorithm (one update per loop iteration), evaluating
     # the same test rows by region, so that both sides do the same work
-    explorer = make_explorer(dataclasses.replace(cfg, minibatches_per_iteration=1), 13, 5)
+    explorer = make_explorer(dataclasses.replace(cfg, minibatches_per_iteration=1,
+                                                 train_kernel="xla"), 13, 5)
     ev = eval_set(*pool, rows)  # RegionTestRows or EvalSet: init and step take either
     init = jax.jit(lambda k, *a: explorer.init(k, *a, None, ev))
     step = jax.jit(lambda s, *a: explorer.step(s, *a, ev))
@@ -179,6 +184,7 @@ def main(argv=None):
               "reference_run_updates": ref_updates, "us_per_reference_update": us_ref,
               "speedup_factors": factors,
               "minibatches_per_iteration": cfg.minibatches_per_iteration,
+              "train_kernel": cfg.train_kernel,
               "loop_iterations": iterations,
               "longest_run_updates": longest,
               "lockstep_factor": sequential / max(longest, 1),

@@ -14,7 +14,10 @@ loop iteration:
   for the longest, the others pass through masked, as in the scan;
 - shared: one count for all runs, passed unbatched, so the loop's trip count is not batched and
   vmap adds no per-run select of the carry to each iteration (the others batch the count, as the
-  scan does: the difference is that select's cost).
+  scan does: the difference is that select's cost);
+- fused, fused_ragged: `train_kernel="fused"` (im/fused_training.py: the whole call as one
+  Pallas kernel, a program per run), counts as adam's and ragged's. Their trained parameters are
+  compared with the XLA loop's on the same inputs (max_abs_diff).
 
 Reported per variant and run count: us per update (one loop step of the vmapped loop), us per
 update and run, the trained region's state (parameters, plus Adam's two moments) summed over
@@ -48,11 +51,14 @@ VARIANTS = {  # name -> (ExplorationConfig changes, counts: "same", "ragged" or 
     "unroll4": ({"minibatches_per_iteration": 4}, "same"),
     "ragged": ({}, "ragged"),
     "shared": ({}, "shared"),
+    "fused": ({"train_kernel": "fused"}, "same"),
+    "fused_ragged": ({"train_kernel": "fused"}, "ragged"),
 }
 
 
 def time_variant(name, runs, count, epochs, pool, repeats):
-    """(compile s, best run s, updates per call, state bytes) of one variant at `runs` runs."""
+    """(compile s, best run s, updates per call, state bytes, max |difference| from the XLA
+    loop's parameters or None) of one variant at `runs` runs."""
     changes, counts_kind = VARIANTS[name]
     cfg = dataclasses.replace(ExplorationConfig(), **changes)
     init, _, _, train = local_models.make_local_models(cfg, 13, 5)
@@ -76,12 +82,21 @@ def time_variant(name, runs, count, epochs, pool, repeats):
     best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
+        trained = jax.block_until_ready(compiled(*args))
         best = min(best, time.perf_counter() - t0)
+    diff = None
+    if cfg.train_kernel != "xla":  # the same training by the XLA loop, for the difference
+        _, _, _, xla_train = local_models.make_local_models(
+            dataclasses.replace(cfg, train_kernel="xla"), 13, 5)
+        xla = jax.jit(jax.vmap(lambda p, o, b, c, k: xla_train(p, o, 0, x, y, b, c, k, epochs),
+                               in_axes=(0, 0, 0, None if shared else 0, 0)))(*args)
+        diff = max(float(jnp.max(jnp.abs(a - b)))
+                   for a, b in zip(jax.tree.leaves(trained[0]), jax.tree.leaves(xla[0]),
+                                   strict=True))
     batches = -(-int(counts.max()) // cfg.batch_size)  # the vmapped loop runs the longest
     region = jax.tree.map(lambda a: a[0, 0], (params, opt))  # one run's trained region
     state_bytes = runs * sum(a.nbytes for a in jax.tree.leaves(region))
-    return compile_s, best, batches * epochs, state_bytes
+    return compile_s, best, batches * epochs, state_bytes, diff
 
 
 def main(argv=None):
@@ -107,20 +122,21 @@ def main(argv=None):
     print(f"device {jax.devices()[0].device_kind}, matmul precision {precision}, region of "
           f"{args.count} interactions, {args.epochs} epochs")
     print(f"{'variant':>8} {'runs':>5} {'compile s':>9} {'updates':>7} {'us/update':>9} "
-          f"{'us/upd/run':>10} {'state MB':>8} {'GB/s':>6}")
+          f"{'us/upd/run':>10} {'state MB':>8} {'GB/s':>6} {'max diff':>8}")
     for runs in args.runs:  # run counts outer: a cut-short call still has every variant
         for name in args.variants:
-            compile_s, run_s, updates, state = time_variant(name, runs, args.count, args.epochs,
-                                                            (x, y), args.repeats)
+            compile_s, run_s, updates, state, diff = time_variant(
+                name, runs, args.count, args.epochs, (x, y), args.repeats)
             us = run_s / updates * 1e6
             # state read and written once per update, in the time one update takes
             gbps = 2 * state / (us * 1e-6) / 1e9
             rows.append({"variant": name, "runs": runs, "compile_s": compile_s, "run_s": run_s,
                          "updates": updates, "us_per_update": us,
                          "us_per_update_per_run": us / runs, "state_bytes": state,
-                         "state_gb_per_s": gbps})
+                         "state_gb_per_s": gbps, "max_abs_diff": diff})
             print(f"{name:>8} {runs:>5} {compile_s:>9.2f} {updates:>7} {us:>9.1f} "
-                  f"{us / runs:>10.2f} {state / 1e6:>8.2f} {gbps:>6.1f}")
+                  f"{us / runs:>10.2f} {state / 1e6:>8.2f} {gbps:>6.1f} "
+                  f"{'' if diff is None else f'{diff:.1e}':>8}")
             # rewritten after every row, so that a call cut short keeps what it measured
             write_json({"device": jax.devices()[0].device_kind, "matmul_precision": precision,
                         "count": args.count, "epochs": args.epochs, "rows": rows}, args.out)

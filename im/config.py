@@ -7,6 +7,7 @@ import dataclasses
 ACTIVATIONS = ("relu", "linear")
 MODEL_KINDS = ("forward", "inverse")
 OPTIMIZERS = ("adam", "sgd", "rmsprop")
+TRAIN_KERNELS = ("xla", "fused")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,6 +34,12 @@ class ExplorationConfig:
       runs ceil(batches / this) times; updates past a pass's end are masked out). The same
       training for any value, bit for bit; larger values trade a few wasted updates for fewer
       loop iterations, whose fixed cost bounds the scan on a GPU (benchmarks/exploration_scan).
+    train_kernel: how a region's model is trained at each step. "xla": `local_models.train`'s
+      minibatch loop, XLA loops. "fused": `fused_training`, the whole call (every epoch and
+      minibatch) as one Pallas kernel per run on a GPU, in Pallas' interpreter elsewhere; the
+      same algorithm, not bit-identical (matmul summation order; adam or sgd; batch_size a power
+      of two >= 16).
+    fused_num_warps: GPU warps per run's program of the fused kernel (Triton's num_warps).
     """
 
     epsilon: float = 0.3
@@ -53,6 +60,9 @@ class ExplorationConfig:
     # result-neutral: the same training bit for bit, so left out of the sweep's config hashes
     minibatches_per_iteration: int = dataclasses.field(default=1,
                                                        metadata={"result_neutral": True})
+    # added later: left out of the sweep's config hashes while at their defaults
+    train_kernel: str = dataclasses.field(default="xla", metadata={"omit_when_default": True})
+    fused_num_warps: int = dataclasses.field(default=8, metadata={"omit_when_default": True})
 
     def __post_init__(self):
         if not 0.0 <= self.epsilon <= 1.0:
@@ -71,6 +81,12 @@ class ExplorationConfig:
             raise ValueError(f"model must be one of {MODEL_KINDS}, got {self.model!r}")
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
+        if self.train_kernel not in TRAIN_KERNELS:
+            raise ValueError(f"train_kernel must be one of {TRAIN_KERNELS}, got "
+                             f"{self.train_kernel!r}")
+        if self.fused_num_warps < 1 or self.fused_num_warps & (self.fused_num_warps - 1):
+            raise ValueError(f"fused_num_warps must be a power of two, got "
+                             f"{self.fused_num_warps}")
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
 

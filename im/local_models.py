@@ -155,4 +155,8 @@ def make_local_models(cfg: ExplorationConfig, in_dim: int, out_dim: int):
         p_r, o_r = jax.lax.fori_loop(0, epochs, epoch, (take(params, r), take(opt_state, r)))
         return put(params, r, p_r), put(opt_state, r, o_r)
 
+    if cfg.train_kernel == "fused":
+        from im import fused_training  # imports this module: loaded only when asked for
+
+        train = fused_training.make_fused_train(cfg, in_dim, out_dim)
     return init, predict, sq_error, train
