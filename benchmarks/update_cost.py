@@ -16,8 +16,9 @@ loop iteration:
   vmap adds no per-run select of the carry to each iteration (the others batch the count, as the
   scan does: the difference is that select's cost);
 - fused, fused_ragged: `train_kernel="fused"` (im/fused_training.py: the whole call as one
-  Pallas kernel, a program per run), counts as adam's and ragged's. Their trained parameters are
-  compared with the XLA loop's on the same inputs (max_abs_diff).
+  Pallas kernel, a program per run), counts as adam's and ragged's; fused_w4, fused_w16: 4 or 16
+  warps per program instead of 8; fused_mem: Adam's moments in GPU memory instead of on chip.
+  Their trained parameters are compared with the XLA loop's on the same inputs (max_abs_diff).
 
 Reported per variant and run count: us per update (one loop step of the vmapped loop), us per
 update and run, the trained region's state (parameters, plus Adam's two moments) summed over
@@ -53,6 +54,9 @@ VARIANTS = {  # name -> (ExplorationConfig changes, counts: "same", "ragged" or 
     "shared": ({}, "shared"),
     "fused": ({"train_kernel": "fused"}, "same"),
     "fused_ragged": ({"train_kernel": "fused"}, "ragged"),
+    "fused_w4": ({"train_kernel": "fused", "fused_num_warps": 4}, "same"),
+    "fused_w16": ({"train_kernel": "fused", "fused_num_warps": 16}, "same"),
+    "fused_mem": ({"train_kernel": "fused", "fused_moments_in_memory": True}, "same"),
 }
 
 
@@ -119,14 +123,27 @@ def main(argv=None):
     # the scan benchmark's pool, so that both time the same data
     x, y = synthetic_pool(args.pool, ExplorationConfig().n_regions)[:2]
     rows = []
+
+    def save(rows):  # rewritten after every row, so that a call cut short keeps what it measured
+        write_json({"device": jax.devices()[0].device_kind, "matmul_precision": precision,
+                    "count": args.count, "epochs": args.epochs, "rows": rows}, args.out)
+
     print(f"device {jax.devices()[0].device_kind}, matmul precision {precision}, region of "
           f"{args.count} interactions, {args.epochs} epochs")
     print(f"{'variant':>8} {'runs':>5} {'compile s':>9} {'updates':>7} {'us/update':>9} "
           f"{'us/upd/run':>10} {'state MB':>8} {'GB/s':>6} {'max diff':>8}")
     for runs in args.runs:  # run counts outer: a cut-short call still has every variant
         for name in args.variants:
-            compile_s, run_s, updates, state, diff = time_variant(
-                name, runs, args.count, args.epochs, (x, y), args.repeats)
+            try:
+                compile_s, run_s, updates, state, diff = time_variant(
+                    name, runs, args.count, args.epochs, (x, y), args.repeats)
+            except Exception as err:  # noqa: BLE001  (a variant that fails to compile on this
+                # device is reported, and the others still run)
+                rows.append({"variant": name, "runs": runs, "error": f"{type(err).__name__}: "
+                             f"{str(err)[:2000]}"})
+                print(f"{name:>8} {runs:>5} failed: {type(err).__name__}: {str(err)[:300]}")
+                save(rows)
+                continue
             us = run_s / updates * 1e6
             # state read and written once per update, in the time one update takes
             gbps = 2 * state / (us * 1e-6) / 1e9
@@ -137,9 +154,7 @@ def main(argv=None):
             print(f"{name:>8} {runs:>5} {compile_s:>9.2f} {updates:>7} {us:>9.1f} "
                   f"{us / runs:>10.2f} {state / 1e6:>8.2f} {gbps:>6.1f} "
                   f"{'' if diff is None else f'{diff:.1e}':>8}")
-            # rewritten after every row, so that a call cut short keeps what it measured
-            write_json({"device": jax.devices()[0].device_kind, "matmul_precision": precision,
-                        "count": args.count, "epochs": args.epochs, "rows": rows}, args.out)
+            save(rows)
 
 
 if __name__ == "__main__":

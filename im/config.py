@@ -40,6 +40,8 @@ class ExplorationConfig:
       same algorithm, not bit-identical (matmul summation order; adam or sgd; batch_size a power
       of two >= 16).
     fused_num_warps: GPU warps per run's program of the fused kernel (Triton's num_warps).
+    fused_moments_in_memory: the fused kernel keeps Adam's moments in GPU memory, read and
+      written at every update, instead of on chip beside the parameters (the same values).
     """
 
     epsilon: float = 0.3
@@ -63,6 +65,8 @@ class ExplorationConfig:
     # added later: left out of the sweep's config hashes while at their defaults
     train_kernel: str = dataclasses.field(default="xla", metadata={"omit_when_default": True})
     fused_num_warps: int = dataclasses.field(default=8, metadata={"omit_when_default": True})
+    fused_moments_in_memory: bool = dataclasses.field(default=False,
+                                                      metadata={"omit_when_default": True})
 
     def __post_init__(self):
         if not 0.0 <= self.epsilon <= 1.0:

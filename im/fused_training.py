@@ -83,6 +83,10 @@ def make_fused_train(cfg: ExplorationConfig, in_dim: int, out_dim: int,
     lr = cfg.learning_rate
     layout = _ParamLayout(in_dim, out_dim, hidden, in_p, out_p, hid_p)
     n_state = 12 if use_adam else 4  # (w1, b1, w2, b2) and, with Adam, both moments of each
+    # Adam's moments read and written through GPU memory at every update (with a barrier) instead
+    # of held on chip with the parameters: less register pressure, more memory traffic
+    moments_in_memory = use_adam and cfg.fused_moments_in_memory
+    n_carried = 4 if moments_in_memory else n_state
 
     def make_kernel(epochs: int, stride: int, max_updates: int):
         def kernel(n_batches_ref, inv_c_ref, rows_ref, x_ref, y_ref, *refs):
@@ -117,7 +121,11 @@ def make_fused_train(cfg: ExplorationConfig, in_dim: int, out_dim: int,
                     return tuple(p + g * -lr for p, g in zip(params, grads, strict=True))
                 u = e * n_batches + b
                 inv_c1, inv_c2 = inv_c_ref[u], inv_c_ref[max_updates + u]
-                mus, nus = state[4:8], state[8:]
+                if moments_in_memory:
+                    mus = [ref[...] for ref in out_refs[4:8]]
+                    nus = [ref[...] for ref in out_refs[8:]]
+                else:
+                    mus, nus = state[4:8], state[8:]
                 new_p, new_mu, new_nu = [], [], []
                 for p, g, m, v in zip(params, grads, mus, nus, strict=True):
                     # local_models.adam's arithmetic, operation for operation
@@ -127,14 +135,23 @@ def make_fused_train(cfg: ExplorationConfig, in_dim: int, out_dim: int,
                     new_p.append(p + step)
                     new_mu.append(m)
                     new_nu.append(v)
-                return (*new_p, *new_mu, *new_nu)
+                if not moments_in_memory:
+                    return (*new_p, *new_mu, *new_nu)
+                for ref, value in zip(out_refs[4:], new_mu + new_nu, strict=True):
+                    ref[...] = value
+                if not interpret:
+                    # the next update's threads may read what other threads of the program
+                    # wrote: __syncthreads makes the block's global writes visible
+                    pl_triton.debug_barrier()
+                return tuple(new_p)
 
             def epoch(e, state):
                 return jax.lax.fori_loop(0, n_batches, lambda b, s: minibatch(e, b, s), state)
 
-            state = tuple(r[...] for r in in_refs)
+            # with the moments in memory they are updated in place (aliased in to out)
+            state = tuple(r[...] for r in in_refs[:n_carried])
             state = jax.lax.fori_loop(0, epochs, epoch, state)
-            for ref, value in zip(out_refs, state, strict=True):
+            for ref, value in zip(out_refs[:n_carried], state, strict=True):
                 ref[...] = value
 
         return kernel
@@ -181,6 +198,9 @@ def make_fused_train(cfg: ExplorationConfig, in_dim: int, out_dim: int,
             interpret=interpret,
             compiler_params=None if interpret else pl_triton.CompilerParams(
                 num_warps=cfg.fused_num_warps, num_stages=1),
+            # inputs: n_batches, inv_c, rows, x, y, then the state
+            input_output_aliases=({5 + i: i for i in range(4, n_state)} if moments_in_memory
+                                  else {}),
             name="fused_local_model_training",
         )(n_batches[None], inv_c.astype(jnp.float32), rows, x_p, y_p, *state)
         p_new = layout.unpad(out[:4])

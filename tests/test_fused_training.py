@@ -54,6 +54,7 @@ def max_abs_diff(a, b):
     {},  # the paper's: ReLU, Adam
     {"activation": "linear", "optimizer": "sgd", "learning_rate": 0.05},
     {"max_batches_per_epoch": 2},
+    {"fused_moments_in_memory": True},
 ])
 def test_fused_matches_xla_loop(data, changes):
     x, y, buffer = data
@@ -121,10 +122,11 @@ def test_scan_with_fused_kernel_matches(data):
     np.testing.assert_allclose(init_f, init_x, rtol=1e-5)
 
 
-def test_lowers_for_cuda_as_one_program_per_run():
+@pytest.mark.parametrize("in_memory", [False, True])
+def test_lowers_for_cuda_as_one_program_per_run(in_memory):
     """Without a GPU: the vmapped kernel lowers to one Triton custom call whose grid is the run
     axis, with the pool passed once (not once per run), at the paper's sizes."""
-    cfg = ExplorationConfig(train_kernel="fused")
+    cfg = ExplorationConfig(train_kernel="fused", fused_moments_in_memory=in_memory)
     init, _, _, _ = local_models.make_local_models(cfg, IN, OUT)
     train = fused_training.make_fused_train(cfg, IN, OUT, interpret=False)
     runs, pool = 4, 1000
