@@ -239,6 +239,16 @@ def with_runs(preset: SweepPreset, n_runs: int) -> SweepPreset:
         for e in preset.experiments))
 
 
+def with_explore(preset: SweepPreset, **changes) -> SweepPreset:
+    """The preset with `changes` made to its ExplorationConfig and every variant's (e.g.
+    train_kernel="fused" for the fused GPU training kernel)."""
+    return dataclasses.replace(
+        preset, explore=dataclasses.replace(preset.explore, **changes),
+        experiments=tuple(dataclasses.replace(e, variants=tuple(
+            dataclasses.replace(v, explore=dataclasses.replace(v.explore, **changes))
+            for v in e.variants)) for e in preset.experiments))
+
+
 def _dataclass_or_str(obj):
     """json.dumps fallback: dataclasses inside lists (e.g. a list of variants) as dicts."""
     return dataclasses.asdict(obj) if dataclasses.is_dataclass(obj) else str(obj)

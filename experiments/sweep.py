@@ -422,6 +422,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="root seed (default: the preset's, 0)")
     p.add_argument("--runs", type=int, default=None,
                    help="override every experiment's runs per method (quick looks)")
+    p.add_argument("--train-kernel", default=None, choices=("xla", "fused"),
+                   help="how the local models train: xla (default) or fused, one Pallas "
+                        "kernel per training call (GPU; im/fused_training.py)")
     p.add_argument("--chunk", type=int, default=None,
                    help="runs per device call in the exploration (default: all at once)")
     p.add_argument("--distributed", action="store_true",
@@ -446,12 +449,15 @@ def resolve_preset(args) -> cfg_mod.SweepPreset:
         if args.runs < 1:
             raise SweepError(f"--runs must be >= 1, got {args.runs}")
         changes["experiments"] = cfg_mod.with_runs(preset, args.runs).experiments
+    preset = dataclasses.replace(preset, **changes)
+    if args.train_kernel is not None:
+        preset = cfg_mod.with_explore(preset, train_kernel=args.train_kernel)
     if args.only is not None:
         try:
             preset.experiment(args.only)
         except KeyError as e:
             raise SweepError(e.args[0]) from None
-    return dataclasses.replace(preset, **changes)
+    return preset
 
 
 def main(argv=None) -> int:

@@ -348,6 +348,29 @@ def test_fields_added_later_keep_old_hashes_at_their_defaults():
         configs.config_hash(v)
 
 
+def test_train_kernel_reaches_every_variant_and_keeps_xla_hashes():
+    """--train-kernel fused changes the preset's and every variant's ExplorationConfig (not
+    bit-identical training, so new hashes); the default "xla" leaves stored hashes as they were."""
+    from im.config import ExplorationConfig
+
+    preset = configs.get_preset("tiny")
+    assert "train_kernel" not in configs._hashed_fields(ExplorationConfig())
+    fused = sweep_mod.resolve_preset(sweep_mod.build_parser().parse_args(
+        ["--preset", "tiny", "--out", "x", "--train-kernel", "fused"]))
+    variants = [v for e in fused.experiments for v in e.variants]
+    assert fused.explore.train_kernel == "fused"
+    assert variants and all(v.explore.train_kernel == "fused" for v in variants)
+    old = [v for e in preset.experiments for v in e.variants]
+    assert all(configs.config_hash(a) != configs.config_hash(b)
+               for a, b in zip(variants, old, strict=True))
+    # everything else as it was: the linear ablation keeps its activation, and so on
+    assert [dataclasses.replace(v.explore, train_kernel="xla") for v in variants] == \
+        [v.explore for v in old]
+    same = sweep_mod.resolve_preset(sweep_mod.build_parser().parse_args(
+        ["--preset", "tiny", "--out", "x", "--train-kernel", "xla"]))
+    assert configs.config_hash(same) == configs.config_hash(preset)
+
+
 def test_config_hash_leaves_out_result_neutral_fields():
     """Execution knobs that cannot change results (minibatches_per_iteration: the same training
     bit for bit, tests/test_im.py) do not invalidate stored results; real changes do."""
