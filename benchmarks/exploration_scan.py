@@ -97,6 +97,10 @@ def main(argv=None):
     parser.add_argument("--train-kernel", choices=("xla", "fused"), default="xla",
                         help="the scan's training loop: XLA's or the fused Pallas kernel "
                         "(im/fused_training.py); the sequential reference keeps XLA's")
+    parser.add_argument("--fused-hidden-chunk", type=int, default=None,
+                        help="with --train-kernel fused: ExplorationConfig.fused_hidden_chunk")
+    parser.add_argument("--fused-moments-in-memory", action="store_true",
+                        help="with --train-kernel fused: Adam's moments in GPU memory")
     parser.add_argument("--evaluation", choices=("region", "gathered"), default="region",
                         help="test rows evaluated per step: the updated region's (as run_many "
                         "does) or all of the run's (the earlier form), for a side-by-side")
@@ -112,7 +116,9 @@ def main(argv=None):
     cfg = dataclasses.replace(ExplorationConfig(), steps=args.steps,
                               max_batches_per_epoch=args.max_batches,
                               minibatches_per_iteration=args.minibatches_per_iteration,
-                              train_kernel=args.train_kernel)
+                              train_kernel=args.train_kernel,
+                              fused_hidden_chunk=args.fused_hidden_chunk,
+                              fused_moments_in_memory=args.fused_moments_in_memory)
     pool = synthetic_pool(args.pool, cfg.n_regions)
     # as run_many does: each step evaluates the updated region's test rows only; the
     # synthetic pool's labels are shared by all runs, so one [n_regions, M_r] array serves all.
@@ -144,7 +150,8 @@ def main(argv=None):
     # the reference: the straightforward algorithm (one update per loop iteration), evaluating
     # the same test rows by region, so that both sides do the same work
     explorer = make_explorer(dataclasses.replace(cfg, minibatches_per_iteration=1,
-                                                 train_kernel="xla"), 13, 5)
+                                                 train_kernel="xla", fused_hidden_chunk=None,
+                                                 fused_moments_in_memory=False), 13, 5)
     ev = eval_set(*pool, rows)  # RegionTestRows or EvalSet: init and step take either
     init = jax.jit(lambda k, *a: explorer.init(k, *a, None, ev))
     step = jax.jit(lambda s, *a: explorer.step(s, *a, ev))
@@ -184,7 +191,8 @@ def main(argv=None):
               "reference_run_updates": ref_updates, "us_per_reference_update": us_ref,
               "speedup_factors": factors,
               "minibatches_per_iteration": cfg.minibatches_per_iteration,
-              "train_kernel": cfg.train_kernel,
+              "train_kernel": cfg.train_kernel, "fused_hidden_chunk": cfg.fused_hidden_chunk,
+              "fused_moments_in_memory": cfg.fused_moments_in_memory,
               "loop_iterations": iterations,
               "longest_run_updates": longest,
               "lockstep_factor": sequential / max(longest, 1),

@@ -13,8 +13,10 @@ BUDGET=$(( $(left) - DET_S - UPDATE_S )) PACK=0 bash benchmarks/gpu_scan_variant
 # where the scan's time per update goes: the minibatch loop alone at 200, 1 and 25 runs
 if [ "$UPDATE_S" -gt 0 ] && [ $(left) -gt $(( UPDATE_S + 10 )) ]; then
   mkdir -p ../results/gpu/scan
-  timeout $UPDATE_S python3 benchmarks/update_cost.py --runs 200 1 25 --variants ${UPDATE_VARIANTS:-\
-    fused fused_mem fused_w16 fused_w4 adam fused_ragged ragged unroll4 shared sgd} \
+  # TF32 (the kernel's full-float32 matmuls compile badly: README, Performance)
+  timeout $UPDATE_S python3 benchmarks/update_cost.py --runs 200 1 25 --matmul-precision default \
+    --variants ${UPDATE_VARIANTS:-fused_c64m fused adam fused_mem fused_c128 fused_w16 fused_w4 \
+    fused_ragged ragged unroll4 shared sgd} \
     --out ../results/gpu/scan/update_cost.json > ../results/gpu/scan/update_cost.log 2>&1
   stamp "update_cost" $? | tee -a ../results/gpu/scan/env.log; grep -v "^wrote" ../results/gpu/scan/update_cost.log | tail -17
 fi

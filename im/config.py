@@ -42,6 +42,9 @@ class ExplorationConfig:
     fused_num_warps: GPU warps per run's program of the fused kernel (Triton's num_warps).
     fused_moments_in_memory: the fused kernel keeps Adam's moments in GPU memory, read and
       written at every update, instead of on chip beside the parameters (the same values).
+    fused_hidden_chunk: the fused kernel works through the hidden layer in chunks of this many
+      units (a power of two >= 16; None: all at once), so that its temporaries need fewer
+      registers; the first layer is recomputed in the backward pass.
     """
 
     epsilon: float = 0.3
@@ -67,6 +70,8 @@ class ExplorationConfig:
     fused_num_warps: int = dataclasses.field(default=8, metadata={"omit_when_default": True})
     fused_moments_in_memory: bool = dataclasses.field(default=False,
                                                       metadata={"omit_when_default": True})
+    fused_hidden_chunk: int | None = dataclasses.field(default=None,
+                                                       metadata={"omit_when_default": True})
 
     def __post_init__(self):
         if not 0.0 <= self.epsilon <= 1.0:

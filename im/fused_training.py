@@ -86,7 +86,17 @@ def make_fused_train(cfg: ExplorationConfig, in_dim: int, out_dim: int,
     # Adam's moments read and written through GPU memory at every update (with a barrier) instead
     # of held on chip with the parameters: less register pressure, more memory traffic
     moments_in_memory = use_adam and cfg.fused_moments_in_memory
-    n_carried = 4 if moments_in_memory else n_state
+    # the hidden layer in chunks of `chunk` units: every [batch, hidden] temporary shrinks to
+    # [batch, chunk] (the first layer is recomputed in the backward pass instead of kept)
+    chunk = min(cfg.fused_hidden_chunk or hid_p, hid_p)
+    if chunk < MIN_MATMUL_SIDE or chunk & (chunk - 1):
+        raise ValueError(f"fused_hidden_chunk must be a power of two >= {MIN_MATMUL_SIDE}, got "
+                         f"{cfg.fused_hidden_chunk}")
+    n_chunks = hid_p // chunk
+    hidden_slices = [pl.ds(c * chunk, chunk) for c in range(n_chunks)]
+    # each parameter leaf's pieces as (leaf, index into its ref): w1 and w2 by hidden chunk
+    pieces = ([(0, (slice(None), h)) for h in hidden_slices] + [(1, (h,)) for h in hidden_slices]
+              + [(2, (h, slice(None))) for h in hidden_slices] + [(3, (slice(None),))])
 
     def make_kernel(epochs: int, stride: int, max_updates: int):
         def kernel(n_batches_ref, inv_c_ref, rows_ref, x_ref, y_ref, *refs):
@@ -96,36 +106,46 @@ def make_fused_train(cfg: ExplorationConfig, in_dim: int, out_dim: int,
             n_batches = n_batches_ref[0]
 
             def minibatch(e, b, state):
-                w1, b1, w2, b2 = state[:4]
+                params = state[:len(pieces)]
+                w1, b1 = params[:n_chunks], params[n_chunks:2 * n_chunks]
+                w2, b2 = params[2 * n_chunks:3 * n_chunks], params[-1]
                 idx = rows_ref[pl.ds(e * stride + b * batch, batch)]
                 valid = idx >= 0
                 safe = jnp.maximum(idx, 0)
                 xb = x_ref[safe, :]  # [batch, in_p], gathered from the pool
                 yb = y_ref[safe, :]
                 weight = valid.astype(jnp.float32)
-                z1 = _matmul(xb, w1, (1, 0), precision) + b1[None, :]
-                h = jnp.maximum(z1, 0.0) if relu else z1
-                pred = _matmul(h, w2, (1, 0), precision) + b2[None, :]
+
+                def first_layer(c):
+                    z1 = _matmul(xb, w1[c], (1, 0), precision) + b1[c][None, :]
+                    return z1, (jnp.maximum(z1, 0.0) if relu else z1)
+
+                kept = [first_layer(c) for c in range(n_chunks)] if n_chunks == 1 else None
+                pred = b2[None, :]
+                for c in range(n_chunks):
+                    _, h = kept[c] if kept else first_layer(c)
+                    pred = pred + _matmul(h, w2[c], (1, 0), precision)
                 # loss = sum_i w_i mean_j (pred - y)_ij^2 / max(sum_i w_i, 1)
                 scale = weight * (2.0 / out_dim) / jnp.maximum(jnp.sum(weight), 1.0)
                 d_pred = (pred - yb) * scale[:, None]
-                g_w2 = _matmul(h, d_pred, (0, 0), precision)  # [hid_p, out_p]
-                g_b2 = jnp.sum(d_pred, axis=0)
-                d_h = _matmul(d_pred, w2, (1, 1), precision)  # [batch, hid_p]
-                d_z1 = jnp.where(z1 > 0.0, d_h, 0.0) if relu else d_h
-                g_w1 = _matmul(xb, d_z1, (0, 0), precision)  # [in_p, hid_p]
-                g_b1 = jnp.sum(d_z1, axis=0)
-                grads = (g_w1, g_b1, g_w2, g_b2)
-                params = state[:4]
+                g_w1, g_b1, g_w2 = [], [], []
+                for c in range(n_chunks):
+                    z1, h = kept[c] if kept else first_layer(c)  # recomputed: fewer registers
+                    g_w2.append(_matmul(h, d_pred, (0, 0), precision))  # [chunk, out_p]
+                    d_h = _matmul(d_pred, w2[c], (1, 1), precision)  # [batch, chunk]
+                    d_z1 = jnp.where(z1 > 0.0, d_h, 0.0) if relu else d_h
+                    g_w1.append(_matmul(xb, d_z1, (0, 0), precision))  # [in_p, chunk]
+                    g_b1.append(jnp.sum(d_z1, axis=0))
+                grads = (*g_w1, *g_b1, *g_w2, jnp.sum(d_pred, axis=0))
                 if not use_adam:
                     return tuple(p + g * -lr for p, g in zip(params, grads, strict=True))
                 u = e * n_batches + b
                 inv_c1, inv_c2 = inv_c_ref[u], inv_c_ref[max_updates + u]
                 if moments_in_memory:
-                    mus = [ref[...] for ref in out_refs[4:8]]
-                    nus = [ref[...] for ref in out_refs[8:]]
+                    mus = [out_refs[4 + leaf][i] for leaf, i in pieces]
+                    nus = [out_refs[8 + leaf][i] for leaf, i in pieces]
                 else:
-                    mus, nus = state[4:8], state[8:]
+                    mus, nus = state[len(pieces):2 * len(pieces)], state[2 * len(pieces):]
                 new_p, new_mu, new_nu = [], [], []
                 for p, g, m, v in zip(params, grads, mus, nus, strict=True):
                     # local_models.adam's arithmetic, operation for operation
@@ -137,8 +157,9 @@ def make_fused_train(cfg: ExplorationConfig, in_dim: int, out_dim: int,
                     new_nu.append(v)
                 if not moments_in_memory:
                     return (*new_p, *new_mu, *new_nu)
-                for ref, value in zip(out_refs[4:], new_mu + new_nu, strict=True):
-                    ref[...] = value
+                for (leaf, i), m, v in zip(pieces, new_mu, new_nu, strict=True):
+                    out_refs[4 + leaf][i] = m
+                    out_refs[8 + leaf][i] = v
                 if not interpret:
                     # the next update's threads may read what other threads of the program
                     # wrote: __syncthreads makes the block's global writes visible
@@ -148,11 +169,14 @@ def make_fused_train(cfg: ExplorationConfig, in_dim: int, out_dim: int,
             def epoch(e, state):
                 return jax.lax.fori_loop(0, n_batches, lambda b, s: minibatch(e, b, s), state)
 
-            # with the moments in memory they are updated in place (aliased in to out)
-            state = tuple(r[...] for r in in_refs[:n_carried])
+            # carried: the parameters' pieces, then (on chip) both moments' pieces; with the
+            # moments in memory they are updated in place (aliased in to out)
+            groups = (0,) if moments_in_memory or not use_adam else (0, 4, 8)
+            state = tuple(in_refs[g + leaf][i] for g in groups for leaf, i in pieces)
             state = jax.lax.fori_loop(0, epochs, epoch, state)
-            for ref, value in zip(out_refs[:n_carried], state, strict=True):
-                ref[...] = value
+            for (g, (leaf, i)), value in zip([(g, p) for g in groups for p in pieces], state,
+                                             strict=True):
+                out_refs[g + leaf][i] = value
 
         return kernel
 

@@ -55,6 +55,8 @@ def max_abs_diff(a, b):
     {"activation": "linear", "optimizer": "sgd", "learning_rate": 0.05},
     {"max_batches_per_epoch": 2},
     {"fused_moments_in_memory": True},
+    {"fused_hidden_chunk": 16, "fused_moments_in_memory": True},  # 32 hidden: two chunks
+    {"fused_hidden_chunk": 16, "activation": "linear"},
 ])
 def test_fused_matches_xla_loop(data, changes):
     x, y, buffer = data
@@ -122,11 +124,12 @@ def test_scan_with_fused_kernel_matches(data):
     np.testing.assert_allclose(init_f, init_x, rtol=1e-5)
 
 
-@pytest.mark.parametrize("in_memory", [False, True])
-def test_lowers_for_cuda_as_one_program_per_run(in_memory):
+@pytest.mark.parametrize("in_memory, chunk", [(False, None), (True, 128)])
+def test_lowers_for_cuda_as_one_program_per_run(in_memory, chunk):
     """Without a GPU: the vmapped kernel lowers to one Triton custom call whose grid is the run
     axis, with the pool passed once (not once per run), at the paper's sizes."""
-    cfg = ExplorationConfig(train_kernel="fused", fused_moments_in_memory=in_memory)
+    cfg = ExplorationConfig(train_kernel="fused", fused_moments_in_memory=in_memory,
+                            fused_hidden_chunk=chunk)
     init, _, _, _ = local_models.make_local_models(cfg, IN, OUT)
     train = fused_training.make_fused_train(cfg, IN, OUT, interpret=False)
     runs, pool = 4, 1000
@@ -151,6 +154,7 @@ def test_lowers_for_cuda_as_one_program_per_run(in_memory):
     ({"batch_size": 20}, "power of two"),
     ({"batch_size": 8}, "power of two"),
     ({"optimizer": "rmsprop"}, "supports optimizer"),
+    ({"fused_hidden_chunk": 24}, "fused_hidden_chunk"),
 ])
 def test_fused_rejects_what_it_does_not_cover(changes, message):
     cfg = dataclasses.replace(CFG, train_kernel="fused", **changes)
