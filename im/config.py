@@ -96,6 +96,10 @@ class ExplorationConfig:
         if self.fused_num_warps < 1 or self.fused_num_warps & (self.fused_num_warps - 1):
             raise ValueError(f"fused_num_warps must be a power of two, got "
                              f"{self.fused_num_warps}")
+        chunk = self.fused_hidden_chunk
+        if chunk is not None and (chunk < 16 or chunk & (chunk - 1)):
+            raise ValueError(f"fused_hidden_chunk must be None or a power of two >= 16, got "
+                             f"{chunk}")
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
 

@@ -14,6 +14,11 @@ computed outside by the same expression. Not bit-identical: the matmuls' summati
 (and so does TF32 where the matmul precision allows it). tests/test_fused_training.py checks it
 against the XLA loop in Pallas' interpreter on the CPU and that it lowers for CUDA.
 
+How it runs (`ExplorationConfig.fused_*`): warps per program; Adam's moments on chip or read and
+written through GPU memory at every update; the hidden layer whole or in chunks, so that the
+[batch, hidden] temporaries shrink (benchmarks/fused_kernel_resources.py counts the registers
+and spills of each). The same values either way, to float rounding.
+
 Shapes are padded to what Triton needs (powers of two, matmul sides of at least 16): inputs 13
 -> 16, outputs 5 -> 16, the minibatch must be a power of two of at least 16. Padded inputs,
 targets and parameters are zero and stay zero (their gradients are zero), so padding changes no
@@ -88,10 +93,7 @@ def make_fused_train(cfg: ExplorationConfig, in_dim: int, out_dim: int,
     moments_in_memory = use_adam and cfg.fused_moments_in_memory
     # the hidden layer in chunks of `chunk` units: every [batch, hidden] temporary shrinks to
     # [batch, chunk] (the first layer is recomputed in the backward pass instead of kept)
-    chunk = min(cfg.fused_hidden_chunk or hid_p, hid_p)
-    if chunk < MIN_MATMUL_SIDE or chunk & (chunk - 1):
-        raise ValueError(f"fused_hidden_chunk must be a power of two >= {MIN_MATMUL_SIDE}, got "
-                         f"{cfg.fused_hidden_chunk}")
+    chunk = min(cfg.fused_hidden_chunk or hid_p, hid_p)  # a power of two >= 16 (config)
     n_chunks = hid_p // chunk
     hidden_slices = [pl.ds(c * chunk, chunk) for c in range(n_chunks)]
     # each parameter leaf's pieces as (leaf, index into its ref): w1 and w2 by hidden chunk

@@ -154,7 +154,6 @@ def test_lowers_for_cuda_as_one_program_per_run(in_memory, chunk):
     ({"batch_size": 20}, "power of two"),
     ({"batch_size": 8}, "power of two"),
     ({"optimizer": "rmsprop"}, "supports optimizer"),
-    ({"fused_hidden_chunk": 24}, "fused_hidden_chunk"),
 ])
 def test_fused_rejects_what_it_does_not_cover(changes, message):
     cfg = dataclasses.replace(CFG, train_kernel="fused", **changes)
@@ -167,3 +166,6 @@ def test_config_checks_train_kernel():
         ExplorationConfig(train_kernel="triton")
     with pytest.raises(ValueError, match="fused_num_warps"):
         ExplorationConfig(fused_num_warps=6)
+    for chunk in (24, 8):
+        with pytest.raises(ValueError, match="fused_hidden_chunk"):
+            ExplorationConfig(fused_hidden_chunk=chunk)
