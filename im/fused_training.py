@@ -5,7 +5,8 @@ lock-step update at 200 runs on an H100 (session 4), against about 52 us for one
 update is a loop iteration of several kernel launches, and every run's model and Adam moments go
 through GPU memory at each of them. Here one program per run (vmap over runs becomes the kernel's
 grid) does a whole `train` call, every epoch and minibatch, with the trained region's parameters
-and moments held on chip from the first update to the last.
+and moments as the kernel's loop-carried values from the first update to the last (registers;
+what spills goes to cached local memory).
 
 The same algorithm as `local_models.train`: the same shuffle per epoch (computed outside the
 kernel from the same keys), the same masked last minibatch, the same loss and its gradient
@@ -32,12 +33,12 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pl_triton
 
+from im import local_models
 from im.config import ExplorationConfig
 
 # Triton's smallest matmul side; tensor shapes must be powers of two
 MIN_MATMUL_SIDE = 16
-# local_models.adam's defaults
-ADAM_B1, ADAM_B2, ADAM_EPS = 0.9, 0.999, 1e-8
+ADAM_B1, ADAM_B2, ADAM_EPS = local_models.ADAM_B1, local_models.ADAM_B2, local_models.ADAM_EPS
 # matmul precisions (jax_default_matmul_precision) under which the kernel's matmuls are full
 # float32 (Triton's "ieee"); any other setting allows TF32
 FULL_PRECISION = ("highest", "float32", "high")
@@ -76,8 +77,6 @@ def make_fused_train(cfg: ExplorationConfig, in_dim: int, out_dim: int,
     interpret: run the kernel in Pallas' interpreter (None: wherever the default backend is not a
     GPU, so that CPU tests run the same kernel code).
     """
-    from im import local_models  # here: local_models picks this module by cfg.train_kernel
-
     check_fusable(cfg)
     if interpret is None:
         interpret = jax.default_backend() != "gpu"

@@ -32,8 +32,12 @@ class LocalModel(nn.Module):
         return nn.Dense(self.outputs)(h)
 
 
-def adam(learning_rate: float, b1: float = 0.9, b2: float = 0.999,
-         eps: float = 1e-8) -> optax.GradientTransformation:
+# Adam's defaults (optax's and Keras'); im/fused_training.py uses the same
+ADAM_B1, ADAM_B2, ADAM_EPS = 0.9, 0.999, 1e-8
+
+
+def adam(learning_rate: float, b1: float = ADAM_B1, b2: float = ADAM_B2,
+         eps: float = ADAM_EPS) -> optax.GradientTransformation:
     """optax.adam's update (same state, same defaults) with the bias corrections written as
     products with the reciprocals 1 / (1 - b**t) instead of divisions by (1 - b**t).
 
@@ -156,7 +160,7 @@ def make_local_models(cfg: ExplorationConfig, in_dim: int, out_dim: int):
         return put(params, r, p_r), put(opt_state, r, o_r)
 
     if cfg.train_kernel == "fused":
-        from im import fused_training  # imports this module: loaded only when asked for
+        from im import fused_training  # it imports this module: loaded here, when asked for
 
         train = fused_training.make_fused_train(cfg, in_dim, out_dim)
     return init, predict, sq_error, train
