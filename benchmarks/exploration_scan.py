@@ -35,6 +35,7 @@ from im.exploration import (  # noqa: E402
     make_explorer,
     region_test_counts,
 )
+from im.synthetic import synthetic_pool  # noqa: E402
 
 
 def estimated_work(cfg, rec, rows):
@@ -71,15 +72,6 @@ def estimated_work(cfg, rec, rows):
     m_r = int(np.shape(rows)[-1])  # rows evaluated per step
     flop = 6.0 * p * cfg.batch_size * updates + 2.0 * p * m_r * runs * steps
     return flop, sequential, iterations, per_run
-
-
-def synthetic_pool(n, n_regions, seed=0):
-    rng = np.random.default_rng(seed)
-    x = rng.uniform(0, 1, (n, 13)).astype(np.float32)
-    y = np.tanh(x @ rng.normal(size=(13, 5))).astype(np.float32)
-    region = np.minimum((x[:, 0] * n_regions).astype(np.int32), n_regions - 1)
-    test = rng.uniform(size=n) < 0.2
-    return jnp.asarray(x), jnp.asarray(y), jnp.asarray(region), jnp.asarray(test)
 
 
 def main(argv=None):
@@ -150,8 +142,7 @@ def main(argv=None):
     # the reference: the straightforward algorithm (one update per loop iteration), evaluating
     # the same test rows by region, so that both sides do the same work
     explorer = make_explorer(dataclasses.replace(cfg, minibatches_per_iteration=1,
-                                                 train_kernel="xla", fused_hidden_chunk=None,
-                                                 fused_moments_in_memory=False), 13, 5)
+                                                 train_kernel="xla"), 13, 5)
     ev = eval_set(*pool, rows)  # RegionTestRows or EvalSet: init and step take either
     init = jax.jit(lambda k, *a: explorer.init(k, *a, None, ev))
     step = jax.jit(lambda s, *a: explorer.step(s, *a, ev))

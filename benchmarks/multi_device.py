@@ -74,10 +74,10 @@ def worker(args) -> dict:
 def scan_worker(args) -> dict:
     import jax
     import jax.numpy as jnp
-    from exploration_scan import synthetic_pool
 
     from im.config import ExplorationConfig
     from im.exploration import make_explorer, run_many
+    from im.synthetic import synthetic_pool
 
     cfg = dataclasses.replace(ExplorationConfig(), steps=args.steps, hidden=args.hidden)
     x, y, region, test = synthetic_pool(args.pool, cfg.n_regions)

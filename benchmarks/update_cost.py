@@ -42,10 +42,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from bench_report import add_precision_arg, apply_precision, write_json  # noqa: E402
-from exploration_scan import synthetic_pool  # noqa: E402
 
 from im import local_models  # noqa: E402
 from im.config import ExplorationConfig  # noqa: E402
+from im.synthetic import synthetic_pool  # noqa: E402
 
 VARIANTS = {  # name -> (ExplorationConfig changes, counts: "same", "ragged" or "shared")
     "adam": ({}, "same"),

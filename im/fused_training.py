@@ -191,14 +191,10 @@ def make_fused_train(cfg: ExplorationConfig, in_dim: int, out_dim: int,
             n_batches = jnp.minimum(n_batches, cfg.max_batches_per_epoch)
             max_batches = min(max_batches, cfg.max_batches_per_epoch)
         n_batches = jnp.asarray(n_batches, jnp.int32)
-        pos = jnp.arange(cap)
         stride = cap + batch  # an epoch's rows, padded by one minibatch
 
         def epoch_rows(e):
-            # local_models.train's shuffle: filled slots in random order, empty ones last
-            order = jnp.argsort(jnp.where(pos < count_r,
-                                          jax.random.uniform(jax.random.fold_in(key, e), (cap,)),
-                                          2.0))
+            order = local_models.epoch_order(key, e, count_r, cap)  # the XLA loop's shuffle
             rows = jnp.where(order < count_r, buffer_r[jnp.minimum(order, cap - 1)], -1)
             # padded, so that the last (partial) minibatch's slice stays in range
             return jnp.concatenate([rows, jnp.full((batch,), -1, rows.dtype)])

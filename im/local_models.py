@@ -84,6 +84,14 @@ def put(tree, r, part):
     return jax.tree.map(lambda a, p: a.at[r].set(p), tree, part)
 
 
+def epoch_order(key, e, count, cap):
+    """Epoch e's visiting order of a region's buffer slots: the filled ones (slots < count) in
+    random order, then the empty ones, which the minibatch loop never reaches."""
+    pos = jnp.arange(cap)
+    return jnp.argsort(jnp.where(pos < count, jax.random.uniform(jax.random.fold_in(key, e),
+                                                                  (cap,)), 2.0))
+
+
 def make_local_models(cfg: ExplorationConfig, in_dim: int, out_dim: int):
     """Returns (init, predict, sq_error, train) for cfg.n_regions stacked models.
 
@@ -123,14 +131,10 @@ def make_local_models(cfg: ExplorationConfig, in_dim: int, out_dim: int):
         n_batches = (count_r + batch - 1) // batch
         if cfg.max_batches_per_epoch is not None:
             n_batches = jnp.minimum(n_batches, cfg.max_batches_per_epoch)
-        pos = jnp.arange(cap)
 
         def epoch(e, carry):
             p, o = carry
-            # shuffle the filled slots; empty slots sort last and are never reached
-            order = jnp.argsort(jnp.where(pos < count_r,
-                                          jax.random.uniform(jax.random.fold_in(key, e), (cap,)),
-                                          2.0))
+            order = epoch_order(key, e, count_r, cap)
             # padded once per epoch, so that the last (partial) minibatch's slice stays in range
             padded = jnp.concatenate([order, jnp.full((batch,), cap, order.dtype)])
 

@@ -15,6 +15,7 @@ import pytest
 from im import fused_training, local_models
 from im.config import ExplorationConfig
 from im.exploration import make_explorer
+from im.synthetic import synthetic_pool
 
 IN, OUT, N = 13, 5, 300
 CFG = ExplorationConfig(steps=6, hidden=32, initial_samples=16, k=8, theta=3, n_regions=3,
@@ -23,11 +24,9 @@ CFG = ExplorationConfig(steps=6, hidden=32, initial_samples=16, k=8, theta=3, n_
 
 @pytest.fixture(scope="module")
 def data():
-    rng = np.random.default_rng(0)
-    x = rng.uniform(0, 1, (N, IN)).astype(np.float32)
-    y = np.tanh(x @ rng.normal(size=(IN, OUT))).astype(np.float32)
-    buffer = rng.integers(0, N, CFG.buffer_size).astype(np.int32)
-    return jnp.asarray(x), jnp.asarray(y), jnp.asarray(buffer)
+    x, y = synthetic_pool(N, CFG.n_regions)[:2]
+    buffer = np.random.default_rng(1).integers(0, N, CFG.buffer_size).astype(np.int32)
+    return x, y, jnp.asarray(buffer)
 
 
 @pytest.fixture(autouse=True)
@@ -104,15 +103,10 @@ def test_fused_under_vmap_matches_per_run(data):
     assert max_abs_diff(batched(xla), batched(fused)) < 1e-6
 
 
-def test_scan_with_fused_kernel_matches(data):
+def test_scan_with_fused_kernel_matches():
     """The whole exploration (init, scan of steps) with the fused kernel: the same choices and,
     to float rounding, the same errors as with the XLA loop."""
-    rng = np.random.default_rng(3)
-    x = rng.uniform(0, 1, (N, IN)).astype(np.float32)
-    y = np.tanh(x @ rng.normal(size=(IN, OUT))).astype(np.float32)
-    region = np.minimum((x[:, 0] * 3).astype(np.int32), 2)
-    test = rng.uniform(size=N) < 0.2
-    pool = tuple(map(jnp.asarray, (x, y, region, test)))
+    pool = synthetic_pool(N, CFG.n_regions, seed=3)
     out = {}
     for kernel in ("xla", "fused"):
         explorer = make_explorer(dataclasses.replace(CFG, train_kernel=kernel), IN, OUT)

@@ -20,6 +20,7 @@ from im.exploration import (
     run_many,
     weighted_mse,
 )
+from im.synthetic import synthetic_pool
 
 IN, OUT, N = 13, 5, 1200
 CFG = ExplorationConfig(steps=12, hidden=32, initial_samples=16, k=8, theta=3, n_regions=4,
@@ -29,12 +30,7 @@ CFG = ExplorationConfig(steps=12, hidden=32, initial_samples=16, k=8, theta=3, n
 @pytest.fixture(scope="module")
 def pool():
     """A learnable toy problem: outcome = tanh(linear map of the inputs), 4 regions, 20% test."""
-    rng = np.random.default_rng(0)
-    x = rng.uniform(0, 1, (N, IN)).astype(np.float32)
-    y = np.tanh(x @ rng.normal(size=(IN, OUT))).astype(np.float32)
-    region = np.minimum((x[:, 0] * 4).astype(np.int32), 3)
-    test = rng.uniform(size=N) < 0.2
-    return jnp.asarray(x), jnp.asarray(y), jnp.asarray(region), jnp.asarray(test)
+    return synthetic_pool(N, 4)
 
 
 @pytest.fixture(scope="module")
