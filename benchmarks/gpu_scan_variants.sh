@@ -14,6 +14,7 @@ G="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHIL
 # each beside its own sequential reference (one run, a few seconds), so every ratio is of one process
 declare -A VARIANTS=(
   [fused_tf32_c64m]="--reference-runs 1 --train-kernel fused --fused-hidden-chunk 64 --fused-moments-in-memory --matmul-precision default|"
+  [fused_tf32_c64m_w4]="--reference-runs 1 --train-kernel fused --fused-hidden-chunk 64 --fused-moments-in-memory --fused-num-warps 4 --matmul-precision default|"
   [fused]="--reference-runs 1 --train-kernel fused|"
   [fused_tf32]="--reference-runs 1 --train-kernel fused --matmul-precision default|"
   [highest]="--reference-runs 1|"
@@ -22,9 +23,10 @@ declare -A VARIANTS=(
   [unroll4_graphs]="--reference-runs 1 --minibatches-per-iteration 4|$G"
 )
 # most telling first: the fused kernel with TF32 (chunked, moments in memory: the fewest spills
-# in ptxas' static counts, see README), then as is, the XLA baseline, the fused kernel at full
+# in ptxas' static counts, see README), then as is, at 4 warps (two programs per SM: 200 runs
+# in one wave on 132 SMs), the XLA baseline, the fused kernel at full
 # float32, both XLA levers together, then each alone (ORDER overrides)
-for name in ${ORDER:-fused_tf32_c64m fused_tf32 highest fused unroll4_graphs unroll4 graphs_while}; do
+for name in ${ORDER:-fused_tf32_c64m fused_tf32 fused_tf32_c64m_w4 highest fused unroll4_graphs unroll4 graphs_while}; do
   v=${VARIANTS[$name]}
   [ $(left) -gt 45 ] && XLA_FLAGS="${v#*|}" timeout $(( $(left) - 15 < 70 ? $(left) - 15 : 70 )) \
     python3 benchmarks/exploration_scan.py --runs 200 --steps 400 ${v%%|*} \

@@ -18,7 +18,9 @@ loop iteration:
 - fused, fused_ragged: `train_kernel="fused"` (im/fused_training.py: the whole call as one
   Pallas kernel, a program per run), counts as adam's and ragged's; fused_w4, fused_w16: 4 or 16
   warps per program instead of 8; fused_mem: Adam's moments in GPU memory instead of on chip;
-  fused_c64m: that, with the hidden layer in chunks of 64 units; fused_c128: chunks of 128.
+  fused_c64m: that, with the hidden layer in chunks of 64 units; fused_c64m_w4: that at 4 warps
+  (two programs fit an SM's registers, so 200 runs fit 132 SMs in one wave, where 8 warps take
+  two); fused_c128: chunks of 128.
   Their trained parameters are compared with the XLA loop's on the same inputs (max_abs_diff).
 
 Reported per variant and run count: us per update (one loop step of the vmapped loop), us per
@@ -60,6 +62,8 @@ VARIANTS = {  # name -> (ExplorationConfig changes, counts: "same", "ragged" or 
     "fused_mem": ({"train_kernel": "fused", "fused_moments_in_memory": True}, "same"),
     "fused_c64m": ({"train_kernel": "fused", "fused_moments_in_memory": True,
                     "fused_hidden_chunk": 64}, "same"),
+    "fused_c64m_w4": ({"train_kernel": "fused", "fused_moments_in_memory": True,
+                       "fused_hidden_chunk": 64, "fused_num_warps": 4}, "same"),
     "fused_c128": ({"train_kernel": "fused", "fused_hidden_chunk": 128}, "same"),
 }
 
