@@ -46,7 +46,7 @@ COMPILE = r"""
 import json, os, re, subprocess, sys
 import triton
 from triton.backends.compiler import GPUTarget
-path, warps = sys.argv[1], int(sys.argv[2])
+path, warps, extra = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
 k = triton.compile(path, target=GPUTarget("cuda", 90, 32),
                    options={"num_warps": warps, "num_stages": 1})
 ptx = k.asm["ptx"]
@@ -56,7 +56,7 @@ ptxas = os.path.join(bin_dir, "ptxas")
 
 def assemble(ptx):
     open(path + ".ptx", "w").write(ptx)
-    return subprocess.run([ptxas, "-v", "--gpu-name", "sm_90a", path + ".ptx", "-o",
+    return subprocess.run([ptxas, "-v", *extra, "--gpu-name", "sm_90a", path + ".ptx", "-o",
                            path + ".cubin"], capture_output=True, text=True).stderr
 
 
@@ -127,6 +127,8 @@ def main(argv=None):
     parser.add_argument("--precisions", nargs="+", default=["default", "highest"],
                         choices=("default", "highest"),
                         help="matmul precision: default (TF32 in the kernel) or highest (IEEE)")
+    parser.add_argument("--ptxas-options", nargs="*", default=[],
+                        help="extra ptxas options, e.g. -O1 (XLA runs ptxas at its default -O3)")
     parser.add_argument("--out", default="results/bench/fused_kernel_resources.json")
     args = parser.parse_args(argv)
     rows = []
@@ -139,7 +141,8 @@ def main(argv=None):
                 with open(path, "w") as f:
                     f.write(triton_ir(VARIANTS[name], precision))
                 for warps in args.warps:
-                    done = subprocess.run([args.triton_python, "-c", COMPILE, path, str(warps)],
+                    done = subprocess.run([args.triton_python, "-c", COMPILE, path, str(warps),
+                                           *args.ptxas_options],
                                           capture_output=True, text=True)
                     if done.returncode:
                         rows.append({"variant": name, "precision": precision, "warps": warps,
@@ -155,6 +158,7 @@ def main(argv=None):
                               f"{info['ptxas'].strip()[-200:]}")
                         continue
                     row = {"variant": name, "precision": precision, "warps": warps,
+                           "ptxas_options": args.ptxas_options,
                            "shared_bytes": info["shared_bytes"], **parse_ptxas(info["ptxas"]),
                            "triton": info["triton"], "ptxas": info["ptxas_release"]}
                     rows.append(row)
