@@ -93,9 +93,9 @@ def main(argv=None):
                         help="with --train-kernel fused: ExplorationConfig.fused_hidden_chunk")
     parser.add_argument("--fused-moments-in-memory", action="store_true",
                         help="with --train-kernel fused: Adam's moments in GPU memory")
-    parser.add_argument("--fused-num-warps", type=int, default=None,
-                        help="with --train-kernel fused: ExplorationConfig.fused_num_warps "
-                        "(default the config's)")
+    parser.add_argument("--fused-num-warps", type=int,
+                        default=ExplorationConfig().fused_num_warps,
+                        help="with --train-kernel fused: ExplorationConfig.fused_num_warps")
     parser.add_argument("--evaluation", choices=("region", "gathered"), default="region",
                         help="test rows evaluated per step: the updated region's (as run_many "
                         "does) or all of the run's (the earlier form), for a side-by-side")
@@ -114,8 +114,7 @@ def main(argv=None):
                               train_kernel=args.train_kernel,
                               fused_hidden_chunk=args.fused_hidden_chunk,
                               fused_moments_in_memory=args.fused_moments_in_memory,
-                              **({} if args.fused_num_warps is None
-                                 else {"fused_num_warps": args.fused_num_warps}))
+                              fused_num_warps=args.fused_num_warps)
     pool = synthetic_pool(args.pool, cfg.n_regions)
     # as run_many does: each step evaluates the updated region's test rows only; the
     # synthetic pool's labels are shared by all runs, so one [n_regions, M_r] array serves all.
