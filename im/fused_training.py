@@ -35,10 +35,10 @@ from jax.experimental.pallas import triton as pl_triton
 
 from im import local_models
 from im.config import ExplorationConfig
+from im.local_models import ADAM_B1, ADAM_B2, ADAM_EPS
 
 # Triton's smallest matmul side; tensor shapes must be powers of two
 MIN_MATMUL_SIDE = 16
-ADAM_B1, ADAM_B2, ADAM_EPS = local_models.ADAM_B1, local_models.ADAM_B2, local_models.ADAM_EPS
 # matmul precisions (jax_default_matmul_precision) under which the kernel's matmuls are full
 # float32 (Triton's "ieee"); any other setting allows TF32
 FULL_PRECISION = ("highest", "float32", "high")
@@ -98,6 +98,11 @@ def make_fused_train(cfg: ExplorationConfig, in_dim: int, out_dim: int,
     # each parameter leaf's pieces as (leaf, index into its ref): w1 and w2 by hidden chunk
     pieces = ([(0, (slice(None), h)) for h in hidden_slices] + [(1, (h,)) for h in hidden_slices]
               + [(2, (h, slice(None))) for h in hidden_slices] + [(3, (slice(None),))])
+    # the loop-carried values as (ref, index): the parameters' pieces, then (on chip) both
+    # moments' pieces (refs 4-7 and 8-11); with the moments in memory they are updated in place
+    # (aliased in to out) instead
+    groups = (0,) if moments_in_memory or not use_adam else (0, 4, 8)
+    carried = [(g + leaf, i) for g in groups for leaf, i in pieces]
 
     def make_kernel(epochs: int, stride: int, max_updates: int):
         def kernel(n_batches_ref, inv_c_ref, rows_ref, x_ref, y_ref, *refs):
@@ -170,14 +175,10 @@ def make_fused_train(cfg: ExplorationConfig, in_dim: int, out_dim: int,
             def epoch(e, state):
                 return jax.lax.fori_loop(0, n_batches, lambda b, s: minibatch(e, b, s), state)
 
-            # carried: the parameters' pieces, then (on chip) both moments' pieces; with the
-            # moments in memory they are updated in place (aliased in to out)
-            groups = (0,) if moments_in_memory or not use_adam else (0, 4, 8)
-            state = tuple(in_refs[g + leaf][i] for g in groups for leaf, i in pieces)
+            state = tuple(in_refs[ref][i] for ref, i in carried)
             state = jax.lax.fori_loop(0, epochs, epoch, state)
-            for (g, (leaf, i)), value in zip([(g, p) for g in groups for p in pieces], state,
-                                             strict=True):
-                out_refs[g + leaf][i] = value
+            for (ref, i), value in zip(carried, state, strict=True):
+                out_refs[ref][i] = value
 
         return kernel
 
