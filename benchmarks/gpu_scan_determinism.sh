@@ -15,8 +15,8 @@ if [ "$UPDATE_S" -gt 0 ] && [ $(left) -gt $(( UPDATE_S + 10 )) ]; then
   mkdir -p ../results/gpu/scan
   # TF32 (the kernel's full-float32 matmuls compile badly: README, Performance)
   timeout $UPDATE_S python3 benchmarks/update_cost.py --runs 200 1 25 --matmul-precision default \
-    --variants ${UPDATE_VARIANTS:-fused_c64m fused_c64m_w4 fused adam fused_mem fused_c128 fused_w16 fused_w4 \
-    fused_ragged ragged unroll4 shared sgd} \
+    --variants ${UPDATE_VARIANTS:-fused adam adam_f32 fused_c128 fused_ragged fused_c64m fused_mem \
+    fused_w16 fused_w4 fused_c64m_w4 ragged unroll4 shared sgd} \
     --out ../results/gpu/scan/update_cost.json > ../results/gpu/scan/update_cost.log 2>&1
   stamp "update_cost" $? | tee -a ../results/gpu/scan/env.log; grep -v "^wrote" ../results/gpu/scan/update_cost.log | tail -17
 fi

@@ -17,18 +17,22 @@ declare -A VARIANTS=(
   [fused_tf32_c64m_w4]="--reference-runs 1 --train-kernel fused --fused-hidden-chunk 64 --fused-moments-in-memory --fused-num-warps 4 --matmul-precision default|"
   [fused]="--reference-runs 1 --train-kernel fused|"
   [fused_tf32]="--reference-runs 1 --train-kernel fused --matmul-precision default|"
+  [fused_tf32_c128]="--reference-runs 1 --train-kernel fused --fused-hidden-chunk 128 --matmul-precision default|"
   [highest]="--reference-runs 1|"
   [unroll4]="--reference-runs 1 --minibatches-per-iteration 4|"
   [graphs_while]="--reference-runs 1|$G"
   [unroll4_graphs]="--reference-runs 1 --minibatches-per-iteration 4|$G"
 )
-# most telling first: the fused kernel with TF32 (chunked, moments in memory: the fewest spills
-# in ptxas' static counts, see README), then as is, at 4 warps (two programs per SM: 200 runs
-# in one wave on 132 SMs), the XLA baseline, the fused kernel at full
-# float32, both XLA levers together, then each alone (ORDER overrides)
-for name in ${ORDER:-fused_tf32_c64m fused_tf32 fused_tf32_c64m_w4 highest fused unroll4_graphs unroll4 graphs_while}; do
+# order (ORDER overrides): the lead (the fused kernel with TF32, 121x on an H100, 2026-12-15)
+# and the sweep's XLA baseline, then what that call left unmeasured (the hidden layer in chunks
+# of 128, the fastest in update_cost.py there; both XLA levers together, each alone; the fused
+# kernel at full float32, which ran past its 52 s there), then the fused variants measured
+# slower (chunks of 64 with moments in memory; that at 4 warps)
+for name in ${ORDER:-fused_tf32 highest fused_tf32_c128 unroll4_graphs graphs_while unroll4 fused \
+    fused_tf32_c64m fused_tf32_c64m_w4}; do
   v=${VARIANTS[$name]}
-  [ $(left) -gt 45 ] && XLA_FLAGS="${v#*|}" timeout $(( $(left) - 15 < 70 ? $(left) - 15 : 70 )) \
+  if [ $(left) -le 45 ]; then echo "scan $name skipped: $(left) s left" | tee -a $LOG/env.log; continue; fi
+  XLA_FLAGS="${v#*|}" timeout $(( $(left) - 15 < ${VARIANT_S:-90} ? $(left) - 15 : ${VARIANT_S:-90} )) \
     python3 benchmarks/exploration_scan.py --runs 200 --steps 400 ${v%%|*} \
     --out $LOG/scan_$name.json > $LOG/scan_$name.log 2>&1
   stamp "scan $name" $? | tee -a $LOG/env.log

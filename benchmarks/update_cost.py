@@ -22,6 +22,9 @@ loop iteration:
   (two programs fit an SM's registers, so 200 runs fit 132 SMs in one wave, where 8 warps take
   two); fused_c128: chunks of 128.
   Their trained parameters are compared with the XLA loop's on the same inputs (max_abs_diff).
+- adam_f32: the XLA loop at full float32 matmuls whatever `--matmul-precision` says, compared
+  with the XLA loop at that precision: with TF32 (`default`), how far TF32's rounding alone moves
+  the trained parameters, the yardstick for the fused variants' max_abs_diff.
 
 Reported per variant and run count: us per update (one loop step of the vmapped loop), us per
 update and run, the trained region's state (parameters, plus Adam's two moments) summed over
@@ -33,6 +36,7 @@ runs, and the bandwidth that state's traffic implies if an update reads and writ
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import os
 import sys
@@ -65,7 +69,9 @@ VARIANTS = {  # name -> (ExplorationConfig changes, counts: "same", "ragged" or 
     "fused_c64m_w4": ({"train_kernel": "fused", "fused_moments_in_memory": True,
                        "fused_hidden_chunk": 64, "fused_num_warps": 4}, "same"),
     "fused_c128": ({"train_kernel": "fused", "fused_hidden_chunk": 128}, "same"),
+    "adam_f32": ({}, "same"),
 }
+FULL_FLOAT32 = {"adam_f32"}  # traced under jax.default_matmul_precision("highest")
 
 
 def time_variant(name, runs, count, epochs, pool, repeats):
@@ -88,16 +94,20 @@ def time_variant(name, runs, count, epochs, pool, repeats):
     fn = jax.jit(jax.vmap(lambda p, o, b, c, k: train(p, o, 0, x, y, b, c, k, epochs),
                           in_axes=(0, 0, 0, None if shared else 0, 0)))
     args = (params, opt, buffers, jnp.asarray(counts[0] if shared else counts), keys)
-    t0 = time.perf_counter()
-    compiled = fn.lower(*args).compile()
-    compile_s = time.perf_counter() - t0
+    full_float32 = name in FULL_FLOAT32
+    with (jax.default_matmul_precision("highest") if full_float32
+          else contextlib.nullcontext()):  # the precision is read when the function is traced
+        t0 = time.perf_counter()
+        compiled = fn.lower(*args).compile()
+        compile_s = time.perf_counter() - t0
     best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
         trained = jax.block_until_ready(compiled(*args))
         best = min(best, time.perf_counter() - t0)
     diff = None
-    if cfg.train_kernel != "xla":  # the same training by the XLA loop, for the difference
+    if cfg.train_kernel != "xla" or full_float32:
+        # the same training by the XLA loop at the process's precision, for the difference
         _, _, _, xla_train = local_models.make_local_models(
             dataclasses.replace(cfg, train_kernel="xla"), 13, 5)
         xla = jax.jit(jax.vmap(lambda p, o, b, c, k: xla_train(p, o, 0, x, y, b, c, k, epochs),
