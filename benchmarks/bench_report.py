@@ -20,6 +20,20 @@ def apply_precision(args) -> str:
     return args.matmul_precision
 
 
+# Dense peaks from NVIDIA's SXM datasheets (TFLOP/s): full float32 on the CUDA cores for
+# "highest", TF32 tensor cores for "default" (the datasheets' 989 is with 2:4 sparsity, halved
+# here). Quoted, not measured; other devices or precisions give None unless --peak-tflops is set.
+DATASHEET_PEAK_TFLOPS = {
+    "NVIDIA H100 80GB HBM3": {"highest": 67.0, "default": 494.5},
+    "NVIDIA H200": {"highest": 67.0, "default": 494.5},
+}
+
+
+def datasheet_peak_tflops(device_kind: str, precision: str):
+    """The quoted dense matmul peak for this device and matmul precision, or None."""
+    return DATASHEET_PEAK_TFLOPS.get(device_kind, {}).get(precision)
+
+
 def peak_device_bytes():
     """The process's peak device memory so far (None where the backend does not track it, e.g.
     CPU). JAX cannot reset the peak, so a benchmark reads it after each phase."""

@@ -26,7 +26,13 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from bench_report import add_precision_arg, apply_precision, peak_device_bytes, write_json  # noqa: E402
+from bench_report import (  # noqa: E402
+    add_precision_arg,
+    apply_precision,
+    datasheet_peak_tflops,
+    peak_device_bytes,
+    write_json,
+)
 
 from im.config import ExplorationConfig  # noqa: E402
 from im.exploration import (  # noqa: E402
@@ -82,7 +88,9 @@ def main(argv=None):
     parser.add_argument("--max-batches", type=int, default=None)
     parser.add_argument("--reference-runs", type=int, default=1)
     parser.add_argument("--peak-tflops", type=float, default=None,
-                        help="device peak (dense fp32/tf32) for the utilisation estimate")
+                        help="device peak (dense fp32/tf32) for the utilisation estimate "
+                        "(default: bench_report's datasheet figure for the device and "
+                        "precision, where it has one)")
     parser.add_argument("--minibatches-per-iteration", type=int, default=1,
                         help="minibatch updates per training-loop iteration in the scan (the "
                         "sequential reference keeps 1)")
@@ -172,7 +180,11 @@ def main(argv=None):
     us_ref = ref_per_run / ref_updates * 1e6 if ref_per_run else None
     factors = ({"runs": args.runs, "updates": ref_updates / max(sequential, 1),
                 "time_per_update": us_ref / us_scan} if us_ref else None)
-    report = {"device": jax.devices()[0].device_kind, "matmul_precision": precision,
+    device = jax.devices()[0].device_kind
+    peak = (args.peak_tflops if args.peak_tflops is not None
+            else datasheet_peak_tflops(device, precision))
+    achieved = flops / run_s / 1e12
+    report = {"device": device, "matmul_precision": precision,
               "runs": args.runs, "steps": args.steps, "evaluation": args.evaluation,
               "evaluated_rows_per_step": int(rows.shape[-1]),
               "pool": args.pool, "max_batches_per_epoch": args.max_batches,
@@ -192,15 +204,20 @@ def main(argv=None):
               "loop_iterations": iterations,
               "longest_run_updates": longest,
               "lockstep_factor": sequential / max(longest, 1),
-              "achieved_tflops": flops / run_s / 1e12,
-              "peak_tflops": args.peak_tflops, "scan_peak_device_bytes": scan_peak,
+              "achieved_tflops": achieved, "peak_tflops": peak,
+              "peak_source": (None if peak is None else "argument"
+                              if args.peak_tflops is not None else "datasheet"),
+              "fraction_of_peak": achieved / peak if peak else None,
+              "scan_peak_device_bytes": scan_peak,
               "initial_mse": float(jnp.mean(initial)),
               "final_mse": float(jnp.mean(rec.mse[:, -1]))}
     print(f"device {report['device']}: {args.runs} runs x {args.steps} steps in {run_s:.2f} s "
           f"(compile {compile_s:.1f} s, {per_run:.4f} s per run); "
           + (f"sequential reference {ref_per_run:.2f} s per run: "
              f"x{report['speedup_per_run']:.1f}; " if ref_per_run else "")
-          + f"~{report['achieved_tflops']:.3f} TFLOP/s achieved; {sequential} sequential "
+          + f"~{achieved:.3f} TFLOP/s achieved"
+          + (f" ({100 * achieved / peak:.1f}% of {peak:g})" if peak else "")
+          + f"; {sequential} sequential "
           f"minibatch updates, {report['us_per_sequential_update']:.1f} us each, in "
           f"{iterations} loop iterations (the longest run alone: {longest} updates, so "
           f"lock-step x{report['lockstep_factor']:.2f})"
