@@ -425,6 +425,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--train-kernel", default=None, choices=("xla", "fused"),
                    help="how the local models train: xla (default) or fused, one Pallas "
                         "kernel per training call (GPU; im/fused_training.py)")
+    p.add_argument("--matmul-precision", default=None, choices=("highest", "high", "default"),
+                   help="JAX's matmul precision for every stage (default: the preset's, "
+                        "highest: full float32; a GPU's default allows TF32, with which "
+                        "--train-kernel fused ran 121x the sequential reference on an H100)")
     p.add_argument("--chunk", type=int, default=None,
                    help="runs per device call in the exploration (default: all at once)")
     p.add_argument("--distributed", action="store_true",
@@ -441,6 +445,8 @@ def resolve_preset(args) -> cfg_mod.SweepPreset:
     changes = {}
     if args.seed is not None:
         changes["seed"] = args.seed
+    if args.matmul_precision is not None:
+        changes["matmul_precision"] = args.matmul_precision
     if args.chunk is not None:
         if args.chunk < 1:
             raise SweepError(f"--chunk must be >= 1, got {args.chunk}")

@@ -371,6 +371,21 @@ def test_train_kernel_reaches_every_variant_and_keeps_xla_hashes():
     assert configs.config_hash(same) == configs.config_hash(preset)
 
 
+def test_matmul_precision_flag_sets_the_preset_and_changes_its_hash():
+    """--matmul-precision reaches the preset (every stage reads it from there) and, since it can
+    change results, its hash; left out, the preset's own (highest) stays."""
+    parse = sweep_mod.build_parser().parse_args
+    preset = configs.get_preset("tiny")
+    tf32 = sweep_mod.resolve_preset(parse(["--preset", "tiny", "--out", "x",
+                                           "--matmul-precision", "default"]))
+    assert tf32.matmul_precision == "default" and preset.matmul_precision == "highest"
+    assert configs.config_hash(tf32) != configs.config_hash(preset)
+    same = sweep_mod.resolve_preset(parse(["--preset", "tiny", "--out", "x"]))
+    assert configs.config_hash(same) == configs.config_hash(preset)
+    with pytest.raises(SystemExit):
+        parse(["--preset", "tiny", "--out", "x", "--matmul-precision", "tf32"])
+
+
 def test_config_hash_leaves_out_result_neutral_fields():
     """Execution knobs that cannot change results (minibatches_per_iteration: the same training
     bit for bit, tests/test_im.py) do not invalidate stored results; real changes do."""
