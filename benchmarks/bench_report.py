@@ -1,4 +1,5 @@
-"""Shared by the benchmark scripts: write a report as JSON (run as scripts, so imported by name)."""
+"""Shared by the benchmark scripts (run as scripts, so imported by name): the precision flag, the
+quoted device peaks, the local models' training inputs, and writing a report as JSON."""
 
 import json
 import os
@@ -32,6 +33,22 @@ DATASHEET_PEAK_TFLOPS = {
 def datasheet_peak_tflops(device_kind: str, precision: str):
     """The quoted dense matmul peak for this device and matmul precision, or None."""
     return DATASHEET_PEAK_TFLOPS.get(device_kind, {}).get(precision)
+
+
+def training_inputs(runs: int, count: int, pool_size: int, cap: int, counts_kind: str = "same"):
+    """(buffers [runs, cap] of pool rows, counts [runs], keys [runs]) for `local_models.train`
+    under vmap, the same in update_cost.py and tf32_divergence.py so that their trained
+    parameters compare. counts_kind "same": every run `count`; "ragged": uniform in
+    [count / 2, count]; "shared" is "same" (the caller passes one count unbatched)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    buffers = jnp.asarray(rng.integers(0, pool_size, (runs, cap)), jnp.int32)
+    counts = (rng.integers(count // 2, count + 1, runs) if counts_kind == "ragged"
+              else np.full(runs, count)).astype(np.int32)
+    return buffers, counts, jax.random.split(jax.random.key(0), runs)
 
 
 def peak_device_bytes():

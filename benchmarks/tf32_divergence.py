@@ -31,8 +31,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-from bench_report import write_json  # noqa: E402
+from bench_report import training_inputs, write_json  # noqa: E402
 
 from im import local_models  # noqa: E402
 from im.config import ExplorationConfig  # noqa: E402
@@ -104,10 +103,7 @@ def train_all(runs: int, count: int, epochs: int, pool, mode: str | None):
     cfg = ExplorationConfig()
     init, _, _, train = local_models.make_local_models(cfg, 13, 5)
     x, y = pool
-    rng = np.random.default_rng(0)
-    buffers = jnp.asarray(rng.integers(0, x.shape[0], (runs, cfg.buffer_size)), jnp.int32)
-    counts = jnp.full(runs, count, jnp.int32)
-    keys = jax.random.split(jax.random.key(0), runs)
+    buffers, counts, keys = training_inputs(runs, count, x.shape[0], cfg.buffer_size)
     params, opt = jax.vmap(init)(keys)
     fn = jax.jit(jax.vmap(lambda p, o, b, c, k: train(p, o, 0, x, y, b, c, k, epochs)))
     with dense_matmuls_in_tf32(mode) if mode else contextlib.nullcontext():

@@ -46,8 +46,12 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-from bench_report import add_precision_arg, apply_precision, write_json  # noqa: E402
+from bench_report import (  # noqa: E402
+    add_precision_arg,
+    apply_precision,
+    training_inputs,
+    write_json,
+)
 
 from im import local_models  # noqa: E402
 from im.config import ExplorationConfig  # noqa: E402
@@ -84,11 +88,7 @@ def time_variant(name, runs, count, epochs, pool, repeats):
     cap = cfg.buffer_size
     if count > cap:
         raise ValueError(f"--count {count} exceeds a region's buffer ({cap})")
-    rng = np.random.default_rng(0)
-    buffers = jnp.asarray(rng.integers(0, x.shape[0], (runs, cap)), jnp.int32)
-    counts = (rng.integers(count // 2, count + 1, runs) if counts_kind == "ragged"
-              else np.full(runs, count)).astype(np.int32)
-    keys = jax.random.split(jax.random.key(0), runs)
+    buffers, counts, keys = training_inputs(runs, count, x.shape[0], cap, counts_kind)
     params, opt = jax.vmap(init)(keys)
     shared = counts_kind == "shared"
     fn = jax.jit(jax.vmap(lambda p, o, b, c, k: train(p, o, 0, x, y, b, c, k, epochs),
