@@ -1,7 +1,8 @@
 """Multi-device throughput on one host: the exploration scan sharded over 1 and over 2 devices.
 
 The device count is fixed when jax starts, so every measurement runs in its own subprocess with
-`XLA_FLAGS=--xla_force_host_platform_device_count=N` (N = 1 included), doing the same work
+`XLA_FLAGS=--xla_force_host_platform_device_count=N` (N = 1 included; with `--platform gpu`,
+`CUDA_VISIBLE_DEVICES=0,...,N-1` instead: 1 GPU against all of one host), doing the same work
 (`im.exploration.run_many`, synthetic pool of the paper's shapes). Compile time is reported apart
 from run time (first call minus the best later call). Each device count runs under two threading
 variants, side by side: XLA's default CPU threading, and single-threaded XLA ops
@@ -13,7 +14,10 @@ Optionally (--mjx-batch) MJX rollouts of random sphere interactions are sharded 
       [--devices 1 2] [--runs 16 --steps 100 --pool 4096 --hidden 512] [--mjx-batch 128]
       [--rounds 2]   (interleaved repeats of every measurement; the table shows medians)
 On a shared 2-core machine single calls vary a lot: use --rounds and read the per-round times
-(`run_s_rounds` in the JSON).
+(`run_s_rounds` in the JSON). Scaling efficiency = speed-up / (N / the fewest devices measured).
+
+  python benchmarks/multi_device.py --platform gpu --devices 1 8 --variants default \
+      --runs 200 --steps 400 --pool 46656 --mjx-batch 15552   (a host with 8 GPUs; not yet run)
 """
 
 from __future__ import annotations
@@ -118,9 +122,17 @@ def mjx_worker(batch: int, repeats: int) -> dict:
             "touched": np.asarray(res.touched).tolist(), "devices": len(jax.devices())}
 
 
-def measure(args, n_devices: int, variant: str) -> dict:
+def device_env(platform: str, n_devices: int, variant: str) -> dict:
+    """The subprocess's environment: N host devices, or the first N GPUs."""
+    if platform == "gpu":
+        return dict(os.environ, JAX_PLATFORMS="cuda",
+                    CUDA_VISIBLE_DEVICES=",".join(str(i) for i in range(n_devices)))
     flags = f"--xla_force_host_platform_device_count={n_devices} {FUSION_FLAG} "
-    env = dict(os.environ, XLA_FLAGS=(flags + VARIANTS[variant]).strip(), JAX_PLATFORMS="cpu")
+    return dict(os.environ, XLA_FLAGS=(flags + VARIANTS[variant]).strip(), JAX_PLATFORMS="cpu")
+
+
+def measure(args, n_devices: int, variant: str) -> dict:
+    env = device_env(args.platform, n_devices, variant)
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "out.json")
         cmd = [sys.executable, os.path.abspath(__file__), "--worker-out", path,
@@ -164,8 +176,10 @@ def agreement(ref: dict, other: dict) -> dict:
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--devices", type=int, nargs="+", default=[1, 2])
-    parser.add_argument("--variants", nargs="+", choices=sorted(VARIANTS),
-                        default=list(VARIANTS))
+    parser.add_argument("--platform", choices=("cpu", "gpu"), default="cpu",
+                        help="cpu: N host devices per subprocess; gpu: the host's first N GPUs")
+    parser.add_argument("--variants", nargs="+", choices=sorted(VARIANTS), default=None,
+                        help="XLA threading variants (default: all on cpu, default on gpu)")
     parser.add_argument("--runs", type=int, default=16)
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--pool", type=int, default=4096)
@@ -184,6 +198,10 @@ def main(argv=None):
     parser.add_argument("--worker-out", help=argparse.SUPPRESS)
     parser.add_argument("--worker-devices", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.variants is None:
+        args.variants = list(VARIANTS) if args.platform == "cpu" else ["default"]
+    if args.platform == "gpu" and any(VARIANTS[v] for v in args.variants):
+        parser.error("only the default variant on GPUs (the others set XLA:CPU threading)")
     if args.worker_out:
         out = worker(args)
         with open(args.worker_out, "w") as f:
@@ -226,6 +244,8 @@ def main(argv=None):
                           "cores_busy": med(rs, "cores_busy")[0],
                           "steps_per_s": args.runs * args.steps / run_s,
                           "speedup": med(base, "run_s")[0] / run_s if base else None}
+                if entry["speedup"] is not None:
+                    entry["efficiency"] = entry["speedup"] / (n / min(ok))
             if base and n != min(args.devices):
                 entry |= agreement(base[0], rs[0])
             if "mjx" in rs[0]:
@@ -235,6 +255,8 @@ def main(argv=None):
                           "mjx_cores_busy": med(rs, "mjx", "cores_busy")[0],
                           "mjx_env_steps_per_s": med(rs, "mjx", "env_steps_per_s")[0],
                           "mjx_speedup": (med(base, "mjx", "run_s")[0] / run_s) if base else None}
+                if entry["mjx_speedup"] is not None:
+                    entry["mjx_efficiency"] = entry["mjx_speedup"] / (n / min(ok))
             table.append(entry)
     scan = [e for e in table if "run_s" in e]
     if scan:
@@ -242,13 +264,14 @@ def main(argv=None):
               f"hidden {args.hidden}; {os.cpu_count()} CPU cores; median of {args.rounds} "
               f"round(s)")
         print(f"{'variant':13s} {'devices':>7s} {'run s':>8s} {'compile s':>9s} "
-              f"{'cores busy':>10s} {'speed-up':>8s} {'vs first row':>12s} "
+              f"{'cores busy':>10s} {'speed-up':>8s} {'efficiency':>10s} {'vs first row':>12s} "
               f"{'same regions':>12s} {'max rel dMSE':>12s}")
     for e in scan:
         same = e.get("region_choices_equal")
         rel = e.get("mse_max_rel_diff")
         print(f"{e['variant']:13s} {e['devices']:7d} {e['run_s']:8.2f} {e['compile_s']:9.1f} "
-              f"{e['cores_busy']:10.2f} {e['speedup']:8.2f} {scan[0]['run_s'] / e['run_s']:12.2f} "
+              f"{e['cores_busy']:10.2f} {e['speedup']:8.2f} {e['efficiency']:10.2f} "
+              f"{scan[0]['run_s'] / e['run_s']:12.2f} "
               f"{'' if same is None else f'{same:.3f}':>12s} "
               f"{'' if rel is None else f'{rel:.1e}':>12s}")
     if any("mjx_run_s" in e for e in table):
@@ -264,8 +287,9 @@ def main(argv=None):
                       f"compile {e['mjx_compile_s']:5.1f} s  "
                       f"{e['mjx_cores_busy']:4.2f} cores busy  "
                       f"{e['mjx_env_steps_per_s'] / 1e3:7.1f} k env-steps/s  "
-                      f"x{e['mjx_speedup']:.2f}{extra}")
-    report = {"cpu_count": os.cpu_count(), "runs": args.runs, "steps": args.steps,
+                      f"x{e['mjx_speedup']:.2f} (efficiency {e['mjx_efficiency']:.2f}){extra}")
+    report = {"platform": args.platform, "cpu_count": os.cpu_count(), "runs": args.runs,
+              "steps": args.steps,
               "pool": args.pool, "hidden": args.hidden, "mjx_batch": args.mjx_batch,
               "table": table,
               "raw": [{k: v for k, v in r.items() if k not in ("mse", "region", "initial_mse")}
