@@ -23,6 +23,9 @@ from mjx_sim.dataset import DatasetConfig
 
 ALL_METHODS = tuple(METHODS)  # the registry's order: latent, object, action, outcome, random
 THREE_METHODS = ("latent", "outcome", "random")  # the paper's Appendix sweeps
+# jax_default_matmul_precision values a preset may set (highest: full float32; a GPU's default
+# allows TF32)
+MATMUL_PRECISIONS = ("highest", "high", "default")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,8 +98,8 @@ class SweepPreset:
     matmul_precision: str = "highest"
 
     def __post_init__(self):
-        if self.matmul_precision not in ("highest", "high", "default"):
-            raise ValueError(f"matmul_precision must be highest, high or default, got "
+        if self.matmul_precision not in MATMUL_PRECISIONS:
+            raise ValueError(f"matmul_precision must be one of {MATMUL_PRECISIONS}, got "
                              f"{self.matmul_precision!r}")
         if not 0.0 < self.test_fraction < 1.0:
             raise ValueError(f"test_fraction must be in (0, 1), got {self.test_fraction}")

@@ -425,7 +425,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--train-kernel", default=None, choices=("xla", "fused"),
                    help="how the local models train: xla (default) or fused, one Pallas "
                         "kernel per training call (GPU; im/fused_training.py)")
-    p.add_argument("--matmul-precision", default=None, choices=("highest", "high", "default"),
+    p.add_argument("--matmul-precision", default=None, choices=cfg_mod.MATMUL_PRECISIONS,
                    help="JAX's matmul precision for every stage (default: the preset's, "
                         "highest: full float32; a GPU's default allows TF32, with which "
                         "--train-kernel fused ran 121x the sequential reference on an H100)")
