@@ -267,11 +267,15 @@ def _hashed_fields(obj):
     """Like dataclasses.asdict, but without fields marked metadata={"result_neutral": True}
     (execution knobs that cannot change results), so that adding or changing one keeps every
     stored result reusable, and without fields marked {"omit_when_default": True} while they
-    hold their default (fields added later whose default keeps the old behaviour)."""
+    hold their default (fields added later whose default keeps the old behaviour), nor those
+    marked {"omit_when": value} while they hold that value (a field added later with a new
+    default, whose old behaviour is that value)."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {f.name: _hashed_fields(getattr(obj, f.name)) for f in dataclasses.fields(obj)
                 if not f.metadata.get("result_neutral") and not (
-                    f.metadata.get("omit_when_default") and getattr(obj, f.name) == f.default)}
+                    f.metadata.get("omit_when_default") and getattr(obj, f.name) == f.default)
+                and not ("omit_when" in f.metadata
+                         and getattr(obj, f.name) == f.metadata["omit_when"])}
     if isinstance(obj, (list, tuple)):
         return [_hashed_fields(x) for x in obj]
     if isinstance(obj, dict):

@@ -94,7 +94,11 @@ class Sweep:
                 self._data = ds.load(self.dataset_path)
             self.log(f"dataset: {len(self._data)} interactions from {self.dataset_path}")
             return self._data
-        key = cfg_mod.config_hash(self.preset.dataset, ds.StageConfigs())
+        stage = ds.StageConfigs.for_dataset(self.preset.dataset)
+        # the stage's dataset field is the default grid of the same physics (as it always was:
+        # the preset's grid is hashed beside it), so that v1 sweeps keep their keys
+        key = cfg_mod.config_hash(self.preset.dataset, dataclasses.replace(
+            stage, dataset=ds.DatasetConfig(physics=self.preset.dataset.physics)))
         path = self.dir.path("dataset", "dataset.npz")
         if self.dir.done("dataset", key):
             with self._timed("dataset", reused=True):
@@ -105,8 +109,7 @@ class Sweep:
         self.dir.forget("dataset")
         t0 = time.perf_counter()
         with self._timed("dataset"):
-            data = ds.generate(ds.StageConfigs(dataset=self.preset.dataset),
-                               progress=self.progress, log=self.log)
+            data = ds.generate(stage, progress=self.progress, log=self.log)
             ds.save(data, path)
         self.dir.finish("dataset", key, ["dataset/dataset.npz"], time.perf_counter() - t0,
                         device=data.metadata["device"], timings_s=data.metadata["timings_s"])

@@ -10,8 +10,12 @@ grasped is carried up the far side of the arc. The gripper keeps a fixed orienta
 action: fingers pointing along -u pitched down by `pitch`, fingers closing horizontally across u.
 
 Timing: the reach (first quarter circle) and the withdrawal (second) each follow a minimum-jerk
-profile, with a short pause at the lowest point in between, so the hand meets the object slowly,
-as a reaching human hand does, and the fingers have time to enclose it before the lift.
+profile, with a short pause at the lowest point in between. Contact with the object happens
+before the lowest point, where a plain minimum-jerk reach is still fast (about 1 m/s), so the
+profile can end the descent and begin the lift at a constant slow speed over given arc lengths
+(`slow_descent`, `slow_lift`), as a human reach decelerates well before the hand meets the
+object; the fast parts are quintics that join the slow parts with matching speed and zero
+acceleration.
 """
 
 from __future__ import annotations
@@ -36,6 +40,9 @@ class ActionConfig:
       pause there, and the rise to the end point (s).
     settle_time: time after the move before the final pose is read (s).
     control_dt: controller period (s); targets and the grasp reflex update at this rate.
+    slow_descent, slow_lift: arc lengths (m) at the end of the descent and the start of the lift
+      that the tool point covers at `slow_speed` (m/s); 0 gives the plain minimum-jerk profile.
+      The slow parts are included in reach_time and withdraw_time.
     """
 
     r_path_range: tuple[float, float] = (0.26, 0.31)
@@ -46,6 +53,9 @@ class ActionConfig:
     withdraw_time: float = 0.7
     settle_time: float = 0.25
     control_dt: float = 0.02
+    slow_descent: float = dataclasses.field(default=0.0, metadata={"omit_when_default": True})
+    slow_lift: float = dataclasses.field(default=0.0, metadata={"omit_when_default": True})
+    slow_speed: float = dataclasses.field(default=0.2, metadata={"omit_when_default": True})
 
     def __post_init__(self):
         lo, hi = self.r_path_range
@@ -55,6 +65,16 @@ class ActionConfig:
             raise ValueError("reach_time, withdraw_time and control_dt must be > 0")
         if min(self.enclose_time, self.settle_time) < 0:
             raise ValueError("enclose_time and settle_time must be >= 0")
+        if min(self.slow_descent, self.slow_lift) < 0 or self.slow_speed <= 0:
+            raise ValueError("slow_descent and slow_lift must be >= 0 and slow_speed > 0")
+        quarter = 0.5 * np.pi * lo
+        if max(self.slow_descent, self.slow_lift) >= quarter:
+            raise ValueError(f"slow_descent and slow_lift must be shorter than the shortest "
+                             f"quarter arc ({quarter:.3f} m)")
+        for part, slow in (("reach_time", self.slow_descent), ("withdraw_time", self.slow_lift)):
+            if getattr(self, part) <= slow / self.slow_speed:
+                raise ValueError(f"{part} ({getattr(self, part)} s) must exceed the slow part's "
+                                 f"{slow / self.slow_speed:.3f} s")
 
     @property
     def duration(self) -> float:
@@ -79,6 +99,29 @@ def min_jerk(s):
     return s**3 * (10.0 - 15.0 * s + 6.0 * s**2)
 
 
+def _arc_fraction_descent(t, total, slow, speed, arc):
+    """Share of the quarter arc covered at time t of the descent: a quintic from rest that
+    reaches `speed` with zero acceleration, then `slow` metres at `speed`."""
+    fast = total - slow / speed
+    tau = jnp.clip(t / fast, 0.0, 1.0)
+    ends_at_speed = tau**3 * (-4.0 + 7.0 * tau - 3.0 * tau**2)  # s(1) = 0, s'(1) = 1
+    s = (arc - slow) * min_jerk(tau) + speed * fast * ends_at_speed
+    s = jnp.where(t > fast, arc - slow + speed * (t - fast), s)
+    return jnp.clip(s, 0.0, arc) / arc
+
+
+def _arc_fraction_lift(t, total, slow, speed, arc):
+    """Share of the quarter arc covered at time t of the lift: `slow` metres at `speed`, then a
+    quintic from `speed` that comes to rest with zero acceleration."""
+    t = jnp.maximum(t, 0.0)
+    fast = total - slow / speed
+    tau = jnp.clip((t - slow / speed) / fast, 0.0, 1.0)
+    starts_at_speed = tau - 6.0 * tau**3 + 8.0 * tau**4 - 3.0 * tau**5  # s'(0) = 1, s(1) = 0
+    s = slow + (arc - slow) * min_jerk(tau) + speed * fast * starts_at_speed
+    s = jnp.where(t < slow / speed, speed * t, s)
+    return jnp.clip(s, 0.0, arc) / arc
+
+
 def semicircle(center_xy, r_path, phi_path, theta, z_low):
     """Tool point on the semicircle at arc angle theta in [0, pi] (0 start, pi/2 lowest, pi end)."""
     u = jnp.array([jnp.cos(phi_path), jnp.sin(phi_path), 0.0])
@@ -101,8 +144,15 @@ def tool_path(cfg: ActionConfig, center_xy, r_path, phi_path):
     """
     t = jnp.arange(cfg.n_ticks + 1) * cfg.control_dt
     t_rise = cfg.reach_time + cfg.enclose_time
-    theta = 0.5 * jnp.pi * (min_jerk(t / cfg.reach_time)
-                            + min_jerk((t - t_rise) / cfg.withdraw_time))
+    if cfg.slow_descent == 0 and cfg.slow_lift == 0:
+        theta = 0.5 * jnp.pi * (min_jerk(t / cfg.reach_time)
+                                + min_jerk((t - t_rise) / cfg.withdraw_time))
+    else:
+        arc = 0.5 * jnp.pi * r_path
+        theta = 0.5 * jnp.pi * (
+            _arc_fraction_descent(t, cfg.reach_time, cfg.slow_descent, cfg.slow_speed, arc)
+            + _arc_fraction_lift(t - t_rise, cfg.withdraw_time, cfg.slow_lift, cfg.slow_speed,
+                                 arc))
     pos = jax.vmap(lambda th: semicircle(center_xy, r_path, phi_path, th, cfg.z_low))(theta)
     rot = tool_rotation(phi_path, jnp.deg2rad(cfg.pitch_deg))
     rot = jnp.broadcast_to(rot, (cfg.n_ticks + 1, 3, 3))

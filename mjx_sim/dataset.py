@@ -21,11 +21,15 @@ import jax
 import mujoco
 import numpy as np
 
-from mjx_sim import actions, camera, rollout, scene
+from mjx_sim import actions, camera, physics, rollout, scene
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 ARRAY_FIELDS = ("object_type", "object_index", "object_param", "image_index", "action", "outcome",
-                "lifted", "valid", "touched", "noise", "ik_error", "final_qpos", "images")
+                "lifted", "valid", "touched", "noise", "ik_error", "final_qpos", "images",
+                "object_qvel", "contact_speed", "settle_s")
+# fields that format 1 files (written before the read-out velocity, contact speed and settle
+# time were recorded) lack; they load as None
+ADDED_IN_FORMAT_2 = ("object_qvel", "contact_speed", "settle_s")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +44,8 @@ class DatasetConfig:
     engine: "mjx" (jax.jit + vmap), "c" (C MuJoCo on a thread pool) or "auto" (mjx on an
       accelerator, c on CPU, where C MuJoCo is 10-25x faster than MJX).
     batch_size: interactions per MJX call (bounded by device memory).
+    physics: the named physics variant (`mjx_sim.physics`) whose scene, action and read-out
+      configs `StageConfigs.for_dataset` uses.
     """
 
     object_types: tuple[str, ...] = scene.OBJECT_TYPES
@@ -52,6 +58,8 @@ class DatasetConfig:
     seed: int = 0
     engine: str = "auto"
     batch_size: int = 16384
+    # left out of the hash for "v1", so that the first world keeps its stage keys
+    physics: str = dataclasses.field(default=physics.DEFAULT, metadata={"omit_when": "v1"})
 
     def __post_init__(self):
         for name in ("n_object_values", "n_path_radii", "n_directions", "batch_size"):
@@ -67,6 +75,7 @@ class DatasetConfig:
                 raise ValueError(f"unknown gripper state {g!r}; expected {actions.GRIPPER_STATES}")
         if self.noise_xy < 0 or self.noise_yaw < 0:
             raise ValueError("noise standard deviations must be >= 0")
+        physics.get(self.physics)  # a one-line error naming the variants
 
     @property
     def n_interactions(self) -> int:
@@ -80,15 +89,25 @@ PRESETS = {
 }
 
 
+def _default_physics(part: str):
+    return dataclasses.field(default_factory=lambda: getattr(physics.get(physics.DEFAULT), part))
+
+
 @dataclasses.dataclass(frozen=True)
 class StageConfigs:
-    """The configs of every simulation stage, recorded in the file's metadata."""
+    """The configs of every simulation stage, recorded in the file's metadata. The default is
+    the default physics; `for_dataset` builds those of a dataset config's physics variant."""
 
     dataset: DatasetConfig = DatasetConfig()
-    scene: scene.SceneConfig = scene.SceneConfig()
-    action: actions.ActionConfig = actions.ActionConfig()
-    rollout: rollout.RolloutConfig = rollout.RolloutConfig()
+    scene: scene.SceneConfig = _default_physics("scene")
+    action: actions.ActionConfig = _default_physics("action")
+    rollout: rollout.RolloutConfig = _default_physics("rollout")
     camera: camera.CameraConfig = camera.CameraConfig()
+
+    @classmethod
+    def for_dataset(cls, cfg: DatasetConfig) -> StageConfigs:
+        p = physics.get(cfg.physics)
+        return cls(dataset=cfg, scene=p.scene, action=p.action, rollout=p.rollout)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,7 +119,11 @@ class Dataset:
     image (m, z-depth); action [N, 5] = (r_path, phi_path, closed, half_open, open); outcome [N, 5]
     = (dx, dy, dz, sin dyaw, cos dyaw); lifted, valid, touched (the reflex fired): bool; noise
     [N, 3] = placement perturbation (dx, dy, dyaw); ik_error: worst IK residual on the path (m);
-    final_qpos [N, nq]: the whole scene's final joint state (to draw final frames).
+    final_qpos [N, nq]: the whole scene's joint state at the read-out (to draw final frames);
+    object_qvel [N, 6]: the object's velocity at the read-out (linear m/s, angular rad/s, world
+    frame); contact_speed [N]: the tool point's speed (m/s) over the control tick of first
+    contact, nan where the hand never touched; settle_s [N]: read-out time after the move (s).
+    The last three are None in files of format 1.
     """
 
     object_type: np.ndarray
@@ -117,6 +140,9 @@ class Dataset:
     final_qpos: np.ndarray
     images: np.ndarray
     metadata: dict
+    object_qvel: np.ndarray | None = None
+    contact_speed: np.ndarray | None = None
+    settle_s: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.action)
@@ -150,6 +176,11 @@ def _resolve_engine(engine: str) -> str:
     if engine == "auto":
         return "c" if jax.default_backend() == "cpu" else "mjx"
     return engine
+
+
+def missing_fields(data: Dataset) -> list[str]:
+    """The arrays a dataset lacks because its file predates them."""
+    return [k for k in ADDED_IN_FORMAT_2 if getattr(data, k) is None]
 
 
 def object_models(configs: StageConfigs, object_type: str, values: np.ndarray):
@@ -204,67 +235,52 @@ def _compile_engines(configs: StageConfigs, prepared: dict, t_type, t_val, noise
         return {key: f.result() for key, f in futures.items()}
 
 
-def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset:
-    """Simulate the whole grid. Invalid interactions are kept, flagged, and reported."""
-    from tqdm.auto import tqdm
-
-    cfg = configs.dataset
-    engine_name = _resolve_engine(cfg.engine)
-    t_type, t_grip, t_val, t_r, t_phi = grid(cfg)
-    n = len(t_type)
-    rng = np.random.default_rng(cfg.seed)
-    noise = np.concatenate([rng.normal(0.0, cfg.noise_xy, (n, 2)),
-                            rng.normal(0.0, cfg.noise_yaw, (n, 1))], axis=1).astype(np.float32)
-    r_values = np.linspace(*configs.action.r_path_range, cfg.n_path_radii)
-    phi_values = np.arange(cfg.n_directions) * (2 * np.pi / cfg.n_directions)
-    r_path, phi_path = r_values[t_r], phi_values[t_phi]
-    planner = jax.jit(jax.vmap(rollout.make_planner(configs.scene, configs.action)))
-    planners = {}  # batch length -> compiled planner
-
-    params = np.zeros(n, np.float32)
-    qpos0, qpos1 = np.zeros((n, 7), np.float64), np.zeros((n, 7), np.float64)
-    touched, speed, spin = np.zeros(n, bool), np.zeros(n), np.zeros(n)
-    final_qpos = None  # [n, nq], allocated once nq is known
-    ik_error = np.zeros(n, np.float32)
-    images, image_index = [], np.zeros(n, np.int32)
-    # compile is apart from plan, render and simulate: the planner, the renderers and the MJX
-    # engines (all types at once, before simulating) are compiled ahead of time per shape;
-    # models is building the MjModels from MJCF
-    timings = {"models": 0.0, "render": 0.0, "plan": 0.0, "compile": 0.0, "simulate": 0.0}
-    simulate_by_type = {}
-    type_ids = sorted(set(t_type.tolist()))
-    prepared = {}  # type id -> (values, models, engine)
+def _make_engines(configs: StageConfigs, engine_name: str, type_ids, timings: dict) -> dict:
+    """{type id: (values, models, engine)} for each object type."""
+    prepared = {}
     for type_id in type_ids:
         object_type = scene.OBJECT_TYPES[type_id]
         t0 = time.perf_counter()
-        values = scene.object_size_values(configs.scene.objects, object_type, cfg.n_object_values)
+        values = scene.object_size_values(configs.scene.objects, object_type,
+                                          configs.dataset.n_object_values)
         models = object_models(configs, object_type, values)
         timings["models"] += time.perf_counter() - t0
         t0 = time.perf_counter()  # MJX: put_model and the collision probe's compile
-        engine = (rollout.make_mjx_engine(models, configs.scene, configs.action)
+        engine = (rollout.make_mjx_engine(models, configs.scene, configs.action,
+                                          rollout_cfg=configs.rollout)
                   if engine_name == "mjx" else
-                  rollout.make_c_engine(models, configs.scene, configs.action))
+                  rollout.make_c_engine(models, configs.scene, configs.action,
+                                        rollout_cfg=configs.rollout))
         timings["compile"] += time.perf_counter() - t0
         prepared[type_id] = values, models, engine
+    return prepared
+
+
+# per-interaction results of `_simulate`, in Result's names plus the plan's IK residual
+_SIM_FIELDS = ("object_qpos0", "object_qpos", "touched", "max_speed", "max_spin", "final_qpos",
+               "object_qvel", "contact_speed", "settle_s")
+
+
+def _simulate(configs: StageConfigs, engine_name: str, prepared: dict, rows: dict, noise,
+              timings: dict, bar=None, simulate_by_type: dict | None = None) -> dict:
+    """Simulate interactions given by grid coordinates `rows` (type, value, gripper, r_path,
+    phi_path arrays) and placement noise [n, 3]. Returns {field: [n, ...] array}."""
+    cfg = configs.dataset
+    t_type, t_val, t_grip = rows["type"], rows["value"], rows["gripper"]
+    r_path, phi_path = rows["r_path"], rows["phi_path"]
+    n = len(t_type)
+    planner = jax.jit(jax.vmap(rollout.make_planner(configs.scene, configs.action)))
+    planners = {}  # batch length -> compiled planner
     engines = {}  # (type id, batch length) -> compiled MJX engine
     if engine_name == "mjx":
         t0 = time.perf_counter()
         engines = _compile_engines(configs, prepared, t_type, t_val, noise, r_path, phi_path,
                                    t_grip, planner)
         timings["compile"] += time.perf_counter() - t0
-    bar = tqdm(total=n, desc=f"simulate ({engine_name})", disable=not progress, unit="int")
-    for type_id in type_ids:
+    out = {"ik_error": np.zeros(n, np.float32)}
+    for type_id, (values, _, engine) in prepared.items():
         object_type = scene.OBJECT_TYPES[type_id]
-        values, models, engine = prepared[type_id]
-        t0 = time.perf_counter()
-        image_base = sum(len(x) for x in images)
-        type_images, compile_s = render_objects(configs, object_type, values, models)
-        images.append(type_images)
-        timings["compile"] += compile_s
-        timings["render"] += time.perf_counter() - t0 - compile_s
         for idx in _batches(np.flatnonzero(t_type == type_id), cfg.batch_size):
-            params[idx] = values[t_val[idx]]
-            image_index[idx] = image_base + t_val[idx]
             plan_args = rollout.plan_inputs(configs.scene.objects, object_type, values,
                                             t_val[idx], noise[idx], r_path[idx],
                                             phi_path[idx], t_grip[idx])
@@ -280,18 +296,63 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
             res = jax.tree.map(np.asarray, run(plan))
             elapsed = time.perf_counter() - t0
             timings["simulate"] += elapsed
-            simulate_by_type[object_type] = simulate_by_type.get(object_type, 0.0) + elapsed
-            qpos0[idx], qpos1[idx] = res.object_qpos0, res.object_qpos
-            touched[idx], speed[idx], spin[idx] = res.touched, res.max_speed, res.max_spin
-            if final_qpos is None:
-                final_qpos = np.zeros((n, res.final_qpos.shape[1]), np.float32)
-            final_qpos[idx] = res.final_qpos
-            ik_error[idx] = np.asarray(plan.ik_error)
-            bar.update(len(idx))
+            if simulate_by_type is not None:
+                simulate_by_type[object_type] = simulate_by_type.get(object_type, 0.0) + elapsed
+            for k in _SIM_FIELDS:
+                v = getattr(res, k)
+                if k not in out:
+                    out[k] = np.zeros((n, *v.shape[1:]), v.dtype)
+                out[k][idx] = v
+            out["ik_error"][idx] = np.asarray(plan.ik_error)
+            if bar is not None:
+                bar.update(len(idx))
+    return out
+
+
+def _grid_rows(configs: StageConfigs) -> dict:
+    cfg = configs.dataset
+    t_type, t_grip, t_val, t_r, t_phi = grid(cfg)
+    r_values = np.linspace(*configs.action.r_path_range, cfg.n_path_radii)
+    phi_values = np.arange(cfg.n_directions) * (2 * np.pi / cfg.n_directions)
+    return {"type": t_type, "value": t_val, "gripper": t_grip, "r_path": r_values[t_r],
+            "phi_path": phi_values[t_phi]}
+
+
+def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset:
+    """Simulate the whole grid. Invalid interactions are kept, flagged, and reported."""
+    from tqdm.auto import tqdm
+
+    cfg = configs.dataset
+    engine_name = _resolve_engine(cfg.engine)
+    rows = _grid_rows(configs)
+    t_type, t_val = rows["type"], rows["value"]
+    n = len(t_type)
+    rng = np.random.default_rng(cfg.seed)
+    noise = np.concatenate([rng.normal(0.0, cfg.noise_xy, (n, 2)),
+                            rng.normal(0.0, cfg.noise_yaw, (n, 1))], axis=1).astype(np.float32)
+    # compile is apart from plan, render and simulate: the planner, the renderers and the MJX
+    # engines (all types at once, before simulating) are compiled ahead of time per shape;
+    # models is building the MjModels from MJCF
+    timings = {"models": 0.0, "render": 0.0, "plan": 0.0, "compile": 0.0, "simulate": 0.0}
+    simulate_by_type = {}
+    prepared = _make_engines(configs, engine_name, sorted(set(t_type.tolist())), timings)
+    params = np.zeros(n, np.float32)
+    images, image_index = [], np.zeros(n, np.int32)
+    for type_id, (values, models, _) in prepared.items():
+        t0 = time.perf_counter()
+        sel = t_type == type_id
+        params[sel] = values[t_val[sel]]
+        image_index[sel] = sum(len(x) for x in images) + t_val[sel]
+        type_images, compile_s = render_objects(configs, scene.OBJECT_TYPES[type_id], values,
+                                                models)
+        images.append(type_images)
+        timings["compile"] += compile_s
+        timings["render"] += time.perf_counter() - t0 - compile_s
+    bar = tqdm(total=n, desc=f"simulate ({engine_name})", disable=not progress, unit="int")
+    sim = _simulate(configs, engine_name, prepared, rows, noise, timings, bar, simulate_by_type)
     bar.close()
 
-    result = rollout.Result(object_qpos0=qpos0, object_qpos=qpos1, touched=touched,
-                            max_speed=speed, max_spin=spin, final_qpos=final_qpos)
+    result = rollout.Result(**{k: sim[k] for k in _SIM_FIELDS})
     outcome, lifted, valid = rollout.outcomes(result, configs.rollout)
     meta = {
         "format_version": FORMAT_VERSION,
@@ -300,6 +361,7 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
         "engine": engine_name,
         "device": str(jax.devices()[0].device_kind),
         "configs": dataclasses.asdict(configs),
+        "physics": cfg.physics,
         "seed": cfg.seed,
         "versions": _package_versions(),
         "matmul_precision": str(jax.config.jax_default_matmul_precision),
@@ -307,16 +369,87 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
         "simulate_s_by_type": simulate_by_type,
         "n_steps_per_interaction": configs.action.n_ticks
         * int(round(configs.action.control_dt / configs.scene.timestep)),
+        "mean_steps_simulated": float(np.mean(
+            (configs.action.duration - configs.action.settle_time + sim["settle_s"])
+            / configs.scene.timestep)),
     }
     data = Dataset(object_type=t_type.astype(np.int8), object_index=t_val.astype(np.int16),
                    object_param=params, image_index=image_index,
-                   action=actions.action_vector(r_path, phi_path, t_grip),
-                   outcome=outcome, lifted=lifted, valid=valid, touched=touched, noise=noise,
-                   ik_error=ik_error, final_qpos=final_qpos, images=np.concatenate(images),
-                   metadata=meta)
+                   action=actions.action_vector(rows["r_path"], rows["phi_path"],
+                                                rows["gripper"]),
+                   outcome=outcome, lifted=lifted, valid=valid, touched=sim["touched"],
+                   noise=noise, ik_error=sim["ik_error"],
+                   final_qpos=sim["final_qpos"].astype(np.float32),
+                   images=np.concatenate(images), metadata=meta,
+                   object_qvel=sim["object_qvel"].astype(np.float32),
+                   contact_speed=sim["contact_speed"].astype(np.float32),
+                   settle_s=sim["settle_s"].astype(np.float32))
     if log:
         log(summary(data))
     return data
+
+
+def configs_of(data: Dataset) -> StageConfigs:
+    """The stage configs a dataset was generated with, rebuilt from its metadata (files of
+    format 1 predate the physics field: they are v1)."""
+    stored = data.metadata["configs"]
+    stored = dict(stored, dataset=dict({"physics": "v1"}, **stored["dataset"]))
+    configs = _from_dict(StageConfigs, stored)
+    if _hashable(dataclasses.asdict(configs)) != _hashable(stored):
+        raise DatasetError("the dataset's configs name fields this code does not know")
+    return configs
+
+
+def _hashable(obj):
+    if isinstance(obj, dict):
+        return {k: _hashable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_hashable(v) for v in obj]
+    return obj
+
+
+def _from_dict(cls, d: dict):
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in d:
+            continue
+        v, t = d[f.name], hints[f.name]
+        if dataclasses.is_dataclass(t):
+            v = _from_dict(t, v)
+        elif isinstance(v, list):
+            v = tuple(v)
+        kwargs[f.name] = v
+    return cls(**kwargs)
+
+
+def resimulate(data: Dataset, rows: np.ndarray, noise: np.ndarray, engine: str | None = None,
+               progress: bool = False):
+    """Simulate dataset rows again with other placement noise [len(rows), 3] (same grid
+    coordinates, same physics). Returns (outcome, lifted, valid) as `rollout.outcomes` does."""
+    from tqdm.auto import tqdm
+
+    configs = configs_of(data)
+    if engine is not None:
+        configs = dataclasses.replace(configs, dataset=dataclasses.replace(configs.dataset,
+                                                                           engine=engine))
+    engine_name = _resolve_engine(configs.dataset.engine)
+    rows = np.asarray(rows)
+    gripper = data.gripper[rows]
+    sub = {"type": data.object_type[rows].astype(np.int64),
+           "value": data.object_index[rows].astype(np.int64), "gripper": gripper,
+           "r_path": data.action[rows, 0].astype(np.float64),
+           "phi_path": data.action[rows, 1].astype(np.float64)}
+    timings = {"models": 0.0, "plan": 0.0, "compile": 0.0, "simulate": 0.0}
+    prepared = _make_engines(configs, engine_name, sorted(set(sub["type"].tolist())), timings)
+    bar = tqdm(total=len(rows), desc=f"resimulate ({engine_name})", disable=not progress,
+               unit="int")
+    sim = _simulate(configs, engine_name, prepared, sub, np.asarray(noise, np.float32),
+                    timings, bar)
+    bar.close()
+    return rollout.outcomes(rollout.Result(**{k: sim[k] for k in _SIM_FIELDS}), configs.rollout)
 
 
 def lifted_fractions(data: Dataset) -> dict:
@@ -363,8 +496,11 @@ def _checksum(arrays: dict) -> str:
 
 def save(data: Dataset, path: str) -> str:
     """Write one .npz (no pickles) atomically: a temporary file, then a rename."""
+    if missing_fields(data):
+        raise DatasetError(f"cannot write a dataset without {', '.join(missing_fields(data))} "
+                           f"as format {FORMAT_VERSION}")
     arrays = {k: getattr(data, k) for k in ARRAY_FIELDS}
-    meta = dict(data.metadata, checksum=_checksum(arrays))
+    meta = dict(data.metadata, format_version=FORMAT_VERSION, checksum=_checksum(arrays))
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = f"{path}.tmp{os.getpid()}"
     with open(tmp, "wb") as f:
@@ -378,18 +514,24 @@ class DatasetError(ValueError):
 
 
 def load(path: str) -> Dataset:
-    """Read a file written by `save`, verifying its format version and checksum."""
+    """Read a file written by `save` (format 1 or 2), verifying its format version and checksum.
+    Format 1 files lack the fields in ADDED_IN_FORMAT_2 (`missing_fields` names them)."""
     try:
         with np.load(path, allow_pickle=False) as f:
             meta = json.loads(str(f["metadata"]))
-            arrays = {k: f[k] for k in ARRAY_FIELDS}
+            version = meta.get("format_version")
+            if version not in (1, FORMAT_VERSION):
+                raise DatasetError(f"{path} has format version {version}, this code reads "
+                                   f"versions 1 and {FORMAT_VERSION}")
+            fields = ARRAY_FIELDS if version == FORMAT_VERSION else [
+                k for k in ARRAY_FIELDS if k not in ADDED_IN_FORMAT_2]
+            arrays = {k: f[k] for k in fields}
+    except DatasetError:
+        raise
     except FileNotFoundError:
         raise DatasetError(f"no dataset file at {path}") from None
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
         raise DatasetError(f"{path} is not a readable dataset file ({e})") from None
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise DatasetError(f"{path} has format version {meta.get('format_version')}, "
-                           f"this code reads version {FORMAT_VERSION}")
     if _checksum(arrays) != meta.get("checksum"):
         raise DatasetError(f"{path}: checksum mismatch (file modified or corrupted)")
     return Dataset(**arrays, metadata=meta)

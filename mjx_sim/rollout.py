@@ -5,6 +5,12 @@ actuators get the next inverse-kinematics joint target, and the fingers are driv
 state's opening until the gripper touches the object, after which (a latched reflex) they are driven
 closed with limited force. Contact is checked at the end of each control tick, from the contacts
 the last physics step found.
+
+Read-out: with `RolloutConfig.rest_speed` None the final pose is read at the end of the settle
+time; otherwise at the first tick after the move at which the object has been at rest (linear
+speed below rest_speed, angular below rest_spin) for rest_hold seconds, or at the end of the
+settle time (the bound) if it never comes to rest. MJX runs every interaction to the bound and
+latches the read-out; the C engine stops there.
 """
 
 from __future__ import annotations
@@ -33,6 +39,8 @@ class RolloutConfig:
     max_spin: likewise for the object's angular speed (rad/s); thin cylinders roll at ~30.
     max_travel: an object further than this from where it started is invalid (m).
     min_height: an object whose frame ends below this height fell through the table (m).
+    rest_speed, rest_spin, rest_hold: the rest check of the read-out (m/s, rad/s, s); None: read
+      at the end of the fixed settle time.
     """
 
     lift_height: float = 0.05
@@ -40,6 +48,16 @@ class RolloutConfig:
     max_spin: float = 300.0
     max_travel: float = 1.5
     min_height: float = -0.01
+    rest_speed: float | None = dataclasses.field(default=None,
+                                                 metadata={"omit_when_default": True})
+    rest_spin: float = dataclasses.field(default=0.1, metadata={"omit_when_default": True})
+    rest_hold: float = dataclasses.field(default=0.1, metadata={"omit_when_default": True})
+
+    def __post_init__(self):
+        if self.rest_speed is not None and self.rest_speed <= 0:
+            raise ValueError(f"rest_speed must be None or > 0, got {self.rest_speed}")
+        if self.rest_spin <= 0 or self.rest_hold < 0:
+            raise ValueError("rest_spin must be > 0 and rest_hold >= 0")
 
 
 @struct.dataclass
@@ -62,7 +80,10 @@ class Result:
     touched: jax.Array  # bool: the reflex fired
     max_speed: jax.Array  # largest object speed (m/s) seen at a tick end
     max_spin: jax.Array  # largest object angular speed (rad/s) seen at a tick end
-    final_qpos: jax.Array  # [nq] the whole scene at the end (arm, fingers, object), for pictures
+    final_qpos: jax.Array  # [nq] the whole scene at the read-out (arm, fingers, object)
+    object_qvel: jax.Array  # [6] object velocity (linear, angular; world frame) at the read-out
+    contact_speed: jax.Array  # tool point speed (m/s) over the tick of first contact; nan if none
+    settle_s: jax.Array  # read-out time after the end of the move (s)
 
 
 def yaw_quat(yaw):
@@ -155,8 +176,25 @@ def _object_dofs(mj_model: mujoco.MjModel):
     return int(jnt.qposadr[0]), int(jnt.dofadr[0])
 
 
+class _ReadOut:
+    """The read-out schedule shared by both engines: tick counts of the move and the rest hold."""
+
+    def __init__(self, action_cfg: actions.ActionConfig, rollout_cfg: RolloutConfig):
+        self.dt = action_cfg.control_dt
+        self.n_move = int(round((action_cfg.duration - action_cfg.settle_time) / self.dt))
+        self.check = rollout_cfg.rest_speed is not None
+        self.rest_speed = rollout_cfg.rest_speed or 0.0
+        self.rest_spin = rollout_cfg.rest_spin
+        self.hold_ticks = int(round(rollout_cfg.rest_hold / self.dt))
+
+    def settle_s(self, tick):
+        """Read-out time after the move for a read-out at the end of tick `tick` (0-based)."""
+        return (tick + 1 - self.n_move) * self.dt
+
+
 def make_mjx_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
-                    action_cfg: actions.ActionConfig, devices=None):
+                    action_cfg: actions.ActionConfig, devices=None,
+                    rollout_cfg: RolloutConfig = RolloutConfig()):
     """Returns run(plan: Plan batch) -> Result batch, jitted, vmapped over interactions.
 
     `variants` are the compiled models of one object type (one per size); they must share their
@@ -170,6 +208,8 @@ def make_mjx_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig
     substeps = int(round(action_cfg.control_dt / scene_cfg.timestep))
     close = scene_cfg.gripper.close_target
     qadr, vadr = _object_dofs(variants[0])
+    tcp = variants[0].site("tcp").id
+    ro = _ReadOut(action_cfg, rollout_cfg)
     # the static contact list (geom pairs, in MJX's order) is filled in by the collision
     # pass; compiling mjx.collision alone costs a fraction of mjx.forward's compile
     d_probe = jax.jit(mjx.collision)(mx[0], mjx.make_data(mx[0]))
@@ -185,21 +225,48 @@ def make_mjx_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig
         d = d.replace(ctrl=jnp.concatenate([p.qpos0[:6], jnp.stack([p.finger_open] * 2)]))
         d = mjx.forward(m, d)
 
-        def tick(carry, target):
-            d, touched, vmax = carry
+        def tick(carry, xs):
+            d, touched, vmax, contact_speed, still, read = carry
+            target, i = xs
             finger = jnp.where(touched, close, p.finger_open)
+            tcp_before = d.site_xpos[tcp]
             d = d.replace(ctrl=jnp.concatenate([target, jnp.stack([finger, finger])]))
             d = jax.lax.fori_loop(0, substeps, lambda _, d: mjx.step(m, d), d)
             c = d._impl.contact
-            touched = touched | jnp.any(pair_mask & (c.dist < 0))
+            hit = ~touched & jnp.any(pair_mask & (c.dist < 0))
+            speed = jnp.linalg.norm(d.site_xpos[tcp] - tcp_before) / ro.dt
+            contact_speed = jnp.where(hit, speed, contact_speed)
+            touched = touched | hit
             v = d.qvel[vadr:vadr + 6]
-            vmax = jnp.maximum(vmax, jnp.stack([jnp.linalg.norm(v[:3]), jnp.linalg.norm(v[3:])]))
-            return (d, touched, vmax), None
+            speeds = jnp.stack([jnp.linalg.norm(v[:3]), jnp.linalg.norm(v[3:])])
+            # after the read-out the interaction is over: later ticks change nothing recorded
+            done, (q_read, v_read, i_read) = read
+            vmax = jnp.where(done, vmax, jnp.maximum(vmax, speeds))
+            if ro.check:
+                still = jnp.where((speeds[0] < ro.rest_speed) & (speeds[1] < ro.rest_spin),
+                                  still + 1, 0)
+                now = ~done & (i + 1 >= ro.n_move) & (still >= ro.hold_ticks)
+            else:
+                now = i == len(p.arm_targets) - 1
+            read = (done | now, jax.tree.map(lambda new, old: jnp.where(now, new, old),
+                                             (d.qpos, v, i), (q_read, v_read, i_read)))
+            return (d, touched, vmax, contact_speed, still, read), None
 
-        init = (d, jnp.array(False), jnp.zeros(2, d.qvel.dtype))
-        (d, touched, vmax), _ = jax.lax.scan(tick, init, p.arm_targets)
-        return Result(object_qpos0=p.qpos0[qadr:qadr + 7], object_qpos=d.qpos[qadr:qadr + 7],
-                      touched=touched, max_speed=vmax[0], max_spin=vmax[1], final_qpos=d.qpos)
+        zero = jnp.zeros((), d.qvel.dtype)
+        read0 = (jnp.array(False), (d.qpos, d.qvel[vadr:vadr + 6], jnp.array(0)))
+        init = (d, jnp.array(False), jnp.zeros(2, d.qvel.dtype), zero + jnp.nan, jnp.array(0),
+                read0)
+        ticks = jnp.arange(len(p.arm_targets))
+        (d, touched, vmax, contact_speed, _, read), _ = jax.lax.scan(
+            tick, init, (p.arm_targets, ticks))
+        done, (q, v, i) = read
+        # never at rest within the bound: read at its end
+        q, v = jnp.where(done, q, d.qpos), jnp.where(done, v, d.qvel[vadr:vadr + 6])
+        i = jnp.where(done, i, len(p.arm_targets) - 1)
+        return Result(object_qpos0=p.qpos0[qadr:qadr + 7], object_qpos=q[qadr:qadr + 7],
+                      touched=touched, max_speed=vmax[0], max_spin=vmax[1], final_qpos=q,
+                      object_qvel=v, contact_speed=contact_speed,
+                      settle_s=ro.settle_s(i).astype(d.qvel.dtype))
 
     # Data parallel over devices: inside jit the batch is padded (repeating its first plan) to
     # a multiple of the device count, each device runs vmap(run_one) on its slice (shard_map),
@@ -209,7 +276,8 @@ def make_mjx_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig
 
 
 def make_c_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
-                  action_cfg: actions.ActionConfig, threads: int | None = None):
+                  action_cfg: actions.ActionConfig, threads: int | None = None,
+                  rollout_cfg: RolloutConfig = RolloutConfig()):
     """The same control law in C MuJoCo, one interaction per task on a thread pool.
 
     mj_step releases the GIL, so threads scale over cores. Returns run(plan) -> Result (numpy).
@@ -217,6 +285,8 @@ def make_c_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
     substeps = int(round(action_cfg.control_dt / scene_cfg.timestep))
     close = scene_cfg.gripper.close_target
     qadr, vadr = _object_dofs(variants[0])
+    tcp = variants[0].site("tcp").id
+    ro = _ReadOut(action_cfg, rollout_cfg)
     threads = threads or os.cpu_count() or 1
 
     def run_one(m: mujoco.MjModel, qpos0, targets, finger_open):
@@ -224,19 +294,28 @@ def make_c_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
         d.qpos[:] = qpos0
         d.ctrl[:] = np.concatenate([qpos0[:6], [finger_open] * 2])
         mujoco.mj_forward(m, d)
-        touched, vmax = False, np.zeros(2)
-        for target in targets:
+        touched, vmax, contact_speed, still = False, np.zeros(2), np.nan, 0
+        for i, target in enumerate(targets):
             finger = close if touched else finger_open
             d.ctrl[:6] = target
             d.ctrl[6:8] = finger
+            tcp_before = d.site_xpos[tcp].copy()
             mujoco.mj_step(m, d, nstep=substeps)
             if not touched and d.ncon:
                 geom = d.contact.geom[: d.ncon]
                 hit = contact_pair_mask(m, geom) & (d.contact.dist[: d.ncon] < 0)
                 touched = bool(hit.any())
+                if touched:
+                    contact_speed = np.linalg.norm(d.site_xpos[tcp] - tcp_before) / ro.dt
             v = d.qvel[vadr:vadr + 6]
-            vmax = np.maximum(vmax, [np.linalg.norm(v[:3]), np.linalg.norm(v[3:])])
-        return d.qpos.copy(), touched, vmax
+            speeds = [np.linalg.norm(v[:3]), np.linalg.norm(v[3:])]
+            vmax = np.maximum(vmax, speeds)
+            if ro.check:
+                still = still + 1 if speeds[0] < ro.rest_speed and speeds[1] < ro.rest_spin else 0
+                if i + 1 >= ro.n_move and still >= ro.hold_ticks:
+                    break
+        return d.qpos.copy(), touched, vmax, d.qvel[vadr:vadr + 6].copy(), contact_speed, \
+            ro.settle_s(i)
 
     def run(p: Plan) -> Result:
         p = jax.tree.map(np.asarray, p)
@@ -251,7 +330,10 @@ def make_c_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
                       touched=np.array([o[1] for o in out]),
                       max_speed=np.array([o[2][0] for o in out]),
                       max_spin=np.array([o[2][1] for o in out]),
-                      final_qpos=np.stack([o[0] for o in out]))
+                      final_qpos=np.stack([o[0] for o in out]),
+                      object_qvel=np.stack([o[3] for o in out]),
+                      contact_speed=np.array([o[4] for o in out]),
+                      settle_s=np.array([o[5] for o in out]))
 
     return run
 

@@ -37,6 +37,10 @@ class ObjectConfig:
     geom. MJX collides capsule-cylinder with an approximate signed-distance search, C MuJoCo
     differently, and grasps of primitive cylinders disagreed between the two engines (lifted in
     83% of the same interactions); capsule-vs-convex-mesh is analytic in both.
+
+    friction, torsional_friction, rolling_friction: MuJoCo's three coefficients (sliding,
+    dimensionless; torsional and rolling, metres); a contact takes each pair's larger value and
+    the larger condim. condim 3 has sliding friction only, 4 adds torsion, 6 adds rolling.
     """
 
     cup_radius: float = 0.075
@@ -51,6 +55,11 @@ class ObjectConfig:
     friction: float = 1.0
     cylinder_collider: str = "mesh"
     mesh_sides: int = 20
+    condim: int = dataclasses.field(default=3, metadata={"omit_when_default": True})
+    torsional_friction: float = dataclasses.field(default=0.005,
+                                                  metadata={"omit_when_default": True})
+    rolling_friction: float = dataclasses.field(default=0.0001,
+                                                metadata={"omit_when_default": True})
 
     def __post_init__(self):
         if self.cylinder_collider not in ("mesh", "primitive"):
@@ -58,6 +67,15 @@ class ObjectConfig:
                              f"got {self.cylinder_collider!r}")
         if self.mesh_sides < 6:
             raise ValueError(f"mesh_sides must be >= 6, got {self.mesh_sides}")
+        _check_contact("ObjectConfig", self.condim, self.friction, self.torsional_friction,
+                       self.rolling_friction)
+
+
+def _check_contact(owner: str, condim: int, *friction: float) -> None:
+    if condim not in (1, 3, 4, 6):
+        raise ValueError(f"{owner}.condim must be 1, 3, 4 or 6, got {condim}")
+    if min(friction) < 0:
+        raise ValueError(f"{owner}: friction coefficients must be >= 0, got {friction}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,7 +84,8 @@ class GripperConfig:
 
     half_gaps: distance from the tool axis to each finger's inner surface for the closed,
     half-open and open states (m). On contact with the object the fingers are driven to
-    `close_target` with at most `max_force` newtons each.
+    `close_target` with at most `max_force` newtons each. condim and the friction coefficients
+    are the finger, palm and pad geoms' (see ObjectConfig).
     """
 
     finger_length: float = 0.10
@@ -80,6 +99,18 @@ class GripperConfig:
     kp: float = 1000.0
     max_force: float = 20.0
     finger_mass: float = 0.1
+    condim: int = dataclasses.field(default=3, metadata={"omit_when_default": True})
+    friction: float = dataclasses.field(default=1.0, metadata={"omit_when_default": True})
+    torsional_friction: float = dataclasses.field(default=0.005,
+                                                  metadata={"omit_when_default": True})
+    rolling_friction: float = dataclasses.field(default=0.0001,
+                                                metadata={"omit_when_default": True})
+
+    def __post_init__(self):
+        if self.max_force <= 0:
+            raise ValueError(f"GripperConfig.max_force must be > 0, got {self.max_force}")
+        _check_contact("GripperConfig", self.condim, self.friction, self.torsional_friction,
+                       self.rolling_friction)
 
     @property
     def tcp_offset(self) -> np.ndarray:
@@ -92,8 +123,10 @@ class GripperConfig:
 class SceneConfig:
     """Physics options and layout.
 
-    Solver settings follow shared/notes/mjx.md (stable grasps in both engines): Newton,
-    implicitfast, pyramidal cone, impratio 1, few iterations.
+    Solver: Newton, implicitfast. cone and impratio: MuJoCo's friction cone ("pyramidal" or
+    "elliptic") and the ratio of frictional to normal constraint impedance (> 1 makes friction
+    harder, so that grasps slip less); a higher impratio needs more solver iterations to stay
+    stable at a 5 ms step. table_friction: the table's sliding coefficient.
     """
 
     object_xy: tuple[float, float] = (0.75, 0.0)
@@ -105,6 +138,19 @@ class SceneConfig:
     arm_armature: tuple[float, ...] = (1.0, 1.0, 0.5, 0.2, 0.2, 0.2)
     objects: ObjectConfig = ObjectConfig()
     gripper: GripperConfig = GripperConfig()
+    cone: str = dataclasses.field(default="pyramidal", metadata={"omit_when_default": True})
+    impratio: float = dataclasses.field(default=1.0, metadata={"omit_when_default": True})
+    table_friction: float = dataclasses.field(default=1.0, metadata={"omit_when_default": True})
+
+    def __post_init__(self):
+        if self.cone not in ("pyramidal", "elliptic"):
+            raise ValueError(f"cone must be 'pyramidal' or 'elliptic', got {self.cone!r}")
+        if self.impratio < 1:
+            raise ValueError(f"impratio must be >= 1, got {self.impratio}")
+        if self.iterations < 1 or self.ls_iterations < 1:
+            raise ValueError("iterations and ls_iterations must be >= 1")
+        if self.table_friction < 0:
+            raise ValueError(f"table_friction must be >= 0, got {self.table_friction}")
 
 
 def _fmt(v) -> str:
@@ -128,8 +174,9 @@ def _link_inertial(i: int, seg: np.ndarray) -> str:
 def _gripper_xml(g: GripperConfig) -> str:
     h = g.half_gaps[-1] + g.finger_radius
     palm_z = g.palm_offset - g.palm_radius
-    hand = (f'contype="{_HAND_BIT}" conaffinity="{_OBJECT_BIT}" group="2" condim="3" '
-            f'friction="1 0.005 0.0001" rgba=".2 .2 .25 1"')
+    hand = (f'contype="{_HAND_BIT}" conaffinity="{_OBJECT_BIT}" group="2" condim="{g.condim}" '
+            f'friction="{_fmt([g.friction, g.torsional_friction, g.rolling_friction])}" '
+            f'rgba=".2 .2 .25 1"')
     fingers = []
     for side, sign in (("left", 1.0), ("right", -1.0)):
         x = sign * g.finger_radius
@@ -217,7 +264,8 @@ def _cylinder_body(objects: ObjectConfig, radius: float, half_height: float, rgb
 def _object_xml(objects: ObjectConfig, object_type: str, radius: float, xy) -> tuple[str, str]:
     """(asset, body) MJCF of the object on its free joint, resting upright at xy."""
     common = (f'contype="{_OBJECT_BIT}" conaffinity="{_TABLE_BIT | _HAND_BIT}" group="0" '
-              f'density="{objects.density}" friction="{objects.friction} 0.005 0.0001" condim="3"')
+              f'density="{objects.density}" condim="{objects.condim}" friction="'
+              f'{_fmt([objects.friction, objects.torsional_friction, objects.rolling_friction])}"')
     z = object_rest_height(objects, object_type, radius)
     asset = ""
     if object_type == "sphere":
@@ -265,12 +313,13 @@ def scene_xml(cfg: SceneConfig, object_type: str, radius: float | None = None) -
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{cfg.timestep}" iterations="{cfg.iterations}"
     ls_iterations="{cfg.ls_iterations}" solver="Newton" integrator="implicitfast"
-    cone="pyramidal" impratio="1"/>
+    cone="{cfg.cone}" impratio="{cfg.impratio:.9g}"/>
   <asset><material name="table" rgba=".55 .45 .35 1"/>{obj_asset}</asset>
   <worldbody>
     <light pos="0.6 0 2" dir="0 0 -1"/>
     <geom name="table" type="plane" size="0 0 0.05" material="table" group="0"
-      contype="{_TABLE_BIT}" conaffinity="{_OBJECT_BIT}" condim="3"/>
+      contype="{_TABLE_BIT}" conaffinity="{_OBJECT_BIT}" condim="3"
+      friction="{_fmt([cfg.table_friction, 0.005, 0.0001])}"/>
     {_arm_xml(cfg)}
     {obj_body}
   </worldbody>

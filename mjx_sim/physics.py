@@ -1,0 +1,99 @@
+"""Named physics variants: the scene, action timing and read-out that a dataset is simulated with.
+
+  v1                   the first world: pyramidal cone, condim 3 (no torsional or rolling
+                       friction), a plain minimum-jerk reach that meets objects at about 1 m/s,
+                       the pose read 0.25 s after the move whether or not the object still moves.
+  v2                   the default, faithful to the paper's words: a reach that slows before it
+                       can touch the object, grasps that hold ("when grasped, the orientation
+                       change is about 0"), the outcome read once the object is at rest.
+  v2_table_friction_1  v2 on v1's table (sliding friction 1.0 instead of 0.5).
+  v2_no_rolling        v2 without rolling resistance (condim 4: torsional friction only).
+  v2_pyramidal         v2 with v1's solver: pyramidal cone, impratio 1, 4 iterations.
+
+Where v2's values come from (each checked in C MuJoCo and MJX, see docs/simulation.md):
+- table_friction 0.5: sliding friction of wood or plastic on a wooden or laminated table top
+  (engineering tables give 0.3-0.6); v1's 1.0 is rubber on wood, and made pushed objects tip
+  over their leading edge instead of sliding.
+- torsional_friction 0.02 m: MuJoCo's torsional coefficient is a length, about the sliding
+  coefficient times the radius of the contact patch; soft finger pads of 1-2 cm patch radius
+  with a sliding coefficient of 1 give 0.01-0.02. Without it, two point contacts per finger let
+  a held object turn about the grip axis under gravity.
+- rolling_friction 0.002 m: rolling resistance torque per unit normal force, the dimensionless
+  rolling coefficient times the radius; 0.02-0.04 (a wooden or hard rubber ball on a cloth or
+  cork mat) at radii of 3-7.5 cm gives 0.001-0.003. Without it a sphere pushed at 0.2 m/s rolls
+  for metres on an ideal plane.
+- density 250 kg/m^3 (as v1): light wood or hollow plastic toys.
+- elliptic cone with impratio 10 and 20 solver iterations: MuJoCo's recommendation for grasping
+  (friction as hard as the normal constraint, so that held objects do not creep); 20 iterations
+  keep impratio 10 stable at the 5 ms step.
+- grip 30 N per finger: a firm adult pinch (pinch strength tables give 50-100 N maximum).
+- the reach covers its last 20 cm and the lift its first 6 cm at 0.2 m/s, the speed of the final
+  approach phase of human reach-to-grasp movements (Jeannerod's low-velocity phase).
+- the read-out waits for rest: speed < 1 cm/s and spin < 0.1 rad/s held for 0.1 s, at most 1.5 s
+  after the move.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+from mjx_sim import actions, rollout, scene
+
+
+@dataclasses.dataclass(frozen=True)
+class Physics:
+    """The configs a physics variant sets (every other stage config keeps its default)."""
+
+    scene: scene.SceneConfig
+    action: actions.ActionConfig
+    rollout: rollout.RolloutConfig
+
+
+def v1() -> Physics:
+    return Physics(scene.SceneConfig(), actions.ActionConfig(), rollout.RolloutConfig())
+
+
+def v2() -> Physics:
+    base = scene.SceneConfig()
+    objects = dataclasses.replace(base.objects, condim=6, torsional_friction=0.02,
+                                  rolling_friction=0.002)
+    gripper = dataclasses.replace(base.gripper, max_force=30.0)
+    return Physics(
+        scene=dataclasses.replace(base, objects=objects, gripper=gripper, table_friction=0.5,
+                                  cone="elliptic", impratio=10.0, iterations=20),
+        action=dataclasses.replace(actions.ActionConfig(), reach_time=1.6, withdraw_time=1.0,
+                                   slow_descent=0.2, slow_lift=0.06, slow_speed=0.2,
+                                   settle_time=1.5),
+        rollout=dataclasses.replace(rollout.RolloutConfig(), rest_speed=0.01, rest_spin=0.1,
+                                    rest_hold=0.1))
+
+
+def v2_table_friction_1() -> Physics:
+    p = v2()
+    return dataclasses.replace(p, scene=dataclasses.replace(p.scene, table_friction=1.0))
+
+
+def v2_no_rolling() -> Physics:
+    p = v2()
+    objects = dataclasses.replace(p.scene.objects, condim=4, rolling_friction=0.0)
+    return dataclasses.replace(p, scene=dataclasses.replace(p.scene, objects=objects))
+
+
+def v2_pyramidal() -> Physics:
+    p = v2()
+    return dataclasses.replace(p, scene=dataclasses.replace(p.scene, cone="pyramidal",
+                                                            impratio=1.0, iterations=4))
+
+
+VARIANTS: dict[str, Callable[[], Physics]] = {
+    "v1": v1, "v2": v2, "v2_table_friction_1": v2_table_friction_1,
+    "v2_no_rolling": v2_no_rolling, "v2_pyramidal": v2_pyramidal,
+}
+DEFAULT = "v2"
+
+
+def get(name: str) -> Physics:
+    if name not in VARIANTS:
+        raise ValueError(f"unknown physics {name!r}; choose from {', '.join(VARIANTS)}")
+    return VARIANTS[name]()
