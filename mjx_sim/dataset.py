@@ -44,6 +44,8 @@ class DatasetConfig:
     engine: "mjx" (jax.jit + vmap), "c" (C MuJoCo on a thread pool) or "auto" (mjx on an
       accelerator, c on CPU, where C MuJoCo is 10-25x faster than MJX).
     batch_size: interactions per MJX call (bounded by device memory).
+    sample: simulate only this many rows of the grid, drawn at random (seeded by `seed`), each
+      with the placement noise it has in the whole grid; None: the whole grid.
     physics: the named physics variant (`mjx_sim.physics`) whose scene, action and read-out
       configs `StageConfigs.for_dataset` uses.
     """
@@ -60,6 +62,7 @@ class DatasetConfig:
     batch_size: int = 16384
     # left out of the hash for "v1", so that the first world keeps its stage keys
     physics: str = dataclasses.field(default=physics.DEFAULT, metadata={"omit_when": "v1"})
+    sample: int | None = dataclasses.field(default=None, metadata={"omit_when_default": True})
 
     def __post_init__(self):
         for name in ("n_object_values", "n_path_radii", "n_directions", "batch_size"):
@@ -76,11 +79,17 @@ class DatasetConfig:
         if self.noise_xy < 0 or self.noise_yaw < 0:
             raise ValueError("noise standard deviations must be >= 0")
         physics.get(self.physics)  # a one-line error naming the variants
+        if self.sample is not None and not 1 <= self.sample <= self.grid_size:
+            raise ValueError(f"sample must be None or in [1, {self.grid_size}], got {self.sample}")
+
+    @property
+    def grid_size(self) -> int:
+        per = self.n_object_values * self.n_path_radii * self.n_directions
+        return len(self.object_types) * len(self.gripper_states) * per
 
     @property
     def n_interactions(self) -> int:
-        per = self.n_object_values * self.n_path_radii * self.n_directions
-        return len(self.object_types) * len(self.gripper_states) * per
+        return self.grid_size if self.sample is None else self.sample
 
 
 PRESETS = {
@@ -309,13 +318,23 @@ def _simulate(configs: StageConfigs, engine_name: str, prepared: dict, rows: dic
     return out
 
 
-def _grid_rows(configs: StageConfigs) -> dict:
+def _grid_rows(configs: StageConfigs) -> tuple[dict, np.ndarray]:
+    """The grid coordinates of the rows to simulate and their placement noise [n, 3]."""
     cfg = configs.dataset
     t_type, t_grip, t_val, t_r, t_phi = grid(cfg)
     r_values = np.linspace(*configs.action.r_path_range, cfg.n_path_radii)
     phi_values = np.arange(cfg.n_directions) * (2 * np.pi / cfg.n_directions)
-    return {"type": t_type, "value": t_val, "gripper": t_grip, "r_path": r_values[t_r],
+    rows = {"type": t_type, "value": t_val, "gripper": t_grip, "r_path": r_values[t_r],
             "phi_path": phi_values[t_phi]}
+    n = len(t_type)
+    rng = np.random.default_rng(cfg.seed)
+    noise = np.concatenate([rng.normal(0.0, cfg.noise_xy, (n, 2)),
+                            rng.normal(0.0, cfg.noise_yaw, (n, 1))], axis=1).astype(np.float32)
+    if cfg.sample is not None:
+        keep = np.sort(np.random.default_rng([cfg.seed, 1]).choice(n, cfg.sample,
+                                                                    replace=False))
+        rows, noise = {k: v[keep] for k, v in rows.items()}, noise[keep]
+    return rows, noise
 
 
 def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset:
@@ -324,12 +343,9 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
 
     cfg = configs.dataset
     engine_name = _resolve_engine(cfg.engine)
-    rows = _grid_rows(configs)
+    rows, noise = _grid_rows(configs)
     t_type, t_val = rows["type"], rows["value"]
     n = len(t_type)
-    rng = np.random.default_rng(cfg.seed)
-    noise = np.concatenate([rng.normal(0.0, cfg.noise_xy, (n, 2)),
-                            rng.normal(0.0, cfg.noise_yaw, (n, 1))], axis=1).astype(np.float32)
     # compile is apart from plan, render and simulate: the planner, the renderers and the MJX
     # engines (all types at once, before simulating) are compiled ahead of time per shape;
     # models is building the MjModels from MJCF

@@ -8,9 +8,9 @@
                        change is about 0"), the outcome read once the object is at rest.
   v2_table_friction_1  v2 on v1's table (sliding friction 1.0 instead of 0.5).
   v2_no_rolling        v2 without rolling resistance (condim 4: torsional friction only).
-  v2_pyramidal         v2 with v1's solver: pyramidal cone, impratio 1, 4 iterations.
+  v2_pyramidal         v2 with v1's solver: pyramidal cone and 4 iterations.
 
-Where v2's values come from (each checked in C MuJoCo and MJX, see docs/simulation.md):
+Where v2's values come from (measured in C MuJoCo and MJX, see docs/simulation.md):
 - table_friction 0.5: sliding friction of wood or plastic on a wooden or laminated table top
   (engineering tables give 0.3-0.6); v1's 1.0 is rubber on wood, and made pushed objects tip
   over their leading edge instead of sliding.
@@ -18,18 +18,21 @@ Where v2's values come from (each checked in C MuJoCo and MJX, see docs/simulati
   coefficient times the radius of the contact patch; soft finger pads of 1-2 cm patch radius
   with a sliding coefficient of 1 give 0.01-0.02. Without it, two point contacts per finger let
   a held object turn about the grip axis under gravity.
-- rolling_friction 0.002 m: rolling resistance torque per unit normal force, the dimensionless
-  rolling coefficient times the radius; 0.02-0.04 (a wooden or hard rubber ball on a cloth or
-  cork mat) at radii of 3-7.5 cm gives 0.001-0.003. Without it a sphere pushed at 0.2 m/s rolls
-  for metres on an ideal plane.
+- rolling_friction 0.005 m: rolling resistance torque per unit normal force, the dimensionless
+  rolling coefficient times the radius: 0.07-0.17 at radii of 3-7.5 cm, a soft toy ball on a
+  foam play mat or a thick tablecloth (hard balls on hard tables are 0.001-0.01). With 0.002 a
+  quarter of pushed spheres rolled further than 1.5 m (off any table) and many had not stopped
+  3 s after the move.
 - density 250 kg/m^3 (as v1): light wood or hollow plastic toys.
-- elliptic cone with impratio 10 and 20 solver iterations: MuJoCo's recommendation for grasping
-  (friction as hard as the normal constraint, so that held objects do not creep); 20 iterations
-  keep impratio 10 stable at the 5 ms step.
-- grip 30 N per finger: a firm adult pinch (pinch strength tables give 50-100 N maximum).
-- the reach covers its last 20 cm and the lift its first 6 cm at 0.2 m/s, the speed of the final
-  approach phase of human reach-to-grasp movements (Jeannerod's low-velocity phase).
-- the read-out waits for rest: speed < 1 cm/s and spin < 0.1 rad/s held for 0.1 s, at most 1.5 s
+- elliptic friction cone with 20 solver iterations: MuJoCo's recommendation for grasping (the
+  pyramidal cone's approximation lets held objects creep). impratio stays 1: without noslip
+  (which MJX does not implement) impratio 3 or 10 made 15-40% of interactions blow up in C
+  MuJoCo at the 5 ms step.
+- grip 40 N per finger: a firm adult pinch (pinch strength tables give 50-100 N maximum).
+- the reach covers its last 20 cm and the lift its first 12 cm at 0.2 m/s, the speed of the
+  final approach phase of human reach-to-grasp movements (Jeannerod's low-velocity phase); the
+  lift then takes 1.6 s, so that pushed objects leave the hand at moderate speed.
+- the read-out waits for rest: speed < 1 cm/s and spin < 0.1 rad/s held for 0.1 s, at most 2 s
   after the move.
 """
 
@@ -57,14 +60,14 @@ def v1() -> Physics:
 def v2() -> Physics:
     base = scene.SceneConfig()
     objects = dataclasses.replace(base.objects, condim=6, torsional_friction=0.02,
-                                  rolling_friction=0.002)
-    gripper = dataclasses.replace(base.gripper, max_force=30.0)
+                                  rolling_friction=0.005)
+    gripper = dataclasses.replace(base.gripper, max_force=40.0)
     return Physics(
         scene=dataclasses.replace(base, objects=objects, gripper=gripper, table_friction=0.5,
-                                  cone="elliptic", impratio=10.0, iterations=20),
-        action=dataclasses.replace(actions.ActionConfig(), reach_time=1.6, withdraw_time=1.0,
-                                   slow_descent=0.2, slow_lift=0.06, slow_speed=0.2,
-                                   settle_time=1.5),
+                                  cone="elliptic", impratio=1.0, iterations=20),
+        action=dataclasses.replace(actions.ActionConfig(), reach_time=1.6, withdraw_time=1.6,
+                                   slow_descent=0.2, slow_lift=0.12, slow_speed=0.2,
+                                   settle_time=2.0),
         rollout=dataclasses.replace(rollout.RolloutConfig(), rest_speed=0.01, rest_spin=0.1,
                                     rest_hold=0.1))
 
@@ -83,7 +86,7 @@ def v2_no_rolling() -> Physics:
 def v2_pyramidal() -> Physics:
     p = v2()
     return dataclasses.replace(p, scene=dataclasses.replace(p.scene, cone="pyramidal",
-                                                            impratio=1.0, iterations=4))
+                                                            iterations=4))
 
 
 VARIANTS: dict[str, Callable[[], Physics]] = {

@@ -126,7 +126,7 @@ class SceneConfig:
     Solver: Newton, implicitfast. cone and impratio: MuJoCo's friction cone ("pyramidal" or
     "elliptic") and the ratio of frictional to normal constraint impedance (> 1 makes friction
     harder, so that grasps slip less); a higher impratio needs more solver iterations to stay
-    stable at a 5 ms step. table_friction: the table's sliding coefficient.
+    stable at a 5 ms step. table_friction: the sliding coefficient of table-object contacts.
     """
 
     object_xy: tuple[float, float] = (0.75, 0.0)
@@ -309,6 +309,11 @@ def scene_xml(cfg: SceneConfig, object_type: str, radius: float | None = None) -
         f'ctrlrange="{g.close_target} {g.half_gaps[-1]}" '
         f'forcerange="{-g.max_force} {g.max_force}"/>' for s in ("left", "right"))
     obj_asset, obj_body = _object_xml(cfg.objects, object_type, radius, cfg.object_xy)
+    # the table's priority makes its parameters those of every table-object contact (MuJoCo
+    # would otherwise take the larger of the two sliding frictions, the object's): its own
+    # sliding friction, the object's torsional and rolling friction and condim
+    table_friction = [cfg.table_friction, cfg.objects.torsional_friction,
+                      cfg.objects.rolling_friction]
     return f"""<mujoco model="latent_im_{object_type}">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{cfg.timestep}" iterations="{cfg.iterations}"
@@ -318,8 +323,8 @@ def scene_xml(cfg: SceneConfig, object_type: str, radius: float | None = None) -
   <worldbody>
     <light pos="0.6 0 2" dir="0 0 -1"/>
     <geom name="table" type="plane" size="0 0 0.05" material="table" group="0"
-      contype="{_TABLE_BIT}" conaffinity="{_OBJECT_BIT}" condim="3"
-      friction="{_fmt([cfg.table_friction, 0.005, 0.0001])}"/>
+      contype="{_TABLE_BIT}" conaffinity="{_OBJECT_BIT}" priority="1"
+      condim="{cfg.objects.condim}" friction="{_fmt(table_friction)}"/>
     {_arm_xml(cfg)}
     {obj_body}
   </worldbody>

@@ -1,0 +1,231 @@
+"""The physical-fidelity report of a dataset: does the simulated world behave as the paper says?
+
+  python -m mjx_sim.fidelity DATASET [--out JSON] [--sample N] [--figures DIR]
+
+What it measures, per object type x gripper state and per paper category (n_close, n_pinch,
+l_pinch, n_power, l_power: gripper state x lifted):
+- lifted rows: tilt of the object's axis from vertical and |delta yaw| at the read-out (median,
+  p90, share within 15 degrees); a grasp "holds" when both are within 15 degrees (the paper:
+  "when grasped, the orientation change is about 0"). Spheres have no axis: no tilt for them.
+- pushed rows (valid, not lifted): share tipped (tilt > 60 degrees), share moved (> 1 cm),
+  median horizontal displacement.
+- the object's speed when the outcome is read, and the share at rest (< 1 cm/s);
+- the tool point's speed at first contact (median, p90);
+- a chaos index: a sample of rows simulated again with the object displaced by 1 mm in a random
+  horizontal direction, beside the same rows undisplaced; half the mean squared outcome
+  difference, in the forward models' scaling. Two independent draws of an outcome with noise
+  variance s^2 differ by 2 s^2 in mean square, so this estimates the outcome noise that a
+  millimetre of placement error alone puts into the targets;
+- the learnability floor: the 5-fold cross-validated MSE of scikit-learn's
+  HistGradientBoostingRegressor from what the forward models see (the object's identity, of
+  which the CAE code is a function, and the action) to the outcome, in the models' scaling
+  (min-max over the valid rows, as experiments.pipeline scales the pool): total, per category and
+  per output dimension; and the outcome's variance share per dimension.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mjx_sim import dataset as dataset_mod
+from mjx_sim import rollout
+
+OUTCOME_NAMES = ("dx", "dy", "dz", "sin_dyaw", "cos_dyaw")
+CATEGORIES = ("n_close", "n_pinch", "l_pinch", "n_power", "l_power")
+HOLD_DEG = 15.0  # a held grasp: tilt and |delta yaw| within this
+TIP_DEG = 60.0  # a pushed cup or cylinder past this tilt has tipped over
+MOVED_M = 0.01  # a pushed object that moved less than this stayed put
+REST_SPEED = 0.01  # m/s: at rest when the outcome is read
+
+
+def tilt_deg(quat) -> np.ndarray:
+    """Angle (degrees) between a body's z axis and the world's vertical, for wxyz quaternions."""
+    q = np.asarray(quat, np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    zz = 1.0 - 2.0 * (q[..., 1] ** 2 + q[..., 2] ** 2)  # R[2, 2]
+    return np.degrees(np.arccos(np.clip(zz, -1.0, 1.0)))
+
+
+def abs_dyaw_deg(quat0, quat1) -> np.ndarray:
+    """|yaw change| (degrees, in [0, 180]) between two wxyz quaternions."""
+    d = rollout.quat_yaw(np.asarray(quat1, np.float64)) - rollout.quat_yaw(
+        np.asarray(quat0, np.float64))
+    return np.degrees(np.abs(np.angle(np.exp(1j * d))))
+
+
+def categories(data: dataset_mod.Dataset) -> np.ndarray:
+    """Each row's paper category index into CATEGORIES (closed rows are n_close)."""
+    g = data.gripper
+    return np.where(g == 0, 0, 1 + 2 * (g - 1) + data.lifted.astype(int))
+
+
+def minmax_scale(outcome: np.ndarray, valid: np.ndarray, ref: np.ndarray | None = None):
+    """Outcomes in the models' scaling: min-max over the valid rows of `ref` (default: itself)."""
+    ref = outcome[valid] if ref is None else ref
+    low, span = ref.min(0), np.ptp(ref, 0)
+    return (outcome - low) / np.where(span > 1e-8, span, 1.0)
+
+
+def _stats(x: np.ndarray, within: float | None = None) -> dict | None:
+    x = x[np.isfinite(x)]
+    if not len(x):
+        return None
+    out = {"n": int(len(x)), "median": float(np.median(x)), "p90": float(np.quantile(x, 0.9))}
+    if within is not None:
+        out["within"] = float(np.mean(x <= within))
+    return out
+
+
+def _object_quats(data):
+    """(initial, read-out) object quaternions: upright at the cup's yaw plus the yaw noise, and
+    the object's free joint (the scene's last joint) from final_qpos."""
+    cup = data.object_type == data.metadata["object_types"].index("cup")
+    yaw = data.noise[:, 2].astype(np.float64) + np.where(cup, data.object_param, 0.0)
+    q0 = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], axis=1)
+    return q0, data.final_qpos[:, -4:].astype(np.float64)
+
+
+def kinematic_report(data: dataset_mod.Dataset) -> dict:
+    """Every check that needs no simulation (see the module docstring)."""
+    meta = data.metadata
+    types, grippers = meta["object_types"], meta["gripper_states"]
+    q0, q1 = _object_quats(data)
+    tilt = tilt_deg(q1)
+    dyaw = abs_dyaw_deg(q0, q1)
+    disp = np.linalg.norm(data.outcome[:, :2], axis=1)
+    speed = None if data.object_qvel is None else np.linalg.norm(data.object_qvel[:, :3], axis=1)
+    sphere = data.object_type == types.index("sphere")
+    cat = categories(data)
+
+    def group(sel: np.ndarray) -> dict:
+        lifted, pushed = sel & data.valid & data.lifted, sel & data.valid & ~data.lifted
+        upright = lifted & ~sphere
+        g = {"n": int(sel.sum()), "valid": int((sel & data.valid).sum()),
+             "lifted": int(lifted.sum()),
+             "lifted_tilt_deg": _stats(tilt[upright], HOLD_DEG),
+             "lifted_abs_dyaw_deg": _stats(dyaw[lifted], HOLD_DEG),
+             "held": float(np.mean((tilt[upright] <= HOLD_DEG) & (dyaw[upright] <= HOLD_DEG)))
+             if upright.any() else None,
+             "pushed": int(pushed.sum()),
+             "pushed_tipped": float(np.mean(tilt[pushed & ~sphere] > TIP_DEG))
+             if (pushed & ~sphere).any() else None,
+             "pushed_moved": float(np.mean(disp[pushed] > MOVED_M)) if pushed.any() else None,
+             "pushed_median_displacement_m": float(np.median(disp[pushed]))
+             if pushed.any() else None}
+        if speed is not None:
+            v = sel & data.valid
+            g["readout_speed_m_s"] = _stats(speed[v])
+            g["at_rest"] = float(np.mean(speed[v] < REST_SPEED)) if v.any() else None
+            g["contact_speed_m_s"] = _stats(data.contact_speed[sel & data.touched])
+            g["settle_s"] = _stats(data.settle_s[v])
+        return g
+
+    everything = np.ones(len(data), bool)
+    cups_cyl = ~sphere
+    report = {
+        "n": len(data), "physics": meta.get("physics", "v1"), "engine": meta.get("engine"),
+        "device": meta.get("device"), "missing_fields": dataset_mod.missing_fields(data),
+        "all": group(everything),
+        "lifted_cups_and_cylinders_held": group(cups_cyl)["held"],
+        "by_type_gripper": {f"{t}/{g}": group((data.object_type == ti) & (data.gripper == gi))
+                            for ti, t in enumerate(types) for gi, g in enumerate(grippers)},
+        "by_type": {t: group(data.object_type == ti) for ti, t in enumerate(types)},
+        "by_category": {c: group(cat == ci) for ci, c in enumerate(CATEGORIES)},
+    }
+    return report
+
+
+def object_features(data: dataset_mod.Dataset) -> np.ndarray:
+    """What the forward models see, as exact numbers: object type (one-hot), radius, the cup's
+    yaw (sin, cos), and the action (r_path, phi_path, its sin and cos, gripper one-hot). The CAE
+    code is a function of the object's depth image, which is a function of type and parameter,
+    so these carry at least the information of (I_enc, A)."""
+    n_types = len(data.metadata["object_types"])
+    onehot = np.eye(n_types)[data.object_type]
+    cup = data.object_type == data.metadata["object_types"].index("cup")
+    radius = np.where(cup, 0.0, data.object_param)
+    yaw = np.where(cup, data.object_param, 0.0)
+    a = data.action.astype(np.float64)
+    return np.column_stack([onehot, radius, np.where(cup, np.sin(yaw), 0.0),
+                            np.where(cup, np.cos(yaw), 0.0), a[:, 0], a[:, 1],
+                            np.sin(a[:, 1]), np.cos(a[:, 1]), a[:, 2:]])
+
+
+def learnability_floor(data: dataset_mod.Dataset, folds: int = 5, seed: int = 0) -> dict:
+    """Cross-validated gradient-boosting MSE from the models' inputs to the scaled outcome."""
+    from sklearn.ensemble import HistGradientBoostingRegressor
+    from sklearn.model_selection import KFold
+
+    valid = data.valid
+    x = object_features(data)[valid]
+    y = minmax_scale(data.outcome, valid)[valid]
+    pred = np.zeros_like(y)
+    for train, test in KFold(folds, shuffle=True, random_state=seed).split(x):
+        for j in range(y.shape[1]):
+            model = HistGradientBoostingRegressor(max_iter=500, random_state=seed)
+            pred[test, j] = model.fit(x[train], y[train, j]).predict(x[test])
+    err = (pred - y) ** 2
+    cat = categories(data)[valid]
+    var = y.var(0)
+    return {
+        "mse": float(err.mean()),
+        "by_dimension": dict(zip(OUTCOME_NAMES, err.mean(0).tolist(), strict=True)),
+        "share_by_dimension": dict(zip(OUTCOME_NAMES, (err.mean(0) / err.mean(0).sum()).tolist(),
+                                       strict=True)),
+        "by_category": {c: float(err[cat == ci].mean()) if (cat == ci).any() else None
+                        for ci, c in enumerate(CATEGORIES)},
+        "by_category_dimension": {
+            c: dict(zip(OUTCOME_NAMES, err[cat == ci].mean(0).tolist(), strict=True))
+            for ci, c in enumerate(CATEGORIES) if (cat == ci).any()},
+        "category_share_of_error": {c: float(err[cat == ci].sum() / err.sum())
+                                    for ci, c in enumerate(CATEGORIES) if (cat == ci).any()},
+        "outcome_variance": float(var.mean()),
+        "variance_share_by_dimension": dict(zip(OUTCOME_NAMES, (var / var.sum()).tolist(),
+                                                strict=True)),
+        "folds": folds,
+    }
+
+
+def chaos_index(data: dataset_mod.Dataset, sample: int = 512, displacement: float = 0.001,
+                seed: int = 0, engine: str | None = None, progress: bool = False) -> dict:
+    """Half the mean squared outcome difference (models' scaling) between a sample of valid
+    rows simulated as stored and with the object moved `displacement` metres horizontally."""
+    rng = np.random.default_rng(seed)
+    valid_rows = np.flatnonzero(data.valid)
+    rows = np.sort(rng.choice(valid_rows, min(sample, len(valid_rows)), replace=False))
+    angle = rng.uniform(0.0, 2 * np.pi, len(rows))
+    moved = data.noise[rows].astype(np.float64)
+    moved[:, 0] += displacement * np.cos(angle)
+    moved[:, 1] += displacement * np.sin(angle)
+    both = np.concatenate([data.noise[rows], moved])
+    outcome, _, valid = dataset_mod.resimulate(data, np.concatenate([rows, rows]), both,
+                                               engine=engine, progress=progress)
+    ref = data.outcome[data.valid]
+    a, b = (minmax_scale(o, None, ref) for o in np.split(outcome, 2))
+    ok = valid[:len(rows)] & valid[len(rows):]
+    diff = (a[ok] - b[ok]) ** 2
+    return {"chaos_index": float(0.5 * diff.mean()) if ok.any() else None,
+            "by_dimension": dict(zip(OUTCOME_NAMES, (0.5 * diff.mean(0)).tolist(), strict=True))
+            if ok.any() else None,
+            "by_category": _by_category(data, rows[ok], diff) if ok.any() else None,
+            "sample": int(len(rows)), "valid_pairs": int(ok.sum()),
+            "displacement_m": displacement,
+            "same_as_stored": float(np.mean(np.all(np.abs(
+                np.split(outcome, 2)[0] - data.outcome[rows]) < 1e-6, axis=1)))}
+
+
+def _by_category(data, rows, diff) -> dict:
+    cat = categories(data)[rows]
+    return {c: float(0.5 * diff[cat == ci].mean()) for ci, c in enumerate(CATEGORIES)
+            if (cat == ci).any()}
+
+
+def report(data: dataset_mod.Dataset, sample: int = 512, chaos: bool = True,
+           floor: bool = True, engine: str | None = None, progress: bool = False) -> dict:
+    """The whole fidelity report as a JSON-ready dict."""
+    out = kinematic_report(data)
+    if floor:
+        out["learnability_floor"] = learnability_floor(data)
+    if chaos and sample > 0:
+        out["chaos"] = chaos_index(data, sample=sample, engine=engine, progress=progress)
+    return out
