@@ -7,13 +7,15 @@ out of every statistic (the explore stage reports them by run id and seed).
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from experiments import figures as fig_mod
 from experiments import paper_numbers as paper
 from experiments import statistics as st
 from experiments.pipeline import PAPER_NAMES
-from experiments.store import stage_records, write_json, write_text
+from experiments.store import read_json, stage_records, write_json, write_text
 
 ANALYSIS_VERSION = 3  # 2: the region-mean reference; 3: the routed agreement
 STATS = st.StatsConfig()
@@ -436,6 +438,18 @@ def report(sweep, stats: dict) -> dict:
              f"orderings and significance, not absolute values.", "",
              "## What the paper claims, and whether it holds here", ""]
     lines += _verdicts(stats) or ["- (no experiment with a claim was run)"]
+    world_path = sweep.dir.path("dataset", "fidelity.json")
+    if os.path.exists(world_path):
+        from mjx_sim import fidelity
+
+        world = read_json(world_path)
+        summary["fidelity"] = {"physics": world.get("physics"),
+                               "held": world.get("lifted_cups_and_cylinders_held"),
+                               "floor": (world.get("learnability_floor") or {}).get("mse"),
+                               "chaos": (world.get("chaos") or {}).get("chaos_index")}
+        lines += ["", "## Simulated world", ""] + fidelity.markdown(world) + [
+            "", "![orientation](figures/world_orientation.png) "
+            "![contact speed](figures/world_contact.png)"]
     for name, s in stats.items():
         lines += ["", f"## {s['title']} ({s['paper']})", ""]
         for vname, v in s["variants"].items():

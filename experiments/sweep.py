@@ -46,8 +46,10 @@ class Sweep:
     for another config) raises SweepError instead of being computed and written there."""
 
     def __init__(self, preset: cfg_mod.SweepPreset, out: str, progress: bool = True,
-                 log=print, dataset_path: str | None = None, reuse_only: bool = False):
+                 log=print, dataset_path: str | None = None, reuse_only: bool = False,
+                 fidelity_sample: int = 512):
         self.preset, self.dir, self.progress = preset, SweepDir(out), progress
+        self.fidelity_sample = fidelity_sample
         self.reuse_only = reuse_only
         self.log = log or (lambda *args, **kwargs: None)
         self.dataset_path = dataset_path
@@ -115,6 +117,29 @@ class Sweep:
                         device=data.metadata["device"], timings_s=data.metadata["timings_s"])
         self._data = ds.load(path)  # what later stages see is what the file holds
         return self._data
+
+    def fidelity(self) -> dict:
+        """dataset/fidelity.json and figures/world_*.png: the simulated world's physical
+        fidelity (mjx_sim.fidelity); the chaos index re-simulates with the C engine."""
+        from mjx_sim import fidelity
+
+        key = cfg_mod.config_hash(self._dataset_key(), fidelity.FIDELITY_VERSION,
+                                  self.fidelity_sample)
+        name, path = "fidelity", self.dir.path("dataset", "fidelity.json")
+        if self.dir.done(name, key) or self.reuse_only:
+            return read_json(path) if os.path.exists(path) else {}
+        t0 = time.perf_counter()
+        with self._timed("fidelity"):
+            report = fidelity.report(self.dataset(), sample=self.fidelity_sample, engine="c",
+                                     progress=self.progress)
+            write_json(path, report)
+            os.makedirs(self.dir.path("figures"), exist_ok=True)
+            figures = fidelity.plot(self.dataset(), self.dir.path("figures", "world"))
+        self.dir.finish(name, key, ["dataset/fidelity.json"]
+                        + [os.path.relpath(f, self.dir.root) for f in figures],
+                        time.perf_counter() - t0)
+        self.log("\n".join(fidelity.markdown(report)[:1]))
+        return report
 
     def _dataset_key(self) -> str:
         return self.dataset().metadata["checksum"]
@@ -305,6 +330,7 @@ class Sweep:
         experiments = ([self.preset.experiment(only)] if only else
                        list(self.preset.experiments))
         self.dataset()
+        self.fidelity()
         if last >= STAGES.index("cae"):
             self.cae()
         if last < STAGES.index("explore"):
@@ -437,6 +463,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() first (multi-host; docs/multi_host.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--physics", default=None,
+                   help="physics variant of the simulated world (mjx_sim.physics: v1, v2 (the "
+                        "default), v2_table_friction_1, v2_no_rolling, v2_pyramidal)")
+    p.add_argument("--fidelity-sample", type=int, default=512,
+                   help="rows re-simulated for the fidelity report's chaos index (0: skip)")
     return p
 
 
@@ -448,6 +479,15 @@ def resolve_preset(args) -> cfg_mod.SweepPreset:
     changes = {}
     if args.seed is not None:
         changes["seed"] = args.seed
+    if args.fidelity_sample < 0:
+        raise SweepError(f"--fidelity-sample must be >= 0, got {args.fidelity_sample}")
+    if args.physics is not None:
+        from mjx_sim import physics
+
+        if args.physics not in physics.VARIANTS:
+            raise SweepError(f"unknown physics {args.physics!r}; choose from "
+                             f"{', '.join(physics.VARIANTS)}")
+        changes["dataset"] = dataclasses.replace(preset.dataset, physics=args.physics)
     if args.matmul_precision is not None:
         changes["matmul_precision"] = args.matmul_precision
     if args.chunk is not None:
@@ -478,7 +518,7 @@ def main(argv=None) -> int:
 
             maybe_initialize_distributed(True)
         sweep = Sweep(preset, args.out, progress=not args.no_progress,
-                      dataset_path=args.dataset)
+                      dataset_path=args.dataset, fidelity_sample=args.fidelity_sample)
         t0 = time.perf_counter()
         sweep.run(args.only, args.until)
     except (SweepError, ValueError, KeyError, FileNotFoundError) as e:

@@ -25,11 +25,16 @@ l_pinch, n_power, l_power: gripper state x lifted):
 
 from __future__ import annotations
 
+import argparse
+import json
+import sys
+
 import numpy as np
 
 from mjx_sim import dataset as dataset_mod
 from mjx_sim import rollout
 
+FIDELITY_VERSION = 1  # bump when a check changes, so that sweeps recompute their reports
 OUTCOME_NAMES = ("dx", "dy", "dz", "sin_dyaw", "cos_dyaw")
 CATEGORIES = ("n_close", "n_pinch", "l_pinch", "n_power", "l_power")
 HOLD_DEG = 15.0  # a held grasp: tilt and |delta yaw| within this
@@ -209,7 +214,7 @@ def chaos_index(data: dataset_mod.Dataset, sample: int = 512, displacement: floa
             if ok.any() else None,
             "by_category": _by_category(data, rows[ok], diff) if ok.any() else None,
             "sample": int(len(rows)), "valid_pairs": int(ok.sum()),
-            "displacement_m": displacement,
+            "displacement_m": displacement, "engine": engine or "dataset's",
             "same_as_stored": float(np.mean(np.all(np.abs(
                 np.split(outcome, 2)[0] - data.outcome[rows]) < 1e-6, axis=1)))}
 
@@ -229,3 +234,139 @@ def report(data: dataset_mod.Dataset, sample: int = 512, chaos: bool = True,
     if chaos and sample > 0:
         out["chaos"] = chaos_index(data, sample=sample, engine=engine, progress=progress)
     return out
+
+
+def _pct(x) -> str:
+    return "–" if x is None else f"{100 * x:.0f}%"
+
+
+def _num(x, f=".2f") -> str:
+    return "–" if x is None else format(x, f)
+
+
+def markdown(r: dict) -> list[str]:
+    """The report's "Simulated world" lines from a fidelity report dict."""
+    lines = [f"Physics `{r['physics']}`, engine {r['engine']} on {r['device']}, {r['n']} "
+             f"interactions ({r['all']['valid']} valid). Lifted cups and cylinders held "
+             f"(tilt and |Δyaw| ≤ {HOLD_DEG:g}°): **{_pct(r['lifted_cups_and_cylinders_held'])}**."]
+    if r["missing_fields"]:
+        lines.append(f"The dataset predates {', '.join(r['missing_fields'])}: read-out and "
+                     "contact speeds are not reported.")
+    lines += ["", "| object / gripper | valid | lifted | held | lifted tilt median (p90) | "
+              "lifted \\|Δyaw\\| median (p90) | pushed tipped | pushed moved | at rest | "
+              "contact speed median (p90) |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    def spread(x, unit, f=".1f"):
+        return "–" if x is None else f"{x['median']:{f}}{unit} ({x['p90']:{f}}{unit})"
+
+    for k, g in r["by_type_gripper"].items():
+        lines.append(
+            f"| {k} | {g['valid']} | {g['lifted']} | {_pct(g['held'])} | "
+            f"{spread(g['lifted_tilt_deg'], '°')} | {spread(g['lifted_abs_dyaw_deg'], '°')} | "
+            f"{_pct(g['pushed_tipped'])} | {_pct(g['pushed_moved'])} | "
+            f"{_pct(g.get('at_rest'))} | {spread(g.get('contact_speed_m_s'), ' m/s', '.2f')} |")
+    f = r.get("learnability_floor")
+    if f:
+        lines += ["", f"Learnability floor (5-fold cross-validated gradient boosting from the "
+                  f"models' inputs, min-max scaled outcome): **{f['mse']:.4f}** (the paper's "
+                  f"RandomIM reached 0.0118). By dimension: " + ", ".join(
+                      f"{k} {v:.4f}" for k, v in f["by_dimension"].items())
+                  + ". By category: " + ", ".join(
+                      f"{k} {_num(v, '.4f')}" for k, v in f["by_category"].items())
+                  + ". Share of the outcome's variance: " + ", ".join(
+                      f"{k} {_pct(v)}" for k, v in f["variance_share_by_dimension"].items())
+                  + "."]
+    c = r.get("chaos")
+    if c and c["chaos_index"] is not None:
+        lines += ["", f"Chaos index (half the mean squared outcome change, same scaling, when "
+                  f"the object starts {1000 * c['displacement_m']:g} mm away; {c['valid_pairs']} "
+                  f"rows re-simulated with the {c.get('engine', '?')} engine): "
+                  f"**{c['chaos_index']:.4f}**"
+                  + (f", {c['chaos_index'] / f['mse']:.0%} of the floor" if f else "") + "."]
+    return lines
+
+
+def plot(data: dataset_mod.Dataset, stem: str) -> list[str]:
+    """Two figures: stem_orientation (tilt against |Δyaw| of lifted and pushed cups and
+    cylinders) and stem_contact (hand speed at first contact). Returns the PNG paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    q0, q1 = _object_quats(data)
+    tilt, dyaw = tilt_deg(q1), abs_dyaw_deg(q0, q1)
+    upright = data.valid & (data.object_type != data.metadata["object_types"].index("sphere"))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), sharey=True)
+    for ax, lifted, title in ((axes[0], True, "lifted"), (axes[1], False, "pushed (not lifted)")):
+        for ti, name in enumerate(data.metadata["object_types"][:2]):
+            sel = upright & (data.lifted == lifted) & (data.object_type == ti)
+            ax.scatter(dyaw[sel], tilt[sel], s=4, alpha=0.4, label=f"{name} ({sel.sum()})")
+        ax.axhline(HOLD_DEG, color="k", lw=0.6, ls="--")
+        ax.axvline(HOLD_DEG, color="k", lw=0.6, ls="--")
+        if not lifted:
+            ax.axhline(TIP_DEG, color="r", lw=0.6, ls=":")
+        ax.set(xlim=(0, 180), ylim=(0, 180), xlabel="|Δyaw| (deg)", title=title)
+        ax.legend(loc="upper right", markerscale=3)
+    axes[0].set_ylabel("tilt of the object's axis (deg)")
+    fig.suptitle(f"Orientation at the read-out, physics {data.metadata.get('physics', 'v1')}")
+    fig.tight_layout()
+    paths = [f"{stem}_orientation.png"]
+    fig.savefig(paths[0], dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    if data.contact_speed is not None:
+        for gi, g in enumerate(data.metadata["gripper_states"]):
+            v = data.contact_speed[data.touched & (data.gripper == gi)]
+            ax.hist(v[np.isfinite(v)], bins=np.linspace(0, 1.4, 57), histtype="step", label=g)
+        ax.axvline(0.25, color="k", lw=0.6, ls="--")
+        ax.legend()
+    else:
+        ax.text(0.5, 0.5, "no contact speeds in this dataset", ha="center", transform=ax.transAxes)
+    ax.set(xlabel="tool speed at first contact (m/s)", ylabel="interactions",
+           title=f"Contact speed, physics {data.metadata.get('physics', 'v1')}")
+    fig.tight_layout()
+    paths.append(f"{stem}_contact.png")
+    fig.savefig(paths[1], dpi=110)
+    plt.close(fig)
+    return paths
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m mjx_sim.fidelity",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("dataset", help="dataset .npz (experiments.dataset or a sweep's)")
+    parser.add_argument("--out", default=None, help="write the report as JSON here")
+    parser.add_argument("--sample", type=int, default=512,
+                        help="rows re-simulated for the chaos index (0: skip it)")
+    parser.add_argument("--engine", choices=("c", "mjx", "auto"), default="c",
+                        help="engine of the re-simulation (default c: C MuJoCo on every core)")
+    parser.add_argument("--no-floor", action="store_true",
+                        help="skip the learnability floor (gradient boosting)")
+    parser.add_argument("--figures", default=None,
+                        help="also draw the two figures as FIGURES_orientation.png, "
+                             "FIGURES_contact.png")
+    args = parser.parse_args(argv)
+    if args.sample < 0:
+        parser.error(f"--sample must be >= 0, got {args.sample}")
+    try:
+        data = dataset_mod.load(args.dataset)
+    except dataset_mod.DatasetError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    missing = dataset_mod.missing_fields(data)
+    if missing:
+        print(f"note: {args.dataset} was written before {', '.join(missing)} were recorded: "
+              "read-out and contact speeds are not reported; the other checks run",
+              file=sys.stderr)
+    r = report(data, sample=args.sample, floor=not args.no_floor, engine=args.engine)
+    print("\n".join(markdown(r)))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(r, f, indent=1)
+    if args.figures:
+        plot(data, args.figures)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
