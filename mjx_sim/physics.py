@@ -14,10 +14,19 @@ Where v2's values come from (measured in C MuJoCo and MJX, see docs/simulation.m
 - table_friction 0.5: sliding friction of wood or plastic on a wooden or laminated table top
   (engineering tables give 0.3-0.6); v1's 1.0 is rubber on wood, and made pushed objects tip
   over their leading edge instead of sliding.
-- torsional_friction 0.02 m: MuJoCo's torsional coefficient is a length, about the sliding
-  coefficient times the radius of the contact patch; soft finger pads of 1-2 cm patch radius
-  with a sliding coefficient of 1 give 0.01-0.02. Without it, two point contacts per finger let
-  a held object turn about the grip axis under gravity.
+- flat finger pads (a box per finger, 2 x 4 x 10 cm) instead of v1's two capsules: a pad meets
+  an object over a patch of several contact points. With capsules, MJX's grasps let a held cup
+  turn about the grip axis (31% of lifted cups held against 70% in C MuJoCo on the same rows);
+  with pads the engines agree (67% / 66%).
+- torsional friction: MuJoCo's coefficient is a length, about the sliding coefficient times the
+  effective radius of the contact patch. Objects 0.02 m (the flat bottom on the table, 1.5-7.5 cm
+  radius, about mu r / 2); finger pads 0.05 m: a pad pressed along an upright object touches it
+  in a strip along the pad's 10 cm length, whose torsional radius is about a quarter of it
+  (0.025 m), doubled because MuJoCo's regularised friction yields slowly below its nominal
+  limit. Without torsional friction a held object turns about the grip axis under gravity.
+- stiff pads (solimp 0.99 0.999 1 mm): a rigid gripper's contacts; with MuJoCo's default
+  impedance (0.9 0.95) held cups crept at about 5 degrees per second in MJX and were still
+  turning when read.
 - rolling_friction 0.005 m: rolling resistance torque per unit normal force, the dimensionless
   rolling coefficient times the radius: 0.07-0.17 at radii of 3-7.5 cm, a soft toy ball on a
   foam play mat or a thick tablecloth (hard balls on hard tables are 0.001-0.01). With 0.002 a
@@ -61,7 +70,8 @@ def v2() -> Physics:
     base = scene.SceneConfig()
     objects = dataclasses.replace(base.objects, condim=6, torsional_friction=0.02,
                                   rolling_friction=0.005)
-    gripper = dataclasses.replace(base.gripper, max_force=40.0)
+    gripper = dataclasses.replace(base.gripper, max_force=40.0, finger_shape="pad",
+                                  torsional_friction=0.05, solimp=(0.99, 0.999, 0.001))
     return Physics(
         scene=dataclasses.replace(base, objects=objects, gripper=gripper, table_friction=0.5,
                                   cone="elliptic", impratio=1.0, iterations=20),

@@ -84,7 +84,11 @@ class GripperConfig:
 
     half_gaps: distance from the tool axis to each finger's inner surface for the closed,
     half-open and open states (m). On contact with the object the fingers are driven to
-    `close_target` with at most `max_force` newtons each. condim and the friction coefficients
+    `close_target` with at most `max_force` newtons each. finger_shape: "capsules" (two capsules
+    per finger, `finger_spread` either side of its axis) or "pad" (one flat box per finger of
+    the same extent: thickness 2 finger_radius, width 2 (finger_spread + finger_radius), length
+    finger_length), whose face touches an object over a patch of several contact points, which
+    resists rotation about the grip axis as a real finger pad does. condim and the friction coefficients
     are the finger, palm and pad geoms' (see ObjectConfig).
     """
 
@@ -99,14 +103,26 @@ class GripperConfig:
     kp: float = 1000.0
     max_force: float = 20.0
     finger_mass: float = 0.1
+    finger_shape: str = dataclasses.field(default="capsules",
+                                          metadata={"omit_when_default": True})
     condim: int = dataclasses.field(default=3, metadata={"omit_when_default": True})
     friction: float = dataclasses.field(default=1.0, metadata={"omit_when_default": True})
     torsional_friction: float = dataclasses.field(default=0.005,
                                                   metadata={"omit_when_default": True})
     rolling_friction: float = dataclasses.field(default=0.0001,
                                                 metadata={"omit_when_default": True})
+    solimp: tuple[float, float, float] | None = dataclasses.field(
+        default=None, metadata={"omit_when_default": True})
 
     def __post_init__(self):
+        if self.solimp is not None and not (
+                len(self.solimp) == 3 and 0 < self.solimp[0] <= self.solimp[1] < 1
+                and self.solimp[2] > 0):
+            raise ValueError(f"GripperConfig.solimp must be (dmin, dmax, width) with "
+                             f"0 < dmin <= dmax < 1 and width > 0, got {self.solimp}")
+        if self.finger_shape not in ("capsules", "pad"):
+            raise ValueError(f"finger_shape must be 'capsules' or 'pad', got "
+                             f"{self.finger_shape!r}")
         if self.max_force <= 0:
             raise ValueError(f"GripperConfig.max_force must be > 0, got {self.max_force}")
         _check_contact("GripperConfig", self.condim, self.friction, self.torsional_friction,
@@ -176,16 +192,22 @@ def _gripper_xml(g: GripperConfig) -> str:
     palm_z = g.palm_offset - g.palm_radius
     hand = (f'contype="{_HAND_BIT}" conaffinity="{_OBJECT_BIT}" group="2" condim="{g.condim}" '
             f'friction="{_fmt([g.friction, g.torsional_friction, g.rolling_friction])}" '
-            f'rgba=".2 .2 .25 1"')
+            + (f'solimp="{_fmt(g.solimp)}" ' if g.solimp else "") + 'rgba=".2 .2 .25 1"')
     fingers = []
     for side, sign in (("left", 1.0), ("right", -1.0)):
         x = sign * g.finger_radius
-        caps = "".join(
-            f'<geom name="finger_{side}_{k}" type="capsule" size="{g.finger_radius}" '
-            f'fromto="{_fmt([x, s, 0.0, x, s, g.finger_length])}" '
-            f'mass="{g.finger_mass / 2}" {hand}/>'
-            for k, s in enumerate((-g.finger_spread, g.finger_spread))
-        )
+        if g.finger_shape == "pad":
+            half = [g.finger_radius, g.finger_spread + g.finger_radius, g.finger_length / 2]
+            caps = (f'<geom name="finger_{side}_0" type="box" size="{_fmt(half)}" '
+                    f'pos="{_fmt([x, 0.0, g.finger_length / 2])}" mass="{g.finger_mass}" '
+                    f'{hand}/>')
+        else:
+            caps = "".join(
+                f'<geom name="finger_{side}_{k}" type="capsule" size="{g.finger_radius}" '
+                f'fromto="{_fmt([x, s, 0.0, x, s, g.finger_length])}" '
+                f'mass="{g.finger_mass / 2}" {hand}/>'
+                for k, s in enumerate((-g.finger_spread, g.finger_spread))
+            )
         fingers.append(
             f'<body name="finger_{side}" pos="0 0 {g.palm_offset}" gravcomp="1">'
             f'<joint name="finger_{side}" type="slide" axis="{_fmt([sign, 0, 0])}" '
