@@ -88,8 +88,9 @@ class GripperConfig:
     per finger, `finger_spread` either side of its axis) or "pad" (one flat box per finger of
     the same extent: thickness 2 finger_radius, width 2 (finger_spread + finger_radius), length
     finger_length), whose face touches an object over a patch of several contact points, which
-    resists rotation about the grip axis as a real finger pad does. condim and the friction coefficients
-    are the finger, palm and pad geoms' (see ObjectConfig).
+    resists rotation about the grip axis as a real finger pad does. condim and the friction
+    coefficients are the finger and palm geoms' (see ObjectConfig); solimp, when set, their
+    contact impedance (MuJoCo's dmin, dmax, width; None: MuJoCo's default).
     """
 
     finger_length: float = 0.10
