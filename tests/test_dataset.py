@@ -143,12 +143,14 @@ def test_parity_of_a_dataset_with_itself_and_with_a_changed_copy(tiny):
     assert all(v == 0.0 for v in same["outcome_abs_diff_median"].values())
     # flip the lifted flag of every valid open-gripper interaction of one type: exactly
     # that type's open share moves, by the whole of its complement
+    # (a type whose open share is not one half, where flipping would leave it unchanged)
     open_g = list(tiny.metadata["gripper_states"]).index("open")
-    sel = (tiny.object_type == 1) & (tiny.gripper == open_g) & tiny.valid
+    t = next(t for t in range(3) if (sel := (tiny.object_type == t) & (tiny.gripper == open_g)
+                                     & tiny.valid).any() and tiny.lifted[sel].mean() != 0.5)
     changed = dataclasses.replace(tiny, lifted=np.where(sel, ~tiny.lifted, tiny.lifted),
                                   outcome=tiny.outcome + 0.01)
     r = parity.agreement(tiny, changed)
-    key = f"{tiny.metadata['object_types'][1]}/open"
+    key = f"{tiny.metadata['object_types'][t]}/open"
     frac = tiny.lifted[sel].mean()
     assert r["largest_gap"] == key
     assert r["max_lifted_fraction_gap"] == pytest.approx(abs(1 - 2 * frac))
