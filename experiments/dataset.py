@@ -7,7 +7,7 @@ import dataclasses
 import sys
 import time
 
-from mjx_sim import dataset
+from mjx_sim import dataset, physics
 
 
 def main(argv=None) -> int:
@@ -21,18 +21,23 @@ def main(argv=None) -> int:
                         help="physics engine (default 'auto': mjx on an accelerator, c on CPU)")
     parser.add_argument("--seed", type=int, default=None, help="placement-noise seed")
     parser.add_argument("--batch-size", type=int, default=None, help="interactions per MJX call")
+    parser.add_argument("--physics", choices=list(physics.VARIANTS), default=None,
+                        help=f"physics variant (default {physics.DEFAULT}; see mjx_sim.physics)")
+    parser.add_argument("--sample", type=int, default=None,
+                        help="simulate only this many randomly drawn rows of the grid")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     args = parser.parse_args(argv)
 
     cfg = dataset.PRESETS[args.preset]
     overrides = {k: v for k, v in (("engine", args.engine), ("seed", args.seed),
-                                   ("batch_size", args.batch_size)) if v is not None}
+                                   ("batch_size", args.batch_size), ("physics", args.physics),
+                                   ("sample", args.sample)) if v is not None}
     try:
         cfg = dataclasses.replace(cfg, **overrides)
     except ValueError as e:
         parser.error(str(e))
     t0 = time.perf_counter()
-    data = dataset.generate(dataset.StageConfigs(dataset=cfg), progress=not args.no_progress)
+    data = dataset.generate(dataset.StageConfigs.for_dataset(cfg), progress=not args.no_progress)
     checksum = dataset.save(data, args.out)
     print(f"wrote {args.out} ({len(data)} interactions, sha256 {checksum[:12]}) "
           f"in {time.perf_counter() - t0:.1f} s")

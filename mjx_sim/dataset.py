@@ -377,7 +377,7 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
         "engine": engine_name,
         "device": str(jax.devices()[0].device_kind),
         "configs": dataclasses.asdict(configs),
-        "physics": cfg.physics,
+        "physics": physics_name(configs),
         "seed": cfg.seed,
         "versions": _package_versions(),
         "matmul_precision": str(jax.config.jax_default_matmul_precision),
@@ -403,6 +403,13 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
     if log:
         log(summary(data))
     return data
+
+
+def physics_name(configs: StageConfigs) -> str:
+    """The physics variant's name, with "+custom" when the configs differ from the variant's."""
+    p = physics.get(configs.dataset.physics)
+    same = (configs.scene, configs.action, configs.rollout) == (p.scene, p.action, p.rollout)
+    return configs.dataset.physics + ("" if same else "+custom")
 
 
 def configs_of(data: Dataset) -> StageConfigs:

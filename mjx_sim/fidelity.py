@@ -156,20 +156,34 @@ def object_features(data: dataset_mod.Dataset) -> np.ndarray:
                             np.sin(a[:, 1]), np.cos(a[:, 1]), a[:, 2:]])
 
 
+def _fit_fold(x, y, train, test, pred, seed) -> None:
+    from sklearn.ensemble import HistGradientBoostingRegressor
+
+    for j in range(y.shape[1]):
+        # early stopping on a held-out tenth of the fold whatever the size (scikit-learn turns
+        # it off below 10,000 rows)
+        model = HistGradientBoostingRegressor(max_iter=300, early_stopping=True,
+                                              random_state=seed)
+        pred[test, j] = model.fit(x[train], y[train, j]).predict(x[test])
+
+
 def learnability_floor(data: dataset_mod.Dataset, folds: int = 5, seed: int = 0) -> dict:
     """Cross-validated gradient-boosting MSE from the models' inputs to the scaled outcome."""
-    from sklearn.ensemble import HistGradientBoostingRegressor
+    import threadpoolctl
     from sklearn.model_selection import KFold
 
     valid = data.valid
     x = object_features(data)[valid]
     y = minmax_scale(data.outcome, valid)[valid]
     pred = np.zeros_like(y)
-    for train, test in KFold(folds, shuffle=True, random_state=seed).split(x):
-        for j in range(y.shape[1]):
-            model = HistGradientBoostingRegressor(max_iter=500, random_state=seed)
-            pred[test, j] = model.fit(x[train], y[train, j]).predict(x[test])
+    # below 10,000 rows one thread: OpenMP's threads gain nothing there, and where another
+    # process holds a core they spin (240 rows: 7 s on one thread, 160 s on two)
+    threads = 1 if len(x) < 10_000 else None
+    with threadpoolctl.threadpool_limits(threads):
+        for train, test in KFold(folds, shuffle=True, random_state=seed).split(x):
+            _fit_fold(x, y, train, test, pred, seed)
     err = (pred - y) ** 2
+
     cat = categories(data)[valid]
     var = y.var(0)
     return {

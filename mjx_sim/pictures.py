@@ -23,7 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mjx_sim import scene  # noqa: E402
+from mjx_sim import physics, scene  # noqa: E402
 
 # The paper's names for the gripper states.
 GRASP_NAMES = {"closed": "push", "half_open": "pinch", "open": "power"}
@@ -150,8 +150,9 @@ def _normalised(tree):
 
 
 def check_scene_config(data) -> scene.SceneConfig:
-    """The default SceneConfig, after checking that the dataset was made with it."""
-    cfg = scene.SceneConfig()
+    """The SceneConfig of the dataset's physics variant, after checking that the dataset was made
+    with it (files of format 1 are v1)."""
+    cfg = physics.get(data.metadata.get("physics", "v1").removesuffix("+custom")).scene
     recorded = data.metadata.get("configs", {}).get("scene")
     expected = _normalised(dataclasses.asdict(cfg))
     if recorded is None:
@@ -161,8 +162,9 @@ def check_scene_config(data) -> scene.SceneConfig:
     if recorded != expected:
         diff = _diff(recorded, expected)
         raise SceneMismatchError(
-            "the dataset was generated with a non-default SceneConfig, and pictures rebuild the "
-            "scene from SceneConfig(); differing fields (recorded vs default): " + "; ".join(diff))
+            "the dataset was generated with a SceneConfig other than its physics variant's, and "
+            "pictures rebuild the variant's scene; differing fields (recorded vs variant): "
+            + "; ".join(diff))
     return cfg
 
 

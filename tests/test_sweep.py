@@ -42,8 +42,12 @@ def test_sweep_writes_every_output(tiny_sweep):
               "cae/codes.npz", "cae/reconstruction.png", "statistics/main.json",
               "experiments/main/main.npz", "experiments/epsilon/eps_1.npz",
               "figures/main_mse.png", "figures/main_mse.pdf", "figures/lp_mean.png",
-              "figures/epsilon.png", "figures/latent_regions.png"):
+              "figures/epsilon.png", "figures/latent_regions.png", "dataset/fidelity.json",
+              "figures/world_orientation.png", "figures/world_contact.png"):
         assert (out / f).stat().st_size > 0, f
+    report = (out / "report.md").read_text()
+    assert "## Simulated world" in report and "Physics `v2`" in report
+    assert summary["fidelity"]["physics"] == "v2" and summary["fidelity"]["floor"] > 0
     main = summary["experiments"]["main"]["main"]
     assert list(main) == ["latent", "object", "action", "outcome", "random"]
     for m, row in main.items():
@@ -128,6 +132,8 @@ def test_help_lists_every_experiment_of_the_paper_preset():
     (["--preset", "tiny", "--only", "telepathy"], "unknown experiment"),
     (["--preset", "tiny", "--runs", "0"], "--runs must be >= 1"),
     (["--preset", "tiny", "--chunk", "0"], "--chunk must be >= 1"),
+    (["--preset", "tiny", "--physics", "v9"], "unknown physics 'v9'"),
+    (["--preset", "tiny", "--fidelity-sample", "-1"], "--fidelity-sample must be >= 0"),
 ])
 def test_bad_arguments_give_one_line(args, message, tmp_path):
     r = cli(*args, "--out", str(tmp_path / "x"))
