@@ -80,7 +80,9 @@ def test_outcome_flags_on_synthetic_results():
     q1[4, 3:] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
     speed = np.array([0.1, 0.5, 0.1, 0.1, 50.0])  # the last one exploded
     res = rollout.Result(object_qpos0=q0, object_qpos=q1, touched=np.ones(5, bool),
-                         max_speed=speed, max_spin=np.zeros(5), final_qpos=np.zeros((5, 15)))
+                         max_speed=speed, max_spin=np.zeros(5), final_qpos=np.zeros((5, 15)),
+                         object_qvel=np.zeros((5, 6)), contact_speed=np.full(5, 0.2),
+                         settle_s=np.zeros(5))
     outcome, lifted, valid = rollout.outcomes(res)
     assert valid.tolist() == [True, True, False, False, False]
     assert lifted.tolist() == [False, True, False, False, False]
