@@ -418,17 +418,10 @@ def configs_of(data: Dataset) -> StageConfigs:
     stored = data.metadata["configs"]
     stored = dict(stored, dataset=dict({"physics": "v1"}, **stored["dataset"]))
     configs = _from_dict(StageConfigs, stored)
-    if _hashable(dataclasses.asdict(configs)) != _hashable(stored):
+    # compared as JSON, which turns the configs' tuples into the lists the file holds
+    if json.loads(json.dumps(dataclasses.asdict(configs))) != json.loads(json.dumps(stored)):
         raise DatasetError("the dataset's configs name fields this code does not know")
     return configs
-
-
-def _hashable(obj):
-    if isinstance(obj, dict):
-        return {k: _hashable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_hashable(v) for v in obj]
-    return obj
 
 
 def _from_dict(cls, d: dict):

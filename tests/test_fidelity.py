@@ -215,3 +215,12 @@ def test_slow_ends_of_the_arc():
         dataclasses.replace(cfg, reach_time=0.5)
     with pytest.raises(ValueError, match="quarter arc"):
         dataclasses.replace(cfg, slow_descent=0.5)
+
+
+def test_configs_of_rebuilds_the_stage_configs_and_refuses_unknown_fields(tiny_v2, v2_configs):
+    assert dataset.configs_of(tiny_v2) == dataclasses.replace(v2_configs, dataset=TINY)
+    configs = dict(tiny_v2.metadata["configs"])
+    configs["scene"] = dict(configs["scene"], warp_drive=1)
+    bad = dataclasses.replace(tiny_v2, metadata=dict(tiny_v2.metadata, configs=configs))
+    with pytest.raises(dataset.DatasetError, match="does not know"):
+        dataset.configs_of(bad)
