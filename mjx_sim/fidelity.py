@@ -220,7 +220,8 @@ def chaos_index(data: dataset_mod.Dataset, sample: int = 512, displacement: floa
     outcome, _, valid = dataset_mod.resimulate(data, np.concatenate([rows, rows]), both,
                                                engine=engine, progress=progress)
     ref = data.outcome[data.valid]
-    a, b = (minmax_scale(o, None, ref) for o in np.split(outcome, 2))
+    base, displaced = np.split(outcome, 2)
+    a, b = minmax_scale(base, None, ref), minmax_scale(displaced, None, ref)
     ok = valid[:len(rows)] & valid[len(rows):]
     diff = (a[ok] - b[ok]) ** 2
     return {"chaos_index": float(0.5 * diff.mean()) if ok.any() else None,
@@ -230,7 +231,7 @@ def chaos_index(data: dataset_mod.Dataset, sample: int = 512, displacement: floa
             "sample": int(len(rows)), "valid_pairs": int(ok.sum()),
             "displacement_m": displacement, "engine": engine or "dataset's",
             "same_as_stored": float(np.mean(np.all(np.abs(
-                np.split(outcome, 2)[0] - data.outcome[rows]) < 1e-6, axis=1)))}
+                base - data.outcome[rows]) < 1e-6, axis=1)))}
 
 
 def _by_category(data, rows, diff) -> dict:
