@@ -349,12 +349,15 @@ def _region_mean_note(base: dict | None, best: str) -> str:
                         if m != best) + " (table below).")
 
 
-def _verdicts(stats: dict) -> list[str]:
-    """The paper's claims, each with whether our numbers support it."""
+def claim_verdicts(stats: dict) -> list[dict]:
+    """The paper's claims that `stats` (experiment name -> `analyse` output) can test, each as
+    {"key": a key of paper_numbers.CLAIMS, "claim", "holds": bool, "detail"}, in report order;
+    the routed comparison (ours, no claim of the paper) comes as key "routed", holds None."""
     out = []
 
     def say(claim, holds, detail):
-        out.append(f"- **{claim}**: {'holds' if holds else 'does not hold'} here. {detail}")
+        key = next(k for k, c in paper.CLAIMS.items() if c == claim)
+        out.append({"key": key, "claim": claim, "holds": bool(holds), "detail": detail})
 
     if "main" in stats:
         s = stats["main"]["variants"]["main"]
@@ -375,10 +378,11 @@ def _verdicts(stats: dict) -> list[str]:
                 f"{'lower' if lower else 'higher'} at the end.")
         if "routed" in stats:
             r = stats["routed"]["variants"]["main"]
-            out.append("- **Ours, not a claim of the paper: the main comparison with test points "
-                       "routed by their inputs** (`latent.routing`): lowest final MSE: "
-                       f"{PAPER_NAMES[_best(r)]}; ranking {_ranked_names(r)} (own regions "
-                       f"above: {_ranked_names(s)}).")
+            out.append({"key": "routed", "claim": "Ours, not a claim of the paper: the main "
+                        "comparison with test points routed by their inputs", "holds": None,
+                        "detail": f"(`latent.routing`): lowest final MSE: "
+                        f"{PAPER_NAMES[_best(r)]}; ranking {_ranked_names(r)} (own regions "
+                        f"above: {_ranked_names(s)})."})
         order = stats["main"].get("order")
         if order:
             k = order["kruskal"]
@@ -416,6 +420,18 @@ def _verdicts(stats: dict) -> list[str]:
     return out
 
 
+def _verdicts(stats: dict) -> list[str]:
+    """The paper's claims as report lines, each with whether our numbers support it."""
+    lines = []
+    for v in claim_verdicts(stats):
+        if v["holds"] is None:
+            lines.append(f"- **{v['claim']}** {v['detail']}")
+        else:
+            lines.append(f"- **{v['claim']}**: {'holds' if v['holds'] else 'does not hold'} "
+                         f"here. {v['detail']}")
+    return lines
+
+
 def report(sweep, stats: dict) -> dict:
     """summary.json (per experiment, variant and method: final MSE mean, std, n) and report.md."""
     summary = {"preset": sweep.preset.name, "seed": sweep.preset.seed, "experiments": {}}
@@ -450,6 +466,16 @@ def report(sweep, stats: dict) -> dict:
         lines += ["", "## Simulated world", ""] + fidelity.markdown(world) + [
             "", "![orientation](figures/world_orientation.png) "
             "![contact speed](figures/world_contact.png)"]
+    from experiments import physics_study
+
+    study = physics_study.read_table(sweep.dir.root)
+    if study:
+        summary["physics_study"] = study["rows"]
+        lines += ["", "## Does the conclusion depend on the simulator?", "",
+                  f"The main comparison ({', '.join(physics_study.EXPERIMENTS)}) under each "
+                  f"physics variant (`python -m experiments.physics_study`; per variant a sweep "
+                  f"in physics/<variant>/, this sweep's own row from here):", ""]
+        lines += physics_study.markdown(study)
     for name, s in stats.items():
         lines += ["", f"## {s['title']} ({s['paper']})", ""]
         for vname, v in s["variants"].items():

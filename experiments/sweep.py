@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import hashlib
 import os
 import shutil
 import sys
@@ -47,8 +48,9 @@ class Sweep:
 
     def __init__(self, preset: cfg_mod.SweepPreset, out: str, progress: bool = True,
                  log=print, dataset_path: str | None = None, reuse_only: bool = False,
-                 fidelity_sample: int = 512):
+                 fidelity_sample: int = 512, cae_from: tuple[str, ...] = ()):
         self.preset, self.dir, self.progress = preset, SweepDir(out), progress
+        self.cae_from = tuple(cae_from)
         self.fidelity_sample = fidelity_sample
         self.reuse_only = reuse_only
         self.log = log or (lambda *args, **kwargs: None)
@@ -144,14 +146,24 @@ class Sweep:
     def _dataset_key(self) -> str:
         return self.dataset().metadata["checksum"]
 
+    def _images_key(self) -> str:
+        """Digest of the distinct objects' depth images, all the CAE sees: they are rendered
+        at the objects' nominal poses, so datasets of other physics share them (and a CAE)."""
+        images = np.ascontiguousarray(self.dataset().images)
+        digest = hashlib.sha256(f"{images.dtype}{images.shape}".encode())
+        digest.update(images.tobytes())
+        return digest.hexdigest()[:16]
+
     def cae(self):
-        """I_enc of every distinct image [n_images, code_dim]."""
+        """I_enc of every distinct image [n_images, code_dim]: computed, reused from DIR, or
+        copied from a sweep directory in `cae_from` that holds the CAE of the same images and
+        config."""
         from latent import cae
 
         if self._codes is not None:
             return self._codes
         data = self.dataset()
-        key = cfg_mod.config_hash(self._dataset_key(), self.preset.cae,
+        key = cfg_mod.config_hash("images", self._images_key(), self.preset.cae,
                                   self.preset.cae_image_size, self.preset.matmul_precision)
         codes_path = self.dir.path("cae", "codes.npz")
         if self.dir.done("cae", key):
@@ -159,6 +171,17 @@ class Sweep:
                 self._codes = read_npz(codes_path)["codes"]
             self.log(f"cae: reused {codes_path}")
             return self._codes
+        for source in self.cae_from:
+            src = SweepDir(source)
+            if os.path.abspath(src.root) != os.path.abspath(self.dir.root) and src.done(
+                    "cae", key, ["cae/codes.npz"]):
+                with self._timed("cae", reused=True):
+                    self._codes = read_npz(src.path("cae", "codes.npz"))["codes"]
+                    self.dir.forget("cae")
+                    write_npz(codes_path, {"codes": self._codes})
+                self.dir.finish("cae", key, ["cae/codes.npz"], 0.0, copied_from=src.root)
+                self.log(f"cae: codes of the same images copied from {src.root}")
+                return self._codes
         self._compute("the CAE")
         self.dir.forget("cae")
         t0 = time.perf_counter()
@@ -320,15 +343,15 @@ class Sweep:
         return stats
 
     def run(self, only: str | None = None, until: str = "report") -> dict | None:
-        """Every stage (or one experiment's) up to `until`; returns the summary (None when
-        stopped before the report)."""
+        """Every stage up to `until`, for every experiment or those named in `only` (comma
+        separated, in the preset's order); returns the summary (None when stopped before the
+        report)."""
         from experiments import analysis
 
         last = STAGES.index(until)
         set_precision(self.preset.matmul_precision)
         self.dir.claim(self.preset.name, self.preset.seed)
-        experiments = ([self.preset.experiment(only)] if only else
-                       list(self.preset.experiments))
+        experiments = selected_experiments(self.preset, only)
         self.dataset()
         self.fidelity()
         if last >= STAGES.index("cae"):
@@ -428,6 +451,17 @@ def check_finite(res: dict, experiment: str, variant: str, seed: int, log) -> li
     return bad
 
 
+def selected_experiments(preset: cfg_mod.SweepPreset, only: str | None) -> list:
+    """The preset's experiments named in `only` (comma separated; None: all), in the preset's
+    order; an unknown name raises KeyError naming the preset's experiments."""
+    if not only:
+        return list(preset.experiments)
+    names = [n.strip() for n in only.split(",") if n.strip()]
+    for n in names:
+        preset.experiment(n)
+    return [e for e in preset.experiments if e.name in names]
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m experiments.sweep",
@@ -443,7 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
                         f"2-core CPU in minutes; paper is the full study (GPU)")
     p.add_argument("--out", required=True, help="sweep directory (created; reused on resume)")
     p.add_argument("--only", default=None,
-                   help="run one experiment of the preset (listed below)")
+                   help="run these experiments of the preset (comma separated, listed below)")
     p.add_argument("--until", default="report", choices=STAGES,
                    help="stop after this stage (the regions stage runs inside explore)")
     p.add_argument("--dataset", default=None,
@@ -503,7 +537,7 @@ def resolve_preset(args) -> cfg_mod.SweepPreset:
         preset = cfg_mod.with_explore(preset, train_kernel=args.train_kernel)
     if args.only is not None:
         try:
-            preset.experiment(args.only)
+            selected_experiments(preset, args.only)
         except KeyError as e:
             raise SweepError(e.args[0]) from None
     return preset

@@ -473,3 +473,66 @@ def test_routing_sensitivity_refuses_a_directory_without_the_regions(tiny_sweep,
     assert listing(out) == before
     assert main([str(out), "--preset", "tiny", "--runs", "0"]) == 2
     assert "n_runs must be >= 1" in capsys.readouterr().err
+
+
+def test_only_takes_a_comma_separated_list_in_the_presets_order():
+    preset = configs.get_preset("tiny")
+    names = [e.name for e in sweep_mod.selected_experiments(preset, "routed, main")]
+    assert names == ["main", "routed"]
+    assert len(sweep_mod.selected_experiments(preset, None)) == len(preset.experiments)
+    with pytest.raises(KeyError, match="unknown experiment 'nope'"):
+        sweep_mod.selected_experiments(preset, "main,nope")
+
+
+def test_physics_study_table_and_report(tiny_sweep, tmp_path):
+    """The study in a copy of the tiny sweep: v2 (the sweep's own physics) read from it, v1
+    computed in physics/v1/ with the CAE copied (same images); the table's rows are the
+    variants' statistics and fidelity reports, and the rebuilt report shows the table."""
+    import shutil
+
+    from experiments import physics_study
+    from experiments.store import read_json
+
+    out = tmp_path / "sweep"
+    shutil.copytree(tiny_sweep[0], out)
+    assert physics_study.main(["--preset", "tiny", "--out", str(out), "--variants", "v1,v2",
+                               "--fidelity-sample", "0", "--no-progress"]) == 0
+    table = read_json(out / "physics" / "physics_study.json")
+    assert [r["physics"] for r in table["rows"]] == ["v2", "v1"]  # the sweep's own first
+    v2, v1 = table["rows"]
+    assert v1["dataset_checksum"] != v2["dataset_checksum"]
+    own = read_json(out / "statistics" / "main.json")["variants"]["main"]["table"]
+    assert v2["own"] == {r["method"]: r["mean"] for r in own}
+    v1_stats = read_json(out / "physics" / "v1" / "statistics" / "routed.json")
+    assert v1["routed"] == {r["method"]: r["mean"]
+                            for r in v1_stats["variants"]["main"]["table"]}
+    v1_world = read_json(out / "physics" / "v1" / "dataset" / "fidelity.json")
+    assert v1_world["physics"] == "v1" and v1["floor"] == v1_world["learnability_floor"]["mse"]
+    record = read_json(out / "physics" / "v1" / "cae.stage.json")
+    assert os.path.samefile(record["copied_from"], out)
+    assert np.array_equal(read_npz(out / "physics" / "v1" / "cae" / "codes.npz")["codes"],
+                          read_npz(out / "cae" / "codes.npz")["codes"])
+    assert set(v1["claims"]) >= {"main_order"} and isinstance(v1["claims"]["main_order"], bool)
+    md = (out / "physics" / "physics_study.md").read_text()
+    assert "| v1 | c |" in md and "| v2 | c |" in md
+    summary = sweep_mod.Sweep(configs.get_preset("tiny"), str(out), progress=False,
+                              log=None).run()
+    report = (out / "report.md").read_text()
+    assert "## Does the conclusion depend on the simulator?" in report and "| v1 | c |" in report
+    assert [r["physics"] for r in summary["physics_study"]] == ["v2", "v1"]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--variants", "v1,v9"], "unknown physics 'v9'"),
+    (["--variants", "v1,v1"], "repeats"),
+    (["--variant-dataset", "v1"], "expected VARIANT=PATH"),
+    (["--variant-dataset", "v1=/no/such.npz"], "no such file"),
+])
+def test_physics_study_bad_arguments_give_one_line(args, message, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "experiments.physics_study", "--preset", "tiny",
+                        "--out", str(tmp_path / "s"), *args], cwd=ROOT, env=ENV,
+                       capture_output=True, text=True)
+    assert r.returncode == 2
+    err = [line for line in r.stderr.splitlines() if "warp" not in line]
+    assert len(err) == 1 and message in err[0], r.stderr
+    assert not (tmp_path / "s").exists()

@@ -1,0 +1,228 @@
+"""Does the paper's conclusion depend on the simulator? The main comparison under each physics.
+
+    python -m experiments.physics_study --preset paper --out DIR [--physics v2]
+        [--variants v1,v2,v2_table_friction_1,v2_no_rolling] [--variant-dataset v1=PATH ...]
+
+DIR is the preset's sweep directory (its physics: --physics, default v2). Each other variant
+runs in DIR/physics/<variant>/ as a sweep of the same preset with that physics, restricted to
+the experiments `main` and `routed` (5 methods x 40 runs in the paper preset): dataset (or the
+file given by --variant-dataset), fidelity report, CAE (copied from DIR: the depth images do
+not depend on the physics), regions, exploration and statistics. The sweep's own variant is
+read from (or computed in) DIR itself. The table goes to DIR/physics/physics_study.json and
+.md; the sweep's report.md shows it once the report is rebuilt.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+
+from experiments import configs as cfg_mod
+from experiments.store import SweepError, read_json, write_json, write_text
+
+EXPERIMENTS = ("main", "routed")
+TABLE = os.path.join("physics", "physics_study.json")
+DEFAULT_VARIANTS = ("v1", "v2", "v2_table_friction_1", "v2_no_rolling")
+
+
+def variant_dir(out: str, base_physics: str, physics: str) -> str:
+    return out if physics == base_physics else os.path.join(out, "physics", physics)
+
+
+def variant_preset(preset: cfg_mod.SweepPreset, physics: str) -> cfg_mod.SweepPreset:
+    """The preset with `physics` and only the experiments of this study."""
+    missing = [n for n in EXPERIMENTS if n not in {e.name for e in preset.experiments}]
+    if missing:
+        raise SweepError(f"preset {preset.name!r} lacks the experiments {missing}")
+    return dataclasses.replace(
+        preset, dataset=dataclasses.replace(preset.dataset, physics=physics),
+        experiments=tuple(e for e in preset.experiments if e.name in EXPERIMENTS))
+
+
+def run_variant(preset, physics: str, out: str, base_physics: str, dataset_path=None,
+                until: str = "report", progress: bool = True, log=print,
+                fidelity_sample: int = 512) -> dict | None:
+    """One variant's sweep; returns its row of the table (None when stopped before the
+    statistics, e.g. `until="explore"` on a GPU machine)."""
+    from experiments import analysis
+    from experiments.sweep import Sweep, set_precision
+
+    sweep = Sweep(variant_preset(preset, physics), variant_dir(out, base_physics, physics),
+                  progress=progress, log=lambda *a, **k: log(f"[{physics}]", *a, **k),
+                  dataset_path=dataset_path, fidelity_sample=fidelity_sample,
+                  cae_from=(out,))
+    set_precision(sweep.preset.matmul_precision)
+    sweep.dir.claim(sweep.preset.name, sweep.preset.seed)
+    sweep.dataset()
+    world = sweep.fidelity()
+    sweep.cae()
+    stats = {}
+    for e in sweep.preset.experiments:
+        results = sweep.explore(e)
+        if until == "explore":
+            continue
+        stats[e.name] = sweep.statistics(e, results)
+    sweep._write_timings()
+    if until == "explore":
+        return None
+    return table_row(physics, sweep.dataset().metadata, world, stats,
+                     analysis.claim_verdicts(stats))
+
+
+def table_row(physics: str, dataset_meta: dict, world: dict, stats: dict,
+              verdicts: list[dict]) -> dict:
+    """What the table shows of one variant, from its fidelity report and statistics."""
+    main = stats["main"]
+    own = {r["method"]: r["mean"] for r in main["variants"]["main"]["table"]}
+    routed = {r["method"]: r["mean"] for r in stats["routed"]["variants"]["main"]["table"]}
+    latent = (main.get("regions") or {}).get("latent") or {}
+    order = main.get("order")
+    return {
+        "physics": physics,
+        "engine": dataset_meta.get("engine"),
+        "dataset_checksum": dataset_meta.get("checksum"),
+        "held": world.get("lifted_cups_and_cylinders_held"),
+        "floor": (world.get("learnability_floor") or {}).get("mse"),
+        "chaos": (world.get("chaos") or {}).get("chaos_index"),
+        "own": own, "routed": routed,
+        "latent_purity": (latent.get("purity") or {}).get("mean"),
+        "lp_order": [r["region"] for r in order["ranking"]] if order else None,
+        "lp_kruskal_p": order["kruskal"]["p"] if order else None,
+        "claims": {v["key"]: v["holds"] for v in verdicts if v["holds"] is not None},
+    }
+
+
+def markdown(table: dict) -> list[str]:
+    """The table as report lines."""
+    from experiments import paper_numbers as paper
+    from experiments.pipeline import PAPER_NAMES
+
+    rows = table["rows"]
+    methods = list(PAPER_NAMES)
+    claims = [k for k in ("main_order", "main_significance", "exploration_order")
+              if any(k in r["claims"] for r in rows)]
+
+    def num(x, f):
+        return "n/a" if x is None else format(x, f)
+
+    head = ("| physics | engine | held | floor | chaos | "
+            + " | ".join(f"{PAPER_NAMES[m]} own / routed" for m in methods)
+            + " | LatentIM purity | LP order (LatentIM) | "
+            + " | ".join(f"claim {i + 1}" for i in range(len(claims))) + " |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in rows:
+        mse = " | ".join(f"{num(r['own'].get(m), '.4f')} / {num(r['routed'].get(m), '.4f')}"
+                         for m in methods)
+        order = ", ".join(r["lp_order"]) if r["lp_order"] else "no test"
+        lines.append(
+            f"| {r['physics']} | {r['engine']} | {num(r['held'], '.0%')} | "
+            f"{num(r['floor'], '.4f')} | {num(r['chaos'], '.4f')} | {mse} | "
+            f"{num(r['latent_purity'], '.3f')} | {order} | "
+            + " | ".join({True: "holds", False: "no", None: "n/a"}[r["claims"].get(k)]
+                         for k in claims) + " |")
+    lines += [""] + [f"Claim {i + 1}: {paper.CLAIMS[k]}." for i, k in enumerate(claims)] + [
+        "", "held: lifted cups and cylinders within 15 degrees of tilt and |delta yaw|; floor: "
+        "the learnability floor (cross-validated gradient boosting from the forward models' "
+        "inputs to the outcome); chaos: half the mean squared outcome change when the object "
+        "is displaced by 1 mm (both in the models' scaling; mjx_sim.fidelity). own / routed: "
+        "final weighted MSE, mean over runs, each test point scored in its own region / in "
+        "the region its inputs route to."]
+    return lines
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.physics_study", description=__doc__.split("\n\n")[0],
+        epilog=__doc__.split("\n\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="smoke", help="sweep preset (as experiments.sweep)")
+    p.add_argument("--out", required=True, help="the preset's sweep directory")
+    p.add_argument("--physics", default=None,
+                   help="physics of the sweep in --out (default: the dataset default, v2)")
+    p.add_argument("--variants", default=",".join(DEFAULT_VARIANTS),
+                   help="physics variants to compare, comma separated")
+    p.add_argument("--dataset", default=None,
+                   help="dataset .npz of the sweep's own physics (as experiments.sweep)")
+    p.add_argument("--variant-dataset", action="append", default=[], metavar="VARIANT=PATH",
+                   help="use this dataset .npz for a variant instead of simulating it")
+    p.add_argument("--until", default="report", choices=("explore", "report"),
+                   help="explore: stop after the exploration (e.g. on a GPU machine)")
+    p.add_argument("--runs", type=int, default=None, help="runs per method (quick looks)")
+    p.add_argument("--fidelity-sample", type=int, default=512,
+                   help="rows re-simulated for each fidelity report's chaos index")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def parse(args) -> tuple[cfg_mod.SweepPreset, str, list[str], dict]:
+    from mjx_sim import physics
+
+    try:
+        preset = cfg_mod.get_preset(args.preset)
+    except KeyError as e:
+        raise SweepError(e.args[0]) from None
+    if args.runs is not None:
+        if args.runs < 1:
+            raise SweepError(f"--runs must be >= 1, got {args.runs}")
+        preset = cfg_mod.with_runs(preset, args.runs)
+    base = args.physics or preset.dataset.physics
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    for v in [base, *variants]:
+        if v not in physics.VARIANTS:
+            raise SweepError(f"unknown physics {v!r}; choose from {', '.join(physics.VARIANTS)}")
+    if len(set(variants)) != len(variants):
+        raise SweepError(f"--variants repeats a variant: {args.variants}")
+    paths = {base: args.dataset} if args.dataset else {}
+    for item in args.variant_dataset:
+        name, sep, path = item.partition("=")
+        if not sep or name not in variants:
+            raise SweepError(f"--variant-dataset {item!r}: expected VARIANT=PATH with VARIANT "
+                             f"one of {', '.join(variants)}")
+        if not os.path.isfile(path):
+            raise SweepError(f"--variant-dataset {item!r}: no such file")
+        paths[name] = path
+    if args.fidelity_sample < 0:
+        raise SweepError(f"--fidelity-sample must be >= 0, got {args.fidelity_sample}")
+    return preset, base, variants, paths
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    t0 = time.perf_counter()
+    try:
+        preset, base, variants, paths = parse(args)
+        rows = []
+        # the sweep's own variant first: the others copy its CAE
+        for v in sorted(variants, key=lambda v: v != base):
+            row = run_variant(preset, v, args.out, base, paths.get(v), args.until,
+                              progress=not args.no_progress, fidelity_sample=args.fidelity_sample)
+            if row is not None:
+                rows.append(row)
+    except (SweepError, ValueError, KeyError, FileNotFoundError) as e:
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"error: {msg}", file=sys.stderr)
+        return 2
+    if args.until == "explore":
+        print(f"physics study: exploration done in {time.perf_counter() - t0:.1f} s; run again "
+              f"without --until to write the table")
+        return 0
+    table = {"preset": preset.name, "seed": preset.seed, "base_physics": base, "rows": rows}
+    write_json(os.path.join(args.out, TABLE), table)
+    md = os.path.join(args.out, "physics", "physics_study.md")
+    write_text(md, "\n".join(["# The main comparison under each physics variant", ""]
+                             + markdown(table)) + "\n")
+    print("\n".join(markdown(table)[:len(rows) + 2]))
+    print(f"physics study done in {time.perf_counter() - t0:.1f} s: {md} (the sweep's "
+          f"report.md shows it once rebuilt: run the sweep's command again)")
+    return 0
+
+
+def read_table(out: str) -> dict | None:
+    path = os.path.join(out, TABLE)
+    return read_json(path) if os.path.exists(path) else None
+
+
+if __name__ == "__main__":
+    sys.exit(main())
