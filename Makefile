@@ -1,4 +1,5 @@
-# Targets: run (the smoke sweep: every experiment, statistics, figures, report), test, lint, clean.
+# Targets: run (the smoke sweep: every experiment, statistics, figures, report), test (the fast
+# tier: tests not marked slow), test-all (every test), lint, clean.
 # The virtual environment is built once, on first use, and rebuilt when pyproject.toml changes.
 
 PYTHON ?= python3
@@ -6,7 +7,7 @@ VENV   := .venv
 VPY    := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: all run test lint clean venv
+.PHONY: all run test test-all lint clean venv
 
 all: test
 
@@ -22,6 +23,9 @@ run: $(STAMP)
 	$(VPY) -m experiments.sweep --preset smoke --out results/smoke_sweep
 
 test: $(STAMP)
+	$(VPY) -m pytest -m "not slow"
+
+test-all: $(STAMP)
 	$(VPY) -m pytest
 
 lint: $(STAMP)

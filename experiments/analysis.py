@@ -453,6 +453,10 @@ def report(sweep, stats: dict) -> dict:
              f"Appendix tables; its MSE is on a different simulation and scaling, so compare "
              f"orderings and significance, not absolute values.", "",
              "## What the paper claims, and whether it holds here", ""]
+    if sweep.preset.overrides:
+        summary["overrides"] = list(sweep.preset.overrides)
+        lines[4:4] = ["Preset fields set on the command line (`--set`): " + ", ".join(
+            f"`{o}`" for o in sweep.preset.overrides) + ".", ""]
     lines += _verdicts(stats) or ["- (no experiment with a claim was run)"]
     world_path = sweep.dir.path("dataset", "fidelity.json")
     if os.path.exists(world_path):

@@ -83,6 +83,10 @@ class SweepPreset:
     (None: all runs of a variant at once). seed: the root of every key. matmul_precision: JAX's
     default matmul precision for the whole sweep: "highest" (full float32, also on GPUs, whose
     default would use TF32 for float32 matmuls) or "default"; part of every stage's hash.
+    overrides: the `--set key=value` assignments made to this preset, in order (a record: they
+    are applied to the fields already, see experiments.overrides); stage_overrides: those of
+    them that set the simulation's stage configs (scene, action, rollout, camera), applied by
+    `overrides.stage_configs` when the dataset is made.
     """
 
     name: str
@@ -96,6 +100,8 @@ class SweepPreset:
     chunk: int | None = None
     seed: int = 0
     matmul_precision: str = "highest"
+    overrides: tuple[str, ...] = ()
+    stage_overrides: tuple[tuple[str, str], ...] = ()
 
     def __post_init__(self):
         if self.matmul_precision not in MATMUL_PRECISIONS:

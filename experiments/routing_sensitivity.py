@@ -7,7 +7,7 @@ Reads a finished sweep directory (dataset, CAE codes and the main comparison's r
 is recomputed or written there) and writes a JSON and prints a table:
 
   python -m experiments.routing_sensitivity results/gpu/paper --neighbours 1 5 15 50 \
-      --out results/paper/statistics/routing_sensitivity.json
+      --out DIR/statistics/routing_sensitivity.json
 """
 
 from __future__ import annotations

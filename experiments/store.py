@@ -123,6 +123,12 @@ class SweepDir:
         write_json(manifest, {"preset": preset, "seed": seed, "format": SWEEP_FORMAT,
                               "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
 
+    def note(self, **fields) -> None:
+        """Merge `fields` into the manifest (after `claim`): e.g. the `--set` overrides of the
+        latest invocation."""
+        manifest = self.path(MANIFEST)
+        write_json(manifest, {**read_json(manifest), **fields})
+
     def _record(self, name: str) -> str:
         return self.path(f"{name}.stage.json")
 

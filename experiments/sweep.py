@@ -28,6 +28,7 @@ import time
 import numpy as np
 
 from experiments import configs as cfg_mod
+from experiments import overrides
 from experiments.store import (
     SweepDir,
     SweepError,
@@ -98,7 +99,7 @@ class Sweep:
                 self._data = ds.load(self.dataset_path)
             self.log(f"dataset: {len(self._data)} interactions from {self.dataset_path}")
             return self._data
-        stage = ds.StageConfigs.for_dataset(self.preset.dataset)
+        stage = overrides.stage_configs(self.preset)
         # the stage's dataset field is the default grid of the same physics (as it always was:
         # the preset's grid is hashed beside it), so that v1 sweeps keep their keys
         key = cfg_mod.config_hash(self.preset.dataset, dataclasses.replace(
@@ -351,6 +352,7 @@ class Sweep:
         last = STAGES.index(until)
         set_precision(self.preset.matmul_precision)
         self.dir.claim(self.preset.name, self.preset.seed)
+        self.dir.note(overrides=list(self.preset.overrides))
         experiments = selected_experiments(self.preset, only)
         self.dataset()
         self.fidelity()
@@ -502,6 +504,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "default), v2_table_friction_1, v2_no_rolling, v2_pyramidal)")
     p.add_argument("--fidelity-sample", type=int, default=512,
                    help="rows re-simulated for the fidelity report's chaos index (0: skip)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="set",
+                   help="set any preset or simulation field by dotted path, e.g. "
+                        "explore.epsilon=0.5, regions.cluster.method=kmeans, "
+                        "scene.table_friction=0.8 (repeatable; experiments/overrides.py)")
     return p
 
 
@@ -535,6 +541,14 @@ def resolve_preset(args) -> cfg_mod.SweepPreset:
     preset = dataclasses.replace(preset, **changes)
     if args.train_kernel is not None:
         preset = cfg_mod.with_explore(preset, train_kernel=args.train_kernel)
+    if args.set:
+        try:
+            preset = overrides.apply(preset, args.set)
+        except overrides.OverrideError as e:
+            raise SweepError(str(e)) from None
+        if preset.stage_overrides and args.dataset:
+            raise SweepError(f"--set {preset.stage_overrides[0][0]}=...: the simulation comes "
+                             f"from --dataset {args.dataset}; drop one of the two")
     if args.only is not None:
         try:
             selected_experiments(preset, args.only)

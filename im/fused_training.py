@@ -1,7 +1,7 @@
 """The local models' training loop as one fused GPU kernel (Pallas, Triton backend).
 
 Why: under jit(vmap) over runs, `local_models.train`'s XLA minibatch loop costs about 140 us per
-lock-step update at 200 runs on an H100 (session 4), against about 52 us for one run: every
+lock-step update at 200 runs on an H100 (2026-12-14), against about 52 us for one run: every
 update is a loop iteration of several kernel launches, and every run's model and Adam moments go
 through GPU memory at each of them. Here one program per run (vmap over runs becomes the kernel's
 grid) does a whole `train` call, every epoch and minibatch, with the trained region's parameters

@@ -156,6 +156,7 @@ def test_vmap_over_runs_matches_single_runs(run, pool):
                                    rtol=1e-4)
 
 
+@pytest.mark.slow  # about 20 s
 def test_epsilon_as_run_input_equals_epsilon_in_config(run, pool):
     """epsilon is traced (one compile serves every rate): passing it equals building the
     explorer with it, and run_many takes one rate per run."""
@@ -299,6 +300,7 @@ def test_bad_config(kwargs):
         ExplorationConfig(**kwargs)
 
 
+@pytest.mark.slow  # about 20 s
 def test_chunked_runs_equal_one_batch(explorer, pool):
     x, y, region, test = pool
     keys = jax.random.split(jax.random.key(9), 3)

@@ -15,6 +15,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 
 def _free_port() -> int:
@@ -23,6 +24,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow  # about 25 s: two JAX processes
 def test_two_processes_checkpoint_and_explore(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     port = _free_port()

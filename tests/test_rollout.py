@@ -127,6 +127,7 @@ def mjx_cylinder_engine(cylinder_models, configs):
     return rollout.make_mjx_engine(cylinder_models, configs.scene, configs.action)
 
 
+@pytest.mark.slow  # about 40 s: compiles the MJX engine on CPU
 def test_mjx_matches_c(mjx_cylinder_engine, c_engines, make_plan, configs):
     """MJX and C MuJoCo run the same interactions: pushes (closed) and grasps (open).
 

@@ -148,6 +148,7 @@ def _compare(a, b, prefix):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # bit for bit, floats included
 
 
+@pytest.mark.slow  # about 45 s: four host devices in a subprocess
 @pytest.mark.parametrize("n_runs", [6, 3])  # 6: not a multiple of 4; 3: fewer than the devices
 def test_four_devices_match_one_device(results, n_runs):
     four, one = results[4], results[1]

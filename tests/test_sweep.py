@@ -80,6 +80,7 @@ def test_rerun_reuses_every_stage(tiny_sweep):
     assert "earlier" not in timings["earlier"][0]
 
 
+@pytest.mark.slow  # about 60 s: two CLI processes; chunk resume stays in the fast tier
 def test_kill_and_resume_equals_uninterrupted(tiny_sweep, tmp_path):
     """kill -9 the CLI once the main experiment is written, resume, compare bit for bit."""
     ref, _ = tiny_sweep
@@ -536,3 +537,90 @@ def test_physics_study_bad_arguments_give_one_line(args, message, tmp_path):
     err = [line for line in r.stderr.splitlines() if "warp" not in line]
     assert len(err) == 1 and message in err[0], r.stderr
     assert not (tmp_path / "s").exists()
+
+
+def test_set_reaches_the_base_and_every_variant_that_does_not_sweep_the_field():
+    from experiments import overrides
+
+    paper = configs.get_preset("paper")
+    p = overrides.apply(paper, ["explore.epsilon=0.5", "explore.hidden=64",
+                                "regions.cluster.n_regions=4", "explore.n_regions=4"])
+    assert p.explore.epsilon == 0.5 and p.explore.hidden == 64
+    assert p.overrides == ("explore.epsilon=0.5", "explore.hidden=64",
+                           "regions.cluster.n_regions=4", "explore.n_regions=4")
+    eps = {v.name: v.explore for v in p.experiment("epsilon").variants}
+    assert {k: e.epsilon for k, e in eps.items()} == {"eps_0": 0.0, "eps_0.5": 0.5,
+                                                      "eps_0.7": 0.7, "eps_1": 1.0}
+    assert all(e.hidden == 64 for e in eps.values())
+    counts = {v.name: v.regions.cluster.n_regions for v in p.experiment("regions").variants}
+    assert counts == {f"regions_{n}": n for n in range(2, 8)}  # the sweep keeps its values
+    assert p.experiment("main").variants[0].regions.cluster.n_regions == 4
+    assert p.experiment("main").variants[0].explore.epsilon == 0.5
+    with pytest.raises(overrides.OverrideError, match="makes 4 regions, the exploration "
+                                                      "expects 5"):
+        overrides.apply(paper, ["regions.cluster.n_regions=4"])
+    # a value set to what it was changes no variant's hash
+    same = overrides.apply(paper, [f"explore.epsilon={paper.explore.epsilon}"])
+    assert cfg_hash_of(same) == cfg_hash_of(paper) != cfg_hash_of(p)
+
+
+def cfg_hash_of(preset):
+    return [configs.config_hash(v) for e in preset.experiments for v in e.variants]
+
+
+def test_set_parses_by_the_fields_type_and_stage_keys_make_a_custom_world():
+    from experiments import overrides
+    from mjx_sim import dataset as ds
+
+    tiny = configs.get_preset("tiny")
+    p = overrides.apply(tiny, ["scene.gripper.solimp=[0.9, 0.95, 0.002]", "chunk=none",
+                               "scene.objects.condim=4", "explore.activation=linear",
+                               "cae_image_size=none", "rollout.rest_speed=0.02"])
+    stage = overrides.stage_configs(p)
+    assert stage.scene.gripper.solimp == (0.9, 0.95, 0.002)
+    assert stage.scene.objects.condim == 4 and stage.rollout.rest_speed == 0.02
+    assert p.chunk is None and p.cae_image_size is None and p.explore.activation == "linear"
+    assert ds.physics_name(stage) == "v2+custom"
+    assert ds.physics_name(overrides.stage_configs(tiny)) == "v2"
+    for bad, message in [("explore.k=1.5", "expected int"), ("chunk=0", "chunk must be"),
+                         ("scene.cone=round", "cone"), ("explore.epsilon", "KEY=VALUE")]:
+        with pytest.raises(overrides.OverrideError, match=message):
+            overrides.apply(tiny, [bad])
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--set", "explore.epsilonn=0.5"], "valid keys at explore: epsilon, theta"),
+    (["--set", "telepathy=1"], "valid keys at the top level: dataset, cae"),
+    (["--set", "explore.epsilon=lots"], "explore.epsilon: expected float, got 'lots'"),
+    (["--set", "explore.epsilon=1.5"], "epsilon must be in [0, 1]"),
+    (["--set", "scene.table_friction=0.7", "--dataset", "x.npz"], "drop one of the two"),
+])
+def test_bad_set_gives_one_line_and_touches_nothing(args, message, tmp_path):
+    out = tmp_path / "s"
+    r = cli("--preset", "tiny", "--out", str(out), *args)
+    assert r.returncode == 2
+    err = [line for line in r.stderr.splitlines() if "import warp" not in line]
+    assert len(err) == 1 and message in err[0], r.stderr
+    assert not out.exists()
+
+
+def test_set_is_hashed_recorded_and_reported(tiny_sweep, tmp_path):
+    """In a copy of the tiny sweep, --set explore.epochs=2 recomputes the exploration (its key
+    changes), reuses dataset, CAE and regions, and is recorded in sweep.json and the report."""
+    import shutil
+
+    from experiments import overrides
+    from experiments.store import read_json
+
+    out = tmp_path / "sweep"
+    shutil.copytree(tiny_sweep[0], out)
+    preset = overrides.apply(configs.get_preset("tiny"), ["explore.epochs=2"])
+    sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
+    summary = sw.run(only="main")
+    assert sw.timings["explore"]["reused"] is False
+    assert sw.timings["cae"]["reused"] and sw.timings["regions"]["reused"]
+    assert read_json(out / "sweep.json")["overrides"] == ["explore.epochs=2"]
+    assert summary["overrides"] == ["explore.epochs=2"]
+    assert "(`--set`): `explore.epochs=2`" in (out / "report.md").read_text()
+    before = tiny_sweep[1]["experiments"]["main"]["main"]["latent"]["mean"]
+    assert summary["experiments"]["main"]["main"]["latent"]["mean"] != before
