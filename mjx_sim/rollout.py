@@ -16,7 +16,9 @@ latches the read-out; the C engine stops there.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import dataclasses
+import io
 import os
 
 import jax
@@ -24,7 +26,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
+
+# MJX prints two lines to stdout when its optional Warp backend is not installed (it is not
+# used here)
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx
 
 from mjx_sim import actions, kinematics, scene
 from mjx_sim import devices as devices_mod

@@ -103,6 +103,7 @@ def test_fused_under_vmap_matches_per_run(data):
     assert max_abs_diff(batched(xla), batched(fused)) < 1e-6
 
 
+@pytest.mark.slow  # about 10 s
 def test_scan_with_fused_kernel_matches():
     """The whole exploration (init, scan of steps) with the fused kernel: the same choices and,
     to float rounding, the same errors as with the XLA loop."""

@@ -15,12 +15,13 @@ NOTEBOOKS = os.path.join(ROOT, "notebooks")
 # (notebook, text that must appear in its outputs, images it must display)
 EXPECTED = [
     ("01_quickstart.ipynb", ["72 interactions", "lifted="], 1),
-    # 02 and 03 take 35-55 s each on 2 cores: the slow tier
+    # 02-04 take 35-75 s each on 2 cores (04 reads 03's results or makes them): the slow tier
     pytest.param("02_regions.ipynb", ["valid interactions", "category purity"], 2,
                  marks=pytest.mark.slow),
     pytest.param("03_exploration.ipynb", ["final weighted MSE", "region picks"], 2,
                  marks=pytest.mark.slow),
-    ("04_statistics.ipynb", ["ANOVA F(", "mean - mean(latent)"], 3),
+    pytest.param("04_statistics.ipynb", ["ANOVA F(", "mean - mean(latent)"], 3,
+                 marks=pytest.mark.slow),
 ]
 
 

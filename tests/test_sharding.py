@@ -156,6 +156,7 @@ def test_four_devices_match_one_device(results, n_runs):
     assert four[f"runs{n_runs}[1].mse"].shape == (n_runs, 3)
 
 
+@pytest.mark.slow  # about 45 s: four host devices in a subprocess
 def test_multi_device_results_are_bit_identical(results):
     """2 devices (chunked, padded) and 4 devices (padded), 2 runs per device: bit for bit."""
     four = results[4]
@@ -164,6 +165,7 @@ def test_multi_device_results_are_bit_identical(results):
         np.testing.assert_array_equal(four[k], four[k.replace("runs6", "runs6_2dev")], err_msg=k)
 
 
+@pytest.mark.slow  # shares the four-device subprocess of the tests above
 @pytest.mark.parametrize("n", [6, 3, 4, 1])
 def test_sharded_batch_helper_matches_vmap(results, n):
     four = results[4]

@@ -136,10 +136,17 @@ def test_help_lists_every_experiment_of_the_paper_preset():
     (["--preset", "tiny", "--physics", "v9"], "unknown physics 'v9'"),
     (["--preset", "tiny", "--fidelity-sample", "-1"], "--fidelity-sample must be >= 0"),
 ])
-def test_bad_arguments_give_one_line(args, message, tmp_path):
-    r = cli(*args, "--out", str(tmp_path / "x"))
+def test_bad_arguments_give_one_line(args, message, tmp_path, capsys):
+    assert sweep_mod.main([*args, "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "x").exists()
+
+
+def test_a_bad_argument_ends_the_process_with_one_line_and_status_2(tmp_path):
+    r = cli("--preset", "huge", "--out", str(tmp_path / "x"))
     assert r.returncode == 2
-    assert message in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "unknown preset" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert not (tmp_path / "x").exists()
 
 
@@ -165,7 +172,7 @@ def _tampered(src, dst, edit):
 
 
 @pytest.mark.parametrize("kind", ["truncated", "tampered", "version"])
-def test_bad_dataset_file_is_refused(tiny_sweep, tmp_path, kind):
+def test_bad_dataset_file_is_refused(tiny_sweep, tmp_path, kind, capsys):
     ref, _ = tiny_sweep
     src = ref / "dataset/dataset.npz"
     bad = tmp_path / "bad.npz"
@@ -182,9 +189,11 @@ def test_bad_dataset_file_is_refused(tiny_sweep, tmp_path, kind):
             d["metadata"] = np.array(json.dumps(meta))
         _tampered(src, bad, bump)
         message = "format version"
-    r = cli("--preset", "tiny", "--out", str(tmp_path / "out"), "--dataset", str(bad))
-    assert r.returncode == 2 and message in r.stderr, r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1
+    code = sweep_mod.main(["--preset", "tiny", "--out", str(tmp_path / "out"), "--dataset",
+                           str(bad), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err, err
+    assert len(err.strip().splitlines()) == 1
 
 
 def test_diverged_runs_are_reported_and_left_out():
@@ -485,6 +494,7 @@ def test_only_takes_a_comma_separated_list_in_the_presets_order():
         sweep_mod.selected_experiments(preset, "main,nope")
 
 
+@pytest.mark.slow  # about 25 s: a second physics simulated and explored
 def test_physics_study_table_and_report(tiny_sweep, tmp_path):
     """The study in a copy of the tiny sweep: v2 (the sweep's own physics) read from it, v1
     computed in physics/v1/ with the CAE copied (same images); the table's rows are the
@@ -529,13 +539,12 @@ def test_physics_study_table_and_report(tiny_sweep, tmp_path):
     (["--variant-dataset", "v1"], "expected VARIANT=PATH"),
     (["--variant-dataset", "v1=/no/such.npz"], "no such file"),
 ])
-def test_physics_study_bad_arguments_give_one_line(args, message, tmp_path):
-    r = subprocess.run([sys.executable, "-m", "experiments.physics_study", "--preset", "tiny",
-                        "--out", str(tmp_path / "s"), *args], cwd=ROOT, env=ENV,
-                       capture_output=True, text=True)
-    assert r.returncode == 2
-    err = [line for line in r.stderr.splitlines() if "warp" not in line]
-    assert len(err) == 1 and message in err[0], r.stderr
+def test_physics_study_bad_arguments_give_one_line(args, message, tmp_path, capsys):
+    from experiments import physics_study
+
+    assert physics_study.main(["--preset", "tiny", "--out", str(tmp_path / "s"), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
     assert not (tmp_path / "s").exists()
 
 
@@ -595,12 +604,11 @@ def test_set_parses_by_the_fields_type_and_stage_keys_make_a_custom_world():
     (["--set", "explore.epsilon=1.5"], "epsilon must be in [0, 1]"),
     (["--set", "scene.table_friction=0.7", "--dataset", "x.npz"], "drop one of the two"),
 ])
-def test_bad_set_gives_one_line_and_touches_nothing(args, message, tmp_path):
+def test_bad_set_gives_one_line_and_touches_nothing(args, message, tmp_path, capsys):
     out = tmp_path / "s"
-    r = cli("--preset", "tiny", "--out", str(out), *args)
-    assert r.returncode == 2
-    err = [line for line in r.stderr.splitlines() if "import warp" not in line]
-    assert len(err) == 1 and message in err[0], r.stderr
+    assert sweep_mod.main(["--preset", "tiny", "--out", str(out), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
     assert not out.exists()
 
 
