@@ -198,6 +198,7 @@ def test_evaluating_gathered_test_rows_equals_the_masked_pool(run, pool):
     _run_matches_the_masked_pool(run, pool, jax.random.key(12), rows)
 
 
+@pytest.mark.slow  # about 9 s; the gathered-rows test above stays in the fast tier
 def test_evaluating_test_rows_by_region_equals_the_masked_pool(explorer, run, pool):
     """[n_regions, M_r] rows: each step evaluates only the updated region's test rows, with the
     same choices and MSE as the masked pool (scan, and init/step given the rows directly)."""

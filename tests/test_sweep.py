@@ -150,17 +150,17 @@ def test_a_bad_argument_ends_the_process_with_one_line_and_status_2(tmp_path):
     assert not (tmp_path / "x").exists()
 
 
-def test_other_sweeps_directory_is_refused_and_untouched(tiny_sweep, tmp_path):
+def test_other_sweeps_directory_is_refused_and_untouched(tiny_sweep, tmp_path, capsys):
     ref, _ = tiny_sweep
     before = {p: p.read_bytes() for p in ref.rglob("*") if p.is_file()}
-    r = cli("--preset", "tiny", "--seed", "7", "--out", str(ref))
-    assert r.returncode == 2 and "holds another sweep" in r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1
+    assert sweep_mod.main(["--preset", "tiny", "--seed", "7", "--out", str(ref)]) == 2
+    err = capsys.readouterr().err
+    assert "holds another sweep" in err and len(err.strip().splitlines()) == 1, err
     assert {p: p.read_bytes() for p in ref.rglob("*") if p.is_file()} == before
     (tmp_path / "notes").mkdir()
     (tmp_path / "notes/mine.txt").write_text("keep")
-    r = cli("--preset", "tiny", "--out", str(tmp_path / "notes"))
-    assert r.returncode == 2 and "not a sweep directory" in r.stderr
+    assert sweep_mod.main(["--preset", "tiny", "--out", str(tmp_path / "notes")]) == 2
+    assert "not a sweep directory" in capsys.readouterr().err
     assert (tmp_path / "notes/mine.txt").read_text() == "keep"
 
 
@@ -261,6 +261,7 @@ def test_chunk_checkpoints_resume_a_long_exploration(tiny_sweep, tmp_path, monke
         np.testing.assert_array_equal(whole[m]["region"], first[m]["region"])
 
 
+@pytest.mark.slow  # about 12 s
 def test_out_of_memory_halves_the_chunk(tiny_sweep, monkeypatch):
     from experiments import pipeline
 
@@ -287,6 +288,7 @@ def test_out_of_memory_halves_the_chunk(tiny_sweep, monkeypatch):
     np.testing.assert_array_equal(got["random"]["region"], whole["random"]["region"])
 
 
+@pytest.mark.slow  # about 13 s
 def test_variants_differing_in_epsilon_and_region_count_run_as_one_batch(tiny_sweep):
     """explore_parts batches variants of one program (configs equal but for epsilon and
     n_regions; fewer regions are padded): each part's results equal its own explore_methods
