@@ -1,9 +1,8 @@
 #!/bin/bash
-# One GPU call: is the sweep bit-reproducible on a GPU? The smoke preset twice, each in its own
-# process from an empty directory (dataset simulated with MJX each time), then every array of the
-# two compared bit for bit (python -m experiments.compare). Back as $OUT/gpu.tgz.part-*.
-#   BUDGET=240 bash .gpu_src/benchmarks/gpu_determinism.sh   (results/gpu beside the repo copy)
-# PACK=0: leave the packing to a calling script.
+# Is the sweep bit-reproducible on a GPU? The smoke preset twice, each in its own process from an
+# empty directory (dataset simulated with MJX each time), then every array of the two compared
+# bit for bit (python -m experiments.compare); results under results/gpu/determinism/.
+#   TIME_LIMIT=240 bash benchmarks/gpu_determinism.sh
 # PRESET=tiny: the same check in seconds (its dataset comes from C MuJoCo, so MJX is not in it).
 # MODE=det: both runs with XLA's deterministic GPU ops (--xla_gpu_deterministic_ops=true: no
 # atomics in scatters, no timing-based autotuning); files tagged <preset>_det.
@@ -13,7 +12,7 @@ TAG=$PRESET
 if [ "${MODE:-}" = det ]; then
   export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_deterministic_ops=true"; TAG=${PRESET}_det
 fi
-LOG=../results/gpu/determinism; mkdir -p $LOG
+LOG=results/gpu/determinism; mkdir -p $LOG
 echo "$TAG XLA_FLAGS=${XLA_FLAGS:-}" >> $LOG/env.log
 for run in a b; do
   [ $(left) -gt 30 ] && timeout $(( $(left) - 20 )) python3 -m experiments.sweep --preset $PRESET \
@@ -24,5 +23,3 @@ python3 -m experiments.compare $LOG/${TAG}_a $LOG/${TAG}_b --out $LOG/compare_$T
   > $LOG/compare_$TAG.log 2>&1
 stamp "compare $TAG" $? | tee -a $LOG/env.log
 head -20 $LOG/compare_$TAG.log
-rm -rf $LOG/${TAG}_[ab]/cae/checkpoint  # [ab]: not another tag's (tiny_* is tiny_det_* too)
-[ "${PACK:-1}" = 1 ] && pack_results

@@ -1,14 +1,12 @@
 #!/bin/bash
-# One GPU call: the exploration-scan benchmark (200 runs x 400 steps, paper sizes) in several
-# variants, each its own process beside the sequential reference: the training loop as one fused
-# Pallas kernel (im/fused_training.py), at the sweep's precision (highest) and with TF32; the
-# XLA loop at the sweep's precision; 4 minibatch updates per loop iteration; XLA command buffers
-# (CUDA graphs) for while loops and conditionals; both levers together. Back as
-# $OUT/gpu.tgz.part-*.
-#   BUDGET=300 bash .gpu_src/benchmarks/gpu_scan_variants.sh   (results/gpu beside the repo copy)
-# PACK=0: leave the packing to a calling script.
+# The exploration-scan benchmark (200 runs x 400 steps, paper sizes) in several variants, each its
+# own process beside the sequential reference: the training loop as one fused Pallas kernel
+# (im/fused_training.py), at the sweep's precision (highest) and with TF32; the XLA loop at the
+# sweep's precision; 4 minibatch updates per loop iteration; XLA command buffers (CUDA graphs) for
+# while loops and conditionals; both levers together. Results under results/gpu/scan/.
+#   TIME_LIMIT=300 bash benchmarks/gpu_scan_variants.sh
 source "$(dirname "$0")/gpu_common.sh"
-LOG=../results/gpu/scan; mkdir -p $LOG
+LOG=results/gpu/scan; mkdir -p $LOG
 { nvidia-smi -L; python3 -c "import jax, jaxlib; print('jax', jax.__version__, jaxlib.__version__)"; } > $LOG/env.log 2>&1
 G="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 # each beside its own sequential reference (one run, a few seconds), so every ratio is of one process
@@ -23,11 +21,10 @@ declare -A VARIANTS=(
   [graphs_while]="--reference-runs 1|$G"
   [unroll4_graphs]="--reference-runs 1 --minibatches-per-iteration 4|$G"
 )
-# order (ORDER overrides): the lead (the fused kernel with TF32, 121x on an H100, 2026-12-15)
-# and the sweep's XLA baseline, then what that call left unmeasured (the hidden layer in chunks
-# of 128, the fastest in update_cost.py there; both XLA levers together, each alone; the fused
-# kernel at full float32, which ran past its 52 s there), then the fused variants measured
-# slower (chunks of 64 with moments in memory; that at 4 warps)
+# order (ORDER overrides): the fused kernel with TF32 (121x on an H100, 2026-12-15) and the
+# sweep's XLA baseline first, then the hidden layer in chunks of 128, the XLA levers together and
+# each alone, the fused kernel at full float32, then the fused variants measured slower (chunks
+# of 64 with Adam's moments in memory; that at 4 warps)
 for name in ${ORDER:-fused_tf32 highest fused_tf32_c128 unroll4_graphs graphs_while unroll4 fused \
     fused_tf32_c64m fused_tf32_c64m_w4}; do
   v=${VARIANTS[$name]}
@@ -38,4 +35,3 @@ for name in ${ORDER:-fused_tf32 highest fused_tf32_c128 unroll4_graphs graphs_wh
   stamp "scan $name" $? | tee -a $LOG/env.log
   tail -3 $LOG/scan_$name.log
 done
-[ "${PACK:-1}" = 1 ] && pack_results

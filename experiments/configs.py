@@ -79,7 +79,7 @@ class SweepPreset:
     dataset: the simulated grid (mjx_sim). cae: the object encoder; cae_image_size: images are
     block-averaged down to this side before the CAE (None: as rendered; the smoke preset uses
     small images so that the CAE trains in seconds on a CPU). test_fraction: share of the pool
-    each run holds out for the weighted MSE. chunk: runs per device call in the exploration
+    each run holds out for the weighted MSE. chunk: runs per compiled call in the exploration
     (None: all runs of a variant at once). seed: the root of every key. matmul_precision: JAX's
     default matmul precision for the whole sweep: "highest" (full float32, also on GPUs, whose
     default would use TF32 for float32 matmuls) or "default"; part of every stage's hash.

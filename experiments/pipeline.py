@@ -97,7 +97,7 @@ def explore_methods(cfg: ExplorationConfig, pool: Pool, labels: dict, tests: np.
                     checkpoint: str | None = None, log=None) -> dict:
     """Every method's runs of one exploration config as one vmapped batch (methods x runs).
 
-    chunk: runs per device call (None: all); halved automatically while a call runs out of
+    chunk: runs per compiled call (None: all); halved automatically while a call runs out of
     device memory. checkpoint: a folder where each finished chunk is saved with orbax and from
     which a rerun restores it instead of recomputing (resume after a crash in the middle of a
     long exploration), whatever chunk size the rerun uses.
@@ -127,7 +127,7 @@ def _check_part(part: ExplorePart) -> None:
 def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
                   chunk: int | None = None, checkpoint: str | None = None,
                   log=None) -> list[dict]:
-    """Several variants' explorations as one batch of runs (one program, as few device calls
+    """Several variants' explorations as one batch of runs (one program, as few compiled calls
     as the chunk size allows). The exploration is a chain of small dependent updates, so a
     device that the runs do not saturate (a GPU with the paper's small models) takes little
     more time for a larger batch: batching the epsilon or region-count variants saves whole
@@ -230,7 +230,7 @@ def _explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int):
 @dataclasses.dataclass(frozen=True)
 class ComparisonConfig:
     """n_runs: independent runs per method; test_fraction: share of the pool held out for the
-    weighted MSE (never sampled); chunk: runs per device call (None: all at once)."""
+    weighted MSE (never sampled); chunk: runs per compiled call (None: all at once)."""
 
     n_runs: int = 40
     test_fraction: float = 0.2

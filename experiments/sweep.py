@@ -495,7 +495,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "highest: full float32; a GPU's default allows TF32, with which "
                         "--train-kernel fused ran 121x the sequential reference on an H100)")
     p.add_argument("--chunk", type=int, default=None,
-                   help="runs per device call in the exploration (default: all at once)")
+                   help="runs per compiled call in the exploration (default: all at once)")
     p.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() first (multi-host; docs/multi_host.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
