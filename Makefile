@@ -1,5 +1,6 @@
 # Targets: run (the smoke sweep: every experiment, statistics, figures, report), test (the fast
-# tier: tests not marked slow), test-all (every test), lint, clean.
+# tier: tests not marked slow), test-all (every test), bench (every benchmark suite at this
+# machine's size into results/paper/bench/local, then the docs' tables), lint, clean.
 # The virtual environment is built once, on first use, and rebuilt when pyproject.toml changes.
 
 PYTHON ?= python3
@@ -7,7 +8,7 @@ VENV   := .venv
 VPY    := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: all run test test-all lint clean venv
+.PHONY: all run test test-all bench lint clean venv
 
 all: test
 
@@ -27,6 +28,10 @@ test: $(STAMP)
 
 test-all: $(STAMP)
 	$(VPY) -m pytest
+
+bench: $(STAMP)
+	$(VPY) -m benchmarks run all --out results/paper/bench/local
+	$(VPY) -m benchmarks report
 
 lint: $(STAMP)
 	$(VPY) -m ruff check .

@@ -3,6 +3,8 @@
 Prints a table and writes JSON. Compile time is reported apart from steady-state time.
 
   python benchmarks/sim_throughput.py --out results/bench/sim.json
+      [--physics v1 v2]      physics variants to measure (default: the default variant)
+      [--set KEY=VALUE]      a simulation config field, e.g. scene.gripper.finger_shape=capsule
       [--dataset-out PATH]   generate the paper dataset with MJX and report its stage times
       [--batches 4096 16384] MJX rollouts of random interactions at these batch sizes
       [--chain-depth]        MJX kinematics time for hinge chains of depth 1-8
@@ -25,10 +27,12 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from bench_report import add_precision_arg, apply_precision, write_json  # noqa: E402
-from mujoco import mjx  # noqa: E402
 
 import mjx_sim  # noqa: E402,F401  (sets XLA flags before jax loads)
-from mjx_sim import camera, dataset, rollout, scene  # noqa: E402
+from experiments import overrides  # noqa: E402
+from mjx_sim import camera, dataset, physics, rollout, scene  # noqa: E402
+
+mjx = rollout.mjx  # imported there with its optional-backend notice silenced
 
 
 def timed(fn, *args, repeats=2):
@@ -86,30 +90,58 @@ def main(argv=None):
     parser.add_argument("--types", nargs="+", default=list(scene.OBJECT_TYPES))
     parser.add_argument("--c-interactions", type=int, default=512)
     parser.add_argument("--chain-depth", action="store_true")
+    parser.add_argument("--physics", nargs="+", default=[physics.DEFAULT],
+                        choices=list(physics.VARIANTS))
+    parser.add_argument("--set", dest="assignments", action="append", default=[],
+                        metavar="KEY=VALUE", help="a scene/action/rollout/camera field")
     add_precision_arg(parser)
     args = parser.parse_args(argv)
     precision = apply_precision(args)
+    try:
+        variants = {}
+        for name in args.physics:
+            base = dataset.StageConfigs.for_dataset(dataset.DatasetConfig(physics=name))
+            variants[name + ("+custom" if args.assignments else "")] = \
+                overrides.set_fields(base, args.assignments)
+    except overrides.OverrideError as e:
+        parser.error(str(e))
 
-    configs = dataset.StageConfigs()
-    steps = configs.action.n_ticks * int(round(configs.action.control_dt
-                                               / configs.scene.timestep))
     device = jax.devices()[0]
     report = {"device": device.device_kind, "matmul_precision": precision,
-              "platform": device.platform,
-              "cpu_count": os.cpu_count(), "host": platform.node(),
-              "steps_per_interaction": steps, "rows": []}
-    print(f"device {device.device_kind}, {os.cpu_count()} CPU cores, {steps} steps/interaction")
+              "platform": device.platform, "cpu_count": os.cpu_count(),
+              "host": platform.node(), "overrides": args.assignments, "rows": [],
+              "steps_per_interaction": {}}
+    print(f"device {device.device_kind}, {os.cpu_count()} CPU cores")
     if args.chain_depth:
         report["chain_depth"] = chain_depth_sweep()
+    for name, configs in variants.items():
+        print(f"physics {name}")
+        steps, ds = measure(args, configs, name, report["rows"])
+        report["steps_per_interaction"][name] = steps
+        if ds is not None:
+            report.setdefault("dataset", {})[name] = ds
+        write_json(report, args.out)  # after each variant: a later one may not finish
+    report["depth_images_per_s"] = depth_rate(next(iter(variants.values())))
+    write_json(report, args.out)
 
+
+def measure(args, configs, name, rows):
+    """Append the rows of one physics variant's measurements to `rows`; returns its number of
+    physics steps per interaction (without the rest-checked early stop) and its dataset's
+    stage times (None without --dataset-out)."""
+    steps = configs.action.n_ticks * int(round(configs.action.control_dt
+                                               / configs.scene.timestep))
+    report = {"rows": rows}  # rows shared across variants
     for object_type in args.types:
         models_c, plan_c = make_plans(configs, object_type, args.c_interactions)
-        c_engine = rollout.make_c_engine(models_c, configs.scene, configs.action)
+        c_engine = rollout.make_c_engine(models_c, configs.scene, configs.action,
+                                         rollout_cfg=configs.rollout)
         t0 = time.perf_counter()
         c_engine(plan_c)
         c_s = time.perf_counter() - t0
         c_rate = args.c_interactions / c_s
-        row = {"object": object_type, "engine": "c", "threads": os.cpu_count(),
+        row = {"physics": name, "object": object_type, "engine": "c",
+               "threads": os.cpu_count(),
                "batch": args.c_interactions, "run_s": c_s, "interactions_per_s": c_rate,
                "env_steps_per_s": c_rate * steps}
         report["rows"].append(row)
@@ -118,11 +150,13 @@ def main(argv=None):
         for batch in args.batches:
             models, plan = make_plans(configs, object_type, batch)
             t0 = time.perf_counter()
-            engine = rollout.make_mjx_engine(models, configs.scene, configs.action)
+            engine = rollout.make_mjx_engine(models, configs.scene, configs.action,
+                                             rollout_cfg=configs.rollout)
             build = time.perf_counter() - t0
             first, best, _ = timed(engine, plan, repeats=1)
             rate = batch / best
-            row = {"object": object_type, "engine": "mjx", "batch": batch, "build_s": build,
+            row = {"physics": name, "object": object_type, "engine": "mjx", "batch": batch,
+                   "build_s": build,
                    "compile_s": first - best, "run_s": best, "interactions_per_s": rate,
                    "env_steps_per_s": rate * steps, "speedup_vs_c": rate / c_rate}
             report["rows"].append(row)
@@ -130,20 +164,25 @@ def main(argv=None):
                   f"{rate * steps / 1e6:7.3f} M steps/s  compile {first - best:5.1f} s  "
                   f"x{rate / c_rate:.2f} vs C")
 
-    c_rates = {r["object"]: r["interactions_per_s"] for r in report["rows"] if r["engine"] == "c"}
+    c_rates = {r["object"]: r["interactions_per_s"] for r in rows
+               if r["engine"] == "c" and r["physics"] == name}
     if args.dataset_out:
-        grid = dataclasses.replace(dataset.PRESETS[args.dataset_preset], engine="mjx")
-        cfg = dataset.StageConfigs(dataset=grid)
+        grid = dataclasses.replace(dataset.PRESETS[args.dataset_preset], engine="mjx",
+                                   physics=configs.dataset.physics)
+        cfg = dataclasses.replace(configs, dataset=grid)
+        out = (args.dataset_out if len(args.physics) == 1
+               else args.dataset_out.replace(".npz", f"_{name}.npz"))
         t0 = time.perf_counter()
         data = dataset.generate(cfg, progress=False)
         wall = time.perf_counter() - t0
-        dataset.save(data, args.dataset_out)
+        dataset.save(data, out)
         meta = data.metadata
         timings = meta["timings_s"]
         for object_type, sim_s in meta["simulate_s_by_type"].items():
             n = int((data.object_type == scene.OBJECT_TYPES.index(object_type)).sum())
             rate = n / sim_s
-            report["rows"].append({"object": object_type, "engine": "mjx", "batch": n,
+            report["rows"].append({"physics": name, "object": object_type, "engine": "mjx",
+                                   "dataset": True, "batch": n,
                                    "run_s": sim_s, "interactions_per_s": rate,
                                    "env_steps_per_s": rate * steps,
                                    "speedup_vs_c": rate / c_rates.get(object_type, np.nan)})
@@ -162,7 +201,10 @@ def main(argv=None):
               f"{timings['plan']:.1f}, simulate {timings['simulate']:.1f}, render "
               f"{timings['render']:.1f}), compile {timings['compile']:.1f} s, wall {wall:.1f} s;"
               f" C on {os.cpu_count()} cores would take {c_total:.1f} s")
+    return steps, report.get("dataset")
 
+
+def depth_rate(configs) -> float:
     # Depth rendering throughput (the dataset needs one image per distinct object only).
     m = dataset.object_models(configs, "cup", np.zeros(1))[0]
     d = mujoco.MjData(m)
@@ -172,10 +214,8 @@ def main(argv=None):
     xpos = jnp.broadcast_to(jnp.asarray(d.geom_xpos, jnp.float32), (n_img, m.ngeom, 3))
     xmat = jnp.broadcast_to(jnp.asarray(d.geom_xmat, jnp.float32), (n_img, m.ngeom, 9))
     first, best, _ = timed(render, xpos, xmat, jnp.asarray(m.geom_size, jnp.float32))
-    report["depth_images_per_s"] = n_img / best
     print(f"  depth 128x128: {n_img / best:10.0f} images/s (compile {first - best:.1f} s)")
-
-    write_json(report, args.out)
+    return n_img / best
 
 
 if __name__ == "__main__":

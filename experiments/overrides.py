@@ -111,6 +111,14 @@ def _set(obj, path: list[str], text: str, prefix: str = ""):
         raise OverrideError(f"{prefix + '.'.join(path)}={text}: {e}") from None
 
 
+def set_fields(obj, assignments):
+    """A copy of dataclass `obj` with every `key=value` of `assignments` applied, in order."""
+    for assignment in assignments:
+        path, text = split(assignment)
+        obj = _set(obj, path, text)
+    return obj
+
+
 def _get(obj, path: list[str]):
     for name in path:
         obj = getattr(obj, name)

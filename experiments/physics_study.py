@@ -128,7 +128,8 @@ def markdown(table: dict) -> list[str]:
         "the learnability floor (cross-validated gradient boosting from the forward models' "
         "inputs to the outcome); chaos: half the mean squared outcome change when the object "
         "is displaced by 1 mm (both in the models' scaling; mjx_sim.fidelity). own / routed: "
-        "final weighted MSE, mean over runs, each test point scored in its own region / in "
+        f"final weighted MSE, mean over {table.get('runs_per_method', '?')} runs per method, "
+        "each test point scored in its own region / in "
         "the region its inputs route to."]
     return lines
 
@@ -208,7 +209,9 @@ def main(argv=None) -> int:
         print(f"physics study: exploration done in {time.perf_counter() - t0:.1f} s; run again "
               f"without --until to write the table")
         return 0
-    table = {"preset": preset.name, "seed": preset.seed, "base_physics": base, "rows": rows}
+    runs = next(v.n_runs for e in preset.experiments if e.name == "main" for v in e.variants)
+    table = {"preset": preset.name, "seed": preset.seed, "base_physics": base,
+             "runs_per_method": runs, "rows": rows}
     write_json(os.path.join(args.out, TABLE), table)
     md = os.path.join(args.out, "physics", "physics_study.md")
     write_text(md, "\n".join(["# The main comparison under each physics variant", ""]

@@ -17,8 +17,8 @@ against the XLA loop in Pallas' interpreter on the CPU and that it lowers for CU
 
 How it runs (`ExplorationConfig.fused_*`): warps per program; Adam's moments on chip or read and
 written through GPU memory at every update; the hidden layer whole or in chunks, so that the
-[batch, hidden] temporaries shrink (benchmarks/fused_kernel_resources.py counts the registers
-and spills of each). The same values either way, to float rounding.
+[batch, hidden] temporaries shrink (benchmarks/experimental/fused_kernel_resources.py counts
+the registers and spills of each). The same values either way, to float rounding.
 
 Shapes are padded to what Triton needs (powers of two, matmul sides of at least 16): inputs 13
 -> 16, outputs 5 -> 16, the minibatch must be a power of two of at least 16. Padded inputs,

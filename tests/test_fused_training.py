@@ -2,7 +2,8 @@
 
 On the CPU the kernel runs in Pallas' interpreter: the same kernel code, so a wrong gradient,
 mask, shuffle or Adam step shows here. That it also lowers for CUDA (to Triton IR) is checked
-without a GPU; its speed is benchmarks/update_cost.py's and exploration_scan.py's business.
+without a GPU; its speed is the business of benchmarks/experimental/update_cost.py and
+benchmarks/exploration_scan.py.
 """
 
 import dataclasses

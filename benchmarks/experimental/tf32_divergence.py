@@ -16,7 +16,8 @@ and reports the largest parameter differences between them, beside the parameter
 If the two TF32 emulations differ by about as much as the GPU's two sides did, rounding alone
 explains that difference. An emulation: a GPU's TF32 units may also sum in another order.
 
-  python benchmarks/tf32_divergence.py --runs 200 --out results/bench/tf32_divergence.json
+  python benchmarks/experimental/tf32_divergence.py --runs 200 \
+      --out results/bench/tf32_divergence.json
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+_BENCH = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path[:0] = [os.path.dirname(_BENCH), _BENCH]  # the repository and bench_report
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

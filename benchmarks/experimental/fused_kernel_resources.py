@@ -9,7 +9,7 @@ indicative of, not identical to, what the GPU machine compiles.
 
 Needs a Python with `triton` (not a project dependency; about 290 MB):
   python3 -m venv /tmp/tv && /tmp/tv/bin/pip install triton
-  python benchmarks/fused_kernel_resources.py --triton-python /tmp/tv/bin/python \
+  python benchmarks/experimental/fused_kernel_resources.py --triton-python /tmp/tv/bin/python \
       --out results/bench/fused_kernel_resources.json
 """
 
@@ -24,7 +24,8 @@ import subprocess
 import sys
 import tempfile
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+_BENCH = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path[:0] = [os.path.dirname(_BENCH), _BENCH]  # the repository and bench_report
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

@@ -30,7 +30,7 @@ Reported per variant and run count: us per update (one loop step of the vmapped 
 update and run, the trained region's state (parameters, plus Adam's two moments) summed over
 runs, and the bandwidth that state's traffic implies if an update reads and writes it once.
 
-  python benchmarks/update_cost.py --runs 200 1 25 --out results/bench/update_cost.json
+  python benchmarks/experimental/update_cost.py --runs 200 1 25 --out results/bench/update_cost.json
 """
 
 from __future__ import annotations
@@ -42,7 +42,8 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+_BENCH = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path[:0] = [os.path.dirname(_BENCH), _BENCH]  # the repository and bench_report
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

@@ -1,0 +1,1 @@
+"""Benchmarks: suites of timing scripts run by `python -m benchmarks` (see __main__)."""

@@ -1,0 +1,269 @@
+"""Markdown tables from benchmark run directories, written between markers in a doc.
+
+A doc holds, for each suite it shows,
+
+    <!-- benchmarks: SUITE -->
+    (generated: everything up to the closing marker is replaced)
+    <!-- /benchmarks: SUITE -->
+
+and each table has one row per measurement of every run directory that holds the suite's JSON,
+newest first, with its device and date.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import re
+
+from benchmarks.suites import ROOT
+
+DEFAULT_GLOB = os.path.join("results", "paper", "bench", "*", "run.json")
+_MARK = re.compile(r"(<!-- benchmarks: ([\w-]+) -->\n)(.*?)(<!-- /benchmarks: \2 -->)", re.S)
+
+
+class RenderError(ValueError):
+    """A run directory or doc that cannot be read: one line."""
+
+
+def suite_of(filename: str) -> str | None:
+    stem = os.path.splitext(os.path.basename(filename))[0]
+    if stem.startswith("scan_variants_"):
+        return "scan-variants"
+    return {"multi_device": "multi-device", "update_cost": "update-cost",
+            "determinism_det": "determinism-det"}.get(stem, stem)
+
+
+def _num(x, fmt: str, none: str = "") -> str:
+    return none if x is None else format(x, fmt)
+
+
+def _numeric(text: str) -> bool:
+    try:
+        float(text.strip("*x ").replace(",", ""))
+        return True
+    except ValueError:
+        return text in ("", "-")
+
+
+def _table(head: list[str], rows: list[list[str]]) -> list[str]:
+    """A markdown table; columns of numbers right-aligned."""
+    right = [all(_numeric(r[i]) for r in rows) for i in range(len(head))]
+    out = ["| " + " | ".join(head) + " |",
+           "|" + "|".join("---:" if r else "---" for r in right) + "|"]
+    return out + ["| " + " | ".join(r) + " |" for r in rows]
+
+
+def _where(run: dict) -> list[str]:
+    return [run["device"], run["date"]]
+
+
+def sim(entries) -> list[str]:
+    rows = []
+    for run, data in entries:
+        for r in data.get("rows", []):
+            if r.get("dataset"):
+                continue
+            mjx = r["engine"] == "mjx"
+            rows.append(_where(run) + [
+                r.get("physics", run.get("physics", "?")), r["object"],
+                "MJX" if mjx else f"C, {r.get('threads', '?')} threads", f"{r['batch']:,}",
+                f"{r['interactions_per_s']:,.0f}", f"{r['env_steps_per_s'] / 1e6:.3f}",
+                _num(r.get("compile_s"), ".1f"), _num(r.get("speedup_vs_c"), ".1f")])
+    return _table(["device", "date", "physics", "object", "engine", "batch", "interactions/s",
+                   "M env-steps/s", "compile s", "x vs C"], rows)
+
+
+def dataset(entries) -> list[str]:
+    rows = []
+    for run, data in entries:
+        ds = data.get("dataset") or {}
+        if "n" in ds:  # one physics variant
+            ds = {run.get("physics", "?"): ds}
+        for physics, d in ds.items():
+            t = d["timings_s"]
+            rows.append(_where(run) + [
+                physics, f"{d['n']:,}", f"{t['compile']:.1f}", f"{t['models']:.1f}",
+                f"{t['plan']:.1f}", f"{t['render']:.1f}", f"{t['simulate']:.1f}",
+                f"**{d['steady_state_s']:.1f}**", f"{d['wall_s']:.1f}",
+                _num(d.get("c_engine_estimate_s"), ",.0f")])
+    return _table(["device", "date", "physics", "interactions", "compile s", "models s",
+                   "plan s", "render s", "simulate s", "steady state s", "wall s",
+                   "C on every core s (est.)"], rows)
+
+
+def scan(entries) -> list[str]:
+    rows = []
+    for run, data in entries:
+        kernel = data.get("train_kernel", "xla")
+        if data.get("fused_hidden_chunk"):
+            kernel += f", chunks {data['fused_hidden_chunk']}"
+        if (data.get("minibatches_per_iteration") or 1) > 1:
+            kernel += f", {data['minibatches_per_iteration']} per iteration"
+        if run.get("variant"):
+            kernel += f" ({run['variant']})"
+        peak = data.get("scan_peak_device_bytes")
+        rows.append(_where(run) + [
+            f"{data['runs']} x {data['steps']}", data.get("matmul_precision") or "default",
+            kernel, f"{data['compile_s']:.1f}", f"{data['run_s']:.2f}",
+            f"{data['per_run_s']:.4f}", _num(data.get("reference_per_run_s"), ".2f"),
+            f"**{data['speedup_per_run']:.0f}x**" if data.get("speedup_per_run") else "",
+            f"{data['us_per_sequential_update']:.1f}", _num(data.get("lockstep_factor"), ".2f"),
+            _num(peak and peak / 2**30, ".2f"), f"{data['final_mse']:.5f}"])
+    return _table(["device", "date", "runs x steps", "matmul precision", "training loop",
+                   "compile s", "run s", "s per run", "reference s per run", "speed-up per run",
+                   "us per update", "lock-step", "peak GiB", "final MSE"], rows)
+
+
+def encoders(entries) -> list[str]:
+    rows = []
+    for run, data in entries:
+        for r in data.get("cae", []):
+            rows.append(_where(run) + [
+                f"CAE, {r['params']:,} params, {r['image_size']}x{r['image_size']}",
+                f"batch {r['batch']}", f"{r['steps_per_s']:.2f} steps/s",
+                f"{r['compile_s']:.1f}"])
+        v = data.get("vae")
+        if v:
+            rows.append(_where(run) + [
+                f"VAE, {v['runs']} runs vmapped, {v['epochs']} epochs",
+                f"{v['bootstrap']} points", f"{v['run_s']:.2f} s ({v['steps_per_s']:,.0f} "
+                "steps/s over runs)", f"{v['compile_s']:.1f}"])
+    return _table(["device", "date", "model", "data", "speed", "compile s"], rows)
+
+
+def paper(entries) -> list[str]:
+    stages = ("dataset", "cae", "regions", "explore", "statistics", "figures", "report")
+    rows = []
+    for run, data in entries:
+        s = data.get("stages_s", {})
+        rows.append(_where(run) + [data.get("preset") or "?"]
+                    + [_num(s.get(k), ".1f", "-") for k in stages]
+                    + [f"**{data['wall_s']:.0f}**"])
+    return _table(["device", "date", "preset", *(f"{k} s" for k in stages), "wall s"], rows)
+
+
+def determinism(entries) -> list[str]:
+    rows = []
+    for run, data in entries:
+        differ = data.get("differ", {})
+        rel = max((d.get("max_rel") or 0.0 for d in differ.values()), default=0.0)
+        rows.append(_where(run) + [
+            run.get("preset", "?"), f"{data['arrays']}",
+            "yes" if data["identical"] else "no", f"{len(differ)}",
+            _num(rel if differ else None, ".1e", "-")])
+    return _table(["device", "date", "preset", "arrays", "bit-identical", "arrays differing",
+                   "largest relative difference"], rows)
+
+
+def multi_device(entries) -> list[str]:
+    rows = []
+    for run, data in entries:
+        for e in data.get("table", []):
+            if "run_s" not in e:
+                continue
+            rows.append(_where(run) + [
+                f"{data['runs']} x {data['steps']}, pool {data['pool']:,}", e["variant"],
+                f"{e['devices']}", f"{e['run_s']:.2f}", f"{e['compile_s']:.1f}",
+                _num(e.get("speedup"), ".2f"), _num(e.get("efficiency"), ".2f"),
+                _num(e.get("region_choices_equal"), ".3f", "-"),
+                _num(e.get("mse_max_rel_diff"), ".1e", "-"),
+                _num(e.get("mjx_speedup"), ".2f", "-")])
+    return _table(["device", "date", "scan", "threading", "devices", "run s", "compile s",
+                   "speed-up", "efficiency", "same regions", "max rel. MSE diff.",
+                   "MJX speed-up"], rows)
+
+
+def update_cost(entries) -> list[str]:
+    rows = []
+    for run, data in entries:
+        for r in data.get("rows", []):
+            if "us_per_update" not in r:
+                continue
+            rows.append(_where(run) + [
+                r["variant"], f"{r['runs']}", data.get("matmul_precision") or "default",
+                f"{r['us_per_update']:.1f}", f"{r['compile_s']:.1f}",
+                _num(r.get("state_gb_per_s"), ",.0f"), _num(r.get("max_abs_diff"), ".1e", "-")])
+    return _table(["device", "date", "variant", "runs", "matmul precision", "us per update",
+                   "compile s", "state traffic GB/s", "max |param diff| vs XLA loop"], rows)
+
+
+RENDERERS = {"sim": sim, "dataset": dataset, "scan": scan, "encoders": encoders,
+             "paper": paper, "determinism": determinism, "multi-device": multi_device,
+             "scan-variants": scan, "update-cost": update_cost,
+             "determinism-det": determinism}
+# suites whose tables also read another suite's JSON (a sim run with --dataset-out)
+_ALSO = {"dataset": ("sim",)}
+
+
+def load_runs(run_dirs: list[str]) -> list[dict]:
+    """Each run directory's run.json with its JSONs by suite, newest first."""
+    if not run_dirs:
+        run_dirs = sorted(os.path.dirname(p) for p in glob.glob(os.path.join(ROOT,
+                                                                             DEFAULT_GLOB)))
+    runs = []
+    for d in run_dirs:
+        path = os.path.join(d, "run.json")
+        try:
+            with open(path) as f:
+                run = json.load(f)
+        except (OSError, ValueError) as e:
+            raise RenderError(f"{path}: {e}") from None
+        run = dict(run, dir=d, date=(run.get("started") or "?")[:10])
+        run["data"] = {}
+        for name, entry in run.get("suites", {}).items():
+            for fn in entry.get("json", []):
+                try:
+                    with open(os.path.join(d, fn)) as f:
+                        data = json.load(f)
+                except (OSError, ValueError) as e:
+                    raise RenderError(f"{os.path.join(d, fn)}: {e}") from None
+                variant = suite_of(fn) == "scan-variants" and fn[len("scan_variants_"):-5]
+                run["data"].setdefault(name, []).append(
+                    (dict(run, **entry.get("labels", {}), variant=variant or None), data))
+        runs.append(run)
+    return sorted(runs, key=lambda r: r.get("started") or "", reverse=True)
+
+
+def tables(runs: list[dict]) -> dict[str, list[str]]:
+    out = {}
+    for name, fn in RENDERERS.items():
+        entries = [e for r in runs for n in (name, *_ALSO.get(name, ())) for e in
+                   r["data"].get(n, [])]
+        if name == "dataset":
+            entries = [e for e in entries if e[1].get("dataset")]
+        if entries:
+            out[name] = fn(entries)
+    return out
+
+
+def update_doc(run_dirs: list[str], doc: str, check: bool = False) -> int:
+    try:
+        with open(doc) as f:
+            text = f.read()
+    except OSError as e:
+        raise RenderError(f"{doc}: {e.strerror}") from None
+    generated = tables(load_runs(run_dirs))
+    shown = set()
+
+    def fill(m):
+        name = m.group(2)
+        shown.add(name)
+        body = generated.get(name, ["(no measurements)"])
+        return m.group(1) + "\n".join(body) + "\n" + m.group(4)
+
+    new = _MARK.sub(fill, text)
+    for name in sorted(set(generated) - shown):
+        print(f"note: {doc} has no marker for suite {name!r}")
+    if check:
+        if new != text:
+            print(f"{doc} is out of date: run python -m benchmarks report")
+            return 1
+        print(f"{doc} is up to date")
+        return 0
+    if new != text:
+        with open(doc, "w") as f:
+            f.write(new)
+    print(f"{doc}: {len(shown)} tables from {len(load_runs(run_dirs))} run directories")
+    return 0

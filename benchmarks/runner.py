@@ -1,0 +1,221 @@
+"""`python -m benchmarks`: run suites into a run directory, list them, render the docs' tables."""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from benchmarks import render
+from benchmarks.suites import MAIN, ROOT, SUITES
+
+RUN_FILE = "run.json"
+# the device probe runs in its own process: importing jax here would take the GPU's memory
+_PROBE = """
+import json, os, platform, importlib.util
+import jax
+d = jax.devices()
+print(json.dumps({"platform": d[0].platform, "device": d[0].device_kind, "n_devices": len(d),
+                  "cpu_count": os.cpu_count(), "host": platform.node(), "jax": jax.__version__,
+                  "python": platform.python_version(),
+                  "has_statistics": importlib.util.find_spec("pingouin") is not None}))
+"""
+
+
+class RunError(ValueError):
+    """Bad arguments: one line, exit 2, nothing written."""
+
+
+def _now() -> str:
+    return datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def _commit() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True,
+                              text=True, check=True).stdout.strip() or None
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def probe() -> dict:
+    r = subprocess.run([sys.executable, "-c", _PROBE], cwd=ROOT, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RunError(f"cannot start jax: {r.stderr.strip().splitlines()[-1:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def selected(names: list[str]) -> list[str]:
+    out = []
+    for name in names:
+        for n in (MAIN if name == "all" else [name]):
+            if n not in SUITES:
+                raise RunError(f"unknown suite {n!r}; choose from all, {', '.join(SUITES)}")
+            if n not in out:
+                out.append(n)
+    return out
+
+
+def _write(run_dir: str, record: dict) -> None:
+    tmp = os.path.join(run_dir, RUN_FILE + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(record, f, indent=1)
+    os.replace(tmp, os.path.join(run_dir, RUN_FILE))
+
+
+def _run_command(argv, env_extra, log_path, timeout) -> tuple[int | None, float]:
+    """(exit status, None on timeout; seconds). The command runs in its own process group,
+    killed whole at the timeout."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **env_extra)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (ROOT, env.get("PYTHONPATH")) if p)
+    t0 = time.perf_counter()
+    with open(log_path, "a") as log:
+        log.write(f"$ {' '.join(argv)}\n")
+        log.flush()
+        proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+        try:
+            rc = proc.wait(timeout=max(timeout, 1))
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            rc = None
+    return rc, time.perf_counter() - t0
+
+
+def _collect_paper(run_dir: str, seconds: float) -> None:
+    """paper.json: the sweep's stage times (its timings.json) and the wall time."""
+    timings_path = os.path.join(run_dir, "paper_sweep", "timings.json")
+    if not os.path.exists(timings_path):
+        return
+    with open(timings_path) as f:
+        timings = json.load(f)
+    with open(os.path.join(run_dir, "paper_sweep", "sweep.json")) as f:
+        sweep = json.load(f)
+    stages = {k: v["seconds"] for k, v in timings["stages"].items() if not v.get("reused")}
+    report = {"preset": sweep.get("preset"), "device": timings.get("device"),
+              "wall_s": seconds, "stages_s": stages,
+              "dataset_stage_timings_s": timings.get("dataset_stage_timings_s")}
+    with open(os.path.join(run_dir, "paper.json"), "w") as f:
+        json.dump(report, f, indent=1)
+
+
+def run(args) -> int:
+    names = selected(args.suites)
+    if args.time_limit is not None and args.time_limit <= 0:
+        raise RunError(f"--time-limit must be > 0, got {args.time_limit:g}")
+    info = probe()
+    size = args.size if args.size != "auto" else ("cpu" if info["platform"] == "cpu" else "gpu")
+    run_dir = os.path.abspath(args.out)
+    os.makedirs(run_dir, exist_ok=True)
+    path = os.path.join(run_dir, RUN_FILE)
+    record = {"format": 1, "suites": {}}
+    if os.path.exists(path):
+        with open(path) as f:
+            record = json.load(f)
+        if record.get("size") not in (None, size) or record.get("device") not in (
+                None, info["device"]):
+            raise RunError(f"{args.out} holds a {record.get('size')}-size run on "
+                           f"{record.get('device')}; choose another --out")
+    record |= {"device": info["device"], "platform": info["platform"],
+               "n_devices": info["n_devices"], "cpu_count": info["cpu_count"],
+               "host": info["host"], "python": info["python"], "jax": info["jax"],
+               "size": size, "commit": _commit(), "updated": _now()}
+    record.setdefault("started", _now())
+    _write(run_dir, record)
+    t0 = time.perf_counter()
+    print(f"benchmarks on {info['device']} x{info['n_devices']} ({size} sizes) -> {args.out}")
+    status = 0
+    for name in names:
+        suite = SUITES[name]
+        prev = record["suites"].get(name, {})
+        if prev.get("status") == "done" and not args.force:
+            print(f"[{name}] done earlier ({prev['seconds']:.1f} s); --force runs it again")
+            continue
+        left = None if args.time_limit is None else args.time_limit - (time.perf_counter() - t0)
+        entry = {"status": "running", "started": _now(), "commands": [], "seconds": 0.0,
+                 "labels": suite.labels(size)}
+        if size == "gpu" and info["n_devices"] < suite.needs_devices:
+            entry |= {"status": "skipped", "reason": f"needs {suite.needs_devices} devices, "
+                      f"this machine has {info['n_devices']}"}
+        elif left is not None and left < 5:
+            entry |= {"status": "skipped", "reason": f"time limit: {max(left, 0):.0f} s left"}
+        if entry["status"] == "skipped":
+            record["suites"][name] = entry
+            _write(run_dir, record)
+            print(f"[{name}] skipped: {entry['reason']}")
+            continue
+        log_path = os.path.join(run_dir, f"{name}.log")
+        open(log_path, "w").close()
+        ctx = {"n_devices": info["n_devices"], "has_statistics": info["has_statistics"]}
+        record["suites"][name] = entry
+        for cmd in suite.commands(size, run_dir, ctx):
+            argv, extra = cmd if isinstance(cmd, tuple) else (cmd, {})
+            left = (None if args.time_limit is None
+                    else args.time_limit - (time.perf_counter() - t0))
+            rc, seconds = _run_command(argv, extra, log_path, 1e9 if left is None else left)
+            entry["commands"].append({"argv": [os.path.relpath(a, ROOT) if os.path.isabs(a)
+                                               and a.startswith(ROOT) else a for a in argv],
+                                      "env": extra, "rc": rc, "seconds": seconds})
+            entry["seconds"] += seconds
+            if rc != 0:
+                entry["status"] = "timeout" if rc is None else "failed"
+                break
+            _write(run_dir, record)
+        else:
+            entry["status"] = "done"
+        if name == "paper":
+            _collect_paper(run_dir, entry["seconds"])
+        entry["json"] = sorted(f for f in os.listdir(run_dir) if f.endswith(".json")
+                               and f != RUN_FILE and render.suite_of(f) == name)
+        entry["finished"] = _now()
+        _write(run_dir, record)
+        print(f"[{name}] {entry['status']} in {entry['seconds']:.1f} s"
+              + ("" if entry["status"] == "done" else f" (log: {log_path})"))
+        status = status or int(entry["status"] != "done")
+    record["updated"] = _now()
+    _write(run_dir, record)
+    return status
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m benchmarks",
+                                description="Run the benchmark suites; render their tables.")
+    sub = p.add_subparsers(dest="verb", required=True)
+    sub.add_parser("list", help="the suites and what each measures")
+    r = sub.add_parser("run", help="run suites into a run directory")
+    r.add_argument("suites", nargs="+", metavar="SUITE", help="suite names, or all")
+    r.add_argument("--out", required=True, help="run directory (created; resumed if present)")
+    r.add_argument("--time-limit", type=float, default=None, metavar="S",
+                   help="seconds for all suites together; a command past it is killed")
+    r.add_argument("--size", choices=("auto", "cpu", "gpu"), default="auto",
+                   help="paper sizes (gpu) or minutes on a CPU (cpu); auto: by jax's platform")
+    r.add_argument("--force", action="store_true", help="run suites already done again")
+    rep = sub.add_parser("report", help="render docs/performance.md's tables from run dirs")
+    rep.add_argument("runs", nargs="*", metavar="RUN_DIR",
+                     help=f"run directories (default: {render.DEFAULT_GLOB})")
+    rep.add_argument("--doc", default=os.path.join(ROOT, "docs", "performance.md"))
+    rep.add_argument("--check", action="store_true",
+                     help="exit 1 if the doc's tables are not what the runs give")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.verb == "list":
+            for name, suite in SUITES.items():
+                print(f"{name:14s} {'(experimental) ' if suite.experimental else ''}"
+                      f"{suite.what}")
+            return 0
+        if args.verb == "run":
+            return run(args)
+        return render.update_doc(args.runs, args.doc, check=args.check)
+    except (RunError, render.RenderError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2

@@ -1,0 +1,156 @@
+"""The benchmark suites: what each measures and the command it runs, at two sizes.
+
+"gpu" sizes are the paper's (200 runs x 400 steps, the whole 46,656-interaction grid, the paper
+CAE); "cpu" sizes finish in minutes on a 2-core CPU and exercise the same code. Each suite is
+one or more commands run from the repository root, each in its own process; a suite's JSON is
+named after it in the run directory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+from collections.abc import Callable
+
+PY = sys.executable
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+
+
+@dataclasses.dataclass(frozen=True)
+class Suite:
+    """name: the CLI name and the JSON's stem; what: one line for `list` and the docs;
+    commands(size, run_dir, ctx): the commands to run in turn, each an argv list or (argv, extra
+    environment); experimental: left out of `all`; needs_devices: the fewest accelerators it
+    needs at the gpu size (skipped with a line otherwise; the cpu size uses host devices)."""
+
+    name: str
+    what: str
+    commands: Callable[[str, str, dict], list[list[str]]]
+    experimental: bool = False
+    needs_devices: int = 0
+    labels: Callable[[str], dict] = lambda size: {}  # shown in the tables, e.g. the preset
+
+
+def _script(name: str, *args) -> list[str]:
+    return [PY, os.path.join("benchmarks", name), *map(str, args)]
+
+
+def _json(run_dir: str, name: str) -> str:
+    return os.path.join(run_dir, f"{name}.json")
+
+
+def _sim(size, run_dir, ctx):
+    out = _json(run_dir, "sim")
+    if size == "gpu":
+        return [_script("sim_throughput.py", "--out", out, "--physics", "v1", "v2",
+                        "--batches", 4096, 16384, "--c-interactions", 1024)]
+    return [_script("sim_throughput.py", "--out", out, "--physics", "v1", "v2", "--types",
+                    "sphere", "--batches", 8, "--c-interactions", 16)]
+
+
+def _dataset(size, run_dir, ctx):
+    preset = "paper" if size == "gpu" else "smoke"
+    return [_script("sim_throughput.py", "--out", _json(run_dir, "dataset"), "--physics", "v2",
+                    "--c-interactions", 256 if size == "gpu" else 8, "--dataset-preset", preset,
+                    "--dataset-out", os.path.join(run_dir, "dataset.npz"))]
+
+
+def _scan(size, run_dir, ctx):
+    sizes = (["--runs", 200, "--steps", 400] if size == "gpu"
+             else ["--runs", 8, "--steps", 50, "--pool", 4096])
+    return [_script("exploration_scan.py", *sizes, "--reference-runs", 1,
+                    "--out", _json(run_dir, "scan"))]
+
+
+def _encoders(size, run_dir, ctx):
+    args = (["--cae-steps", 20] if size == "gpu"
+            else ["--skip-paper-cae", "--cae-steps", 3, "--vae-runs", 8, "--vae-epochs", 20])
+    return [_script("encoder_training.py", *args, "--out", _json(run_dir, "encoders"))]
+
+
+def _paper(size, run_dir, ctx):
+    preset = "paper" if size == "gpu" else "smoke"
+    until = [] if ctx.get("has_statistics") else ["--until", "explore"]
+    return [[PY, "-m", "experiments.sweep", "--preset", preset, "--no-progress",
+             "--out", os.path.join(run_dir, "paper_sweep"), *until]]
+
+
+def _determinism(size, run_dir, ctx, name="determinism"):
+    preset = "smoke" if size == "gpu" else "tiny"
+    dirs = [os.path.join(run_dir, f"{name}_{r}") for r in "ab"]
+    return [[PY, "-m", "experiments.sweep", "--preset", preset, "--out", d, "--until",
+             "explore", "--no-progress"] for d in dirs] + [
+        [PY, "-m", "experiments.compare", *dirs, "--out", _json(run_dir, name)]]
+
+
+def _determinism_det(size, run_dir, ctx):
+    flags = "--xla_gpu_deterministic_ops=true"
+    return [(argv, {"XLA_FLAGS": flags}) for argv in _determinism(size, run_dir, ctx,
+                                                                   "determinism_det")]
+
+
+def _multi_device(size, run_dir, ctx):
+    out = _json(run_dir, "multi_device")
+    if size == "gpu":
+        return [_script("multi_device.py", "--platform", "gpu", "--devices", 1,
+                        ctx["n_devices"], "--variants", "default", "--runs", 200, "--steps",
+                        400, "--pool", 46656, "--mjx-batch", 15552, "--out", out)]
+    return [_script("multi_device.py", "--devices", 1, 2, "--runs", 8, "--steps", 50,
+                    "--pool", 2048, "--out", out)]
+
+
+def _scan_variants(size, run_dir, ctx):
+    """The scan with the fused training kernel and the XLA loop's levers, each beside its own
+    sequential reference (one run), so each ratio is of one process."""
+    graphs = "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE," \
+             "CONDITIONAL"
+    variants = {
+        "fused_tf32": ["--train-kernel", "fused", "--matmul-precision", "default"],
+        "highest": [],
+        "fused_tf32_c128": ["--train-kernel", "fused", "--fused-hidden-chunk", 128,
+                            "--matmul-precision", "default"],
+        "unroll4": ["--minibatches-per-iteration", 4],
+        "graphs_while": [],
+        "fused": ["--train-kernel", "fused"],
+    }
+    sizes = ["--runs", 200, "--steps", 400] if size == "gpu" else ["--runs", 4, "--steps", 20,
+                                                                    "--pool", 2048]
+    return [(_script("exploration_scan.py", *sizes, "--reference-runs", 1, *args, "--out",
+                     _json(run_dir, f"scan_variants_{name}")),
+             {"XLA_FLAGS": graphs} if name == "graphs_while" else {})
+            for name, args in variants.items() if size == "gpu" or "fused" not in name]
+
+
+def _update_cost(size, run_dir, ctx):
+    runs = [200, 1, 25] if size == "gpu" else [4, 1]
+    return [_script(os.path.join("experimental", "update_cost.py"), "--runs", *runs,
+                    "--matmul-precision", "default", "--out", _json(run_dir, "update_cost"))]
+
+
+SUITES = {s.name: s for s in (
+    Suite("sim", "MJX rollouts (jit + vmap) against C MuJoCo on every core, physics v1 and v2",
+          _sim),
+    Suite("dataset", "the paper grid (smoke grid on a CPU) simulated with MJX under v2: stage "
+          "times, compile apart", _dataset),
+    Suite("scan", "the IM loop as one vmapped scan against a sequential per-step reference",
+          _scan),
+    Suite("encoders", "CAE training steps/s at paper and narrow width; the vmapped VAE fit",
+          _encoders),
+    Suite("paper", "the paper preset (smoke on a CPU) from an empty directory, timed by stage",
+          _paper),
+    Suite("determinism", "the smoke preset (tiny on a CPU) twice, each in its own process, "
+          "every array compared bit for bit", _determinism,
+          labels=lambda size: {"preset": "smoke" if size == "gpu" else "tiny"}),
+    Suite("determinism-det", "determinism with XLA's deterministic GPU ops "
+          "(--xla_gpu_deterministic_ops=true)", _determinism_det, experimental=True,
+          labels=lambda size: {"preset": "smoke" if size == "gpu" else "tiny"}),
+    Suite("multi-device", "the exploration scan (and MJX rollouts on GPUs) on 1 and N devices "
+          "of one host", _multi_device, needs_devices=2),
+    Suite("scan-variants", "the scan with the fused Pallas training kernel and the XLA loop's "
+          "levers (GPU tuning)", _scan_variants, experimental=True),
+    Suite("update-cost", "the local models' minibatch loop alone at several run counts (GPU "
+          "tuning)", _update_cost, experimental=True),
+)}
+MAIN = tuple(n for n, s in SUITES.items() if not s.experimental)

@@ -1,0 +1,128 @@
+"""The benchmark runner's bookkeeping and the docs' generated tables (no benchmark is timed)."""
+
+import json
+import os
+import sys
+
+import pytest
+
+from benchmarks import render, runner, suites
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _fake_suite(name, code, **kw):
+    """A suite whose one command runs `code` in Python with the run directory as argv[1]."""
+    return suites.Suite(name, f"test suite {name}",
+                        lambda size, run_dir, ctx: [[sys.executable, "-c", code, run_dir]], **kw)
+
+
+WRITE = ("import json, sys, os; json.dump({'runs': 4, 'steps': 10, 'compile_s': 1.5, "
+         "'run_s': 2.0, 'per_run_s': 0.5, 'reference_per_run_s': 60.5, 'speedup_per_run': 121.0,"
+         " 'us_per_sequential_update': 64.2, 'lockstep_factor': 1.2, 'final_mse': 0.001},"
+         " open(os.path.join(sys.argv[1], 'scan.json'), 'w'))")
+
+
+@pytest.fixture()
+def fake_suites(monkeypatch):
+    table = {
+        "scan": _fake_suite("scan", WRITE),
+        "broken": _fake_suite("broken", "import sys; print('boom'); sys.exit(3)"),
+        "slow": _fake_suite("slow", "import time; time.sleep(60)"),
+        "pair": _fake_suite("pair", "pass", needs_devices=2),
+    }
+    monkeypatch.setattr(runner, "SUITES", table)
+    monkeypatch.setattr(runner, "MAIN", ("scan",))
+    monkeypatch.setattr(runner, "probe", lambda: {
+        "platform": "cpu", "device": "cpu", "n_devices": 1, "cpu_count": 2, "host": "h",
+        "jax": "0", "python": "3", "has_statistics": False})
+    return table
+
+
+def test_run_records_each_suite_and_resumes(fake_suites, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert runner.main(["run", "all", "broken", "--out", str(out)]) == 1
+    rec = json.loads((out / "run.json").read_text())
+    assert rec["device"] == "cpu" and rec["size"] == "cpu"
+    assert rec["suites"]["scan"]["status"] == "done"
+    assert rec["suites"]["scan"]["json"] == ["scan.json"]
+    assert rec["suites"]["broken"]["status"] == "failed"
+    assert rec["suites"]["broken"]["commands"][0]["rc"] == 3
+    assert "boom" in (out / "broken.log").read_text()
+    capsys.readouterr()
+    # again: the suite done is not rerun, the failed one is
+    assert runner.main(["run", "scan", "broken", "--out", str(out)]) == 1
+    assert "done earlier" in capsys.readouterr().out
+
+
+def test_time_limit_kills_a_command_and_skips_the_rest(fake_suites, tmp_path):
+    out = tmp_path / "run"
+    assert runner.main(["run", "slow", "scan", "--out", str(out), "--time-limit", "6"]) == 1
+    rec = json.loads((out / "run.json").read_text())
+    assert rec["suites"]["slow"]["status"] == "timeout"
+    assert rec["suites"]["slow"]["seconds"] < 20
+    assert rec["suites"]["scan"]["status"] == "skipped"
+
+
+def test_suite_needing_devices_is_skipped_with_its_reason(fake_suites, tmp_path):
+    out = tmp_path / "run"
+    assert runner.main(["run", "pair", "--out", str(out), "--size", "gpu"]) == 0
+    entry = json.loads((out / "run.json").read_text())["suites"]["pair"]
+    assert entry["status"] == "skipped" and "needs 2 devices" in entry["reason"]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["run", "nope", "--out", "X"], "unknown suite 'nope'"),
+    (["run", "scan", "--out", "X", "--time-limit", "0"], "--time-limit must be > 0"),
+])
+def test_bad_arguments_give_one_line_and_write_nothing(fake_suites, tmp_path, capsys, args,
+                                                       message):
+    args = [str(tmp_path / "X") if a == "X" else a for a in args]
+    assert runner.main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not (tmp_path / "X").exists()
+
+
+def test_report_fills_the_markers_and_check_sees_stale_tables(fake_suites, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert runner.main(["run", "scan", "--out", str(out)]) == 0
+    doc = tmp_path / "doc.md"
+    doc.write_text("# x\n<!-- benchmarks: scan -->\nold\n<!-- /benchmarks: scan -->\ntail\n")
+    assert runner.main(["report", str(out), "--doc", str(doc)]) == 0
+    text = doc.read_text()
+    assert "old" not in text and text.endswith("<!-- /benchmarks: scan -->\ntail\n")
+    row = [line for line in text.splitlines() if line.startswith("| cpu |")]
+    assert len(row) == 1 and "| 4 x 10 |" in row[0] and "**121x**" in row[0], text
+    assert runner.main(["report", str(out), "--doc", str(doc), "--check"]) == 0
+    doc.write_text(text.replace("121x", "99x"))
+    assert runner.main(["report", str(out), "--doc", str(doc), "--check"]) == 1
+
+
+def test_every_suite_builds_its_commands_at_both_sizes(tmp_path):
+    ctx = {"n_devices": 2, "has_statistics": False}
+    for suite in suites.SUITES.values():
+        for size in ("cpu", "gpu"):
+            commands = suite.commands(size, str(tmp_path), ctx)
+            assert commands, suite.name
+            for cmd in commands:
+                argv = cmd[0] if isinstance(cmd, tuple) else cmd
+                assert all(isinstance(a, str) for a in argv), argv
+                script = next((a for a in argv if a.endswith(".py")), None)
+                assert script is None or os.path.exists(os.path.join(ROOT, script)), script
+
+
+def test_performance_doc_tables_are_generated_from_the_stored_runs():
+    """docs/performance.md's tables are what `python -m benchmarks report` renders from
+    results/paper/bench/*/run.json (run it after adding a run)."""
+    doc = os.path.join(ROOT, "docs", "performance.md")
+    with open(doc) as f:
+        text = f.read()
+    runs = render.load_runs([])
+    assert runs, "no stored benchmark runs"
+    generated = render.tables(runs)
+    for name, lines in generated.items():
+        marker = f"<!-- benchmarks: {name} -->\n"
+        assert marker in text, f"docs/performance.md has no table for {name}"
+        block = text.split(marker, 1)[1].split(f"<!-- /benchmarks: {name} -->", 1)[0]
+        assert block == "\n".join(lines) + "\n", f"{name}: run python -m benchmarks report"
