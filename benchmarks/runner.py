@@ -143,7 +143,7 @@ def run(args) -> int:
         if size == "gpu" and info["n_devices"] < suite.needs_devices:
             entry |= {"status": "skipped", "reason": f"needs {suite.needs_devices} devices, "
                       f"this machine has {info['n_devices']}"}
-        elif left is not None and left < 5:
+        elif left is not None and left < 1:
             entry |= {"status": "skipped", "reason": f"time limit: {max(left, 0):.0f} s left"}
         if entry["status"] == "skipped":
             record["suites"][name] = entry

@@ -14,8 +14,8 @@ import numpy as np
 from experiments import figures as fig_mod
 from experiments import paper_numbers as paper
 from experiments import statistics as st
-from experiments.pipeline import PAPER_NAMES
 from experiments.store import read_json, stage_records, write_json, write_text
+from latent.regions import METHOD_NAMES
 
 ANALYSIS_VERSION = 3  # 2: the region-mean reference; 3: the routed agreement
 STATS = st.StatsConfig()
@@ -166,7 +166,7 @@ def analyse(experiment, results: dict, sweep) -> dict:
     stats["region_mean"] = _region_means(v, sweep)
     for m in v.methods:
         labels = sweep.regions(v.regions, m, v.n_runs)
-        s = stability(labels, annotations, v.regions.n_regions, PAPER_NAMES[m])
+        s = stability(labels, annotations, v.regions.n_regions, METHOD_NAMES[m])
         s["first_run"] = s.pop("reports")[0]
         stats["regions"][m] = s
     lp = latent_lp_by_category(v, res, sweep, annotations)
@@ -180,9 +180,9 @@ def analyse(experiment, results: dict, sweep) -> dict:
 
 
 def paper_region_name(category: str) -> str:
-    from latent.report import PAPER_NAMES as REGION_NAMES
+    from latent.report import CATEGORY_NAMES
 
-    return REGION_NAMES[category]
+    return CATEGORY_NAMES[category]
 
 
 def _pairs(names):
@@ -243,7 +243,7 @@ def _main_figures(experiment, results, stats, sweep, out) -> list:
     made = []
     ps = stats.get("per_step")
     if ps:
-        sig = {f"{PAPER_NAMES[a]} vs {PAPER_NAMES[b]}": np.array(p) < 0.001
+        sig = {f"{METHOD_NAMES[a]} vs {METHOD_NAMES[b]}": np.array(p) < 0.001
                for (a, b), p in zip(_pairs([m for m in THREE if m in res]),
                                     ps["pairs"].values(), strict=True)}
         made += fig_mod.mse_curves({m: res[m]["mse"] for m in THREE if m in res},
@@ -267,7 +267,7 @@ def _main_figures(experiment, results, stats, sweep, out) -> list:
         if m in stats.get("regions", {}):
             made += fig_mod.region_composition(stats["regions"][m]["first_run"],
                                                f"{out}/regions_{m}",
-                                               f"{PAPER_NAMES[m]} regions, run 0")
+                                               f"{METHOD_NAMES[m]} regions, run 0")
     # the latent space of LatentIM's run 0 (its encoder refitted: same key, same fit)
     from experiments import pipeline
 
@@ -313,7 +313,7 @@ def _table(s: dict, paper_ref: dict | None) -> list[str]:
         ref = (paper_ref or {}).get(m)
         pm, psd = (ref if isinstance(ref, tuple) else (ref, None)) if ref is not None else (
             None, None)
-        lines.append(f"| {PAPER_NAMES[m]} | {_fmt(row['mean'])} | {_fmt(row['std'], '.6f')} | "
+        lines.append(f"| {METHOD_NAMES[m]} | {_fmt(row['mean'])} | {_fmt(row['std'], '.6f')} | "
                      f"{row['n']} | {_stars_vs(s, 'latent', m)} | {_fmt(pm)} | "
                      f"{_fmt(psd, '.6f')} |")
     a = s.get("anova")
@@ -335,7 +335,7 @@ def _ranking(s: dict) -> list[str]:
 
 
 def _ranked_names(s: dict) -> str:
-    return ", ".join(PAPER_NAMES[m] for m in _ranking(s))
+    return ", ".join(METHOD_NAMES[m] for m in _ranking(s))
 
 
 def _region_mean_note(base: dict | None, best: str) -> str:
@@ -343,9 +343,9 @@ def _region_mean_note(base: dict | None, best: str) -> str:
     if not base or best not in base:
         return ""
     b = base[best]["mean"]
-    return (f" {PAPER_NAMES[best]}'s regions alone (each test point answered with its region's "
+    return (f" {METHOD_NAMES[best]}'s regions alone (each test point answered with its region's "
             f"mean outcome, no model) give {b:.4f}; the other methods' regions alone: "
-            + ", ".join(f"{PAPER_NAMES[m]} {r['mean']:.4f}" for m, r in base.items()
+            + ", ".join(f"{METHOD_NAMES[m]} {r['mean']:.4f}" for m, r in base.items()
                         if m != best) + " (table below).")
 
 
@@ -363,7 +363,7 @@ def claim_verdicts(stats: dict) -> list[dict]:
         s = stats["main"]["variants"]["main"]
         best = _best(s)
         say(paper.CLAIMS["main_order"], best == "latent",
-            f"Lowest final MSE: {PAPER_NAMES[best]}; ranking {_ranked_names(s)}"
+            f"Lowest final MSE: {METHOD_NAMES[best]}; ranking {_ranked_names(s)}"
             + " (paper: LatentIM, ObjectIM, OutcomeIM, ActionIM, RandomIM)."
             + _region_mean_note(stats["main"].get("region_mean"), best))
         ps = stats["main"].get("per_step")
@@ -381,7 +381,7 @@ def claim_verdicts(stats: dict) -> list[dict]:
             out.append({"key": "routed", "claim": "Ours, not a claim of the paper: the main "
                         "comparison with test points routed by their inputs", "holds": None,
                         "detail": f"(`latent.routing`): lowest final MSE: "
-                        f"{PAPER_NAMES[_best(r)]}; ranking {_ranked_names(r)} (own regions "
+                        f"{METHOD_NAMES[_best(r)]}; ranking {_ranked_names(r)} (own regions "
                         f"above: {_ranked_names(s)})."})
         order = stats["main"].get("order")
         if order:
@@ -394,19 +394,19 @@ def claim_verdicts(stats: dict) -> list[dict]:
     if "epsilon" in stats:
         bests = {v["label"]: _best(v) for v in stats["epsilon"]["variants"].values()}
         say(paper.CLAIMS["epsilon"], all(b == "latent" for b in bests.values()),
-            "Lowest per epsilon: " + ", ".join(f"{k}: {PAPER_NAMES[b]}"
+            "Lowest per epsilon: " + ", ".join(f"{k}: {METHOD_NAMES[b]}"
                                                for k, b in bests.items()) + ".")
     if "regions" in stats:
         bests = {int(v["value"]): _best(v) for v in stats["regions"]["variants"].values()}
         holds = all(b == "latent" for n, b in bests.items() if n >= 5) and all(
             b == "outcome" for n, b in bests.items() if n <= 3)
         say(paper.CLAIMS["regions"], holds, "Lowest per region count: " + ", ".join(
-            f"{n}: {PAPER_NAMES[b]}" for n, b in sorted(bests.items())) + ".")
+            f"{n}: {METHOD_NAMES[b]}" for n, b in sorted(bests.items())) + ".")
     if "inverse" in stats:
         s = stats["inverse"]["variants"]["inverse"]
         top2 = _ranking(s)[:2]
         say(paper.CLAIMS["inverse"], set(top2) == {"latent", "action"},
-            f"Two lowest: {', '.join(PAPER_NAMES[m] for m in top2)}.")
+            f"Two lowest: {', '.join(METHOD_NAMES[m] for m in top2)}.")
     if "components" in stats and "main" in stats:
         var = stats["components"]["variants"]
         main = {r["method"]: r["mean"] for r in stats["main"]["variants"]["main"]["table"]}
@@ -414,7 +414,7 @@ def claim_verdicts(stats: dict) -> list[dict]:
         worse = ("linear" in var and all(
             r["mean"] > main.get(r["method"], np.inf) for r in var["linear"]["table"]))
         say(paper.CLAIMS["components"], all(b == "latent" for b in alt_best.values()) and worse,
-            "Lowest per row: " + ", ".join(f"{k}: {PAPER_NAMES[b]}" for k, b in
+            "Lowest per row: " + ", ".join(f"{k}: {METHOD_NAMES[b]}" for k, b in
                                            alt_best.items())
             + f"; linear worse than ReLU for every method: {'yes' if worse else 'no'}.")
     return out
@@ -470,16 +470,16 @@ def report(sweep, stats: dict) -> dict:
         lines += ["", "## Simulated world", ""] + fidelity.markdown(world) + [
             "", "![orientation](figures/world_orientation.png) "
             "![contact speed](figures/world_contact.png)"]
-    from experiments import physics_study
+    from experiments import physics_table
 
-    study = physics_study.read_table(sweep.dir.root)
+    study = physics_table.read_table(sweep.dir.root)
     if study:
         summary["physics_study"] = study["rows"]
         lines += ["", "## Does the conclusion depend on the simulator?", "",
-                  f"The main comparison ({', '.join(physics_study.EXPERIMENTS)}) under each "
+                  f"The main comparison ({', '.join(physics_table.EXPERIMENTS)}) under each "
                   f"physics variant (`python -m experiments.physics_study`; per variant a sweep "
                   f"in physics/<variant>/, this sweep's own row from here):", ""]
-        lines += physics_study.markdown(study)
+        lines += physics_table.markdown(study)
     for name, s in stats.items():
         lines += ["", f"## {s['title']} ({s['paper']})", ""]
         for vname, v in s["variants"].items():
@@ -531,7 +531,7 @@ def _region_mean_lines(s: dict) -> list[str]:
         return []
     agree = s.get("routing_agreement")
     head = (["Test rows routed to their own region: " + ", ".join(
-        f"{PAPER_NAMES[m]} {a['mean']:.1%}" for m, a in agree.items()) + " (mean over runs).",
+        f"{METHOD_NAMES[m]} {a['mean']:.1%}" for m, a in agree.items()) + " (mean over runs).",
         ""] if agree else [])
     variant = next(iter(s["variants"].values()))
     trained = {r["method"]: r["mean"] for r in variant["table"]}
@@ -541,7 +541,7 @@ def _region_mean_lines(s: dict) -> list[str]:
         "no exploration), beside the final MSE of the trained models:", "",
         "| method | region means | trained models (final) |", "|---|---:|---:|"]
     for m, b in base.items():
-        lines.append(f"| {PAPER_NAMES[m]} | {b['mean']:.4f} +- {b['std']:.4f} | "
+        lines.append(f"| {METHOD_NAMES[m]} | {b['mean']:.4f} +- {b['std']:.4f} | "
                      f"{_fmt(trained.get(m, np.nan), '.4f')} |")
     return lines + [""]
 

@@ -55,6 +55,10 @@ class Variant:
     def __post_init__(self):
         if self.n_runs < 1:
             raise ValueError(f"variant {self.name}: n_runs must be >= 1, got {self.n_runs}")
+        unknown = [m for m in self.methods if m not in METHODS]
+        if unknown or not self.methods:
+            raise ValueError(f"variant {self.name}: unknown methods {unknown}; choose from "
+                             f"{', '.join(METHODS)}")
         if self.regions.n_regions != self.explore.n_regions:
             raise ValueError(f"variant {self.name}: the region stage makes "
                              f"{self.regions.n_regions} regions, the exploration expects "

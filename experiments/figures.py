@@ -10,9 +10,9 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from experiments.pipeline import PAPER_NAMES as NAMES
 from experiments.statistics import smooth
 from experiments.store import save_figure
+from latent.regions import METHOD_NAMES as NAMES
 
 COLOURS = {"latent": "tab:blue", "object": "tab:green", "action": "tab:purple",
            "outcome": "tab:orange", "random": "tab:grey"}

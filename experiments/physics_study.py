@@ -21,10 +21,9 @@ import sys
 import time
 
 from experiments import configs as cfg_mod
-from experiments.store import SweepError, read_json, write_json, write_text
+from experiments.physics_table import EXPERIMENTS, TABLE, markdown, table_row
+from experiments.store import SweepError, write_json, write_text
 
-EXPERIMENTS = ("main", "routed")
-TABLE = os.path.join("physics", "physics_study.json")
 DEFAULT_VARIANTS = ("v1", "v2", "v2_table_friction_1", "v2_no_rolling")
 
 
@@ -70,68 +69,6 @@ def run_variant(preset, physics: str, out: str, base_physics: str, dataset_path=
         return None
     return table_row(physics, sweep.dataset().metadata, world, stats,
                      analysis.claim_verdicts(stats))
-
-
-def table_row(physics: str, dataset_meta: dict, world: dict, stats: dict,
-              verdicts: list[dict]) -> dict:
-    """What the table shows of one variant, from its fidelity report and statistics."""
-    main = stats["main"]
-    own = {r["method"]: r["mean"] for r in main["variants"]["main"]["table"]}
-    routed = {r["method"]: r["mean"] for r in stats["routed"]["variants"]["main"]["table"]}
-    latent = (main.get("regions") or {}).get("latent") or {}
-    order = main.get("order")
-    return {
-        "physics": physics,
-        "engine": dataset_meta.get("engine"),
-        "dataset_checksum": dataset_meta.get("checksum"),
-        "held": world.get("lifted_cups_and_cylinders_held"),
-        "floor": (world.get("learnability_floor") or {}).get("mse"),
-        "chaos": (world.get("chaos") or {}).get("chaos_index"),
-        "own": own, "routed": routed,
-        "latent_purity": (latent.get("purity") or {}).get("mean"),
-        "lp_order": [r["region"] for r in order["ranking"]] if order else None,
-        "lp_kruskal_p": order["kruskal"]["p"] if order else None,
-        "claims": {v["key"]: v["holds"] for v in verdicts if v["holds"] is not None},
-    }
-
-
-def markdown(table: dict) -> list[str]:
-    """The table as report lines."""
-    from experiments import paper_numbers as paper
-    from experiments.pipeline import PAPER_NAMES
-
-    rows = table["rows"]
-    methods = list(PAPER_NAMES)
-    claims = [k for k in ("main_order", "main_significance", "exploration_order")
-              if any(k in r["claims"] for r in rows)]
-
-    def num(x, f):
-        return "n/a" if x is None else format(x, f)
-
-    head = ("| physics | engine | held | floor | chaos | "
-            + " | ".join(f"{PAPER_NAMES[m]} own / routed" for m in methods)
-            + " | LatentIM purity | LP order (LatentIM) | "
-            + " | ".join(f"claim {i + 1}" for i in range(len(claims))) + " |")
-    lines = [head, "|" + "---|" * (head.count("|") - 1)]
-    for r in rows:
-        mse = " | ".join(f"{num(r['own'].get(m), '.4f')} / {num(r['routed'].get(m), '.4f')}"
-                         for m in methods)
-        order = ", ".join(r["lp_order"]) if r["lp_order"] else "no test"
-        lines.append(
-            f"| {r['physics']} | {r['engine']} | {num(r['held'], '.0%')} | "
-            f"{num(r['floor'], '.4f')} | {num(r['chaos'], '.4f')} | {mse} | "
-            f"{num(r['latent_purity'], '.3f')} | {order} | "
-            + " | ".join({True: "holds", False: "no", None: "n/a"}[r["claims"].get(k)]
-                         for k in claims) + " |")
-    lines += [""] + [f"Claim {i + 1}: {paper.CLAIMS[k]}." for i, k in enumerate(claims)] + [
-        "", "held: lifted cups and cylinders within 15 degrees of tilt and |delta yaw|; floor: "
-        "the learnability floor (cross-validated gradient boosting from the forward models' "
-        "inputs to the outcome); chaos: half the mean squared outcome change when the object "
-        "is displaced by 1 mm (both in the models' scaling; mjx_sim.fidelity). own / routed: "
-        f"final weighted MSE, mean over {table.get('runs_per_method', '?')} runs per method, "
-        "each test point scored in its own region / in "
-        "the region its inputs route to."]
-    return lines
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -220,11 +157,6 @@ def main(argv=None) -> int:
     print(f"physics study done in {time.perf_counter() - t0:.1f} s: {md} (the sweep's "
           f"report.md shows it once rebuilt: run the sweep's command again)")
     return 0
-
-
-def read_table(out: str) -> dict | None:
-    path = os.path.join(out, TABLE)
-    return read_json(path) if os.path.exists(path) else None
 
 
 if __name__ == "__main__":

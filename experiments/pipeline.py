@@ -28,7 +28,6 @@ from latent import regions as region_mod
 from latent.triplet import apply_scaler, fit_scaler
 
 METHOD_ORDER = tuple(region_mod.METHODS)  # latent, object, action, outcome, random
-PAPER_NAMES = {k: m.name for k, m in region_mod.METHODS.items()}
 RECORD_FIELDS = ("mse", "region", "lp", "error", "n_used")
 PER_REGION = ("lp", "error")  # record fields with a trailing region axis
 
@@ -225,56 +224,3 @@ def _explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int):
     """One Explorer per config, so that run_many's compiled program is shared between variants
     and calls with the same config and shapes."""
     return make_explorer(cfg, in_dim, out_dim)
-
-
-@dataclasses.dataclass(frozen=True)
-class ComparisonConfig:
-    """n_runs: independent runs per method; test_fraction: share of the pool held out for the
-    weighted MSE (never sampled); chunk: runs per compiled call (None: all at once)."""
-
-    n_runs: int = 40
-    test_fraction: float = 0.2
-    methods: tuple[str, ...] = METHOD_ORDER
-    seed: int = 0
-    chunk: int | None = None
-
-    def __post_init__(self):
-        if self.n_runs < 1:
-            raise ValueError(f"n_runs must be >= 1, got {self.n_runs}")
-        if not 0.0 < self.test_fraction < 1.0:
-            raise ValueError(f"test_fraction must be in (0, 1), got {self.test_fraction}")
-        for m in self.methods:
-            region_mod.method_key(m)  # raises on an unknown method
-
-
-def main_comparison(data, image_codes, cfg: ComparisonConfig | None = None,
-                    explore: ExplorationConfig | None = None,
-                    region_cfgs: region_mod.RegionConfigs | None = None, log=print):
-    """The main comparison in one call. Returns {method: {"mse": [R, steps], "initial_mse": [R],
-    "region": [R, steps], "lp": [R, steps, n_regions], "labels": [R, N], ...}} (numpy)."""
-    cfg = cfg or ComparisonConfig()
-    explore = explore or ExplorationConfig()
-    region_cfgs = region_cfgs or region_mod.RegionConfigs()
-    if region_cfgs.n_regions != explore.n_regions:
-        raise ValueError(f"region stage makes {region_cfgs.n_regions} regions, the exploration "
-                         f"expects {explore.n_regions}")
-    pool = make_pool(data, image_codes)
-    keys = RunKeys(cfg.seed)
-    run_ids = np.arange(cfg.n_runs)
-    tests = test_masks(keys, run_ids, len(pool.rows), cfg.test_fraction)
-    labels = {m: region_labels(keys, run_ids, m, pool, region_cfgs)[0] for m in cfg.methods}
-    out = explore_methods(explore, pool, labels, tests, keys, "explore/main", cfg.chunk)
-    for m in cfg.methods:
-        out[m]["labels"] = labels[m]
-        if log:
-            final = out[m]["mse"][:, -1]
-            log(f"{PAPER_NAMES[region_mod.method_key(m)]:>9}: final weighted MSE "
-                f"{final.mean():.5f} +- {final.std():.5f} (n={cfg.n_runs})")
-    return out
-
-
-def plot_mse(results, path, title="Weighted MSE during exploration"):
-    """Mean +- std of the weighted MSE over runs, one line per method (the paper's Fig. 4a)."""
-    from experiments import figures
-
-    return figures.mse_curves({m: r["mse"] for m, r in results.items()}, path, title=title)

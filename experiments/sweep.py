@@ -316,8 +316,10 @@ class Sweep:
                     out[v.name] = res
             shutil.rmtree(chunks, ignore_errors=True)  # the variants' files hold it all now
             took = f"{time.perf_counter() - t0:.1f} s"
+            from latent.regions import METHOD_NAMES
+
             for v in group:
-                finals = ", ".join(f"{pipeline.PAPER_NAMES[m]} "
+                finals = ", ".join(f"{METHOD_NAMES[m]} "
                                    f"{np.nanmean(r['mse'][:, -1]):.5f}"
                                    for m, r in out[v.name].items())
                 self.log(f"explore {experiment.name}/{v.name}: {finals}"

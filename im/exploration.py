@@ -18,7 +18,7 @@ import numpy as np
 from flax import struct
 
 from im import learning_progress as lp_mod
-from im import local_models
+from im import local_models, minibatch
 from im.config import ExplorationConfig
 from mjx_sim import devices as devices_mod
 
@@ -180,7 +180,7 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
             # masks below still apply, so the value is the masked pool's even for rows that do
             # not match the labels.
             ev = eval_set(inputs, targets, region, test, ev.rows[r])
-        err = sq_error(local_models.take(params, r), ev.inputs, ev.targets) * out_dim
+        err = sq_error(minibatch.take(params, r), ev.inputs, ev.targets) * out_dim
         return jnp.sum(jnp.where(ev.mask & (ev.region == r), err, 0.0))
 
     def check(ev):
@@ -229,7 +229,7 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         n_new = jnp.sum(valid).astype(jnp.int32)
         active = n_new > 0
         # e_n: error on the fresh interactions before learning from them
-        err_rows = sq_error(local_models.take(s.params, r), inputs[rows], targets[rows])
+        err_rows = sq_error(minibatch.take(s.params, r), inputs[rows], targets[rows])
         e = jnp.sum(jnp.where(valid, err_rows, 0.0)) / jnp.maximum(n_new, 1)
         slot = jnp.where(valid, s.count[r] + jnp.arange(cfg.k), cap)
         buffer = s.buffer.at[r, slot].set(rows, mode="drop")
@@ -286,7 +286,7 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
     1-D mesh with axis "runs"; the pool (inputs, targets) is replicated. A chunk is rounded up to
     a multiple of the device count, padded by repeating its first run, and the padding dropped,
     so any number of runs works. Results are bit-identical to one device's, for any device
-    count (tests/test_sharding.py, default Adam; this rests on `local_models.adam`).
+    count (tests/test_sharding.py, default Adam; this rests on `minibatch.adam`).
     """
     mesh = devices_mod.runs_mesh(devices)
     n = keys.shape[0]

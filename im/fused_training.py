@@ -33,9 +33,9 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pl_triton
 
-from im import local_models
+from im import minibatch
 from im.config import ExplorationConfig
-from im.local_models import ADAM_B1, ADAM_B2, ADAM_EPS
+from im.minibatch import ADAM_B1, ADAM_B2, ADAM_EPS
 
 # Triton's smallest matmul side; tensor shapes must be powers of two
 MIN_MATMUL_SIDE = 16
@@ -154,7 +154,7 @@ def make_fused_train(cfg: ExplorationConfig, in_dim: int, out_dim: int,
                     mus, nus = state[len(pieces):2 * len(pieces)], state[2 * len(pieces):]
                 new_p, new_mu, new_nu = [], [], []
                 for p, g, m, v in zip(params, grads, mus, nus, strict=True):
-                    # local_models.adam's arithmetic, operation for operation
+                    # minibatch.adam's arithmetic, operation for operation
                     m = (1 - ADAM_B1) * g + ADAM_B1 * m
                     v = (1 - ADAM_B2) * (g * g) + ADAM_B2 * v
                     step = (m * inv_c1) / (jnp.sqrt(v * inv_c2) + ADAM_EPS) * -lr
@@ -195,17 +195,17 @@ def make_fused_train(cfg: ExplorationConfig, in_dim: int, out_dim: int,
         stride = cap + batch  # an epoch's rows, padded by one minibatch
 
         def epoch_rows(e):
-            order = local_models.epoch_order(key, e, count_r, cap)  # the XLA loop's shuffle
+            order = minibatch.epoch_order(key, e, count_r, cap)  # the XLA loop's shuffle
             rows = jnp.where(order < count_r, buffer_r[jnp.minimum(order, cap - 1)], -1)
             # padded, so that the last (partial) minibatch's slice stays in range
             return jnp.concatenate([rows, jnp.full((batch,), -1, rows.dtype)])
 
         rows = jnp.concatenate([epoch_rows(e) for e in range(epochs)]).astype(jnp.int32)
-        p_r, o_r = local_models.take(params, r), local_models.take(opt_state, r)
+        p_r, o_r = minibatch.take(params, r), minibatch.take(opt_state, r)
         state = layout.pad(p_r)
         max_updates = epochs * max_batches
         if use_adam:
-            # local_models.adam's bias corrections, the same expression: the call's update u
+            # minibatch.adam's bias corrections, the same expression: the call's update u
             # (index e * n_batches + b) is the optimiser's (count + u + 1)-th
             counts = o_r.count + 1 + jnp.arange(max_updates, dtype=jnp.int32)
             inv_c = jnp.concatenate([1 / (1 - ADAM_B1 ** counts), 1 / (1 - ADAM_B2 ** counts)])
@@ -231,7 +231,7 @@ def make_fused_train(cfg: ExplorationConfig, in_dim: int, out_dim: int,
                                  mu=layout.unpad(out[4:8]), nu=layout.unpad(out[8:]))
         else:
             o_new = o_r  # plain SGD keeps no state
-        return local_models.put(params, r, p_new), local_models.put(opt_state, r, o_new)
+        return minibatch.put(params, r, p_new), minibatch.put(opt_state, r, o_new)
 
     return train
 

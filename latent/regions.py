@@ -131,6 +131,7 @@ METHODS: dict[str, RegionMethod] = {
     "outcome": RegionMethod("OutcomeIM", lambda c, a, o: o, _feature_embedding),
     "random": RegionMethod("RandomIM", None, None),
 }
+METHOD_NAMES = {k: m.name for k, m in METHODS.items()}  # "latent" -> "LatentIM", ...
 _ALIASES = {**{k: k for k in METHODS}, **{m.name.lower(): k for k, m in METHODS.items()}}
 
 

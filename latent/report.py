@@ -15,7 +15,7 @@ import itertools
 import numpy as np
 
 CATEGORIES = ("closed", "half_open/no_lift", "half_open/lift", "open/no_lift", "open/lift")
-PAPER_NAMES = {"closed": "n_close", "half_open/no_lift": "n_pinch", "half_open/lift": "l_pinch",
+CATEGORY_NAMES = {"closed": "n_close", "half_open/no_lift": "n_pinch", "half_open/lift": "l_pinch",
                "open/no_lift": "n_power", "open/lift": "l_power"}
 OBJECT_NAMES = ("cup", "cylinder", "sphere")
 GRIPPER_NAMES = ("closed", "half_open", "open")
@@ -122,7 +122,7 @@ def region_report(labels, data: Annotations, n_regions: int | None = None,
                                  .tolist(), strict=True)),
             "lifted": float(lifted[sel].mean()) if sel.any() else 0.0,
             "categories": dict(zip(CATEGORIES, cats.tolist(), strict=True)),
-            "majority": major, "reads_as": PAPER_NAMES.get(major),
+            "majority": major, "reads_as": CATEGORY_NAMES.get(major),
             "purity": float(cats.max()) if sel.any() else 0.0,
         })
     purity = {

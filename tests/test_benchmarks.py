@@ -57,7 +57,7 @@ def test_run_records_each_suite_and_resumes(fake_suites, tmp_path, capsys):
 
 def test_time_limit_kills_a_command_and_skips_the_rest(fake_suites, tmp_path):
     out = tmp_path / "run"
-    assert runner.main(["run", "slow", "scan", "--out", str(out), "--time-limit", "6"]) == 1
+    assert runner.main(["run", "slow", "scan", "--out", str(out), "--time-limit", "2"]) == 1
     rec = json.loads((out / "run.json").read_text())
     assert rec["suites"]["slow"]["status"] == "timeout"
     assert rec["suites"]["slow"]["seconds"] < 20

@@ -326,7 +326,7 @@ def test_adam_matches_optax_adam():
     """The reciprocal-form Adam (bit-identical across device counts) is optax.adam's update."""
     import optax
 
-    from im.local_models import adam
+    from im.minibatch import adam
 
     rng = np.random.default_rng(3)
     params = {"w": jnp.asarray(rng.normal(size=(13, 8)), jnp.float32),

@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from experiments import pipeline
+from experiments import configs, figures, pipeline
 from im.config import ExplorationConfig
 from latent import regions
 from latent.clustering import ClusterConfig
@@ -25,10 +25,20 @@ def data(configs):
     return dataset.generate(dataclasses.replace(configs, dataset=grid), progress=False, log=None)
 
 
+def main_comparison(data, codes, n_runs, explore=EXPLORE, test_fraction=0.2):
+    """The main comparison from the pieces the sweep runs it with."""
+    pool = pipeline.make_pool(data, codes)
+    keys, run_ids = pipeline.RunKeys(0), np.arange(n_runs)
+    tests = pipeline.test_masks(keys, run_ids, len(pool.rows), test_fraction)
+    labels = {m: pipeline.region_labels(keys, run_ids, m, pool, REGIONS)[0]
+              for m in pipeline.METHOD_ORDER}
+    out = pipeline.explore_methods(explore, pool, labels, tests, keys, "explore/main")
+    return {m: dict(out[m], labels=labels[m]) for m in pipeline.METHOD_ORDER}
+
+
 def test_main_comparison_runs_every_method(data, tmp_path):
     codes = regions.standin_image_codes(data.images)
-    cfg = pipeline.ComparisonConfig(n_runs=2)
-    res = pipeline.main_comparison(data, codes, cfg, EXPLORE, REGIONS, log=None)
+    res = main_comparison(data, codes, n_runs=2)
     assert list(res) == list(pipeline.METHOD_ORDER)
     n = int(data.valid.sum())
     for method, r in res.items():
@@ -38,19 +48,29 @@ def test_main_comparison_runs_every_method(data, tmp_path):
         assert set(np.unique(r["region"])) <= set(range(EXPLORE.n_regions))
     # runs of one method differ (own keys), and methods differ
     assert not np.array_equal(res["random"]["labels"][0], res["random"]["labels"][1])
-    pipeline.plot_mse(res, tmp_path / "mse.png")
+    figures.mse_curves({m: r["mse"] for m, r in res.items()}, str(tmp_path / "mse"))
     assert (tmp_path / "mse.png").stat().st_size > 0
 
 
-def test_mismatched_region_count_fails(data):
-    codes = regions.standin_image_codes(data.images)
+def _variant(**kw):
+    args = dict(name="v", label="v", methods=configs.ALL_METHODS, n_runs=1, explore=EXPLORE,
+                regions=REGIONS) | kw
+    return configs.Variant(**args)
+
+
+def test_mismatched_region_count_fails():
     with pytest.raises(ValueError, match="regions"):
-        pipeline.main_comparison(data, codes, pipeline.ComparisonConfig(n_runs=1),
-                                 dataclasses.replace(EXPLORE, n_regions=4), REGIONS, log=None)
+        _variant(explore=dataclasses.replace(EXPLORE, n_regions=4))
 
 
-@pytest.mark.parametrize("kwargs", [dict(n_runs=0), dict(test_fraction=1.0),
-                                    dict(methods=("telepathy",))])
-def test_bad_comparison_config(kwargs):
+@pytest.mark.parametrize("kwargs", [dict(n_runs=0), dict(methods=("telepathy",)),
+                                    dict(methods=())])
+def test_bad_variant_config(kwargs):
     with pytest.raises(ValueError):
-        pipeline.ComparisonConfig(**kwargs)
+        _variant(**kwargs)
+
+
+def test_bad_test_fraction():
+    for fraction in (0.0, 1.0):
+        with pytest.raises(ValueError, match="test_fraction"):
+            dataclasses.replace(configs.get_preset("tiny"), test_fraction=fraction)

@@ -5,7 +5,7 @@ in two subprocesses at once (4 host devices, 1 host device), which save their re
 tests here to compare. Results are bit-identical across device counts, padding included. That
 needed one change: optax.adam divides by the scalar bias correction, which XLA's single-device
 compile rewrites into a product with its reciprocal and its multi-device (SPMD) compile does
-not; `im.local_models.adam` writes the products itself (with optax.adam, 4-device and 1-device
+not; `im.minibatch.adam` writes the products itself (with optax.adam, 4-device and 1-device
 results agreed only to float32 rounding).
 """
 
