@@ -28,9 +28,8 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from bench_report import add_precision_arg, apply_precision, write_json  # noqa: E402
 
-import mjx_sim  # noqa: E402,F401  (sets XLA flags before jax loads)
 from experiments import overrides  # noqa: E402
-from mjx_sim import camera, dataset, physics, rollout, scene  # noqa: E402
+from mjx_sim import camera, dataset, physics, rollout, scene, xla_flags  # noqa: E402
 
 mjx = rollout.mjx  # imported there with its optional-backend notice silenced
 
@@ -82,6 +81,7 @@ def chain_depth_sweep(batch=4096, depths=range(1, 9)):
 
 
 def main(argv=None):
+    xla_flags.set_cpu_flags()  # MJX on a CPU: before jax's first computation
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results/bench/sim.json")
     parser.add_argument("--batches", type=int, nargs="*", default=[])

@@ -11,11 +11,11 @@ import argparse
 import os
 import sys
 
-import mjx_sim  # noqa: F401  (sets XLA flags before jax is imported)
-from mjx_sim import dataset, pictures
+from mjx_sim import dataset, pictures, xla_flags
 
 
 def main(argv=None) -> int:
+    xla_flags.set_cpu_flags()  # MJX on a CPU: before jax's first computation
     parser = argparse.ArgumentParser(prog="python -m experiments.contact_sheet",
                                      description="Draw a dataset's depth images and final frames.")
     parser.add_argument("--data", required=True, help="dataset .npz written by experiments.dataset")

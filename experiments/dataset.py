@@ -7,10 +7,11 @@ import dataclasses
 import sys
 import time
 
-from mjx_sim import dataset, physics
+from mjx_sim import dataset, physics, xla_flags
 
 
 def main(argv=None) -> int:
+    xla_flags.set_cpu_flags()  # MJX on a CPU: before jax's first computation
     parser = argparse.ArgumentParser(
         prog="python -m experiments.dataset",
         description="Simulate the reach-and-enclose interaction grid and write one .npz file.")

@@ -23,6 +23,7 @@ import time
 from experiments import configs as cfg_mod
 from experiments.physics_table import EXPERIMENTS, TABLE, markdown, table_row
 from experiments.store import SweepError, write_json, write_text
+from mjx_sim import xla_flags
 
 DEFAULT_VARIANTS = ("v1", "v2", "v2_table_friction_1", "v2_no_rolling")
 
@@ -127,6 +128,7 @@ def parse(args) -> tuple[cfg_mod.SweepPreset, str, list[str], dict]:
 
 
 def main(argv=None) -> int:
+    xla_flags.set_cpu_flags()  # MJX on a CPU: before jax's first computation
     args = build_parser().parse_args(argv)
     t0 = time.perf_counter()
     try:

@@ -38,6 +38,7 @@ from experiments.store import (
     write_json,
     write_npz,
 )
+from mjx_sim import xla_flags
 
 STAGES = ("dataset", "cae", "regions", "explore", "statistics", "figures", "report")
 
@@ -560,6 +561,7 @@ def resolve_preset(args) -> cfg_mod.SweepPreset:
 
 
 def main(argv=None) -> int:
+    xla_flags.set_cpu_flags()  # MJX on a CPU: before jax's first computation
     args = build_parser().parse_args(argv)
     try:
         preset = resolve_preset(args)

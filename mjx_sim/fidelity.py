@@ -32,7 +32,7 @@ import sys
 import numpy as np
 
 from mjx_sim import dataset as dataset_mod
-from mjx_sim import rollout
+from mjx_sim import rollout, xla_flags
 
 FIDELITY_VERSION = 1  # bump when a check changes, so that sweeps recompute their reports
 OUTCOME_NAMES = ("dx", "dy", "dz", "sin_dyaw", "cos_dyaw")
@@ -347,6 +347,7 @@ def plot(data: dataset_mod.Dataset, stem: str) -> list[str]:
 
 
 def main(argv=None) -> int:
+    xla_flags.set_cpu_flags()  # MJX on a CPU: before jax's first computation
     parser = argparse.ArgumentParser(prog="python -m mjx_sim.fidelity",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("dataset", help="dataset .npz (experiments.dataset or a sweep's)")

@@ -1,4 +1,5 @@
-"""XLA flags MJX needs on CPU; import this module before jax.
+"""XLA flags MJX needs on CPU: entry points call `set_cpu_flags()` before jax's first
+computation (XLA reads XLA_FLAGS when its backend starts, not when jax is imported).
 
 Without `--xla_cpu_use_fusion_emitters=false`, XLA's CPU backend takes time exponential in the depth
 of the kinematic tree (shared/notes/mjx.md: 320 ms vs 0.37 ms per step at depth 7). Newer jaxlib
@@ -29,5 +30,3 @@ def set_cpu_flags() -> None:
     if CPU_FUSION_FLAG not in flags and _jaxlib_version() < (0, 12) and not _has_gpu_plugin():
         os.environ["XLA_FLAGS"] = f"{flags} {CPU_FUSION_FLAG}".strip()
 
-
-set_cpu_flags()

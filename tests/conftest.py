@@ -5,10 +5,13 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
+from mjx_sim import xla_flags  # noqa: E402
+
+xla_flags.set_cpu_flags()  # MJX on a CPU; every test process starts here
+
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-import mjx_sim  # noqa: E402,F401  (sets XLA flags before jax is imported)
 from mjx_sim import dataset, rollout  # noqa: E402
 
 

@@ -6,7 +6,6 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-import mjx_sim  # noqa: F401  (XLA flags before jax)
 from mjx_sim import dataset, pictures  # pictures makes mujoco.Renderer use EGL
 
 

@@ -216,6 +216,8 @@ def test_padding_helpers():
 
 if __name__ == "__main__" and sys.argv[1:2] == ["worker"]:
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    import mjx_sim  # noqa: F401  (XLA flags before jax starts)
+    from mjx_sim import xla_flags
+
+    xla_flags.set_cpu_flags()
 
     worker(int(sys.argv[2]), sys.argv[3])

@@ -67,3 +67,30 @@ def test_the_graph_sees_function_level_imports():
     graph = module_imports()
     assert "experiments.figures" in graph["experiments.analysis"]
     assert "mjx_sim.devices" in graph["im.exploration"]
+
+
+def test_xla_flags_are_set_by_entry_points_not_by_imports():
+    import subprocess
+    import sys
+
+    from mjx_sim import xla_flags
+
+    code = (
+        "import os\n"
+        "os.environ.pop('XLA_FLAGS', None)\n"
+        "import mjx_sim, mjx_sim.rollout, experiments.sweep\n"
+        "print('imported:', os.environ.get('XLA_FLAGS'))\n"
+        "from experiments import dataset\n"
+        "try:\n"
+        "    dataset.main(['--help'])\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "print('entry point:', os.environ.get('XLA_FLAGS'))\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                       env={k: v for k, v in os.environ.items() if k != "XLA_FLAGS"})
+    assert r.returncode == 0, r.stderr
+    seen = dict(line.split(": ", 1) for line in r.stdout.splitlines()
+                if line.startswith(("imported: ", "entry point: ")))
+    assert seen["imported"] == "None"  # importing sets nothing
+    if xla_flags._jaxlib_version() < (0, 12) and not xla_flags._has_gpu_plugin():
+        assert xla_flags.CPU_FUSION_FLAG in seen["entry point"]  # the entry point did
