@@ -470,6 +470,18 @@ def report(sweep, stats: dict) -> dict:
         lines += ["", "## Simulated world", ""] + fidelity.markdown(world) + [
             "", "![orientation](figures/world_orientation.png) "
             "![contact speed](figures/world_contact.png)"]
+    recon_path = sweep.dir.path("cae", "reconstruction.json")
+    if os.path.exists(recon_path):
+        r = read_json(recon_path)
+        summary["cae"] = r
+        lines += ["", "## Object encoder (CAE)", "",
+                  f"{r['n_images']} depth images, each encoded to {sweep.preset.cae.code_dim} "
+                  f"numbers; after training: binary cross-entropy {r['bce']:.4f} (its floor, the "
+                  f"targets' own entropy, {r['bce_floor']:.4f}), depth RMSE over the objects' "
+                  f"pixels {r['object_rmse_m'] * 1e3:.1f} mm, largest pixel error "
+                  f"{r['max_abs_m'] * 1e3:.0f} mm."]
+        if os.path.exists(sweep.dir.path("figures", "cae_reconstruction.png")):
+            lines += ["", "![CAE reconstructions](figures/cae_reconstruction.png)"]
     from experiments import physics_table
 
     study = physics_table.read_table(sweep.dir.root)

@@ -3,6 +3,7 @@ stem.png and stem.pdf (atomically); inputs are plain numpy arrays and dicts."""
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 
@@ -177,3 +178,36 @@ def region_composition(report: dict, path, title: str = ""):
     fig.suptitle(title or f"{report.get('method', '')} regions", fontsize=10)
     fig.tight_layout()
     return save_figure(fig, _stem(path))
+
+
+def cae_reconstructions(state, images, path: str, columns: int = 6,
+                        titles: list[str] | None = None, max_images: int = 64) -> str:
+    """A CAE's (latent.cae.TrainState) depth images beside their reconstructions, as path (a
+    PNG): pairs (original | reconstruction), `columns` pairs a row, both in the scaled [0, 1]
+    depth (bright = near), on one grey scale."""
+    from latent import cae
+
+    cfg = state.cfg
+    x = cae.check_images(images, cfg)[:max_images]
+    recon = np.asarray(cae.reconstruct(state, x))
+    orig01 = np.asarray(cae.scale_depth(x, cfg))
+    rec01 = np.asarray(cae.scale_depth(recon, cfg))
+    n = len(x)
+    columns = max(1, min(columns, n))
+    rows = math.ceil(n / columns)
+    fig = Figure(figsize=(2 * columns * 1.3, rows * 1.45))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(rows, 2 * columns, squeeze=False)
+    for ax in axes.ravel():
+        ax.set_axis_off()
+    for i in range(n):
+        r, c = divmod(i, columns)
+        label = titles[i] if titles is not None else str(i)
+        for j, (img, kind) in enumerate(((orig01[i], "orig"), (rec01[i], "recon"))):
+            ax = axes[r, 2 * c + j]
+            ax.imshow(img, cmap="gray", vmin=0.0, vmax=1.0, interpolation="nearest")
+            ax.set_title(f"{label} {kind}", fontsize=7)
+    fig.suptitle("CAE: original | reconstruction (scaled depth, bright = near)", fontsize=9)
+    fig.tight_layout()
+    path = os.fspath(path)
+    return save_figure(fig, path.removesuffix(".png"), formats=("png",), dpi=100)[0]

@@ -195,7 +195,6 @@ class Sweep:
                 raise SweepError("cae: the encoder produced NaN/inf codes (training diverged)")
             write_npz(codes_path, {"codes": codes, "loss": history["loss"]})
             cae.save_cae(self.dir.path("cae", "checkpoint"), state, overwrite=True)
-            cae.reconstruction_png(state, images, self.dir.path("cae", "reconstruction.png"))
             write_json(self.dir.path("cae", "reconstruction.json"), history["final"])
         self.log(f"cae: {len(images)} images, final BCE {history['final']['bce']:.4f} "
                  f"(floor {history['final']['bce_floor']:.4f}), object RMSE "
@@ -204,6 +203,32 @@ class Sweep:
                         reconstruction=history["final"])
         self._codes = codes
         return codes
+
+    def cae_figure(self) -> str | None:
+        """figures/cae_reconstruction.png: the objects' depth images beside the trained CAE's
+        reconstructions, from the checkpoint the cae stage saved (None where this directory's
+        codes were copied from another sweep, which holds the checkpoint)."""
+        from experiments import figures
+        from latent import cae
+
+        path = self.dir.path("cae", "checkpoint")
+        if not os.path.isdir(path):
+            return None
+        state, _ = cae.load_cae(path)
+        data = self.dataset()
+        images = downsample(data.images, self.preset.cae_image_size)
+        # each image's object: the first interaction showing it
+        shown, first = np.unique(data.image_index, return_index=True)
+        types = data.metadata["object_types"]
+        titles = [f"{types[data.object_type[i]]} "
+                  + (f"{np.degrees(data.object_param[i]):.0f}deg"
+                     if types[data.object_type[i]] == "cup"
+                     else f"r {data.object_param[i] * 100:.1f}cm") for i in first]
+        titles = titles if np.array_equal(shown, np.arange(len(images))) else None
+        os.makedirs(self.dir.path("figures"), exist_ok=True)
+        return figures.cae_reconstructions(state, images,
+                                           self.dir.path("figures", "cae_reconstruction.png"),
+                                           titles=titles)
 
     def pool(self):
         from experiments import pipeline
@@ -369,6 +394,8 @@ class Sweep:
             self._write_timings()
             return None
         stats = {}
+        with self._timed("figures"):
+            self.cae_figure()
         for e in experiments:
             results = self.explore(e)
             stats[e.name] = self.statistics(e, results)

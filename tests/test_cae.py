@@ -237,6 +237,8 @@ def test_bad_images_raise(state, trainer, bad, match):
 
 
 def test_reconstruction_png(state, images, tmp_path):
-    path = cae.reconstruction_png(state, images[:8], str(tmp_path / "r.png"), columns=4)
+    from experiments import figures
+
+    path = figures.cae_reconstructions(state, images[:8], str(tmp_path / "r.png"), columns=4)
     with open(path, "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"

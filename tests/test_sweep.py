@@ -39,7 +39,7 @@ def tiny_sweep(tmp_path_factory):
 def test_sweep_writes_every_output(tiny_sweep):
     out, summary = tiny_sweep
     for f in ("sweep.json", "summary.json", "report.md", "timings.json", "dataset/dataset.npz",
-              "cae/codes.npz", "cae/reconstruction.png", "statistics/main.json",
+              "cae/codes.npz", "figures/cae_reconstruction.png", "statistics/main.json",
               "experiments/main/main.npz", "experiments/epsilon/eps_1.npz",
               "figures/main_mse.png", "figures/main_mse.pdf", "figures/lp_mean.png",
               "figures/epsilon.png", "figures/latent_regions.png", "dataset/fidelity.json",
@@ -47,6 +47,9 @@ def test_sweep_writes_every_output(tiny_sweep):
         assert (out / f).stat().st_size > 0, f
     report = (out / "report.md").read_text()
     assert "## Simulated world" in report and "Physics `v2`" in report
+    # the encoder's section: its figure is drawn from the CAE checkpoint the cae stage saved
+    assert "## Object encoder (CAE)" in report and "figures/cae_reconstruction.png" in report
+    assert summary["cae"]["bce"] >= summary["cae"]["bce_floor"] > 0
     assert summary["fidelity"]["physics"] == "v2" and summary["fidelity"]["floor"] > 0
     main = summary["experiments"]["main"]["main"]
     assert list(main) == ["latent", "object", "action", "outcome", "random"]

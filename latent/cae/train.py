@@ -1,0 +1,282 @@
+"""Training the CAE and running it: the jitted trainer, `fit_cae`, codes, reconstructions and
+their error (see `latent.cae`)."""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from typing import Any, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from latent.cae.model import CAE, CAEConfig, check_images, scale_depth, unscale_depth
+
+
+@flax.struct.dataclass
+class TrainState:
+    """Everything trained, as a pytree (cfg is static: part of the tree's structure)."""
+
+    params: Any
+    batch_stats: Any
+    opt_state: Any
+    step: jax.Array
+    cfg: CAEConfig = flax.struct.field(pytree_node=False)
+
+    def arrays(self) -> dict:
+        """The arrays as a plain dict (what a checkpoint holds)."""
+        return {"params": self.params, "batch_stats": self.batch_stats,
+                "opt_state": self.opt_state, "step": self.step}
+
+
+class CAETrainer(NamedTuple):
+    """The jitted functions for one CAEConfig (`make_cae_trainer`). Images are depth in metres.
+
+    init(key, sample_images) -> TrainState: parameters from `key` (the images give only shapes).
+    train_epoch(state, key, images) -> (state, mean training BCE): one shuffled pass.
+    encode(state, images) -> codes [N, code_dim] (eval mode: deterministic).
+    reconstruct(state, images) -> depth (m) [N, S, S] (eval mode).
+    train_step(state, images) -> (state, BCE): one step on one batch.
+    losses(state, images) -> per-image mean BCE [N] (eval mode).
+    recalibrate(state, images) -> state with BatchNorm statistics recomputed from `images`.
+    """
+
+    init: Any
+    train_epoch: Any
+    encode: Any
+    reconstruct: Any
+    train_step: Any
+    losses: Any
+    recalibrate: Any
+
+
+def _pool_stats(stats: list, weights: list):
+    """Pool BatchNorm {"mean", "var"} dicts of several batches (weights sum to 1)."""
+    first = stats[0]
+    if isinstance(first, dict) and set(first) == {"mean", "var"}:
+        mean = sum(w * s["mean"] for s, w in zip(stats, weights, strict=True))
+        second = sum(w * (s["var"] + s["mean"] ** 2) for s, w in zip(stats, weights, strict=True))
+        return {"mean": mean, "var": jnp.maximum(second - mean ** 2, 0.0)}
+    return {k: _pool_stats([s[k] for s in stats], weights) for k in first}
+
+
+@functools.lru_cache(maxsize=16)
+def make_cae_trainer(cfg: CAEConfig) -> CAETrainer:
+    """Build (and cache, per config) the CAE's jitted init, training and inference functions."""
+    model = CAE(cfg)
+    tx = optax.adadelta(cfg.learning_rate, rho=cfg.rho, eps=cfg.eps)
+    chunk = cfg.batch_size
+
+    def prep(images):
+        return scale_depth(images, cfg)[..., None]
+
+    def init(key, sample_images):
+        x = prep(jnp.asarray(check_images(sample_images, cfg)[:1]))
+        variables = model.init(key, x, train=False)
+        params = variables["params"]
+        return TrainState(params=params, batch_stats=variables["batch_stats"],
+                          opt_state=tx.init(params), step=jnp.zeros((), jnp.int32), cfg=cfg)
+
+    def loss_fn(params, batch_stats, x):
+        (logits, _), updates = model.apply({"params": params, "batch_stats": batch_stats}, x,
+                                           train=True, mutable=["batch_stats"])
+        loss = optax.sigmoid_binary_cross_entropy(logits, x[..., 0]).mean()
+        return loss, updates["batch_stats"]
+
+    def step(state: TrainState, x):
+        (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.params, state.batch_stats, x)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        return state.replace(params=params, batch_stats=batch_stats, opt_state=opt_state,
+                             step=state.step + 1), loss
+
+    @jax.jit
+    def _train_step(state, images):
+        return step(state, prep(images))
+
+    @jax.jit
+    def _train_batch(state, images, idx):
+        return step(state, prep(images[idx]))
+
+    @functools.partial(jax.jit, static_argnums=1)
+    def _epoch_order(key, n):
+        b = min(cfg.batch_size, n)
+        return jax.random.permutation(key, n)[: (n // b) * b].reshape(n // b, b)
+
+    def _train_epoch(state, key, images):
+        # A Python loop over jitted steps, not lax.scan: on XLA:CPU convolutions inside a scan
+        # (a while loop) ran ~15x slower than the same step called from Python.
+        images = jnp.asarray(images)
+        order = _epoch_order(key, images.shape[0])
+        losses = []
+        for i in range(order.shape[0]):
+            state, loss = _train_batch(state, images, order[i])
+            losses.append(loss)
+        return state, jnp.mean(jnp.stack(losses))
+
+    def variables(state):
+        return {"params": state.params, "batch_stats": state.batch_stats}
+
+    @jax.jit
+    def _encode(state, images):
+        return model.apply(variables(state), prep(images), method=CAE.encode)
+
+    @jax.jit
+    def _forward(state, images):
+        x = prep(images)
+        logits, _ = model.apply(variables(state), x, train=False)
+        bce = optax.sigmoid_binary_cross_entropy(logits, x[..., 0]).mean(axis=(1, 2))
+        return unscale_depth(jax.nn.sigmoid(logits), cfg), bce
+
+    def chunked(fn, state, images):
+        """fn over fixed-size chunks (padded by repeating the last image: one compile)."""
+        images = check_images(images, cfg)
+        n = len(images)
+        pad = (-n) % chunk
+        if pad:
+            images = np.concatenate([images, np.repeat(images[-1:], pad, axis=0)])
+        outs = [fn(state, images[i:i + chunk]) for i in range(0, len(images), chunk)]
+        return jax.tree.map(lambda *xs: jnp.concatenate(xs)[:n], *outs)
+
+    def train_step(state, images, validate=True):
+        images = check_images(images, cfg) if validate else images
+        return _train_step(state, images)
+
+    def train_epoch(state, key, images, validate=True):
+        images = check_images(images, cfg) if validate else images
+        return _train_epoch(state, key, images)
+
+    recal_model = CAE(cfg, bn_momentum=0.0)  # momentum 0: running stats := this batch's
+
+    @jax.jit
+    def _chunk_stats(state, images):
+        _, updates = recal_model.apply(variables(state), prep(images), train=True,
+                                       mutable=["batch_stats"])
+        return updates["batch_stats"]
+
+    def recalibrate(state, images):
+        """Running statistics := the training-mode statistics over all `images`.
+
+        The images are split into ceil(N / batch_size) near-equal chunks; each chunk's per-layer
+        batch mean and variance (training mode, as in a training step) are pooled exactly:
+        mean = sum_k w_k m_k, var = sum_k w_k (v_k + m_k**2) - mean**2, w_k = n_k / N.
+        """
+        images = check_images(images, cfg)
+        parts = np.array_split(images, math.ceil(len(images) / chunk))
+        stats = [_chunk_stats(state, p) for p in parts]
+        weights = [len(p) / len(images) for p in parts]
+        return state.replace(batch_stats=_pool_stats(stats, weights))
+
+    return CAETrainer(
+        init=init,
+        train_epoch=train_epoch,
+        encode=lambda state, images: chunked(_encode, state, images),
+        reconstruct=lambda state, images: chunked(_forward, state, images)[0],
+        train_step=train_step,
+        losses=lambda state, images: chunked(_forward, state, images)[1],
+        recalibrate=recalibrate,
+    )
+
+
+def encode(state: TrainState, images) -> jax.Array:
+    """Codes [N, code_dim] of depth images (m) [N, S, S] (eval mode)."""
+    return make_cae_trainer(state.cfg).encode(state, images)
+
+
+def reconstruct(state: TrainState, images) -> jax.Array:
+    """Reconstructed depth (m) [N, S, S] (eval mode)."""
+    return make_cae_trainer(state.cfg).reconstruct(state, images)
+
+
+def recalibrate_batch_stats(state: TrainState, images) -> TrainState:
+    """BatchNorm's running statistics recomputed from `images` (see CAETrainer.recalibrate)."""
+    return make_cae_trainer(state.cfg).recalibrate(state, images)
+
+
+def interaction_codes(state: TrainState, images, image_index) -> np.ndarray:
+    """I_enc per interaction: each distinct image encoded once, then gathered by image_index."""
+    image_index = np.asarray(image_index)
+    if image_index.ndim != 1 or not np.issubdtype(image_index.dtype, np.integer):
+        raise ValueError(f"image_index must be a 1-D integer array, got {image_index.dtype} "
+                         f"{image_index.shape}")
+    n = len(images)
+    if image_index.size and (image_index.min() < 0 or image_index.max() >= n):
+        raise ValueError(f"image_index must lie in [0, {n}), got [{image_index.min()}, "
+                         f"{image_index.max()}]")
+    return np.asarray(encode(state, images))[image_index]
+
+
+def fit_cae(images, cfg: CAEConfig | None = None, progress: bool = True,
+            key: jax.Array | None = None) -> tuple[TrainState, dict]:
+    """Train a CAE on depth images (m) [N, S, S] for cfg.epochs epochs.
+
+    cfg: the CAE's config (default: CAEConfig(), the paper's).
+    key: PRNG key for initialisation and shuffling (default: PRNGKey(cfg.seed)).
+    Returns (state, history) with history["loss"]: mean training-mode BCE per epoch,
+    history["epoch_s"]: wall time per epoch, history["final"]: `reconstruction_error` at the end
+    (eval mode, after BatchNorm recalibration if cfg.recalibrate_bn).
+    """
+    cfg = CAEConfig() if cfg is None else cfg
+    x = check_images(images, cfg)
+    trainer = make_cae_trainer(cfg)
+    key = jax.random.PRNGKey(cfg.seed) if key is None else key
+    init_key, train_key = jax.random.split(key)
+    state = trainer.init(init_key, x[:1])
+    xd = jnp.asarray(x)
+    losses, times = [], []
+    epochs = range(cfg.epochs)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        epochs = bar = tqdm(epochs, desc="CAE", unit="epoch")
+    for epoch in epochs:
+        t0 = time.perf_counter()
+        state, loss = trainer.train_epoch(state, jax.random.fold_in(train_key, epoch), xd,
+                                          validate=False)
+        losses.append(float(loss))
+        times.append(time.perf_counter() - t0)
+        if bar is not None:
+            bar.set_postfix(bce=f"{losses[-1]:.5f}")
+    if bar is not None:
+        bar.close()
+    if cfg.recalibrate_bn and cfg.epochs > 0:
+        state = trainer.recalibrate(state, x)
+    history = {"loss": np.asarray(losses, np.float64), "epoch_s": np.asarray(times),
+               "final": reconstruction_error(state, x)}
+    return state, history
+
+
+def reconstruction_error(state: TrainState, images) -> dict:
+    """Reconstruction error of depth images (m) [N, S, S] in eval mode.
+
+    bce: mean binary cross-entropy against the scaled images (the training loss);
+    bce_floor: its minimum, the mean binary entropy of the scaled targets;
+    mse_m, rmse_m, max_abs_m: over all pixels, in metres (against the original depths, so depths
+      clipped by the scaling count as error);
+    object_rmse_m: RMSE over the pixels nearer than depth_max - 1 mm (the object, not the table).
+    """
+    cfg = state.cfg
+    x = check_images(images, cfg)
+    trainer = make_cae_trainer(cfg)
+    recon = np.asarray(trainer.reconstruct(state, x), np.float64)
+    bce = np.asarray(trainer.losses(state, x), np.float64)
+    t = np.asarray(scale_depth(x, cfg), np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ent = -(np.where(t > 0, t * np.log(t), 0.0) + np.where(t < 1, (1 - t) * np.log1p(-t), 0.0))
+    err = recon - x
+    obj = x < cfg.depth_max - 1e-3
+    return {
+        "bce": float(bce.mean()),
+        "bce_floor": float(ent.mean()),
+        "mse_m": float(np.mean(err ** 2)),
+        "rmse_m": float(np.sqrt(np.mean(err ** 2))),
+        "max_abs_m": float(np.abs(err).max()),
+        "object_rmse_m": float(np.sqrt(np.mean(err[obj] ** 2))) if obj.any() else 0.0,
+        "n_images": len(x),
+    }
