@@ -1,8 +1,6 @@
 """Shared by the benchmark scripts (run as scripts, so imported by name): the precision flag, the
 quoted device peaks, the local models' training inputs, and writing a report as JSON."""
 
-import json
-import os
 
 
 def add_precision_arg(parser) -> None:
@@ -62,7 +60,7 @@ def peak_device_bytes():
 
 def write_json(report: dict, path: str) -> None:
     report.setdefault("peak_device_bytes", peak_device_bytes())
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(report, f, indent=1)
+    from mjx_sim import files
+
+    files.write_json(path, report)
     print(f"wrote {path}")

@@ -18,6 +18,7 @@ import os
 import re
 
 from benchmarks.suites import ROOT
+from mjx_sim import files
 
 DEFAULT_GLOB = os.path.join("results", "paper", "bench", "*", "run.json")
 _MARK = re.compile(r"(<!-- benchmarks: ([\w-]+) -->\n)(.*?)(<!-- /benchmarks: \2 -->)", re.S)
@@ -263,7 +264,6 @@ def update_doc(run_dirs: list[str], doc: str, check: bool = False) -> int:
         print(f"{doc} is up to date")
         return 0
     if new != text:
-        with open(doc, "w") as f:
-            f.write(new)
+        files.write_text(doc, new)
     print(f"{doc}: {len(shown)} tables from {len(load_runs(run_dirs))} run directories")
     return 0

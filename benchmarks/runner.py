@@ -13,6 +13,7 @@ import time
 
 from benchmarks import render
 from benchmarks.suites import MAIN, ROOT, SUITES
+from mjx_sim import files
 
 RUN_FILE = "run.json"
 # the device probe runs in its own process: importing jax here would take the GPU's memory
@@ -62,10 +63,7 @@ def selected(names: list[str]) -> list[str]:
 
 
 def _write(run_dir: str, record: dict) -> None:
-    tmp = os.path.join(run_dir, RUN_FILE + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(record, f, indent=1)
-    os.replace(tmp, os.path.join(run_dir, RUN_FILE))
+    files.write_json(os.path.join(run_dir, RUN_FILE), record)
 
 
 def _run_command(argv, env_extra, log_path, timeout) -> tuple[int | None, float]:
@@ -101,8 +99,7 @@ def _collect_paper(run_dir: str, seconds: float) -> None:
     report = {"preset": sweep.get("preset"), "device": timings.get("device"),
               "wall_s": seconds, "stages_s": stages,
               "dataset_stage_timings_s": timings.get("dataset_stage_timings_s")}
-    with open(os.path.join(run_dir, "paper.json"), "w") as f:
-        json.dump(report, f, indent=1)
+    files.write_json(os.path.join(run_dir, "paper.json"), report)
 
 
 def run(args) -> int:

@@ -1,6 +1,7 @@
 """The sweep directory: atomic files, stage records, and the guard against mixing two sweeps.
 
-Every file is written to a temporary name in its folder and renamed into place, so a crash
+Every file is written to a temporary name in its folder and renamed into place
+(`mjx_sim.files`, whose writers this module passes on to the experiments), so a crash
 (even `kill -9`) leaves either the old file or the new one, never half of one. A stage's outputs
 count as done only once its record `<name>.stage.json` exists with the hash of the stage's config;
 the record is written last. Nothing here reads pickles: npz files are opened with
@@ -11,10 +12,11 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 
 import numpy as np
+
+from mjx_sim.files import atomic_write, save_figure, write_json, write_text  # noqa: F401
 
 SWEEP_FORMAT = 1
 MANIFEST = "sweep.json"
@@ -24,54 +26,18 @@ class SweepError(RuntimeError):
     """A problem with the sweep's inputs or directory, reported in one line."""
 
 
-def _atomic(path: str, write) -> str:
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
-def write_json(path: str, obj) -> str:
-    return _atomic(path, lambda f: f.write(
-        (json.dumps(obj, indent=1, sort_keys=False, allow_nan=True) + "\n").encode()))
-
-
 def read_json(path: str):
     with open(path) as f:
         return json.load(f)
 
 
-def write_text(path: str, text: str) -> str:
-    return _atomic(path, lambda f: f.write(text.encode()))
-
-
 def write_npz(path: str, arrays: dict) -> str:
-    return _atomic(path, lambda f: np.savez_compressed(f, **arrays))
+    return atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
 
 
 def read_npz(path: str) -> dict:
     with np.load(path, allow_pickle=False) as f:
         return {k: f[k] for k in f.files}
-
-
-def save_figure(fig, stem: str, formats=("png", "pdf"), dpi: int = 120) -> list[str]:
-    """A matplotlib figure as stem.png and stem.pdf, each written atomically."""
-    paths = []
-    for fmt in formats:
-        paths.append(_atomic(f"{stem}.{fmt}", lambda f, fmt=fmt: fig.savefig(
-            f, format=fmt, dpi=dpi)))
-    return paths
 
 
 def device_name() -> str:

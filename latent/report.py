@@ -14,9 +14,11 @@ import itertools
 
 import numpy as np
 
+from mjx_sim import files
+
 CATEGORIES = ("closed", "half_open/no_lift", "half_open/lift", "open/no_lift", "open/lift")
-CATEGORY_NAMES = {"closed": "n_close", "half_open/no_lift": "n_pinch", "half_open/lift": "l_pinch",
-               "open/no_lift": "n_power", "open/lift": "l_power"}
+CATEGORY_NAMES = {"closed": "n_close", "half_open/no_lift": "n_pinch",
+                  "half_open/lift": "l_pinch", "open/no_lift": "n_power", "open/lift": "l_power"}
 OBJECT_NAMES = ("cup", "cylinder", "sphere")
 GRIPPER_NAMES = ("closed", "half_open", "open")
 
@@ -237,6 +239,6 @@ def plot_latent(latent, colours, path: str, names=None, title: str = "",
     ax.set_title(title)
     ax.legend(loc="upper left", markerscale=5, fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    files.write_figure(fig, path, 110)
     plt.close(fig)
     return path

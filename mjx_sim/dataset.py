@@ -11,7 +11,6 @@ import concurrent.futures
 import dataclasses
 import hashlib
 import json
-import os
 import platform
 import time
 import zipfile
@@ -21,7 +20,7 @@ import jax
 import mujoco
 import numpy as np
 
-from mjx_sim import actions, camera, physics, rollout, scene
+from mjx_sim import actions, camera, files, physics, rollout, scene
 
 FORMAT_VERSION = 2
 ARRAY_FIELDS = ("object_type", "object_index", "object_param", "image_index", "action", "outcome",
@@ -511,17 +510,14 @@ def _checksum(arrays: dict) -> str:
 
 
 def save(data: Dataset, path: str) -> str:
-    """Write one .npz (no pickles) atomically: a temporary file, then a rename."""
+    """Write one .npz (no pickles) atomically (`mjx_sim.files`)."""
     if missing_fields(data):
         raise DatasetError(f"cannot write a dataset without {', '.join(missing_fields(data))} "
                            f"as format {FORMAT_VERSION}")
     arrays = {k: getattr(data, k) for k in ARRAY_FIELDS}
     meta = dict(data.metadata, format_version=FORMAT_VERSION, checksum=_checksum(arrays))
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "wb") as f:
-        np.savez_compressed(f, metadata=np.array(json.dumps(meta)), **arrays)
-    os.replace(tmp, path)
+    files.atomic_write(path, lambda f: np.savez_compressed(
+        f, metadata=np.array(json.dumps(meta)), **arrays))
     return meta["checksum"]
 
 

@@ -26,13 +26,12 @@ l_pinch, n_power, l_power: gripper state x lifted):
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 import numpy as np
 
 from mjx_sim import dataset as dataset_mod
-from mjx_sim import rollout, xla_flags
+from mjx_sim import files, rollout, xla_flags
 
 FIDELITY_VERSION = 1  # bump when a check changes, so that sweeps recompute their reports
 OUTCOME_NAMES = ("dx", "dy", "dz", "sin_dyaw", "cos_dyaw")
@@ -326,7 +325,7 @@ def plot(data: dataset_mod.Dataset, stem: str) -> list[str]:
     fig.suptitle(f"Orientation at the read-out, physics {data.metadata.get('physics', 'v1')}")
     fig.tight_layout()
     paths = [f"{stem}_orientation.png"]
-    fig.savefig(paths[0], dpi=110)
+    files.write_figure(fig, paths[0], 110)
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(6, 3.6))
     if data.contact_speed is not None:
@@ -341,7 +340,7 @@ def plot(data: dataset_mod.Dataset, stem: str) -> list[str]:
            title=f"Contact speed, physics {data.metadata.get('physics', 'v1')}")
     fig.tight_layout()
     paths.append(f"{stem}_contact.png")
-    fig.savefig(paths[1], dpi=110)
+    files.write_figure(fig, paths[1], 110)
     plt.close(fig)
     return paths
 
@@ -377,8 +376,7 @@ def main(argv=None) -> int:
     r = report(data, sample=args.sample, floor=not args.no_floor, engine=args.engine)
     print("\n".join(markdown(r)))
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(r, f, indent=1)
+        files.write_json(args.out, r)
     if args.figures:
         plot(data, args.figures)
     return 0

@@ -11,11 +11,11 @@ of interactions with the same lifted flag, and the spread of outcome differences
 from __future__ import annotations
 
 import argparse
-import json
 
 import numpy as np
 
 from mjx_sim import dataset as dataset_mod
+from mjx_sim import files
 
 OUTCOME_NAMES = ("dx", "dy", "dz", "sin_dyaw", "cos_dyaw")
 
@@ -87,8 +87,7 @@ def main(argv=None):
         parser.exit(2, f"error: {e}\n")
     print(format_agreement(r))
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(r, f, indent=1)
+        files.write_json(args.out, r)
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mjx_sim import physics, scene  # noqa: E402
+from mjx_sim import files, physics, scene  # noqa: E402
 
 # The paper's names for the gripper states.
 GRASP_NAMES = {"closed": "push", "half_open": "pinch", "open": "power"}
@@ -134,7 +134,7 @@ def depth_contact_sheet(data, path: str, panel_px: int = 120, dpi: int = _DPI,
     cb.set_label("depth (m)", fontsize=8)
     cb.ax.tick_params(labelsize=7)
     shape = fig.canvas.get_width_height()[::-1]
-    fig.savefig(path, dpi=dpi)
+    files.write_figure(fig, path, dpi)
     plt.close(fig)
     return shape
 
@@ -291,7 +291,7 @@ def final_frames(data, rows, path: str, width: int = 320, height: int = 240,
         ax.set_title(frame_title(data, r), fontsize=7.5, pad=3, linespacing=1.15,
                      color="tab:green" if data.lifted[r] else "black")
     shape = fig.canvas.get_width_height()[::-1]
-    fig.savefig(path, dpi=_DPI)
+    files.write_figure(fig, path, _DPI)
     plt.close(fig)
     return shape
 
