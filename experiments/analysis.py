@@ -140,16 +140,15 @@ def analyse(experiment, results: dict, sweep) -> dict:
         s = _variant_stats(results[v.name])
         s.update(label=v.label, value=v.value, n_runs=v.n_runs, methods=list(v.methods))
         stats["variants"][v.name] = s
-    if experiment.name == "routed":
-        v = experiment.variants[0]
-        stats["region_mean"] = _region_means(v, sweep)
-        stats["routing_agreement"] = _routing_agreement(v, sweep)
-    if experiment.name != "main":
-        return stats
-    v = experiment.variants[0]
+    v = experiment.variants[0]  # the further analyses are of the first variant
     res = results[v.name]
+    if "region_mean" in experiment.analyses:
+        stats["region_mean"] = _region_means(v, sweep)
+    if "routing" in experiment.analyses:
+        stats["routing_agreement"] = _routing_agreement(v, sweep)
     three = {m: res[m]["mse"] for m in THREE if m in res}
-    if all(len(x) >= 2 for x in three.values()) and len(three) >= 2:
+    if ("per_step" in experiment.analyses and all(len(x) >= 2 for x in three.values())
+            and len(three) >= 2):
         steps = st.per_step_tests(three, STATS)
         stats["per_step"] = {
             "steps": steps["steps"],
@@ -161,9 +160,10 @@ def analyse(experiment, results: dict, sweep) -> dict:
             "significant_from": {f"{a}-{b}": st.first_step_significant_after(steps, a, b)
                                  for a, b in _pairs(list(three))},
         }
+    if "regions" not in experiment.analyses:
+        return stats
     annotations = Annotations.from_dataset(sweep.dataset(), sweep.pool().rows)
     stats["regions"] = {}
-    stats["region_mean"] = _region_means(v, sweep)
     for m in v.methods:
         labels = sweep.regions(v.regions, m, v.n_runs)
         s = stability(labels, annotations, v.regions.n_regions, METHOD_NAMES[m])
@@ -198,30 +198,24 @@ def figures(experiment, results: dict, stats: dict, sweep) -> list:
     out = sweep.dir.path("figures")
     made = []
     name = experiment.name
-    if name in ("main", "inverse", "routed"):
-        v = experiment.variants[0]
-        res = results[v.name]
-        what = {"inverse": "inverse model ([I_enc, O] -> A)",
-                "routed": "forward model, test points routed by their inputs"}.get(
-                    name, "forward model")
+    if experiment.figure == "curves":
+        res = results[experiment.variants[0].name]
         made += fig_mod.mse_curves({m: r["mse"] for m, r in res.items()},
-                                   f"{out}/{name}_mse", title=f"Weighted MSE, {what}")
-    if name == "main":
-        made += _main_figures(experiment, results, stats, sweep, out)
-    if name in ("epsilon", "regions"):
+                                   f"{out}/{name}_mse", title=experiment.figure_title)
+    if "regions" in experiment.analyses:
+        made += _region_figures(experiment, results, stats, sweep, out)
+    if experiment.figure == "sweep":
         variants = experiment.variants
         values = [v.value for v in variants]
         per = {v.name: _mean_std(stats["variants"][v.name]) for v in variants}
         methods = list(variants[0].methods)
         ours = {m: ([per[v.name][m][0] for v in variants], [per[v.name][m][1] for v in variants])
                 for m in methods}
-        ref = paper.EPSILON if name == "epsilon" else paper.REGIONS
-        theirs = {m: [_paper_mean(ref.get(val if name == "epsilon" else int(val), {}).get(m))
-                      for val in values] for m in methods}
-        made += fig_mod.sweep_lines(values, ours, f"{out}/{name}",
-                                    xlabel="epsilon" if name == "epsilon" else "regions",
+        theirs = {m: [_paper_mean((experiment.paper_row(v.name, v.value) or {}).get(m))
+                      for v in variants] for m in methods}
+        made += fig_mod.sweep_lines(values, ours, f"{out}/{name}", xlabel=experiment.axis,
                                     title=experiment.title, paper=theirs)
-    if name == "components":
+    if experiment.figure == "bars":
         rows = [(v.label, _mean_std(stats["variants"][v.name])) for v in experiment.variants]
         made += fig_mod.grouped_bars(rows, f"{out}/components", experiment.title)
     return made
@@ -233,7 +227,8 @@ def _paper_mean(x):
     return x[0] if isinstance(x, tuple) else x
 
 
-def _main_figures(experiment, results, stats, sweep, out) -> list:
+def _region_figures(experiment, results, stats, sweep, out) -> list:
+    """The regions' and learning progress's figures of the first variant (analysis "regions")."""
     from latent import regions as region_mod
     from latent.report import CATEGORIES, Annotations, plot_latent
     from mjx_sim import pictures
@@ -492,23 +487,17 @@ def report(sweep, stats: dict) -> dict:
                   f"physics variant (`python -m experiments.physics_study`; per variant a sweep "
                   f"in physics/<variant>/, this sweep's own row from here):", ""]
         lines += physics_table.markdown(study)
+    declared = {e.name: e for e in sweep.preset.experiments}
     for name, s in stats.items():
         lines += ["", f"## {s['title']} ({s['paper']})", ""]
         for vname, v in s["variants"].items():
-            ref = {"main": paper.MAIN, "inverse": paper.INVERSE}.get(name)
-            if name == "epsilon":
-                ref = paper.EPSILON.get(v["value"])
-            elif name == "regions":
-                ref = paper.REGIONS.get(int(v["value"]))
-            elif name == "components":
-                ref = paper.COMPONENTS.get(vname)
+            ref = declared[name].paper_row(vname, v["value"])
             lines += [f"### {v['label']}", ""] + _table(v, ref) + [""]
             dv = {m: n for m, n in v["diverged"].items() if n}
             if dv:
                 lines.append(f"Diverged runs left out: {dv}.")
         lines += _region_mean_lines(s)
-        if name == "main":
-            lines += _main_extras(s)
+        lines += _per_step_and_region_lines(s)
     lines += ["", "## Stage times", "", "Where and how long each output was computed (from "
               "the stage records; a resumed sweep keeps the original times; variants run as one "
               "batch share its time evenly):", "",
@@ -558,7 +547,8 @@ def _region_mean_lines(s: dict) -> list[str]:
     return lines + [""]
 
 
-def _main_extras(s: dict) -> list[str]:
+def _per_step_and_region_lines(s: dict) -> list[str]:
+    """The per-step tests', the regions' and the exploration order's lines, where computed."""
     lines = []
     ps = s.get("per_step")
     if ps:
@@ -571,7 +561,9 @@ def _main_extras(s: dict) -> list[str]:
                      f"{r['paper_match']}/{r['runs']} runs; category purity "
                      f"{r['purity']['mean']:.3f} +- {r['purity']['std']:.3f}; ARI between runs "
                      f"{r['ari']['mean']:.3f}.")
-    order = s.get("order")
+    if "order" not in s:  # not an experiment with the "regions" analysis
+        return lines
+    order = s["order"]
     if order:
         k = order["kruskal"]
         lines += ["", f"Exploration order (LatentIM, regions matched to categories; runs where "

@@ -65,15 +65,61 @@ class Variant:
                              f"{self.explore.n_regions}")
 
 
+ANALYSES = ("per_step", "regions", "region_mean", "routing")
+FIGURES = ("curves", "sweep", "bars")
+
+
 @dataclasses.dataclass(frozen=True)
 class Experiment:
     """name: id used by --only and in file names; title: for reports; paper: where it is in
-    the paper."""
+    the paper. What `experiments.analysis` does with it (beyond each variant's final-MSE table
+    and its tests) is declared here, not decided by its name:
+
+    analyses: "per_step" (the tests at every step, Fig. 4b), "regions" (the regions read against
+      the paper's categories, LatentIM's learning progress by category and the exploration
+      order, Section V-C, with their figures), "region_mean" (what the regions alone explain),
+      "routing" (the share of test rows routed to their own region);
+    figure: "curves" (the weighted MSE over the steps, titled `figure_title`), "sweep" (the
+      final MSE against the variants' values, on an axis named `axis`) or "bars" (the final MSE
+      per variant);
+    paper_numbers: the name of `experiments.paper_numbers`' table to print beside ours, and
+      paper_by: how a variant finds its row there: None (the table is the row), "value" (the
+      variant's value) or "name" (the variant's name).
+    None of these enter a stage's hash: changing them redraws, it does not recompute."""
 
     name: str
     title: str
     paper: str
     variants: tuple[Variant, ...]
+    analyses: tuple[str, ...] = ()
+    figure: str | None = None
+    figure_title: str = ""
+    axis: str = ""
+    paper_numbers: str | None = None
+    paper_by: str | None = None
+
+    def __post_init__(self):
+        unknown = set(self.analyses) - set(ANALYSES)
+        if unknown:
+            raise ValueError(f"experiment {self.name}: unknown analyses {sorted(unknown)}; "
+                             f"choose from {', '.join(ANALYSES)}")
+        if self.figure not in (None, *FIGURES):
+            raise ValueError(f"experiment {self.name}: unknown figure {self.figure!r}; "
+                             f"choose from {', '.join(FIGURES)}")
+        if self.paper_by not in (None, "value", "name"):
+            raise ValueError(f"experiment {self.name}: paper_by must be None, 'value' or "
+                             f"'name', got {self.paper_by!r}")
+
+    def paper_row(self, variant_name: str, value) -> dict | None:
+        """The paper's numbers for one variant ({method: mean or (mean, std)}), or None."""
+        from experiments import paper_numbers
+
+        if self.paper_numbers is None:
+            return None
+        table = getattr(paper_numbers, self.paper_numbers)
+        if self.paper_by is None:
+            return table
+        return table.get(value if self.paper_by == "value" else variant_name)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -159,22 +205,29 @@ def paper_experiments(explore: ExplorationConfig, regions: RegionConfigs,
         return dataclasses.replace(regions, triplet=dataclasses.replace(regions.triplet, **kw))
 
     main = Experiment("main", "Comparison of the five region methods", "Fig. 4, Section V-B",
-                      (variant("main", "VAE / GMM / ReLU", ALL_METHODS, runs.main),))
+                      (variant("main", "VAE / GMM / ReLU", ALL_METHODS, runs.main),),
+                      analyses=("per_step", "regions", "region_mean"), figure="curves",
+                      figure_title="Weighted MSE, forward model", paper_numbers="MAIN")
     epsilon = Experiment(
         "epsilon", "Effect of epsilon", "Appendix, Table I",
         tuple(variant(f"eps_{e:g}", f"epsilon = {e:g}", THREE_METHODS, runs.epsilon, e,
                       explore=dataclasses.replace(explore, epsilon=e))
-              for e in runs.epsilons))
+              for e in runs.epsilons),
+        figure="sweep", axis="epsilon", paper_numbers="EPSILON", paper_by="value")
     counts = []
     for n in runs.region_counts:
         ex, rg = with_regions(explore, regions, n)
         counts.append(variant(f"regions_{n}", f"{n} regions", THREE_METHODS, runs.regions, n,
                               explore=ex, regions=rg))
     region_count = Experiment("regions", "Effect of the number of regions",
-                              "Appendix, Table II", tuple(counts))
+                              "Appendix, Table II", tuple(counts), figure="sweep",
+                              axis="regions", paper_numbers="REGIONS", paper_by="value")
     inverse = Experiment("inverse", "Inverse models ([I_enc, O] -> A)", "Appendix, Fig. 8",
                          (variant("inverse", "inverse model", ALL_METHODS, runs.inverse,
-                                  explore=dataclasses.replace(explore, model="inverse")),))
+                                  explore=dataclasses.replace(explore, model="inverse")),),
+                         figure="curves",
+                         figure_title="Weighted MSE, inverse model ([I_enc, O] -> A)",
+                         paper_numbers="INVERSE")
     components = Experiment("components", "Other implementations of the components",
                             "Appendix, Table III", (
         variant("pca", "PCA / GMM / ReLU", ALL_METHODS, runs.components,
@@ -186,14 +239,16 @@ def paper_experiments(explore: ExplorationConfig, regions: RegionConfigs,
         variant("kmeans", "VAE / k-means / ReLU", ALL_METHODS, runs.components,
                 regions=dataclasses.replace(regions, cluster=dataclasses.replace(
                     regions.cluster, method="kmeans"))),
-    ))
+    ), figure="bars", paper_numbers="COMPONENTS", paper_by="name")
     # ours, not the paper's: main's runs again, each test point scored by the model of the
     # region its inputs route to instead of its own region (which may be cut by its outcome)
     routed = Experiment(
         "routed", "Main comparison, test points routed by their inputs (not in the paper)",
         "ours; cf. Fig. 4", (Variant("main", "VAE / GMM / ReLU, routed", ALL_METHODS, runs.main,
                                      explore, regions, routing=RoutingConfig(),
-                                     key_stream="explore/main/main"),))
+                                     key_stream="explore/main/main"),),
+        analyses=("region_mean", "routing"), figure="curves",
+        figure_title="Weighted MSE, forward model, test points routed by their inputs")
     return (main, epsilon, region_count, inverse, components, routed)
 
 

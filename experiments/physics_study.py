@@ -10,6 +10,10 @@ file given by --variant-dataset), fidelity report, CAE (copied from DIR: the dep
 not depend on the physics), regions, exploration and statistics. The sweep's own variant is
 read from (or computed in) DIR itself. The table goes to DIR/physics/physics_study.json and
 .md; the sweep's report.md shows it once the report is rebuilt.
+
+With --runs N (a quicker look) every variant, the sweep's own included, runs in
+DIR/physics/runs<N>/<variant>/ and the table goes to DIR/physics/runs<N>/: the sweep's own
+results in DIR, with the preset's run counts, are left as they are.
 """
 
 from __future__ import annotations
@@ -28,8 +32,15 @@ from mjx_sim import xla_flags
 DEFAULT_VARIANTS = ("v1", "v2", "v2_table_friction_1", "v2_no_rolling")
 
 
-def variant_dir(out: str, base_physics: str, physics: str) -> str:
-    return out if physics == base_physics else os.path.join(out, "physics", physics)
+def study_dir(out: str, runs: int | None) -> str:
+    """Where the variants' sweeps and the table go: DIR/physics, or DIR/physics/runs<N>."""
+    return os.path.join(out, "physics", *([f"runs{runs}"] if runs is not None else []))
+
+
+def variant_dir(out: str, base_physics: str, physics: str, runs: int | None = None) -> str:
+    if physics == base_physics and runs is None:
+        return out
+    return os.path.join(study_dir(out, runs), physics)
 
 
 def variant_preset(preset: cfg_mod.SweepPreset, physics: str) -> cfg_mod.SweepPreset:
@@ -44,13 +55,15 @@ def variant_preset(preset: cfg_mod.SweepPreset, physics: str) -> cfg_mod.SweepPr
 
 def run_variant(preset, physics: str, out: str, base_physics: str, dataset_path=None,
                 until: str = "report", progress: bool = True, log=print,
-                fidelity_sample: int = 512) -> dict | None:
+                fidelity_sample: int = 512, runs: int | None = None) -> dict | None:
     """One variant's sweep; returns its row of the table (None when stopped before the
-    statistics, e.g. `until="explore"` on a GPU machine)."""
+    statistics, e.g. `until="explore"` on a GPU machine). runs: the --runs the preset was
+    given (None: the preset's own), which decides the variant's directory."""
     from experiments import analysis
     from experiments.sweep import Sweep, set_precision
 
-    sweep = Sweep(variant_preset(preset, physics), variant_dir(out, base_physics, physics),
+    sweep = Sweep(variant_preset(preset, physics),
+                  variant_dir(out, base_physics, physics, runs),
                   progress=progress, log=lambda *a, **k: log(f"[{physics}]", *a, **k),
                   dataset_path=dataset_path, fidelity_sample=fidelity_sample,
                   cae_from=(out,))
@@ -137,7 +150,8 @@ def main(argv=None) -> int:
         # the sweep's own variant first: the others copy its CAE
         for v in sorted(variants, key=lambda v: v != base):
             row = run_variant(preset, v, args.out, base, paths.get(v), args.until,
-                              progress=not args.no_progress, fidelity_sample=args.fidelity_sample)
+                              progress=not args.no_progress, fidelity_sample=args.fidelity_sample,
+                              runs=args.runs)
             if row is not None:
                 rows.append(row)
     except (SweepError, ValueError, KeyError, FileNotFoundError) as e:
@@ -151,13 +165,15 @@ def main(argv=None) -> int:
     runs = next(v.n_runs for e in preset.experiments if e.name == "main" for v in e.variants)
     table = {"preset": preset.name, "seed": preset.seed, "base_physics": base,
              "runs_per_method": runs, "rows": rows}
-    write_json(os.path.join(args.out, TABLE), table)
-    md = os.path.join(args.out, "physics", "physics_study.md")
+    folder = study_dir(args.out, args.runs)
+    write_json(os.path.join(folder, os.path.basename(TABLE)), table)
+    md = os.path.join(folder, "physics_study.md")
     write_text(md, "\n".join(["# The main comparison under each physics variant", ""]
                              + markdown(table)) + "\n")
     print("\n".join(markdown(table)[:len(rows) + 2]))
-    print(f"physics study done in {time.perf_counter() - t0:.1f} s: {md} (the sweep's "
-          f"report.md shows it once rebuilt: run the sweep's command again)")
+    print(f"physics study done in {time.perf_counter() - t0:.1f} s: {md}"
+          + (" (the sweep's report.md shows it once rebuilt: run the sweep's command again)"
+             if args.runs is None else ""))
     return 0
 
 

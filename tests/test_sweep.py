@@ -538,6 +538,28 @@ def test_physics_study_table_and_report(tiny_sweep, tmp_path):
     assert [r["physics"] for r in summary["physics_study"]] == ["v2", "v1"]
 
 
+@pytest.mark.slow  # about 20 s: the sweep's own physics explored again with one run
+def test_physics_study_with_runs_leaves_the_sweeps_results_alone(tiny_sweep, tmp_path):
+    import shutil
+
+    from experiments import physics_study
+    from experiments.store import read_json
+
+    out = tmp_path / "sweep"
+    shutil.copytree(tiny_sweep[0], out)
+    before = {p: p.read_bytes() for p in (out / "experiments").rglob("*") if p.is_file()}
+    before |= {p: p.read_bytes() for p in (out / "statistics").rglob("*") if p.is_file()}
+    assert physics_study.main(["--preset", "tiny", "--out", str(out), "--variants", "v2",
+                               "--runs", "1", "--fidelity-sample", "0", "--no-progress"]) == 0
+    assert {p: p.read_bytes() for p in before} == before
+    assert not (out / "physics" / "physics_study.json").exists()
+    table = read_json(out / "physics" / "runs1" / "physics_study.json")
+    assert table["runs_per_method"] == 1 and [r["physics"] for r in table["rows"]] == ["v2"]
+    res = sweep_mod.unflatten(read_npz(out / "physics" / "runs1" / "v2" / "experiments" /
+                                       "main" / "main.npz"))
+    assert res["latent"]["mse"].shape[0] == 1
+
+
 @pytest.mark.parametrize("args, message", [
     (["--variants", "v1,v9"], "unknown physics 'v9'"),
     (["--variants", "v1,v1"], "repeats"),
