@@ -138,11 +138,15 @@ def paper(entries) -> list[str]:
     stages = ("dataset", "cae", "regions", "explore", "statistics", "figures", "report")
     rows = []
     for run, data in entries:
-        s = data.get("stages_s", {})
-        rows.append(_where(run) + [data.get("preset") or "?"]
-                    + [_num(s.get(k), ".1f", "-") for k in stages]
-                    + [f"**{data['wall_s']:.0f}**"])
-    return _table(["device", "date", "preset", *(f"{k} s" for k in stages), "wall s"], rows)
+        for kind in ("cold", "warm"):
+            if f"{kind}_s" not in data:
+                continue
+            s = data.get(f"{kind}_stages_s", {})
+            rows.append(_where(run) + [data.get("preset") or "?", kind]
+                        + [_num(s.get(k), ".1f", "-") for k in stages]
+                        + [f"**{data[f'{kind}_s']:.0f}**"])
+    return _table(["device", "date", "preset", "compilation cache", *(f"{k} s" for k in stages),
+                   "wall s"], rows)
 
 
 def determinism(entries) -> list[str]:

@@ -12,7 +12,7 @@ import sys
 import time
 
 from benchmarks import render
-from benchmarks.suites import MAIN, ROOT, SUITES
+from benchmarks.suites import MAIN, PAPER_SWEEPS, ROOT, SUITES
 from mjx_sim import files
 
 RUN_FILE = "run.json"
@@ -86,20 +86,26 @@ def _run_command(argv, env_extra, log_path, timeout) -> tuple[int | None, float]
     return rc, time.perf_counter() - t0
 
 
-def _collect_paper(run_dir: str, seconds: float) -> None:
-    """paper.json: the sweep's stage times (its timings.json) and the wall time."""
-    timings_path = os.path.join(run_dir, "paper_sweep", "timings.json")
-    if not os.path.exists(timings_path):
-        return
-    with open(timings_path) as f:
-        timings = json.load(f)
-    with open(os.path.join(run_dir, "paper_sweep", "sweep.json")) as f:
-        sweep = json.load(f)
-    stages = {k: v["seconds"] for k, v in timings["stages"].items() if not v.get("reused")}
-    report = {"preset": sweep.get("preset"), "device": timings.get("device"),
-              "wall_s": seconds, "stages_s": stages,
-              "dataset_stage_timings_s": timings.get("dataset_stage_timings_s")}
-    files.write_json(os.path.join(run_dir, "paper.json"), report)
+def _collect_paper(run_dir: str, entry: dict) -> None:
+    """paper.json: the cold and the warm sweep's wall times (their commands' seconds) and stage
+    times (their timings.json)."""
+    report = {}
+    sweeps = [c for c in entry["commands"] if "experiments.sweep" in c["argv"]]
+    for name, cmd in zip(PAPER_SWEEPS, sweeps, strict=False):
+        timings_path = os.path.join(run_dir, name, "timings.json")
+        if cmd["rc"] != 0 or not os.path.exists(timings_path):
+            continue
+        with open(timings_path) as f:
+            timings = json.load(f)
+        with open(os.path.join(run_dir, name, "sweep.json")) as f:
+            report["preset"] = json.load(f).get("preset")
+        kind = name.removeprefix("paper_")
+        report |= {"device": timings.get("device"), f"{kind}_s": cmd["seconds"],
+                   f"{kind}_stages_s": {k: v["seconds"] for k, v in timings["stages"].items()
+                                        if not v.get("reused")},
+                   f"{kind}_dataset_stage_timings_s": timings.get("dataset_stage_timings_s")}
+    if report:
+        files.write_json(os.path.join(run_dir, "paper.json"), report)
 
 
 def run(args) -> int:
@@ -167,7 +173,7 @@ def run(args) -> int:
         else:
             entry["status"] = "done"
         if name == "paper":
-            _collect_paper(run_dir, entry["seconds"])
+            _collect_paper(run_dir, entry)
         entry["json"] = sorted(f for f in os.listdir(run_dir) if f.endswith(".json")
                                and f != RUN_FILE and render.suite_of(f) == name)
         entry["finished"] = _now()

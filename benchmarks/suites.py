@@ -70,11 +70,20 @@ def _encoders(size, run_dir, ctx):
     return [_script("encoder_training.py", *args, "--out", _json(run_dir, "encoders"))]
 
 
+PAPER_SWEEPS = ("paper_cold", "paper_warm")  # the paper suite's sweep directories
+
+
 def _paper(size, run_dir, ctx):
+    """Cold (empty output directory, empty compilation cache), then warm (a new output
+    directory, the cache the cold run filled)."""
     preset = "paper" if size == "gpu" else "smoke"
     until = [] if ctx.get("has_statistics") else ["--until", "explore"]
-    return [[PY, "-m", "experiments.sweep", "--preset", preset, "--no-progress",
-             "--out", os.path.join(run_dir, "paper_sweep"), *until]]
+    cache = os.path.join(run_dir, "paper_compile_cache")
+    dirs = [os.path.join(run_dir, d) for d in PAPER_SWEEPS]
+    clear = [PY, "-c", "import shutil, sys; [shutil.rmtree(d, ignore_errors=True) "
+             "for d in sys.argv[1:]]", cache, *dirs]
+    return [clear] + [[PY, "-m", "experiments.sweep", "--preset", preset, "--no-progress",
+                       "--out", d, "--compile-cache", cache, *until] for d in dirs]
 
 
 def _determinism(size, run_dir, ctx, name="determinism"):

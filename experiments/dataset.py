@@ -7,7 +7,7 @@ import dataclasses
 import sys
 import time
 
-from mjx_sim import dataset, physics, xla_flags
+from mjx_sim import compile_cache, dataset, physics, xla_flags
 
 
 def main(argv=None) -> int:
@@ -27,6 +27,7 @@ def main(argv=None) -> int:
     parser.add_argument("--sample", type=int, default=None,
                         help="simulate only this many randomly drawn rows of the grid")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    compile_cache.add_arguments(parser)
     args = parser.parse_args(argv)
 
     cfg = dataset.PRESETS[args.preset]
@@ -37,6 +38,7 @@ def main(argv=None) -> int:
         cfg = dataclasses.replace(cfg, **overrides)
     except ValueError as e:
         parser.error(str(e))
+    compile_cache.from_args(args)
     t0 = time.perf_counter()
     data = dataset.generate(dataset.StageConfigs.for_dataset(cfg), progress=not args.no_progress)
     checksum = dataset.save(data, args.out)

@@ -27,7 +27,7 @@ import time
 from experiments import configs as cfg_mod
 from experiments.physics_table import EXPERIMENTS, TABLE, markdown, table_row
 from experiments.store import SweepError, write_json, write_text
-from mjx_sim import xla_flags
+from mjx_sim import compile_cache, xla_flags
 
 DEFAULT_VARIANTS = ("v1", "v2", "v2_table_friction_1", "v2_no_rolling")
 
@@ -105,6 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fidelity-sample", type=int, default=512,
                    help="rows re-simulated for each fidelity report's chaos index")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    compile_cache.add_arguments(p)
     return p
 
 
@@ -146,6 +147,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     try:
         preset, base, variants, paths = parse(args)
+        compile_cache.from_args(args)
         rows = []
         # the sweep's own variant first: the others copy its CAE
         for v in sorted(variants, key=lambda v: v != base):

@@ -38,7 +38,7 @@ from experiments.store import (
     write_json,
     write_npz,
 )
-from mjx_sim import xla_flags
+from mjx_sim import compile_cache, xla_flags
 
 STAGES = ("dataset", "cae", "regions", "explore", "statistics", "figures", "report")
 
@@ -538,6 +538,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="set any preset or simulation field by dotted path, e.g. "
                         "explore.epsilon=0.5, regions.cluster.method=kmeans, "
                         "scene.table_friction=0.8 (repeatable; experiments/overrides.py)")
+    compile_cache.add_arguments(p)
     return p
 
 
@@ -592,6 +593,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         preset = resolve_preset(args)
+        compile_cache.from_args(args)
         if args.distributed:  # before anything touches a device: docs/multi_host.md
             from mjx_sim.devices import maybe_initialize_distributed
 

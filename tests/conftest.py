@@ -4,6 +4,9 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# entry points called in-process leave the user's compilation cache alone (tests that check the
+# cache pass a directory of their own)
+os.environ["LATENT_IM_COMPILE_CACHE"] = "off"
 
 from mjx_sim import xla_flags  # noqa: E402
 
