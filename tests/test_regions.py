@@ -356,8 +356,12 @@ def test_configs_are_hashable_and_frozen():
     assert jnp.asarray(0).dtype  # jax imported before sklearn in this module
 
 
-def test_routing_gives_test_rows_their_neighbours_region_and_keeps_the_rest():
-    from latent.routing import RoutingConfig, route_tests
+@pytest.mark.parametrize("impl", ["route_tests_jax", "route_tests_sklearn"])
+def test_routing_gives_test_rows_their_neighbours_region_and_keeps_the_rest(impl):
+    from latent import routing
+    from latent.routing import RoutingConfig
+
+    route_tests = getattr(routing, impl)
 
     # inputs: two blobs; labels of run 0 follow the blobs except at the test rows, which carry
     # a label their inputs cannot tell (as an outcome-cut region would)
@@ -377,3 +381,33 @@ def test_routing_gives_test_rows_their_neighbours_region_and_keeps_the_rest():
         route_tests(labels, np.ones_like(tests), x)
     with pytest.raises(ValueError, match="neighbours must be >= 1"):
         RoutingConfig(neighbours=0)
+
+
+def test_jax_routing_equals_scikit_learns():
+    """The JAX k-NN gives scikit-learn's labels: continuous inputs (no distance ties), several
+    runs with their own test rows, k above a run's explorable rows, and tied votes (k = 2 of
+    two labels: the lower one wins in both)."""
+    from latent.routing import RoutingConfig, route_tests, route_tests_jax, route_tests_sklearn
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(700, 5)).astype(np.float32)
+    labels = rng.integers(0, 5, (3, 700))
+    tests = rng.uniform(size=(3, 700)) < 0.2
+    for k in (1, 2, 15):
+        cfg = RoutingConfig(neighbours=k)
+        got = route_tests_jax(labels, tests, x, cfg, block=64)
+        assert np.array_equal(got, route_tests_sklearn(labels, tests, x, cfg)), k
+        assert np.array_equal(route_tests(labels, tests, x, RoutingConfig(k, engine="jax")), got)
+        assert np.array_equal(got[~tests], labels[~tests])
+    few = np.ones((1, 700), bool)
+    few[0, :4] = False  # 4 explorable rows, k = 15
+    assert np.array_equal(route_tests_jax(labels[:1], few, x),
+                          route_tests_sklearn(labels[:1], few, x))
+    # a tied vote: both neighbours of the query at 0 are 1 away, labelled 3 and 1
+    xt = np.array([[0.0], [1.0], [-1.0], [10.0]], np.float32)
+    lt = np.array([[0, 3, 1, 2]])
+    tt = np.array([[True, False, False, False]])
+    for impl in (route_tests_jax, route_tests_sklearn):
+        assert impl(lt, tt, xt, RoutingConfig(neighbours=2))[0, 0] == 1
+    with pytest.raises(ValueError, match="engine"):
+        RoutingConfig(engine="faiss")
