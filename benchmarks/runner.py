@@ -103,6 +103,9 @@ def _collect_paper(run_dir: str, entry: dict) -> None:
         report |= {"device": timings.get("device"), f"{kind}_s": cmd["seconds"],
                    f"{kind}_stages_s": {k: v["seconds"] for k, v in timings["stages"].items()
                                         if not v.get("reused")},
+                   f"{kind}_compile_s": {k: v.get("compile_seconds")
+                                         for k, v in timings["stages"].items()
+                                         if not v.get("reused")},
                    f"{kind}_dataset_stage_timings_s": timings.get("dataset_stage_timings_s")}
     if report:
         files.write_json(os.path.join(run_dir, "paper.json"), report)

@@ -23,6 +23,7 @@ import hashlib
 import os
 import shutil
 import sys
+import threading
 import time
 
 import numpy as np
@@ -41,6 +42,33 @@ from experiments.store import (
 from mjx_sim import compile_cache, xla_flags
 
 STAGES = ("dataset", "cae", "regions", "explore", "statistics", "figures", "report")
+# JAX's compile phases (tracing, lowering, XLA's compile), as jax.monitoring reports them
+COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
+                  "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                  "/jax/core/compile/backend_compile_duration")
+
+
+class CompileClock:
+    """Seconds JAX has spent compiling in this process, summed over threads (programs compiled
+    concurrently count each their own time), from jax.monitoring's duration events."""
+
+    _seconds = 0.0
+    _listening = False
+    _lock = threading.Lock()
+
+    @classmethod
+    def seconds(cls) -> float:
+        if not cls._listening:
+            import jax
+
+            def listen(event: str, duration: float, **kwargs) -> None:
+                if event in COMPILE_EVENTS:
+                    with cls._lock:
+                        cls._seconds += duration
+
+            jax.monitoring.register_event_duration_secs_listener(listen)
+            cls._listening = True
+        return cls._seconds
 
 
 class Sweep:
@@ -65,10 +93,12 @@ class Sweep:
 
     @contextlib.contextmanager
     def _timed(self, stage: str, reused: bool = False):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), CompileClock.seconds()
         yield
-        entry = self.timings.setdefault(stage, {"seconds": 0.0, "reused": True})
+        entry = self.timings.setdefault(stage, {"seconds": 0.0, "compile_seconds": 0.0,
+                                                "reused": True})
         entry["seconds"] += time.perf_counter() - t0
+        entry["compile_seconds"] += CompileClock.seconds() - c0
         entry["reused"] = entry["reused"] and reused
         peak = peak_device_bytes()
         if peak is not None:  # the process's peak so far (JAX cannot reset it per stage)
