@@ -36,6 +36,7 @@ def main_comparison(data, codes, n_runs, explore=EXPLORE, test_fraction=0.2):
     return {m: dict(out[m], labels=labels[m]) for m in pipeline.METHOD_ORDER}
 
 
+@pytest.mark.slow  # about 20 s; the tiny sweep's tests run the same pieces in the fast tier
 def test_main_comparison_runs_every_method(data, tmp_path):
     codes = regions.standin_image_codes(data.images)
     res = main_comparison(data, codes, n_runs=2)

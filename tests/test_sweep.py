@@ -233,6 +233,7 @@ def test_sweep_dir_claim_guards(tmp_path):
         d.claim("smoke", 0)
 
 
+@pytest.mark.slow  # about 14 s: an exploration interrupted and resumed chunk by chunk
 def test_chunk_checkpoints_resume_a_long_exploration(tiny_sweep, tmp_path, monkeypatch):
     """Chunks of runs are saved with orbax; a rerun restores the finished ones (bit for bit)
     and computes only the missing one."""
