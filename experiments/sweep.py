@@ -242,8 +242,11 @@ class Sweep:
         from latent import cae
 
         path = self.dir.path("cae", "checkpoint")
+        out = self.dir.path("figures", "cae_reconstruction.png")
         if not os.path.isdir(path):
             return None
+        if os.path.exists(out) and os.path.getmtime(out) >= os.path.getmtime(path):
+            return out  # drawn from this checkpoint already
         state, _ = cae.load_cae(path)
         data = self.dataset()
         images = downsample(data.images, self.preset.cae_image_size)
@@ -256,9 +259,7 @@ class Sweep:
                      else f"r {data.object_param[i] * 100:.1f}cm") for i in first]
         titles = titles if np.array_equal(shown, np.arange(len(images))) else None
         os.makedirs(self.dir.path("figures"), exist_ok=True)
-        return figures.cae_reconstructions(state, images,
-                                           self.dir.path("figures", "cae_reconstruction.png"),
-                                           titles=titles)
+        return figures.cae_reconstructions(state, images, out, titles=titles)
 
     def pool(self):
         from experiments import pipeline
