@@ -482,10 +482,13 @@ def report(sweep, stats: dict) -> dict:
     study = physics_table.read_table(sweep.dir.root)
     if study:
         summary["physics_study"] = study["rows"]
+        own = ("this sweep's own row from here" if study["folder"] == "physics" else
+               f"{study.get('runs_per_method')} runs per method, fewer than this sweep's: every "
+               f"row, this sweep's physics too, from {study['folder']}/")
         lines += ["", "## Does the conclusion depend on the simulator?", "",
                   f"The main comparison ({', '.join(physics_table.EXPERIMENTS)}) under each "
                   f"physics variant (`python -m experiments.physics_study`; per variant a sweep "
-                  f"in physics/<variant>/, this sweep's own row from here):", ""]
+                  f"in {study['folder']}/<variant>/; {own}):", ""]
         lines += physics_table.markdown(study)
     declared = {e.name: e for e in sweep.preset.experiments}
     for name, s in stats.items():

@@ -74,5 +74,17 @@ def markdown(table: dict) -> list[str]:
 
 
 def read_table(out: str) -> dict | None:
-    path = os.path.join(out, TABLE)
-    return read_json(path) if os.path.exists(path) else None
+    """The study's table under the sweep directory `out`: the one at the preset's run counts,
+    else the one with the most runs per method among physics/runs<N>/ (a quicker look), else
+    None. The table's `folder` says which (relative to `out`)."""
+    candidates = [os.path.dirname(TABLE)]
+    folder = os.path.join(out, os.path.dirname(TABLE))
+    if os.path.isdir(folder):
+        quick = [d for d in os.listdir(folder) if d.startswith("runs") and d[4:].isdigit()]
+        candidates += [os.path.join(os.path.dirname(TABLE), d)
+                       for d in sorted(quick, key=lambda d: -int(d[4:]))]
+    for rel in candidates:
+        path = os.path.join(out, rel, os.path.basename(TABLE))
+        if os.path.exists(path):
+            return dict(read_json(path), folder=rel)
+    return None

@@ -559,6 +559,24 @@ def test_physics_study_with_runs_leaves_the_sweeps_results_alone(tiny_sweep, tmp
     res = sweep_mod.unflatten(read_npz(out / "physics" / "runs1" / "v2" / "experiments" /
                                        "main" / "main.npz"))
     assert res["latent"]["mse"].shape[0] == 1
+    from experiments import physics_table
+
+    assert physics_table.read_table(str(out))["folder"] == os.path.join("physics", "runs1")
+
+
+def test_the_report_reads_the_full_physics_table_before_quicker_ones(tmp_path):
+    from experiments import physics_table
+    from experiments.store import write_json
+
+    assert physics_table.read_table(str(tmp_path)) is None
+    for runs in (2, 8):
+        write_json(tmp_path / "physics" / f"runs{runs}" / "physics_study.json",
+                   {"runs_per_method": runs, "rows": []})
+    (tmp_path / "physics" / "runs_x").mkdir()  # not a runs<N> folder
+    assert physics_table.read_table(str(tmp_path))["runs_per_method"] == 8
+    write_json(tmp_path / "physics" / "physics_study.json", {"runs_per_method": 40, "rows": []})
+    table = physics_table.read_table(str(tmp_path))
+    assert table["runs_per_method"] == 40 and table["folder"] == "physics"
 
 
 @pytest.mark.parametrize("args, message", [
