@@ -138,6 +138,33 @@ def _windows(experiment, results: dict) -> dict:
     return out
 
 
+def _adaptation(experiment, results: dict) -> dict:
+    """Per adaptive-regions variant and method: the number of regions holding data at each step
+    (mean over runs), splits per run, the share of seen interactions each refit relabelled and
+    the final sizes of the regions (largest first, mean over runs)."""
+    out = {}
+    for v in experiment.variants:
+        res = results[v.name]
+        if not all("sizes" in r for r in res.values()):
+            continue
+        out[v.name] = {}
+        for m, r in res.items():
+            sizes = np.asarray(r["sizes"])  # [runs, steps, K]
+            n_regions = (sizes > 0).sum(axis=-1)
+            splits = (np.asarray(r["split"]) >= 0).sum(axis=1)
+            refit_steps = np.flatnonzero(np.asarray(r["relabelled"]).any(axis=0)
+                                         | (np.asarray(r["split"]) >= 0).any(axis=0))
+            final = -np.sort(-sizes[:, -1], axis=-1)
+            out[v.name][m] = {
+                "regions_by_step": n_regions.mean(axis=0).tolist(),
+                "final_regions": _over_runs(n_regions[:, -1].astype(np.float64)),
+                "splits": _over_runs(splits.astype(np.float64)),
+                "refit_steps": refit_steps.tolist(),
+                "relabelled": np.asarray(r["relabelled"])[:, refit_steps].mean(axis=0).tolist(),
+                "final_sizes": final.mean(axis=0).tolist()}
+    return out
+
+
 def _variant_stats(res: dict) -> dict:
     f = finals(res)
     table = st.summary_table(f)
@@ -167,6 +194,8 @@ def analyse(experiment, results: dict, sweep) -> dict:
         stats["routing_agreement"] = _routing_agreement(v, sweep)
     if "window" in experiment.analyses:
         stats["window"] = _windows(experiment, results)
+    if "adaptation" in experiment.analyses:
+        stats["adaptation"] = _adaptation(experiment, results)
     three = {m: res[m]["mse"] for m in THREE if m in res}
     if ("per_step" in experiment.analyses and all(len(x) >= 2 for x in three.values())
             and len(three) >= 2):
@@ -246,6 +275,13 @@ def figures(experiment, results: dict, stats: dict, sweep) -> list:
                 {m: r["theta"] for m, r in results[vname].items()}, f"{out}/{name}_{vname}",
                 title=f"Learning-progress window, {v.label}",
                 bounds=(v.explore.theta_min, v.explore.theta_max))
+    if "adaptation" in experiment.analyses:
+        for vname in stats.get("adaptation", {}):
+            v = next(u for u in experiment.variants if u.name == vname)
+            made += fig_mod.adaptation_curves(
+                {m: {f: r[f] for f in ("sizes", "relabelled", "split")}
+                 for m, r in results[vname].items()}, f"{out}/{name}_{vname}",
+                title=f"Adaptive regions, {v.label}", refit_period=v.explore.refit_period)
     return made
 
 
@@ -530,6 +566,7 @@ def report(sweep, stats: dict) -> dict:
         lines += _region_mean_lines(s)
         lines += _per_step_and_region_lines(s)
         lines += _window_lines(name, s)
+        lines += _adaptation_lines(name, s)
     lines += ["", "## Stage times", "", "Where and how long each output was computed (from "
               "the stage records; a resumed sweep keeps the original times; variants run as one "
               "batch share its time evenly):", "",
@@ -563,6 +600,21 @@ def report(sweep, stats: dict) -> dict:
             f"{k} {v:.1f} s" for k, v in ds_t.items())]
     write_text(sweep.dir.path("report.md"), "\n".join(lines) + "\n")
     return summary
+
+
+def _adaptation_lines(name: str, s: dict) -> list[str]:
+    lines = []
+    for vname, by_method in s.get("adaptation", {}).items():
+        label = s["variants"][vname]["label"]
+        lines += [f"With {label} (mean ± std over runs): regions at the end, splits per run, "
+                  f"the share of seen interactions the refits relabelled (mean over refits): "
+                  + "; ".join(
+                      f"{METHOD_NAMES.get(m, m)} {a['final_regions']['mean']:.1f} ± "
+                      f"{a['final_regions']['std']:.1f} regions, {a['splits']['mean']:.1f} "
+                      f"splits, {100 * np.mean(a['relabelled'] or [0.0]):.1f}% relabelled"
+                      for m, a in by_method.items()) + ".", "",
+                  f"![adaptive regions](figures/{name}_{vname}.png)", ""]
+    return lines
 
 
 def _window_lines(name: str, s: dict) -> list[str]:

@@ -65,7 +65,7 @@ class Variant:
                              f"{self.explore.n_regions}")
 
 
-ANALYSES = ("per_step", "regions", "region_mean", "routing", "window")
+ANALYSES = ("per_step", "regions", "region_mean", "routing", "window", "adaptation")
 FIGURES = ("curves", "sweep", "bars")
 
 
@@ -79,7 +79,8 @@ class Experiment:
       the paper's categories, LatentIM's learning progress by category and the exploration
       order, Section V-C, with their figures), "region_mean" (what the regions alone explain),
       "routing" (the share of test rows routed to their own region), "window" (the adaptive
-      learning-progress window over the steps, with its figure);
+      learning-progress window over the steps, with its figure), "adaptation" (adaptive
+      regions: their number, splits and relabelled shares over the steps, with a figure);
     figure: "curves" (the weighted MSE over the steps, titled `figure_title`), "sweep" (the
       final MSE against the variants' values, on an axis named `axis`) or "bars" (the final MSE
       per variant);
@@ -190,6 +191,7 @@ class RunCounts:
     region_counts: tuple[int, ...] = (2, 3, 4, 5, 6, 7)
     auto_theta: int = 30
     thetas: tuple[int, ...] = (4, 16, 64)  # fixed windows; the adaptive one spans their range
+    adaptive_regions: int = 30
 
 
 def with_regions(explore: ExplorationConfig, regions: RegionConfigs, n: int):
@@ -267,7 +269,27 @@ def paper_experiments(explore: ExplorationConfig, regions: RegionConfigs,
                         explore, theta=min(max(explore.theta, lo), hi), theta_mode="adaptive",
                         theta_min=lo, theta_max=hi)),),
         analyses=("window",), figure="bars")
-    return (main, epsilon, region_count, inverse, components, routed, auto_theta)
+    # ours, not the paper's: regions refitted and split as the run goes (its future work,
+    # "assimilation and accommodation of regions") against the frozen bootstrap regions
+    adaptive = Experiment(
+        "adaptive_regions", "Regions that adapt during exploration against frozen ones "
+        "(not in the paper)", "ours; cf. Section VI", (
+            # one key stream: a run of either variant draws the same until the first refit
+            Variant("frozen", "frozen regions", ALL_METHODS, runs.adaptive_regions, explore,
+                    regions, key_stream="explore/adaptive_regions"),
+            Variant("adaptive", "refitted and split regions", ALL_METHODS,
+                    runs.adaptive_regions, adaptive_regions(explore), regions,
+                    key_stream="explore/adaptive_regions")),
+        analyses=("adaptation",), figure="bars")
+    return (main, epsilon, region_count, inverse, components, routed, auto_theta, adaptive)
+
+
+def adaptive_regions(explore: ExplorationConfig) -> ExplorationConfig:
+    """The adaptive-regions variant of a config: a refit every eighth of the steps (every 50 of
+    the paper's 400), a split needing twice a region's initial set (at most 64 points)."""
+    return dataclasses.replace(explore, regions_mode="adaptive",
+                               refit_period=max(explore.steps // 8, 2),
+                               split_min_points=min(64, 2 * explore.initial_samples))
 
 
 def _paper() -> SweepPreset:
@@ -286,7 +308,8 @@ def _smoke() -> SweepPreset:
     regions = RegionConfigs(region=RegionConfig(bootstrap_size=120),
                             triplet=TripletConfig(epochs=60), cluster=ClusterConfig())
     runs = RunCounts(main=3, epsilon=2, regions=2, inverse=2, components=2,
-                     epsilons=(0.0, 1.0), region_counts=(3, 5), auto_theta=2, thetas=(1, 3, 6))
+                     epsilons=(0.0, 1.0), region_counts=(3, 5), auto_theta=2, thetas=(1, 3, 6),
+                     adaptive_regions=2)
     return SweepPreset(
         name="smoke",
         dataset=DatasetConfig(n_object_values=2, n_path_radii=2, n_directions=8, batch_size=288),

@@ -156,6 +156,44 @@ def window_curves(thetas: dict, path, title: str, bounds: tuple[int, int] | None
     return save_figure(fig, _stem(path))
 
 
+def adaptation_curves(records: dict, path, title: str, refit_period: int):
+    """records: {method: {"sizes" [runs, steps, K], "relabelled" [runs, steps], "split"
+    [runs, steps]}} of adaptive regions. Left: regions holding data over the steps (mean over
+    runs, 10-90% band); middle: the share of seen interactions each refit relabelled (mean
+    over runs); right: the first method's first run, its regions' sizes over the steps
+    (stacked), with its splits marked."""
+    fig, axes = _figure(13.0, 4.0, ncols=3)
+    for m, r in records.items():
+        sizes = np.asarray(r["sizes"])
+        steps = np.arange(1, sizes.shape[1] + 1)
+        n = (sizes > 0).sum(axis=-1).astype(np.float64)
+        axes[0].plot(steps, n.mean(axis=0), label=NAMES.get(m, m), color=COLOURS.get(m))
+        lo, hi = np.percentile(n, [10, 90], axis=0)
+        axes[0].fill_between(steps, lo, hi, color=COLOURS.get(m), alpha=0.15, lw=0)
+        # the refit before step t is recorded at step t (t = period + 1, 2 period + 1, ...)
+        at = np.arange(refit_period, sizes.shape[1], refit_period)
+        axes[1].plot(at, 100 * np.asarray(r["relabelled"])[:, at].mean(axis=0), "o-",
+                     label=NAMES.get(m, m), color=COLOURS.get(m), ms=4)
+    axes[0].set_xlabel("exploration step")
+    axes[0].set_ylabel("regions holding interactions")
+    axes[0].legend(fontsize=8)
+    axes[1].set_xlabel("refit after step")
+    axes[1].set_ylabel("seen interactions relabelled (%)")
+    first = next(iter(records))
+    sizes = np.asarray(records[first]["sizes"])[0]  # [steps, K]
+    steps = np.arange(1, sizes.shape[0] + 1)
+    axes[2].stackplot(steps, sizes.T, labels=[f"region {k}" for k in range(sizes.shape[1])])
+    for t in np.flatnonzero(np.asarray(records[first]["split"])[0] >= 0):
+        axes[2].axvline(t + 1, color="k", ls=":", lw=1)
+    axes[2].set_xlabel("exploration step")
+    axes[2].set_ylabel("interactions per region")
+    axes[2].set_title(f"{NAMES.get(first, first)}, run 0 (dotted: splits)", fontsize=9)
+    axes[2].legend(fontsize=7, loc="upper left")
+    fig.suptitle(title)
+    fig.tight_layout()
+    return save_figure(fig, _stem(path))
+
+
 def grouped_bars(rows: list, path, title: str, ylabel: str = "final weighted MSE"):
     """rows: [(label, {method: (mean, std)}), ...] as groups of bars."""
     methods = list(dict.fromkeys(m for _, s in rows for m in s))

@@ -22,14 +22,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from im.config import ExplorationConfig
-from im.exploration import make_explorer, model_io, run_many
+from im.exploration import make_explorer, model_io, region_model, run_many
+from im.region_adaptation import RegionModel
 from latent import checkpoint as checkpoint_mod
 from latent import regions as region_mod
 from latent.triplet import apply_scaler, fit_scaler
 
 METHOD_ORDER = tuple(region_mod.METHODS)  # latent, object, action, outcome, random
 RECORD_FIELDS = ("mse", "region", "lp", "error", "n_used")
-PER_REGION = ("lp", "error")  # record fields with a trailing region axis
+PER_REGION = ("lp", "error", "sizes")  # record fields with a trailing region axis
+OPTIONAL_FIELDS = ("theta", "sizes", "relabelled", "split")  # adaptive windows and regions
 
 
 class Pool(NamedTuple):
@@ -73,14 +75,56 @@ def region_labels(keys: RunKeys, run_ids, method: str, pool: Pool,
                                          pool.actions, pool.outcomes, cfgs)
 
 
+def region_points(keys: RunKeys, run_ids, method: str, pool: Pool,
+                  cfgs: region_mod.RegionConfigs):
+    """(labels [R, N], points [R, N, d] or None, ClusterParams [R, K, ...] or None) of the given
+    runs: what adaptive regions start from (RandomIM: no points, no clusters)."""
+    labels, fit = region_labels(keys, run_ids, method, pool, cfgs)
+    if fit.clusters is None:
+        return labels, None, None
+    points = np.stack([region_mod.embed_points(region_mod.unstack(fit, r), pool.codes,
+                                               pool.actions, pool.outcomes, cfgs)
+                       for r in range(len(labels))])
+    return labels, points, jax.tree.map(np.asarray, fit.clusters)
+
+
 class ExplorePart(NamedTuple):
     """One variant's share of a batched exploration call: its config, {method: labels [R, N]},
-    test masks [R, N] and the key stream its runs draw from."""
+    test masks [R, N] and the key stream its runs draw from; for adaptive regions also
+    {method: (points [R, N, d] or None, ClusterParams [R, K, ...] or None)} (`region_points`)."""
 
     cfg: ExplorationConfig
     labels: dict
     tests: np.ndarray
     stream: str
+    regions: dict | None = None
+
+
+def _region_models(parts: list, program: ExplorationConfig) -> RegionModel:
+    """Every part's and method's runs' RegionModels, stacked in explore_parts' run order, padded
+    to the program's region slots and to the widest method's points."""
+    widths = [p[0].shape[-1] for part in parts for p in part.regions.values() if p[0] is not None]
+    dim = max(widths, default=1)
+    models = []
+    for part in parts:
+        for m in part.labels:
+            points, clusters = part.regions[m]
+            n_runs = len(part.labels[m])
+            for r in range(n_runs):
+                if points is None:  # RandomIM: regions that stay as they are
+                    k = part.cfg.n_regions
+                    dummy = region_mod.clustering.ClusterParams(
+                        np.zeros(k, np.float32), np.zeros((k, dim), np.float32),
+                        np.tile(np.eye(dim, dtype=np.float32), (k, 1, 1)))
+                    models.append(region_model(np.zeros((part.labels[m].shape[1], dim)), dummy,
+                                               program.region_slots, dim, adapt=False,
+                                               reg_covar=program.refit_reg_covar))
+                else:
+                    models.append(region_model(points[r], jax.tree.map(lambda a, r=r: a[r],
+                                                                       clusters),
+                                               program.region_slots, dim,
+                                               reg_covar=program.refit_reg_covar))
+    return jax.tree.map(lambda *a: np.stack(a), *models)
 
 
 def program_config(cfg: ExplorationConfig) -> ExplorationConfig:
@@ -123,6 +167,9 @@ def _check_part(part: ExplorePart) -> None:
                              f"{tests.shape}")
         if np.asarray(lab).min() < 0 or np.asarray(lab).max() >= cfg.n_regions:
             raise ValueError(f"{m}: region labels outside [0, {cfg.n_regions})")
+    if cfg.adaptive_regions and (part.regions is None or set(part.regions) != set(part.labels)):
+        raise ValueError("adaptive regions need each method's points and clusters "
+                         "(ExplorePart.regions, from pipeline.region_points)")
 
 
 def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
@@ -157,11 +204,12 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
             all_tests.append(np.asarray(part.tests))
             epsilons.append(np.full(n_runs, part.cfg.epsilon, np.float32))
             thetas.append(np.full(n_runs, part.cfg.theta, np.int32))
-        spans.append((list(part.labels), n_runs, part.cfg.n_regions))
+        spans.append((list(part.labels), n_runs, part.cfg.region_slots))
     run_keys = jnp.concatenate(run_keys)
     all_labels = np.concatenate(all_labels).astype(np.int32)
     all_tests, epsilons = np.concatenate(all_tests), np.concatenate(epsilons)
     thetas = np.concatenate(thetas)
+    models = _region_models(parts, program) if program.adaptive_regions else None
     total = len(all_labels)
     # a given chunk is every call's size, a smaller batch padded up to it: batches of one
     # program then share one compiled shape whatever their run counts
@@ -181,7 +229,9 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
                                            jnp.asarray(all_labels[rows]),
                                            jnp.asarray(all_tests[rows]),
                                            epsilons=jnp.asarray(epsilons[rows]),
-                                           thetas=jnp.asarray(thetas[rows]))
+                                           thetas=jnp.asarray(thetas[rows]),
+                                           region_models=None if models is None else
+                                           jax.tree.map(lambda a, rows=rows: a[rows], models))
             except Exception as e:  # noqa: BLE001  (XLA raises its own runtime error type)
                 if not _out_of_memory(e) or chunk == 1:
                     raise
@@ -191,7 +241,7 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
                         f"{chunk}")
                 continue
             piece = {f: np.asarray(getattr(rec, f))[:stop - start] for f in RECORD_FIELDS
-                     + (("theta",) if rec.theta is not None else ())}
+                     + tuple(f for f in OPTIONAL_FIELDS if getattr(rec, f) is not None)}
             piece["initial_mse"] = np.asarray(initial)[:stop - start]
             if checkpoint:  # orbax writes to a temporary directory and renames it when complete
                 checkpoint_mod.save(os.path.join(checkpoint, f"runs-{start:06d}-{stop:06d}"),

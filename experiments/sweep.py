@@ -317,6 +317,25 @@ class Sweep:
                                                       inputs, variant.routing)
         return self._routed[cache_key]
 
+    def region_points(self, variant, method: str):
+        """(points [R, N, d], clusters) of a variant's runs (None, None for RandomIM): where its
+        adaptive regions start. Recomputed from the run keys (the embeddings are not stored);
+        the labels they give are checked against the stored ones."""
+        from experiments import pipeline
+
+        if variant.routing is not None:
+            raise ValueError(f"variant {variant.name}: adaptive regions relabel the test rows "
+                             f"by their outcome, which contradicts routing them by their inputs")
+        with self._timed("regions"):
+            labels, points, clusters = pipeline.region_points(
+                pipeline.RunKeys(self.preset.seed), np.arange(variant.n_runs), method,
+                self.pool(), variant.regions)
+        stored = self.regions(variant.regions, method, variant.n_runs)
+        if not np.array_equal(labels, stored):
+            raise RuntimeError(f"{method}: the recomputed regions differ from the stored ones "
+                               f"({int((labels != stored).sum())} labels)")
+        return points, clusters
+
     def tests(self, n_runs: int) -> np.ndarray:
         from experiments import pipeline
 
@@ -351,7 +370,9 @@ class Sweep:
             group, keys = [v for v, _ in pending], [key for _, key in pending]
             parts = [pipeline.ExplorePart(
                 v.explore, {m: self.evaluation_labels(v, m) for m in v.methods},
-                self.tests(v.n_runs), v.key_stream or f"explore/{experiment.name}/{v.name}")
+                self.tests(v.n_runs), v.key_stream or f"explore/{experiment.name}/{v.name}",
+                {m: self.region_points(v, m) for m in v.methods}
+                if v.explore.adaptive_regions else None)
                 for v in group]
             t0 = time.perf_counter()
             with self._timed("explore"):

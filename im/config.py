@@ -9,6 +9,7 @@ MODEL_KINDS = ("forward", "inverse")
 OPTIMIZERS = ("adam", "sgd", "rmsprop")
 TRAIN_KERNELS = ("xla", "fused")
 THETA_MODES = ("fixed", "adaptive")
+REGION_MODES = ("frozen", "adaptive")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -25,6 +26,13 @@ class ExplorationConfig:
       progress sooner). The overall error is the mean of every trained region's latest e_n;
       its trend is the least-squares slope over the last `theta_trend` steps (no change with
       fewer than 2 steps or a zero slope). Every region's LP is recomputed with the new window.
+    regions_mode: "frozen" (the paper: the bootstrap's regions throughout) or "adaptive":
+      every `refit_period` steps the run's mixture is refitted on every interaction seen so
+      far and a region may split (`im.region_adaptation`: `refit_iterations` warm-started EM
+      iterations; a split when a region's LP <= split_lp, it holds >= split_min_points seen
+      interactions and two Gaussians beat one by a BIC gain > split_bic; at most max_splits
+      per run, each in a region slot of its own). refit_reg_covar is added to the refitted
+      covariances' diagonals (scikit-learn's default). Needs full-covariance GMM regions.
     k: interactions sampled from the selected region per step (the paper's kappa).
     steps: exploration steps.
     epochs: training epochs over all the data the selected region has seen, per step.
@@ -85,6 +93,15 @@ class ExplorationConfig:
     theta_min: int = dataclasses.field(default=4, metadata={"omit_when_default": True})
     theta_max: int = dataclasses.field(default=64, metadata={"omit_when_default": True})
     theta_trend: int = dataclasses.field(default=16, metadata={"omit_when_default": True})
+    regions_mode: str = dataclasses.field(default="frozen", metadata={"omit_when_default": True})
+    refit_period: int = dataclasses.field(default=50, metadata={"omit_when_default": True})
+    refit_iterations: int = dataclasses.field(default=10, metadata={"omit_when_default": True})
+    max_splits: int = dataclasses.field(default=2, metadata={"omit_when_default": True})
+    split_min_points: int = dataclasses.field(default=64, metadata={"omit_when_default": True})
+    split_bic: float = dataclasses.field(default=10.0, metadata={"omit_when_default": True})
+    split_lp: float = dataclasses.field(default=0.0, metadata={"omit_when_default": True})
+    refit_reg_covar: float = dataclasses.field(default=1e-6,
+                                               metadata={"omit_when_default": True})
 
     def __post_init__(self):
         if not 0.0 <= self.epsilon <= 1.0:
@@ -123,8 +140,42 @@ class ExplorationConfig:
                              f"{self.theta_min}, {self.theta}, {self.theta_max}")
         if self.theta_trend < 2:
             raise ValueError(f"theta_trend must be >= 2 steps, got {self.theta_trend}")
+        if self.regions_mode not in REGION_MODES:
+            raise ValueError(f"regions_mode must be one of {REGION_MODES}, got "
+                             f"{self.regions_mode!r}")
+        if self.regions_mode == "adaptive" and not 1 <= self.refit_period < self.steps:
+            raise ValueError(f"refit_period must be in [1, steps - 1] = [1, {self.steps - 1}] "
+                             f"(a refit between steps), got {self.refit_period}")
+        for name in ("refit_iterations", "split_min_points"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.max_splits < 0:
+            raise ValueError(f"max_splits must be >= 0, got {self.max_splits}")
+        if self.split_bic != self.split_bic:  # nan
+            raise ValueError("split_bic must be a number (inf: never split), got nan")
+        if self.split_lp != self.split_lp:
+            raise ValueError("split_lp must be a number (inf: any LP), got nan")
+        if not self.refit_reg_covar > 0:
+            raise ValueError(f"refit_reg_covar must be > 0, got {self.refit_reg_covar}")
+
+    @property
+    def adaptive_regions(self) -> bool:
+        return self.regions_mode == "adaptive"
+
+    @property
+    def region_slots(self) -> int:
+        """Local models and region buffers a run holds: its regions, plus room for splits."""
+        return self.n_regions + (self.max_splits if self.adaptive_regions else 0)
+
+    @property
+    def log_size(self) -> int:
+        """Most interactions a run sees: every region's initial set and every step's sample."""
+        return self.n_regions * self.initial_samples + self.steps * self.k
 
     @property
     def buffer_size(self) -> int:
-        """Most interactions one region can hold: its initial set plus every step's sample."""
+        """Most interactions one region can hold: its initial set plus every step's sample;
+        with adaptive regions, every interaction the run sees (a refit may gather them all)."""
+        if self.adaptive_regions:
+            return self.log_size
         return self.initial_samples + self.steps * self.k

@@ -9,6 +9,7 @@ methods.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import NamedTuple
 
@@ -19,8 +20,25 @@ from flax import struct
 
 from im import learning_progress as lp_mod
 from im import local_models, minibatch
+from im import region_adaptation as adapt_mod
 from im.config import ExplorationConfig
+from im.region_adaptation import RegionModel
+from latent.clustering import ClusterParams
 from mjx_sim import devices as devices_mod
+
+
+@struct.dataclass
+class RegionState:
+    """Regions that adapt (cfg.regions_mode "adaptive"; see im.region_adaptation)."""
+
+    labels: jax.Array  # [N] int32: each pool interaction's current region
+    clusters: ClusterParams  # the run's mixture, [K] slots
+    active: jax.Array  # [K] bool: slots holding a region
+    log: jax.Array  # [L] int32: pool rows in the order the run saw them
+    log_count: jax.Array  # rows logged
+    splits: jax.Array  # splits so far
+    relabelled: jax.Array  # share of seen rows the latest refit moved (0 until the next step)
+    split: jax.Array  # region the latest refit split (-1: none; reset by the next step)
 
 
 @struct.dataclass
@@ -39,6 +57,7 @@ class ExplorationState:
     theta: jax.Array  # int32: the LP window, an input like epsilon (it changes if it adapts)
     trend: jax.Array  # [theta_trend] the overall error of the latest steps, newest last
     trend_count: jax.Array  # steps recorded in trend (may exceed its length)
+    regions: RegionState | None = None  # adaptive regions only
 
 
 @struct.dataclass
@@ -52,6 +71,12 @@ class StepRecord:
     n_new: jax.Array  # interactions sampled this step (< k when the region ran out)
     n_used: jax.Array  # interactions used so far, all regions
     theta: jax.Array | None = None  # the LP window after the step (adaptive windows only)
+    # adaptive regions only: interactions per region after the step [K], and what the refit
+    # just before the step did (share of seen rows relabelled; region split, -1 none; both
+    # 0 / -1 on steps that follow no refit)
+    sizes: jax.Array | None = None
+    relabelled: jax.Array | None = None
+    split: jax.Array | None = None
 
 
 def weighted_mse(test_sse, n_test, out_dim):
@@ -153,8 +178,9 @@ class Explorer(NamedTuple):
       -> state;
     step(state, inputs, targets, region, test, n_test, evaluation=None) -> (state, StepRecord);
     run(key, inputs[N, in], targets[N, out], region[N], test[N], epsilon=None, test_rows=None,
-      theta=None) -> (final state, StepRecord stacked over steps, MSE after the initial
-      training).
+      theta=None, regions=None) -> (final state, StepRecord stacked over steps, MSE after the
+      initial training). regions: the run's RegionModel, for adaptive regions (which then
+      take test_rows [M] or None).
     epsilon None: cfg.epsilon; theta None: cfg.theta (the adaptive window's start). Both are
     traced, not compiled in, so runs of different rates or windows can share one program and
     one batch. test_rows (see `evaluation_rows`): [M] evaluate on the
@@ -170,12 +196,15 @@ class Explorer(NamedTuple):
 
 def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer:
     """The exploration of one run; vmap `run` over runs and methods, jit it whole."""
-    init_models, _, sq_error, train = local_models.make_local_models(cfg, in_dim, out_dim)
-    n_regions, cap = cfg.n_regions, cfg.buffer_size
+    n_regions, cap = cfg.region_slots, cfg.buffer_size
+    init_models, _, sq_error, train = local_models.make_local_models(
+        dataclasses.replace(cfg, n_regions=n_regions), in_dim, out_dim)
     adaptive = cfg.theta_mode == "adaptive"
+    adaptive_regions = cfg.adaptive_regions
 
     def sample(key, avail, k):
-        """k rows of `avail` without replacement (fewer if fewer exist): (rows[k], valid[k])."""
+        """k rows of `avail` without replacement (fewer if fewer exist): (rows[k], valid[k]);
+        the valid rows come first."""
         scores = jnp.where(avail, jax.random.uniform(key, avail.shape), -1.0)
         vals, rows = jax.lax.top_k(scores, k)
         return rows.astype(jnp.int32), vals >= 0
@@ -195,12 +224,32 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         if isinstance(ev, RegionTestRows) and ev.rows.shape[0] != n_regions:
             raise ValueError(f"test rows by region must be [{n_regions}, M_r], got "
                              f"{ev.rows.shape}")
+        if isinstance(ev, RegionTestRows) and adaptive_regions:
+            raise ValueError("adaptive regions evaluate on the test rows as one set ([M] or "
+                             "the whole pool): their regions change")
         return ev
 
-    def init(key, inputs, targets, region, test, epsilon=None, evaluation=None, theta=None):
+    def log_rows(rs: RegionState, rows, valid):
+        """rs with the valid rows (a prefix of rows) appended to its log."""
+        slot = jnp.where(valid, rs.log_count + jnp.arange(rows.shape[0]), cfg.log_size)
+        return rs.replace(log=rs.log.at[slot].set(rows, mode="drop"),
+                          log_count=rs.log_count + jnp.sum(valid).astype(jnp.int32))
+
+    def init(key, inputs, targets, region, test, epsilon=None, evaluation=None, theta=None,
+             regions: RegionModel | None = None):
         ev = check(eval_set(inputs, targets, region, test) if evaluation is None else evaluation)
         epsilon = jnp.asarray(cfg.epsilon if epsilon is None else epsilon, inputs.dtype)
         theta = jnp.asarray(cfg.theta if theta is None else theta, jnp.int32)
+        if adaptive_regions and regions is None:
+            raise ValueError("adaptive regions need the run's RegionModel (regions=)")
+        rs = None
+        if adaptive_regions:
+            rs = RegionState(labels=region.astype(jnp.int32), clusters=regions.clusters,
+                             active=regions.active, log=jnp.zeros((cfg.log_size,), jnp.int32),
+                             log_count=jnp.zeros((), jnp.int32),
+                             splits=jnp.zeros((), jnp.int32),
+                             relabelled=jnp.zeros((), inputs.dtype),
+                             split=jnp.full((), -1, jnp.int32))
         # every region's draws come from fold_in(., r), so regions 0..k-1 of a run padded with
         # empty regions (a k-region run in a program for more) draw exactly what they would
         # unpadded
@@ -218,6 +267,8 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
             buffer = buffer.at[r, : cfg.initial_samples].set(jnp.where(valid, rows, 0))
             count = count.at[r].set(n)
             seen = seen.at[jnp.where(valid, rows, region.shape[0])].set(True, mode="drop")
+            if rs is not None:
+                rs = log_rows(rs, rows, valid)
             params, opt_state = train(params, opt_state, r, inputs, targets, buffer[r], n,
                                       k_train, cfg.initial_epochs)
             sse = sse.at[r].set(region_test_sse(params, r, ev, inputs, targets, region, test))
@@ -227,10 +278,15 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
             cycles=jnp.zeros((n_regions,), jnp.int32), lp=jnp.zeros((n_regions,), inputs.dtype),
             test_sse=sse, epsilon=epsilon, key=key, theta=theta,
             trend=jnp.zeros((cfg.theta_trend,), inputs.dtype),
-            trend_count=jnp.zeros((), jnp.int32))
+            trend_count=jnp.zeros((), jnp.int32), regions=rs)
 
     def step(s: ExplorationState, inputs, targets, region, test, n_test, evaluation=None):
+        """One exploration step. With adaptive regions the state's labels are the regions
+        (`region` is ignored) and `evaluation` must carry them (see `run`)."""
         ev = check(eval_set(inputs, targets, region, test) if evaluation is None else evaluation)
+        rs = s.regions
+        if rs is not None:
+            region = rs.labels
         key, k_select, k_sample, k_train = jax.random.split(s.key, 4)
         avail_rows = ~test & ~s.seen
         available = jax.ops.segment_sum(avail_rows.astype(jnp.int32), region,
@@ -270,24 +326,95 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
             lp = s.lp.at[r].set(lp_mod.learning_progress(errors[r], cycles[r], s.theta))
         sse = s.test_sse.at[r].set(region_test_sse(params, r, ev, inputs, targets, region,
                                                      test))
+        extra = {}
+        if rs is not None:
+            extra = {"sizes": count, "relabelled": rs.relabelled, "split": rs.split}
+            rs = log_rows(rs, rows, valid).replace(relabelled=jnp.zeros_like(rs.relabelled),
+                                                   split=jnp.full_like(rs.split, -1))
         new = ExplorationState(params=params, opt_state=opt_state, buffer=buffer, count=count,
                                seen=seen, errors=errors, cycles=cycles, lp=lp, test_sse=sse,
                                epsilon=s.epsilon, key=key, theta=theta, trend=trend,
-                               trend_count=trend_count)
+                               trend_count=trend_count, regions=rs)
         record = StepRecord(region=r, lp=lp, error=latest,
                             mse=weighted_mse(sse, n_test, out_dim), n_new=n_new,
-                            n_used=jnp.sum(count), theta=theta if adaptive else None)
+                            n_used=jnp.sum(count), theta=theta if adaptive else None, **extra)
         return new, record
 
-    def run(key, inputs, targets, region, test, epsilon=None, test_rows=None, theta=None):
+    def adapt_regions(s: ExplorationState, model: RegionModel, inputs, targets, test,
+                      ev_of) -> ExplorationState:
+        """The refit and split between two steps (module docstring of im.region_adaptation);
+        the models of split regions are copied to their children, every region's buffer is
+        rebuilt from the log and every region's test SSE recomputed."""
+        rs = s.regions
+        logged = (jnp.arange(cfg.log_size) < rs.log_count).astype(inputs.dtype)
+        points = model.points[rs.log]
+        clusters = adapt_mod.refit(rs.clusters, rs.active, points, logged,
+                                   cfg.refit_iterations, cfg.refit_reg_covar)
+        seen_labels = adapt_mod.assign(clusters, rs.active, points)
+        sizes = jax.ops.segment_sum(logged, seen_labels, num_segments=n_regions)
+        eligible = ((sizes >= cfg.split_min_points) & (s.lp <= cfg.split_lp)
+                    & (rs.splits < cfg.max_splits))
+        choice = adapt_mod.choose_split(clusters, rs.active, points, logged, seen_labels,
+                                        eligible, model.dim, cfg.refit_iterations,
+                                        cfg.refit_reg_covar, cfg.split_bic)
+        labels = adapt_mod.assign(choice.clusters, choice.active, model.points)
+        # RandomIM's regions are no mixture's: they stay as they are
+        labels = jnp.where(model.adapt, labels, rs.labels)
+        clusters = jax.tree.map(lambda a, b: jnp.where(model.adapt, a, b), choice.clusters,
+                                rs.clusters)
+        active = jnp.where(model.adapt, choice.active, rs.active)
+        split = jnp.where(model.adapt, choice.region, -1)
+        parent, child, did = jnp.maximum(split, 0), choice.slot, split >= 0
+
+        def inherit(tree):  # the child slot starts as a copy of its parent
+            return jax.tree.map(lambda a: jnp.where(did, a.at[child].set(a[parent]), a), tree)
+
+        params, opt_state = inherit(s.params), inherit(s.opt_state)
+        errors, cycles, lp = inherit(s.errors), inherit(s.cycles), inherit(s.lp)
+        buffer, count = adapt_mod.buffers_from_log(rs.log, rs.log_count, labels, n_regions, cap)
+        moved = jnp.sum(logged * (labels[rs.log] != rs.labels[rs.log])) / jnp.maximum(
+            jnp.sum(logged), 1.0)
+        rs = rs.replace(labels=labels, clusters=clusters, active=active,
+                        splits=rs.splits + did.astype(jnp.int32), relabelled=moved,
+                        split=split.astype(jnp.int32))
+        s = s.replace(params=params, opt_state=opt_state, errors=errors, cycles=cycles, lp=lp,
+                      buffer=buffer, count=count, regions=rs)
+        ev = ev_of(s)
+        sse = jnp.stack([region_test_sse(params, r, ev, inputs, targets, labels, test)
+                         for r in range(n_regions)])
+        return s.replace(test_sse=sse)
+
+    def run(key, inputs, targets, region, test, epsilon=None, test_rows=None, theta=None,
+            regions: RegionModel | None = None):
         region = region.astype(jnp.int32)
         n_test = region_test_counts(region, test, n_regions)
         ev = eval_set(inputs, targets, region, test, test_rows)
-        s = init(key, inputs, targets, region, test, epsilon, ev, theta)
+        s = init(key, inputs, targets, region, test, epsilon, ev, theta, regions)
         initial_mse = weighted_mse(s.test_sse, n_test, out_dim)
-        s, records = jax.lax.scan(
-            lambda s, _: step(s, inputs, targets, region, test, n_test, ev), s, None,
-            length=cfg.steps)
+        if not adaptive_regions:
+            s, records = jax.lax.scan(
+                lambda s, _: step(s, inputs, targets, region, test, n_test, ev), s, None,
+                length=cfg.steps)
+            return s, records, initial_mse
+
+        def ev_of(s):  # the evaluation under the state's current regions
+            if test_rows is None:
+                return ev._replace(region=s.regions.labels)
+            return ev._replace(region=s.regions.labels[jnp.maximum(test_rows, 0)])
+
+        def steps(s, n):
+            return jax.lax.scan(lambda s, _: step(s, inputs, targets, region, test, n_test,
+                                                  ev_of(s)), s, None, length=n)
+
+        def period(s, _):  # refit_period steps, then the regions adapt
+            s, records = steps(s, cfg.refit_period)
+            return adapt_regions(s, regions, inputs, targets, test, ev_of), records
+
+        n_refits = (cfg.steps - 1) // cfg.refit_period  # no refit after the last step
+        s, records = jax.lax.scan(period, s, None, length=n_refits)
+        records = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), records)
+        s, tail = steps(s, cfg.steps - n_refits * cfg.refit_period)
+        records = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), records, tail)
         return s, records, initial_mse
 
     return Explorer(init=init, step=step, run=run, cfg=cfg)
@@ -301,11 +428,12 @@ def model_io(cfg: ExplorationConfig, object_codes, actions, outcomes):
 
 
 def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: int | None = None,
-             devices=None, epsilons=None, thetas=None):
-    """Runs vmapped over a leading run axis of keys, regions, tests, epsilons and thetas (shared
-    pool), in chunks of `chunk` runs so that a batch that would not fit on the device is split;
-    one compile. epsilons: [R] exploration rates, thetas: [R] LP windows (None: the explorer's
-    cfg.epsilon, cfg.theta for all).
+             devices=None, epsilons=None, thetas=None, region_models: RegionModel | None = None):
+    """Runs vmapped over a leading run axis of keys, regions, tests, epsilons, thetas and
+    region_models (shared pool), in chunks of `chunk` runs so that a batch that would not fit on
+    the device is split; one compile. epsilons: [R] exploration rates, thetas: [R] LP windows
+    (None: the explorer's cfg.epsilon, cfg.theta for all). region_models: each run's
+    RegionModel (leaves with a leading run axis), needed by adaptive regions only.
 
     The run axis of each chunk is sharded over `devices` (None: all of `jax.devices()`) on a
     1-D mesh with axis "runs"; the pool (inputs, targets) is replicated. A chunk is rounded up to
@@ -324,21 +452,31 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
                          jnp.int32)
     if thetas.shape != (n,):
         raise ValueError(f"thetas must have shape ({n},), got {thetas.shape}")
-    # evaluate each step on the updated region's test rows only: [runs, n_regions, M_r]
-    test_rows = jnp.asarray(evaluation_rows(tests, regions=np.asarray(regions),
-                                            n_regions=explorer.cfg.n_regions))
+    if explorer.cfg.adaptive_regions:
+        if region_models is None:
+            raise ValueError("adaptive regions need region_models (each run's RegionModel)")
+        if region_models.adapt.shape != (n,):
+            raise ValueError(f"region_models must have a leading run axis of {n}, got "
+                             f"{region_models.adapt.shape}")
+        # regions change: each run's test rows as one set, [runs, M]
+        test_rows = jnp.asarray(evaluation_rows(tests))
+    else:
+        region_models = None
+        # evaluate each step on the updated region's test rows only: [runs, n_regions, M_r]
+        test_rows = jnp.asarray(evaluation_rows(tests, regions=np.asarray(regions),
+                                                n_regions=explorer.cfg.region_slots))
     chunk = n if chunk is None else max(1, min(chunk, n))
     chunk = devices_mod.padded_size(chunk, mesh.size)  # every device gets chunk / size runs
     fn = _sharded_run(explorer.run, mesh)
     outs = []
     for start in range(0, n, chunk):
         sl = slice(start, start + chunk)
-        k, r, t, eps, rows, th = (keys[sl], regions[sl], tests[sl], epsilons[sl],
-                                  test_rows[sl], thetas[sl])
-        m = k.shape[0]
+        batch = (keys[sl], regions[sl], tests[sl], epsilons[sl], test_rows[sl], thetas[sl],
+                 jax.tree.map(lambda a, sl=sl: a[sl], region_models))
+        m = batch[0].shape[0]
         # keep one shape, one compile: pad the chunk by repeating its first run
-        k, r, t, eps, rows, th = devices_mod.pad_batch((k, r, t, eps, rows, th), chunk)
-        outs.append(devices_mod.unpad(fn(k, inputs, targets, r, t, eps, rows, th), m))
+        k, r, t, eps, rows, th, rm = devices_mod.pad_batch(batch, chunk)
+        outs.append(devices_mod.unpad(fn(k, inputs, targets, r, t, eps, rows, th, rm), m))
     out = outs[0] if len(outs) == 1 else jax.tree.map(lambda *a: jnp.concatenate(a), *outs)
     return devices_mod.gather_to_host(out)
 
@@ -346,6 +484,35 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
 @functools.lru_cache(maxsize=16)
 def _sharded_run(run, mesh):
     """jit(shard_map(vmap(run))) per (explorer, mesh): repeated run_many calls reuse the compile.
-    Axis 0 of keys, regions, tests, epsilons, test rows (by region too) and thetas is the run
-    axis."""
-    return devices_mod.jit_sharded_vmap(run, mesh, in_axes=(0, None, None, 0, 0, 0, 0, 0))
+    Axis 0 of keys, regions, tests, epsilons, test rows (by region too), thetas and region
+    models is the run axis."""
+    return devices_mod.jit_sharded_vmap(run, mesh, in_axes=(0, None, None, 0, 0, 0, 0, 0, 0))
+
+
+def region_model(points, clusters: ClusterParams, n_slots: int, dim: int | None = None,
+                 adapt: bool = True, reg_covar: float = ExplorationConfig.refit_reg_covar
+                 ) -> RegionModel:
+    """One run's RegionModel from its points [N, d] and fitted mixture ([K] components,
+    numpy or JAX), padded to n_slots region slots and to `dim` >= d dimensions (None: d). The
+    padding components are inactive. Padded dimensions are zeros with variance reg_covar (the
+    refit's covariance floor, cfg.refit_reg_covar), as a refit leaves them, so that every
+    component adds the same constant to a point's log-density before and after refits."""
+    points = np.asarray(points, np.float32)
+    n, d = points.shape
+    dim = d if dim is None else dim
+    k = np.asarray(clusters.means).shape[0]
+    if dim < d or n_slots < k:
+        raise ValueError(f"cannot pad {k} components in {d} dimensions to {n_slots} slots, "
+                         f"{dim} dimensions")
+    pc = np.zeros((n_slots, dim, dim), np.float32)
+    pc[:] = np.eye(dim, dtype=np.float32)
+    pc[:k, :d, :d] = np.asarray(clusters.precisions_cholesky, np.float32)
+    means = np.zeros((n_slots, dim), np.float32)
+    means[:k, :d] = np.asarray(clusters.means, np.float32)
+    logw = np.full((n_slots,), -np.inf, np.float32)
+    logw[:k] = np.asarray(clusters.log_weights, np.float32)
+    pc[:, d:, d:] = np.eye(dim - d, dtype=np.float32) / np.sqrt(np.float32(reg_covar))
+    padded = np.zeros((n, dim), np.float32)
+    padded[:, :d] = points
+    return RegionModel(points=padded, clusters=ClusterParams(logw, means, pc),
+                       active=np.arange(n_slots) < k, dim=np.int32(d), adapt=np.bool_(adapt))

@@ -266,6 +266,43 @@ def test_chunk_checkpoints_resume_a_long_exploration(tiny_sweep, tmp_path, monke
         np.testing.assert_array_equal(whole[m]["region"], first[m]["region"])
 
 
+@pytest.mark.slow  # about 25 s: adaptive regions interrupted and resumed chunk by chunk
+def test_adaptive_regions_resume_equals_uninterrupted(tiny_sweep, tmp_path):
+    """The sweep's adaptive-regions path (region points recomputed and checked against the
+    stored labels) through chunk checkpoints: a rerun with a chunk missing equals the run."""
+    import shutil
+
+    from experiments import pipeline
+
+    ref, _ = tiny_sweep
+    preset = configs.get_preset("tiny")
+    sw = sweep_mod.Sweep(preset, str(ref), progress=False, log=None)
+    cfg = configs.adaptive_regions(preset.explore)
+    variant = configs.Variant("adaptive", "adaptive", ("latent", "random"), 2, cfg,
+                              preset.regions)
+    methods = variant.methods
+    part = pipeline.ExplorePart(cfg, {m: sw.regions(preset.regions, m, 2) for m in methods},
+                                sw.tests(2), "ck", {m: sw.region_points(variant, m)
+                                                    for m in methods})
+    points, clusters = part.regions["latent"]
+    assert points.shape == (2, len(sw.pool().rows), 3) and clusters.means.shape == (2, 3, 3)
+    assert part.regions["random"] == (None, None)
+    ck = tmp_path / "chunks"
+    run = lambda: pipeline.explore_parts([part], sw.pool(), pipeline.RunKeys(0), 3,  # noqa
+                                         checkpoint=str(ck))[0]
+    first = run()
+    shutil.rmtree(ck / "runs-000003-000004")
+    again = run()
+    for m in methods:
+        assert first[m]["sizes"].shape == (2, cfg.steps, cfg.region_slots)
+        for f, v in first[m].items():
+            np.testing.assert_array_equal(v, again[m][f], err_msg=f"{m}:{f}")
+    # RandomIM's regions never change
+    assert np.all(first["random"]["relabelled"] == 0) and np.all(first["random"]["split"] < 0)
+    with pytest.raises(ValueError, match="points and clusters"):
+        pipeline.explore_parts([part._replace(regions=None)], sw.pool(), pipeline.RunKeys(0))
+
+
 @pytest.mark.slow  # about 12 s
 def test_out_of_memory_halves_the_chunk(tiny_sweep, monkeypatch):
     from experiments import pipeline
