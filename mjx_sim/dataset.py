@@ -264,12 +264,12 @@ def _make_engines(configs: StageConfigs, engine_name: str, type_ids, timings: di
     return prepared
 
 
-# per-interaction results of `_simulate`, in Result's names plus the plan's IK residual
-_SIM_FIELDS = ("object_qpos0", "object_qpos", "touched", "max_speed", "max_spin", "final_qpos",
+# per-interaction results of `simulate_rows`, in Result's names plus the plan's IK residual
+SIM_FIELDS = ("object_qpos0", "object_qpos", "touched", "max_speed", "max_spin", "final_qpos",
                "object_qvel", "contact_speed", "settle_s")
 
 
-def _simulate(configs: StageConfigs, engine_name: str, prepared: dict, rows: dict, noise,
+def simulate_rows(configs: StageConfigs, engine_name: str, prepared: dict, rows: dict, noise,
               timings: dict, bar=None, simulate_by_type: dict | None = None) -> dict:
     """Simulate interactions given by grid coordinates `rows` (type, value, gripper, r_path,
     phi_path arrays) and placement noise [n, 3]. Returns {field: [n, ...] array}."""
@@ -306,7 +306,7 @@ def _simulate(configs: StageConfigs, engine_name: str, prepared: dict, rows: dic
             timings["simulate"] += elapsed
             if simulate_by_type is not None:
                 simulate_by_type[object_type] = simulate_by_type.get(object_type, 0.0) + elapsed
-            for k in _SIM_FIELDS:
+            for k in SIM_FIELDS:
                 v = getattr(res, k)
                 if k not in out:
                     out[k] = np.zeros((n, *v.shape[1:]), v.dtype)
@@ -364,10 +364,10 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
         timings["compile"] += compile_s
         timings["render"] += time.perf_counter() - t0 - compile_s
     bar = tqdm(total=n, desc=f"simulate ({engine_name})", disable=not progress, unit="int")
-    sim = _simulate(configs, engine_name, prepared, rows, noise, timings, bar, simulate_by_type)
+    sim = simulate_rows(configs, engine_name, prepared, rows, noise, timings, bar, simulate_by_type)
     bar.close()
 
-    result = rollout.Result(**{k: sim[k] for k in _SIM_FIELDS})
+    result = rollout.Result(**{k: sim[k] for k in SIM_FIELDS})
     outcome, lifted, valid = rollout.outcomes(result, configs.rollout)
     meta = {
         "format_version": FORMAT_VERSION,
@@ -472,10 +472,10 @@ def resimulate(data: Dataset, rows: np.ndarray, noise: np.ndarray, engine: str |
     prepared = _make_engines(configs, engine_name, sorted(set(sub["type"].tolist())), timings)
     bar = tqdm(total=len(rows), desc=f"resimulate ({engine_name})", disable=not progress,
                unit="int")
-    sim = _simulate(configs, engine_name, prepared, sub, np.asarray(noise, np.float32),
+    sim = simulate_rows(configs, engine_name, prepared, sub, np.asarray(noise, np.float32),
                     timings, bar)
     bar.close()
-    return rollout.outcomes(rollout.Result(**{k: sim[k] for k in _SIM_FIELDS}), configs.rollout)
+    return rollout.outcomes(rollout.Result(**{k: sim[k] for k in SIM_FIELDS}), configs.rollout)
 
 
 def lifted_fractions(data: Dataset) -> dict:

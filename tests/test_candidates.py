@@ -1,0 +1,88 @@
+"""Interactions off the grid (mjx_sim.candidates): drawn in the paper's ranges, rendered and
+simulated as the dataset renders and simulates its grid."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from mjx_sim import actions, candidates, dataset, scene
+
+TINY = dataset.DatasetConfig(n_object_values=2, n_path_radii=2, n_directions=2, engine="c",
+                             seed=4)
+
+
+@pytest.fixture(scope="module")
+def tiny(configs):
+    cfgs = dataclasses.replace(configs, dataset=TINY)
+    return cfgs, dataset.generate(cfgs, progress=False, log=None)
+
+
+def grid_candidates(cfgs, data, rows):
+    """The dataset rows as candidates, with the grid's exact (float64) values."""
+    values = {t: scene.object_size_values(cfgs.scene.objects, t, TINY.n_object_values)
+              for t in scene.OBJECT_TYPES}
+    exact = np.array([values[scene.OBJECT_TYPES[t]][i]
+                      for t, i in zip(data.object_type[rows], data.object_index[rows],
+                                      strict=True)])
+    r_grid = np.linspace(*cfgs.action.r_path_range, TINY.n_path_radii)
+    r_path = r_grid[np.argmin(np.abs(data.action[rows, 0, None] - r_grid[None]), axis=1)]
+    step = 2 * np.pi / TINY.n_directions
+    return candidates.Candidates(data.object_type[rows].astype(int), exact, data.noise[rows],
+                                 r_path, np.round(data.action[rows, 1] / step) * step,
+                                 data.gripper[rows])
+
+
+def test_proposals_stay_in_the_papers_ranges(configs):
+    c = candidates.propose(np.random.default_rng(0), 3000, configs)
+    o = configs.scene.objects
+    assert set(c.object_type.tolist()) == {0, 1, 2} and set(c.gripper.tolist()) == {0, 1, 2}
+    for t, name in enumerate(scene.OBJECT_TYPES):
+        v = c.value[c.object_type == t]
+        lo, hi = candidates.value_range(o, name)
+        assert lo <= v.min() and v.max() < hi and len(np.unique(v)) == len(v)  # continuous
+    assert configs.action.r_path_range[0] <= c.r_path.min() <= c.r_path.max() <= 0.31
+    assert 0 <= c.phi_path.min() and c.phi_path.max() < 2 * np.pi
+    assert np.std(c.noise[:, :2]) == pytest.approx(configs.dataset.noise_xy, rel=0.05)
+    assert np.std(c.noise[:, 2]) == pytest.approx(configs.dataset.noise_yaw, rel=0.05)
+    a = c.action()
+    assert a.shape == (3000, 5) and np.all(a[:, 2:].sum(axis=1) == 1)
+    np.testing.assert_array_equal(a, actions.action_vector(c.r_path, c.phi_path, c.gripper))
+    again = candidates.propose(np.random.default_rng(0), 3000, configs)
+    for x, y in zip(c, again, strict=True):
+        np.testing.assert_array_equal(x, y)
+    with pytest.raises(ValueError, match="n must be"):
+        candidates.propose(np.random.default_rng(0), -1, configs)
+
+
+@pytest.mark.slow  # about 15 s: a tiny grid, then its rows again as candidates
+def test_grid_values_render_and_simulate_as_the_dataset(tiny):
+    cfgs, data = tiny
+    # one row per distinct object: its rendered image is the dataset's, pixel for pixel
+    first = np.unique(data.image_index, return_index=True)[1]
+    c = grid_candidates(cfgs, data, first)
+    np.testing.assert_array_equal(candidates.render(cfgs, c), data.images[data.image_index[first]])
+    # every row simulated again from its candidate: the dataset's outcome
+    rows = np.arange(len(data.valid))
+    outcome, lifted, valid = candidates.simulate(cfgs, grid_candidates(cfgs, data, rows))
+    np.testing.assert_array_equal(valid, data.valid)
+    np.testing.assert_array_equal(lifted, data.lifted)
+    np.testing.assert_allclose(outcome[valid], data.outcome[valid], atol=1e-5)
+
+
+@pytest.mark.slow  # about 6 s
+def test_off_grid_sizes_render_and_simulate(configs):
+    """Radii between the grid's: a larger sphere or cylinder covers more pixels, every
+    candidate simulates to a finite outcome."""
+    cfgs = dataclasses.replace(configs, dataset=TINY)
+    radii = np.array([0.031, 0.052, 0.074])
+    n = len(radii)
+    for t in (1, 2):  # cylinder, sphere
+        c = candidates.Candidates(np.full(n, t), radii, np.zeros((n, 3), np.float32),
+                                  np.full(n, 0.28), np.zeros(n), np.full(n, 2))
+        img = candidates.render(cfgs, c)
+        # the table is the farthest surface the camera sees; the object is nearer
+        covered = (img < img.max(axis=(1, 2), keepdims=True) - 1e-3).sum(axis=(1, 2))
+        assert np.all(np.diff(covered) > 0), covered
+        outcome, _, valid = candidates.simulate(cfgs, c)
+        assert valid.all() and np.isfinite(outcome).all()
