@@ -17,7 +17,8 @@ from experiments import statistics as st
 from experiments.store import read_json, stage_records, write_json, write_text
 from latent.regions import METHOD_NAMES
 
-ANALYSIS_VERSION = 3  # 2: the region-mean reference; 3: the routed agreement
+ANALYSIS_VERSION = 4  # 2: the region-mean reference; 3: the routed agreement; 4: paired
+# adaptive-regions differences
 STATS = st.StatsConfig()
 THREE = ("latent", "outcome", "random")
 
@@ -142,6 +143,9 @@ def _adaptation(experiment, results: dict) -> dict:
     """Per adaptive-regions variant and method: the number of regions holding data at each step
     (mean over runs), splits per run, the share of seen interactions each refit relabelled and
     the final sizes of the regions (largest first, mean over runs)."""
+    from scipy import stats as sp_stats
+
+    base = results[experiment.variants[0].name]  # the frozen regions, same runs' key stream
     out = {}
     for v in experiment.variants:
         res = results[v.name]
@@ -149,6 +153,15 @@ def _adaptation(experiment, results: dict) -> dict:
             continue
         out[v.name] = {}
         for m, r in res.items():
+            paired = {}
+            if m in base and np.shape(base[m]["mse"]) == np.shape(r["mse"]):
+                d = np.asarray(r["mse"], np.float64)[:, -1] - np.asarray(base[m]["mse"],
+                                                                         np.float64)[:, -1]
+                ok = np.isfinite(d)
+                p = (float(sp_stats.wilcoxon(d[ok]).pvalue) if ok.sum() >= 2
+                     and np.any(d[ok] != 0) else None)
+                paired = {"mean_diff": float(d[ok].mean()), "better": int((d[ok] < 0).sum()),
+                          "n": int(ok.sum()), "wilcoxon_p": p}
             sizes = np.asarray(r["sizes"])  # [runs, steps, K]
             n_regions = (sizes > 0).sum(axis=-1)
             splits = (np.asarray(r["split"]) >= 0).sum(axis=1)
@@ -161,7 +174,30 @@ def _adaptation(experiment, results: dict) -> dict:
                 "splits": _over_runs(splits.astype(np.float64)),
                 "refit_steps": refit_steps.tolist(),
                 "relabelled": np.asarray(r["relabelled"])[:, refit_steps].mean(axis=0).tolist(),
-                "final_sizes": final.mean(axis=0).tolist()}
+                "final_sizes": final.mean(axis=0).tolist(), "paired": paired}
+    return out
+
+
+def _live(experiment, results: dict) -> dict:
+    """Per live variant and method: candidates kept per step (mean; share of steps short of
+    kappa), proposal rounds used, the share of kept candidates filed under the region they were
+    routed to, interactions simulated, and the final MSE both ways (own region, routed)."""
+    out = {}
+    for v in experiment.variants:
+        if v.live is None:
+            continue
+        out[v.name] = {}
+        for m, r in results[v.name].items():
+            kept = np.asarray(r["kept"], np.float64)
+            out[v.name][m] = {
+                "kept_mean": float(kept.mean()),
+                "short_steps": float((kept < v.explore.k).mean()),
+                "rounds_mean": float(np.asarray(r["rounds"]).mean()),
+                "filed_as_routed": float(np.asarray(r["filed_as_routed"]).sum()
+                                         / max(kept.sum(), 1.0)),
+                "simulated": _over_runs(np.asarray(r["simulated"])[:, -1].astype(np.float64)),
+                "final_own": _over_runs(np.asarray(r["mse"])[:, -1].astype(np.float64)),
+                "final_routed": _over_runs(np.asarray(r["final_routed_mse"], np.float64))}
     return out
 
 
@@ -196,6 +232,8 @@ def analyse(experiment, results: dict, sweep) -> dict:
         stats["window"] = _windows(experiment, results)
     if "adaptation" in experiment.analyses:
         stats["adaptation"] = _adaptation(experiment, results)
+    if "live" in experiment.analyses:
+        stats["live"] = _live(experiment, results)
     three = {m: res[m]["mse"] for m in THREE if m in res}
     if ("per_step" in experiment.analyses and all(len(x) >= 2 for x in three.values())
             and len(three) >= 2):
@@ -282,6 +320,11 @@ def figures(experiment, results: dict, stats: dict, sweep) -> list:
                 {m: {f: r[f] for f in ("sizes", "relabelled", "split")}
                  for m, r in results[vname].items()}, f"{out}/{name}_{vname}",
                 title=f"Adaptive regions, {v.label}", refit_period=v.explore.refit_period)
+    if "live" in experiment.analyses:
+        curves = {v.label: {m: (r["n_used"], r["mse"]) for m, r in results[v.name].items()}
+                  for v in experiment.variants}
+        made += fig_mod.mse_against_interactions(curves, f"{out}/{name}_mse",
+                                                 title=experiment.title)
     return made
 
 
@@ -567,6 +610,7 @@ def report(sweep, stats: dict) -> dict:
         lines += _per_step_and_region_lines(s)
         lines += _window_lines(name, s)
         lines += _adaptation_lines(name, s)
+        lines += _live_lines(name, s)
     lines += ["", "## Stage times", "", "Where and how long each output was computed (from "
               "the stage records; a resumed sweep keeps the original times; variants run as one "
               "batch share its time evenly):", "",
@@ -613,7 +657,33 @@ def _adaptation_lines(name: str, s: dict) -> list[str]:
                       f"{a['final_regions']['std']:.1f} regions, {a['splits']['mean']:.1f} "
                       f"splits, {100 * np.mean(a['relabelled'] or [0.0]):.1f}% relabelled"
                       for m, a in by_method.items()) + ".", "",
+                  "Final MSE against the frozen regions' same runs (paired: mean difference, "
+                  "runs where adapting was better, Wilcoxon signed-rank p): " + "; ".join(
+                      f"{METHOD_NAMES.get(m, m)} {a['paired']['mean_diff']:+.5f}, "
+                      f"{a['paired']['better']}/{a['paired']['n']}, p = "
+                      + (f"{a['paired']['wilcoxon_p']:.2g}" if a['paired']['wilcoxon_p']
+                         is not None else "-")
+                      for m, a in by_method.items() if a.get("paired")) + ".", "",
                   f"![adaptive regions](figures/{name}_{vname}.png)", ""]
+    return lines
+
+
+def _live_lines(name: str, s: dict) -> list[str]:
+    lines = []
+    for vname, by_method in s.get("live", {}).items():
+        label = s["variants"][vname]["label"]
+        lines += [f"{label[0].upper() + label[1:]}: candidates kept per step (of kappa; share "
+                  f"of steps short of it), proposal rounds, kept candidates filed under the "
+                  f"region they were routed to, final MSE own / routed (mean ± std over runs):",
+                  "", "| method | kept | short steps | rounds | filed as routed | simulated | "
+                  "final own | final routed |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+        lines += [f"| {METHOD_NAMES.get(m, m)} | {a['kept_mean']:.2f} | "
+                  f"{100 * a['short_steps']:.0f}% | {a['rounds_mean']:.2f} | "
+                  f"{100 * a['filed_as_routed']:.0f}% | {a['simulated']['mean']:.0f} | "
+                  f"{a['final_own']['mean']:.5f} ± {a['final_own']['std']:.5f} | "
+                  f"{a['final_routed']['mean']:.5f} ± {a['final_routed']['std']:.5f} |"
+                  for m, a in by_method.items()]
+        lines += ["", f"![live against pool](figures/{name}_mse.png)", ""]
     return lines
 
 

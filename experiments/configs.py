@@ -29,6 +29,23 @@ MATMUL_PRECISIONS = ("highest", "high", "default")
 
 
 @dataclasses.dataclass(frozen=True)
+class LiveConfig:
+    """Live exploration (`experiments.live`): proposals, candidates drawn per run and proposal
+    round; rounds, proposal rounds per step at most (a region that gets fewer than kappa
+    candidates in them learns from fewer that step); neighbours, k of the routing k-NN (as
+    latent.routing.RoutingConfig)."""
+
+    proposals: int = 64
+    rounds: int = 4
+    neighbours: int = 15
+
+    def __post_init__(self):
+        for name in ("proposals", "rounds", "neighbours"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"LiveConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclasses.dataclass(frozen=True)
 class Variant:
     """One row of an experiment. name: file-safe id; label: what tables and plots call it;
     value: the swept value (epsilon, region count, ...) where there is one.
@@ -37,8 +54,10 @@ class Variant:
     a RoutingConfig with the model of the region its inputs are routed to (`latent.routing`).
     key_stream: None draws the runs' keys from the variant's own stream; another variant's
     stream ("explore/<experiment>/<variant>") repeats that variant's runs, so that two variants
-    differing only in how they are scored explore identically. Both fields are left out of the
-    hash while at their defaults, so variants stored before they existed keep their keys."""
+    differing only in how they are scored explore identically. live: None explores the
+    simulated pool (the paper); a LiveConfig acts in the simulator at every step
+    (`experiments.live`). These fields are left out of the hash while at their defaults, so
+    variants stored before they existed keep their keys."""
 
     name: str
     label: str
@@ -51,6 +70,8 @@ class Variant:
         default=None, metadata={"omit_when_default": True})
     key_stream: str | None = dataclasses.field(default=None,
                                                metadata={"omit_when_default": True})
+    live: LiveConfig | None = dataclasses.field(default=None,
+                                                metadata={"omit_when_default": True})
 
     def __post_init__(self):
         if self.n_runs < 1:
@@ -65,7 +86,7 @@ class Variant:
                              f"{self.explore.n_regions}")
 
 
-ANALYSES = ("per_step", "regions", "region_mean", "routing", "window", "adaptation")
+ANALYSES = ("per_step", "regions", "region_mean", "routing", "window", "adaptation", "live")
 FIGURES = ("curves", "sweep", "bars")
 
 
@@ -80,7 +101,9 @@ class Experiment:
       order, Section V-C, with their figures), "region_mean" (what the regions alone explain),
       "routing" (the share of test rows routed to their own region), "window" (the adaptive
       learning-progress window over the steps, with its figure), "adaptation" (adaptive
-      regions: their number, splits and relabelled shares over the steps, with a figure);
+      regions: their number, splits and relabelled shares over the steps, with a figure),
+      "live" (live against pool exploration: candidates kept, routing against filing, the
+      routed final MSE, and the MSE against the interactions learnt from, with a figure);
     figure: "curves" (the weighted MSE over the steps, titled `figure_title`), "sweep" (the
       final MSE against the variants' values, on an axis named `axis`) or "bars" (the final MSE
       per variant);
@@ -192,6 +215,7 @@ class RunCounts:
     auto_theta: int = 30
     thetas: tuple[int, ...] = (4, 16, 64)  # fixed windows; the adaptive one spans their range
     adaptive_regions: int = 30
+    live: int = 2
 
 
 def with_regions(explore: ExplorationConfig, regions: RegionConfigs, n: int):
@@ -284,6 +308,22 @@ def paper_experiments(explore: ExplorationConfig, regions: RegionConfigs,
     return (main, epsilon, region_count, inverse, components, routed, auto_theta, adaptive)
 
 
+def live_experiment(explore: ExplorationConfig, regions: RegionConfigs, n_runs: int,
+                    live: LiveConfig | None = None) -> Experiment:
+    """ours, not the paper's (its future work): the five methods exploring the simulator live
+    against the same runs exploring the pool, from one key stream."""
+    live = live or LiveConfig(proposals=4 * explore.k)
+    stream = "explore/live"
+    return Experiment(
+        "live", "Live exploration in the simulator against the pool (not in the paper)",
+        "ours; cf. Section VI", (
+            Variant("pool", "pool (simulated beforehand)", ALL_METHODS, n_runs, explore,
+                    regions, key_stream=stream),
+            Variant("live", "live (simulated at each step)", ALL_METHODS, n_runs, explore,
+                    regions, key_stream=stream, live=live)),
+        analyses=("live",), figure="bars")
+
+
 def adaptive_regions(explore: ExplorationConfig) -> ExplorationConfig:
     """The adaptive-regions variant of a config: a refit every eighth of the steps (every 50 of
     the paper's 400), a split needing twice a region's initial set (at most 64 points)."""
@@ -315,7 +355,8 @@ def _smoke() -> SweepPreset:
         dataset=DatasetConfig(n_object_values=2, n_path_radii=2, n_directions=8, batch_size=288),
         cae=CAEConfig(channels=(8, 8, 8, 8, 8), image_size=32, epochs=40, batch_size=8),
         cae_image_size=32, regions=regions, explore=explore,
-        experiments=paper_experiments(explore, regions, runs),
+        experiments=paper_experiments(explore, regions, runs)
+        + (live_experiment(explore, regions, 1),),
         # 16 runs a call: main, routed, epsilon, regions (padded to 5), PCA / AE / k-means and
         # the fixed windows share one compiled scan (compile dominates on a CPU)
         chunk=16)
@@ -337,7 +378,7 @@ def _tiny() -> SweepPreset:
                               engine="c"),
         cae=CAEConfig(channels=(4, 4, 8), image_size=8, epochs=3, batch_size=8),
         cae_image_size=8, regions=regions, explore=explore,
-        experiments=(main, epsilon, routed))
+        experiments=(main, epsilon, routed, live_experiment(explore, regions, runs.live)))
 
 
 PRESETS = {"tiny": _tiny, "smoke": _smoke, "paper": _paper}

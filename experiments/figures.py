@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+import textwrap
 import warnings
 
 import numpy as np
@@ -194,6 +195,26 @@ def adaptation_curves(records: dict, path, title: str, refit_period: int):
     return save_figure(fig, _stem(path))
 
 
+def mse_against_interactions(curves: dict, path, title: str):
+    """curves: {variant label: {method: (n_used [runs, steps], mse [runs, steps])}}: the mean
+    MSE over runs against the mean number of interactions learnt from, one colour per method,
+    one line style per variant."""
+    fig, ax = _figure(7.0, 5.5)
+    styles = ("--", "-", ":", "-.")
+    for (label, by_method), style in zip(curves.items(), styles, strict=False):
+        for m, (used, mse) in by_method.items():
+            ax.plot(np.asarray(used, np.float64).mean(axis=0),
+                    np.asarray(mse, np.float64).mean(axis=0), style, color=COLOURS.get(m),
+                    label=f"{NAMES.get(m, m)}, {label}")
+    ax.set_xlabel("interactions learnt from (mean over runs)")
+    ax.set_ylabel("weighted MSE (test split)")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=7, ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.13),
+              frameon=False)
+    fig.tight_layout()
+    return save_figure(fig, _stem(path))
+
+
 def grouped_bars(rows: list, path, title: str, ylabel: str = "final weighted MSE"):
     """rows: [(label, {method: (mean, std)}), ...] as groups of bars."""
     methods = list(dict.fromkeys(m for _, s in rows for m in s))
@@ -206,7 +227,8 @@ def grouped_bars(rows: list, path, title: str, ylabel: str = "final weighted MSE
         ax.bar(x, mean, width, yerr=std, capsize=2, label=NAMES.get(m, m), color=COLOURS.get(m))
     ax.set_xticks(range(len(rows)), [label for label, _ in rows], fontsize=8)
     ax.set_ylabel(ylabel)
-    ax.set_title(title)
+    # wrapped to the figure's width (about 11 characters per inch at this size)
+    ax.set_title(textwrap.fill(title, max(int(11 * (1.6 * len(rows) + 2.5)), 30)), fontsize=10)
     ax.legend(fontsize=8)
     fig.tight_layout()
     return save_figure(fig, _stem(path))

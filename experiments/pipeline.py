@@ -75,17 +75,24 @@ def region_labels(keys: RunKeys, run_ids, method: str, pool: Pool,
                                          pool.actions, pool.outcomes, cfgs)
 
 
-def region_points(keys: RunKeys, run_ids, method: str, pool: Pool,
-                  cfgs: region_mod.RegionConfigs):
-    """(labels [R, N], points [R, N, d] or None, ClusterParams [R, K, ...] or None) of the given
-    runs: what adaptive regions start from (RandomIM: no points, no clusters)."""
-    labels, fit = region_labels(keys, run_ids, method, pool, cfgs)
+def fit_points(fit, pool: Pool, cfgs: region_mod.RegionConfigs):
+    """(points [R, N, d] or None, ClusterParams [R, K, ...] or None) of a batched RegionFit:
+    every interaction's point in each run's cluster space and the run's mixture, what adaptive
+    regions start from (RandomIM: no points, no clusters)."""
     if fit.clusters is None:
-        return labels, None, None
+        return None, None
+    n_runs = len(np.asarray(fit.refits))
     points = np.stack([region_mod.embed_points(region_mod.unstack(fit, r), pool.codes,
                                                pool.actions, pool.outcomes, cfgs)
-                       for r in range(len(labels))])
-    return labels, points, jax.tree.map(np.asarray, fit.clusters)
+                       for r in range(n_runs)])
+    return points, jax.tree.map(np.asarray, fit.clusters)
+
+
+def region_points(keys: RunKeys, run_ids, method: str, pool: Pool,
+                  cfgs: region_mod.RegionConfigs):
+    """(labels [R, N], points, clusters) of the given runs (`fit_points`)."""
+    labels, fit = region_labels(keys, run_ids, method, pool, cfgs)
+    return (labels, *fit_points(fit, pool, cfgs))
 
 
 class ExplorePart(NamedTuple):

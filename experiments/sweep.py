@@ -89,6 +89,7 @@ class Sweep:
         self.timings: dict = {}
         self._data = self._codes = self._pool = None
         self._routed: dict = {}
+        self._fits: dict = {}  # (region config key, method) -> (labels, RegionFit) in memory
 
     # -- helpers ------------------------------------------------------------------------------
 
@@ -291,6 +292,8 @@ class Sweep:
             ids = np.arange(len(have), n_runs)
             labels, fit = pipeline.region_labels(pipeline.RunKeys(self.preset.seed), ids,
                                                  method, self.pool(), region_cfgs)
+            if not len(have):
+                self._fits[key, method] = labels, fit
             labels = np.concatenate([have, labels.astype(np.int8)])
             refits = np.asarray(fit.refits)
             self.dir.forget(name)
@@ -317,6 +320,28 @@ class Sweep:
                                                       inputs, variant.routing)
         return self._routed[cache_key]
 
+    def region_fit(self, region_cfgs, method: str, n_runs: int):
+        """(labels [n_runs, N], RegionFit of runs 0..n_runs-1): from this process's regions
+        stage where it fitted them, else fitted again from the run keys (the fits are not
+        stored) and checked against the stored labels."""
+        from experiments import pipeline
+
+        key = cfg_mod.config_hash(self._dataset_key(), self.preset.cae, region_cfgs,
+                                  self.preset.seed, self.preset.matmul_precision)
+        stored = self.regions(region_cfgs, method, n_runs)
+        if (key, method) in self._fits and len(self._fits[key, method][0]) >= n_runs:
+            labels, fit = self._fits[key, method]
+            return labels[:n_runs], jax_take(fit, n_runs)
+        with self._timed("regions"):
+            labels, fit = pipeline.region_labels(pipeline.RunKeys(self.preset.seed),
+                                                 np.arange(n_runs), method, self.pool(),
+                                                 region_cfgs)
+        if not np.array_equal(labels, stored):
+            raise RuntimeError(f"{method}: the recomputed regions differ from the stored ones "
+                               f"({int((labels != stored).sum())} labels)")
+        self._fits[key, method] = labels, fit
+        return labels, fit
+
     def region_points(self, variant, method: str):
         """(points [R, N, d], clusters) of a variant's runs (None, None for RandomIM): where its
         adaptive regions start. Recomputed from the run keys (the embeddings are not stored);
@@ -326,15 +351,8 @@ class Sweep:
         if variant.routing is not None:
             raise ValueError(f"variant {variant.name}: adaptive regions relabel the test rows "
                              f"by their outcome, which contradicts routing them by their inputs")
-        with self._timed("regions"):
-            labels, points, clusters = pipeline.region_points(
-                pipeline.RunKeys(self.preset.seed), np.arange(variant.n_runs), method,
-                self.pool(), variant.regions)
-        stored = self.regions(variant.regions, method, variant.n_runs)
-        if not np.array_equal(labels, stored):
-            raise RuntimeError(f"{method}: the recomputed regions differ from the stored ones "
-                               f"({int((labels != stored).sum())} labels)")
-        return points, clusters
+        _, fit = self.region_fit(variant.regions, method, variant.n_runs)
+        return pipeline.fit_points(fit, self.pool(), variant.regions)
 
     def tests(self, n_runs: int) -> np.ndarray:
         from experiments import pipeline
@@ -364,6 +382,8 @@ class Sweep:
             if self.dir.done(stage_name(v), key):
                 with self._timed("explore", reused=True):
                     out[v.name] = unflatten(read_npz(self.dir.path(f"{stage_name(v)}.npz")))
+            elif v.live is not None:
+                out[v.name] = self.explore_live(experiment, v, key, stage_name(v))
             else:
                 groups.setdefault(pipeline.program_config(v.explore), []).append((v, key))
         for pending in self._bar(list(groups.values()), f"explore {experiment.name}"):
@@ -407,6 +427,28 @@ class Sweep:
                 self.log(f"explore {experiment.name}: {', '.join(v.name for v in group)} "
                          f"in one batch ({took})")
         return {v.name: out[v.name] for v in experiment.variants}
+
+    def explore_live(self, experiment: cfg_mod.Experiment, variant, key: str, name: str) -> dict:
+        """One live variant's runs (`experiments.live`), computed and stored as a stage."""
+        from experiments import live
+        from latent.regions import METHOD_NAMES
+
+        self._compute(f"live exploration {experiment.name}/{variant.name}")
+        t0 = time.perf_counter()
+        with self._timed("explore"):
+            res = live.run_live(self, variant, variant.live,
+                                variant.key_stream or f"explore/{experiment.name}/"
+                                                      f"{variant.name}", log=self.log)
+            diverged = check_finite(res, experiment.name, variant.name, self.preset.seed,
+                                    self.log)
+            self.dir.forget(name)
+            write_npz(self.dir.path(f"{name}.npz"), flatten(res))
+        took = time.perf_counter() - t0
+        self.dir.finish(name, key, [f"{name}.npz"], took, diverged=diverged)
+        self.log(f"explore {experiment.name}/{variant.name}: " + ", ".join(
+            f"{METHOD_NAMES[m]} {np.nanmean(r['mse'][:, -1]):.5f}" for m, r in res.items())
+            + f" ({took:.1f} s)")
+        return res
 
     def statistics(self, experiment: cfg_mod.Experiment, results: dict) -> dict:
         from experiments import analysis
@@ -520,6 +562,13 @@ def unflatten(arrays: dict) -> dict:
         m, field = k.split("__", 1)
         out.setdefault(m, {})[field] = v
     return out
+
+
+def jax_take(tree, n: int):
+    """The first n entries of every leaf's leading axis."""
+    import jax
+
+    return jax.tree.map(lambda a: a[:n], tree)
 
 
 def check_finite(res: dict, experiment: str, variant: str, seed: int, log) -> list:

@@ -192,12 +192,19 @@ class Explorer(NamedTuple):
     step: callable
     run: callable
     cfg: ExplorationConfig
+    # a step in two halves, for a caller that finds the new interactions itself (live
+    # exploration): choose(state, available [K]) -> (region, keys); learn(state, region, keys,
+    # rows [k], valid [k], inputs, targets, region labels, test, n_test, evaluation=None,
+    # filed=None) -> (state, StepRecord). step = choose, sample the pool, learn.
+    choose: callable = None
+    learn: callable = None
+    predict: callable = None  # predict(params of one region, x [..., in]) -> [..., out]
 
 
 def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer:
     """The exploration of one run; vmap `run` over runs and methods, jit it whole."""
     n_regions, cap = cfg.region_slots, cfg.buffer_size
-    init_models, _, sq_error, train = local_models.make_local_models(
+    init_models, predict, sq_error, train = local_models.make_local_models(
         dataclasses.replace(cfg, n_regions=n_regions), in_dim, out_dim)
     adaptive = cfg.theta_mode == "adaptive"
     adaptive_regions = cfg.adaptive_regions
@@ -280,27 +287,51 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
             trend=jnp.zeros((cfg.theta_trend,), inputs.dtype),
             trend_count=jnp.zeros((), jnp.int32), regions=rs)
 
+    def choose(s: ExplorationState, available):
+        """The step's region among the `available` ones [K] (learning progress, epsilon-greedy)
+        and the step's keys: (region, (next key, sampling key, training key))."""
+        key, k_select, k_sample, k_train = jax.random.split(s.key, 4)
+        return lp_mod.select_region(k_select, s.lp, available, s.epsilon), (key, k_sample,
+                                                                            k_train)
+
     def step(s: ExplorationState, inputs, targets, region, test, n_test, evaluation=None):
         """One exploration step. With adaptive regions the state's labels are the regions
         (`region` is ignored) and `evaluation` must carry them (see `run`)."""
-        ev = check(eval_set(inputs, targets, region, test) if evaluation is None else evaluation)
-        rs = s.regions
-        if rs is not None:
-            region = rs.labels
-        key, k_select, k_sample, k_train = jax.random.split(s.key, 4)
+        if s.regions is not None:
+            region = s.regions.labels
         avail_rows = ~test & ~s.seen
         available = jax.ops.segment_sum(avail_rows.astype(jnp.int32), region,
                                         num_segments=n_regions) > 0
-        r = lp_mod.select_region(k_select, s.lp, available, s.epsilon)
-        rows, valid = sample(k_sample, avail_rows & (region == r), cfg.k)
+        r, keys = choose(s, available)
+        rows, valid = sample(keys[1], avail_rows & (region == r), cfg.k)
+        return learn(s, r, keys, rows, valid, inputs, targets, region, test, n_test, evaluation)
+
+    def learn(s: ExplorationState, r, keys, rows, valid, inputs, targets, region, test, n_test,
+              evaluation=None, filed=None):
+        """The rest of a step once region r's new interactions are known: rows [k] of inputs
+        (valid ones first) are measured with region r's model (e_n), filed into the buffers of
+        their regions, and region r's model trains. filed None: every row is region r's (the
+        pool's draw); else [k] the region each row falls in (live exploration, where a row
+        routed to r may belong elsewhere)."""
+        ev = check(eval_set(inputs, targets, region, test) if evaluation is None else evaluation)
+        rs = s.regions
+        key, _, k_train = keys
         n_new = jnp.sum(valid).astype(jnp.int32)
         active = n_new > 0
         # e_n: error on the fresh interactions before learning from them
         err_rows = sq_error(minibatch.take(s.params, r), inputs[rows], targets[rows])
         e = jnp.sum(jnp.where(valid, err_rows, 0.0)) / jnp.maximum(n_new, 1)
-        slot = jnp.where(valid, s.count[r] + jnp.arange(cfg.k), cap)
-        buffer = s.buffer.at[r, slot].set(rows, mode="drop")
-        count = s.count.at[r].add(n_new)
+        if filed is None:
+            slot = jnp.where(valid, s.count[r] + jnp.arange(cfg.k), cap)
+            buffer = s.buffer.at[r, slot].set(rows, mode="drop")
+            count = s.count.at[r].add(n_new)
+        else:  # each row after those of its region earlier in the batch
+            j = jnp.arange(cfg.k)
+            earlier = (filed[None, :] == filed[:, None]) & valid[None, :] & (j[None] < j[:, None])
+            slot = jnp.where(valid, s.count[filed] + jnp.sum(earlier, axis=1), cap)
+            buffer = s.buffer.at[filed, slot].set(rows, mode="drop")
+            count = s.count + jax.ops.segment_sum(valid.astype(jnp.int32), filed,
+                                                  num_segments=n_regions)
         seen = s.seen.at[jnp.where(valid, rows, region.shape[0])].set(True, mode="drop")
         # a step without new data trains on nothing (count 0: no minibatches) rather than for 0
         # epochs, so that the epoch loop's trip count stays static: on a GPU a loop of known
@@ -417,7 +448,8 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         records = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), records, tail)
         return s, records, initial_mse
 
-    return Explorer(init=init, step=step, run=run, cfg=cfg)
+    return Explorer(init=init, step=step, run=run, cfg=cfg, choose=choose, learn=learn,
+                    predict=predict)
 
 
 def model_io(cfg: ExplorationConfig, object_codes, actions, outcomes):

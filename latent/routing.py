@@ -80,6 +80,19 @@ def _knn_votes(x, labels, train, queries, k: int, n_labels: int, block: int):
     return jax.lax.map(run, (labels, train, queries))
 
 
+@functools.partial(jax.jit, static_argnames=("k", "n_labels"))
+def route_points(x, labels, train, points, k: int, n_labels: int):
+    """The region new points [Q, D] route to: the label most of their k nearest training rows
+    of x [N, D] (train [N] bool, labels [N]) carry, as the "jax" engine decides (a distance tie
+    to the lower row index, a tied vote to the lowest label). Pure JAX: vmap it over runs."""
+    diff = points[:, None, :] - x[None, :, :]
+    d = jnp.where(train[None, :], jnp.sum(diff * diff, axis=-1), jnp.inf)
+    neg, idx = jax.lax.top_k(-d, k)
+    votes = jnp.where(jnp.isfinite(neg)[..., None],
+                      jax.nn.one_hot(labels[idx], n_labels, dtype=jnp.int32), 0).sum(1)
+    return jnp.argmax(votes, axis=-1).astype(jnp.int32)
+
+
 def route_tests(labels, tests, inputs, cfg: RoutingConfig = RoutingConfig()) -> np.ndarray:
     """labels [R, N] int, tests [R, N] bool, inputs [N, D] -> labels [R, N] whose test rows hold
     the region their inputs' neighbours vote for (ties: the lowest label); other rows as given.

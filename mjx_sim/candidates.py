@@ -18,7 +18,7 @@ import jax
 import mujoco
 import numpy as np
 
-from mjx_sim import actions, camera, rollout, scene
+from mjx_sim import actions, camera, devices, rollout, scene
 from mjx_sim import dataset as dataset_mod
 
 
@@ -84,9 +84,24 @@ def _type_renderer(configs: dataset_mod.StageConfigs, object_type: str):
     return model, render, sized, model.joint("object").qposadr[0]
 
 
+MIN_BUCKET = 16
+
+
+def bucket(n: int) -> int:
+    """The padded batch length for n items: the next power of two, at least MIN_BUCKET (few
+    shapes, few compiles)."""
+    return max(1 << max(int(n) - 1, 0).bit_length(), MIN_BUCKET)
+
+
+def _pad(a, size: int):
+    """a with its first row repeated up to `size` rows."""
+    a = np.asarray(a)
+    return np.concatenate([a, np.repeat(a[:1], size - len(a), axis=0)]) if len(a) < size else a
+
+
 def render(configs: dataset_mod.StageConfigs, cands: Candidates) -> np.ndarray:
     """Depth images [n, H, W] of each candidate's object at its nominal pose (no placement
-    noise), as the dataset renders its grid objects."""
+    noise), as the dataset renders its grid objects. Batches are padded to `bucket` lengths."""
     n = len(cands.value)
     out = np.zeros((n, configs.camera.height, configs.camera.width), np.float32)
     for t, name in enumerate(scene.OBJECT_TYPES):
@@ -108,30 +123,42 @@ def render(configs: dataset_mod.StageConfigs, cands: Candidates) -> np.ndarray:
             xpos.append(data.geom_xpos.copy())
             xmat.append(data.geom_xmat.copy())
             size.append(s)
-        out[idx] = np.asarray(fn(np.stack(xpos), np.stack(xmat), np.stack(size)))
+        m = bucket(len(idx))
+        out[idx] = np.asarray(fn(*(_pad(np.stack(a), m) for a in (xpos, xmat, size))))[:len(idx)]
     return out
+
+
+@functools.lru_cache(maxsize=8)
+def _planner(configs: dataset_mod.StageConfigs):
+    return jax.jit(jax.vmap(rollout.make_planner(configs.scene, configs.action)))
 
 
 def simulate(configs: dataset_mod.StageConfigs, cands: Candidates):
     """Simulate the candidates with C MuJoCo, one model per candidate size. Returns (outcome
-    [n, 5], lifted [n], valid [n]) as `rollout.outcomes` does for the dataset."""
+    [n, 5], lifted [n], valid [n]) as `rollout.outcomes` does for the dataset. The plans are
+    computed in `bucket`-padded batches, and only the candidates simulated."""
     n = len(cands.value)
-    rows = {"type": np.asarray(cands.object_type, np.int64), "value": np.zeros(n, np.int64),
-            "gripper": np.asarray(cands.gripper), "r_path": np.asarray(cands.r_path),
-            "phi_path": np.asarray(cands.phi_path)}
-    prepared = {}
+    planner = _planner(configs)
+    sim = {}
     for t, name in enumerate(scene.OBJECT_TYPES):
-        idx = np.flatnonzero(rows["type"] == t)
+        idx = np.flatnonzero(np.asarray(cands.object_type) == t)
         if not len(idx):
             continue
         values = np.asarray(cands.value, np.float64)[idx]
-        rows["value"][idx] = np.arange(len(idx))  # each candidate its own value (and model)
         models = dataset_mod.object_models(configs, name, values)
         engine = rollout.make_c_engine(models, configs.scene, configs.action,
                                        rollout_cfg=configs.rollout)
-        prepared[t] = values, models, engine
-    timings = {"plan": 0.0, "compile": 0.0, "simulate": 0.0}
-    sim = dataset_mod.simulate_rows(configs, "c", prepared, rows,
-                                    np.asarray(cands.noise, np.float32), timings)
-    return rollout.outcomes(rollout.Result(**{k: sim[k] for k in dataset_mod.SIM_FIELDS}),
-                            configs.rollout)
+        m = bucket(len(idx))
+        args = rollout.plan_inputs(
+            configs.scene.objects, name, _pad(values, m), _pad(np.arange(len(idx)), m),
+            _pad(np.asarray(cands.noise, np.float32)[idx], m),
+            _pad(np.asarray(cands.r_path)[idx], m), _pad(np.asarray(cands.phi_path)[idx], m),
+            _pad(np.asarray(cands.gripper)[idx], m))
+        plan = devices.unpad(jax.tree.map(np.asarray, planner(*args)), len(idx))
+        res = engine(plan)
+        for k in dataset_mod.SIM_FIELDS:
+            v = np.asarray(getattr(res, k))
+            if k not in sim:
+                sim[k] = np.zeros((n, *v.shape[1:]), v.dtype)
+            sim[k][idx] = v
+    return rollout.outcomes(rollout.Result(**sim), configs.rollout)

@@ -104,13 +104,61 @@ def test_kill_and_resume_equals_uninterrupted(tiny_sweep, tmp_path):
         read_npz(f)
     r = cli("--preset", "tiny", "--out", str(out), "--no-progress")
     assert r.returncode == 0, r.stderr
-    for f in ("experiments/main/main.npz", "experiments/epsilon/eps_1.npz", "cae/codes.npz"):
+    for f in ("experiments/main/main.npz", "experiments/epsilon/eps_1.npz", "cae/codes.npz",
+              "experiments/live/live.npz"):  # live: the same runs from another process
         a, b = read_npz(ref / f), read_npz(out / f)
         assert a.keys() == b.keys(), f
         for k in a:
             np.testing.assert_array_equal(a[k], b[k], err_msg=f"{f}:{k}")
     s_ref = json.loads((ref / "summary.json").read_text())["experiments"]
     assert json.loads((out / "summary.json").read_text())["experiments"] == s_ref
+
+
+def test_live_exploration_records(tiny_sweep):
+    """The tiny sweep's live runs: each step simulates exactly the candidates it kept (at most
+    kappa, found within the rounds), learns from the valid ones, and starts from the pool runs'
+    very bootstrap."""
+    out, summary = tiny_sweep
+    preset = configs.get_preset("tiny")
+    v = preset.experiment("live").variants[1]
+    k, rounds = v.explore.k, v.live.rounds
+    live = sweep_mod.unflatten(read_npz(out / "experiments/live/live.npz"))
+    pool = sweep_mod.unflatten(read_npz(out / "experiments/live/pool.npz"))
+    assert list(live) == list(v.methods)
+    for m, r in live.items():
+        kept, sim = r["kept"], r["simulated"]
+        assert kept.shape == (v.n_runs, v.explore.steps) and kept.max() <= k
+        np.testing.assert_array_equal(np.diff(sim, axis=1, prepend=0), kept)  # only the kept
+        used = np.diff(r["n_used"], axis=1)  # the valid kept interactions, filed somewhere
+        assert np.all(used <= kept[:, 1:]) and np.all(used >= 0)
+        assert np.all(r["filed_as_routed"] <= kept)
+        assert np.all((r["rounds"] >= 1) & (r["rounds"] <= rounds))
+        assert np.all(r["rounds"][kept < k] == rounds)  # a short step used every round
+        np.testing.assert_array_equal(r["initial_mse"], pool[m]["initial_mse"])
+        assert np.isfinite(r["final_routed_mse"]).all()
+    report = (out / "report.md").read_text()
+    assert "## Live exploration in the simulator" in report and "figures/live_mse.png" in report
+    assert (out / "figures/live_mse.png").stat().st_size > 0
+
+
+def test_bad_live_settings_are_one_line_errors(tiny_sweep, tmp_path):
+    from experiments import live
+
+    with pytest.raises(ValueError, match="rounds must be >= 1"):
+        configs.LiveConfig(rounds=0)
+    preset = configs.get_preset("tiny")
+    v = preset.experiment("live").variants[1]
+    for bad, message in ((dataclasses.replace(v, live=configs.LiveConfig(proposals=1)),
+                          "proposals"),
+                         (dataclasses.replace(v, explore=dataclasses.replace(
+                             v.explore, model="inverse")), "forward models")):
+        with pytest.raises(ValueError, match=message) as e:
+            live.run_live(None, bad, bad.live, "x")
+        assert "\n" not in str(e.value)
+    ref, _ = tiny_sweep
+    empty = sweep_mod.Sweep(preset, str(tmp_path / "no_cae"), progress=False, log=None)
+    with pytest.raises(FileNotFoundError, match="checkpoint"):
+        live.cae_state(empty)
 
 
 @pytest.mark.slow  # about 6 s

@@ -1,0 +1,247 @@
+"""Live exploration: the robot acts in the simulator inside the learning loop.
+
+The pool experiments draw from interactions simulated beforehand, each already labelled with its
+region (computed from its outcome). Here, after the same bootstrap (the run's regions, frozen,
+and each region's initial set from the pool), every step:
+
+1. picks a region by learning progress, epsilon-greedy (`Explorer.choose`);
+2. proposes candidates from the continuous spaces (`mjx_sim.candidates.propose`: object type,
+   radius or cup yaw in the paper's ranges, placement noise as in the dataset, r_path, phi_path,
+   gripper state), `LiveConfig.proposals` per round;
+3. renders and encodes each candidate's object (depth image -> the sweep's CAE -> I_enc) and
+   routes it by its inputs alone (I_enc, action) with a k-NN over the run's explorable pool rows
+   (`latent.routing.route_points`), keeping the first kappa (`ExplorationConfig.k`) routed to
+   the chosen region, over at most `LiveConfig.rounds` rounds; a step that finds fewer records
+   how many, and nothing is swapped in;
+4. simulates the kept candidates (C MuJoCo, `mjx_sim.candidates.simulate`) and files each under
+   the region the method gives its full triplet (object, action, outcome: the run's embedding
+   and clusters, `latent.regions.apply_regions`; RandomIM a uniform label), which may differ
+   from the region it was routed to (both recorded);
+5. measures the chosen region's model on them (e_n), trains it and updates learning progress
+   (`Explorer.learn`).
+
+Each run's new interactions are appended to its own copy of the pool's model inputs; the test
+rows, and so the weighted MSE, are the pool experiments' (paper eqs. 3-4, own region). At the
+end every run's models are also scored with each test row routed by its inputs. The host
+drives the loop (the simulator and the CAE between two jitted halves of a step); every run of
+every method moves through one step together.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.configs import LiveConfig
+from im.exploration import eval_set, evaluation_rows, make_explorer, region_test_counts
+from latent import regions as region_mod
+from latent.routing import route_points, route_tests_jax
+from latent.triplet import apply_scaler, fit_scaler
+from mjx_sim import candidates as cand_mod
+from mjx_sim import dataset as dataset_mod
+
+LIVE_FIELDS = ("mse", "region", "n_used", "kept", "rounds", "filed_as_routed", "simulated")
+
+
+def _check(variant, cfg: LiveConfig) -> None:
+    ex = variant.explore
+    if ex.model != "forward":
+        raise ValueError("live exploration routes candidates by their inputs: it needs forward "
+                         "models ([I_enc, A] -> O)")
+    if ex.adaptive_regions:
+        raise ValueError("live exploration keeps the bootstrap's regions (regions_mode "
+                         "'frozen')")
+    if cfg.proposals < ex.k:
+        raise ValueError(f"LiveConfig.proposals ({cfg.proposals}) must be >= kappa = {ex.k}")
+
+
+def cae_state(sweep):
+    """The sweep's trained CAE (its checkpoint), or a one-line error."""
+    from latent.cae import load_cae
+
+    path = sweep.dir.path("cae", "checkpoint")
+    if not os.path.isdir(path):
+        raise FileNotFoundError(f"live exploration encodes new objects with the CAE, whose "
+                                f"checkpoint {path} is missing: rerun the cae stage in "
+                                f"{sweep.dir.root} (without --cae-from)")
+    return load_cae(path)[0]
+
+
+def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None) -> dict:
+    """Every method's live runs of one variant. Returns {method: {"mse" [R, T], "initial_mse"
+    [R], "region" [R, T], "n_used" [R, T], "kept" [R, T] (candidates kept per step), "rounds"
+    [R, T] (proposal rounds used), "filed_as_routed" [R, T] (kept candidates filed under the
+    region they were routed to), "simulated" [R, T] (interactions simulated so far, bootstrap
+    excluded), "final_routed_mse" [R]}} as numpy."""
+    from experiments import pipeline
+    from experiments.sweep import downsample
+    from latent.cae import encode
+
+    _check(variant, cfg)
+    ex = variant.explore
+    methods, n_runs, k, steps = list(variant.methods), variant.n_runs, ex.k, ex.steps
+    pool = sweep.pool()
+    configs = dataset_mod.configs_of(sweep.dataset())
+    # numpy scalers: new rows of any count scale without a compile per shape
+    scalers = [jax.tree.map(np.asarray, fit_scaler(x))
+               for x in (pool.codes, pool.actions, pool.outcomes)]
+    state_cae = cae_state(sweep)
+    image_size = sweep.preset.cae_image_size
+    tests = sweep.tests(n_runs)
+    run_keys = pipeline.RunKeys(sweep.preset.seed)
+    fits, labels = {}, {}
+    for m in methods:
+        labels[m], fits[m] = sweep.region_fit(variant.regions, m, n_runs)
+    inputs_pool, targets_pool = pipeline.model_io(ex, *pool.scaled)
+    inputs_pool, targets_pool = np.asarray(inputs_pool), np.asarray(targets_pool)
+    n, in_dim, out_dim = len(pool.rows), inputs_pool.shape[1], targets_pool.shape[1]
+    n_ext, batch = n + steps * k, len(methods) * n_runs
+    # every run's own pool copy, its live rows appended at n + t * k + j (region -1 until filed)
+    inputs = np.zeros((batch, n_ext, in_dim), np.float32)
+    targets = np.zeros((batch, n_ext, out_dim), np.float32)
+    inputs[:, :n], targets[:, :n] = inputs_pool, targets_pool
+    region = np.full((batch, n_ext), -1, np.int32)
+    region[:, :n] = np.concatenate([labels[m] for m in methods])
+    test = np.zeros((batch, n_ext), bool)
+    test[:, :n] = np.tile(tests, (len(methods), 1))
+    keys = jnp.concatenate([run_keys.keys(f"{stream}/{m}", np.arange(n_runs)) for m in methods])
+    test_rows = jnp.asarray(evaluation_rows(test[:, :n], regions=region[:, :n],
+                                            n_regions=ex.n_regions))
+    available = jnp.asarray(np.stack([np.bincount(r[:n], minlength=ex.n_regions) > 0
+                                      for r in region]))
+    explorer = make_explorer(ex, in_dim, out_dim)
+
+    def init_one(key, x, y, reg, t, rows):
+        return explorer.init(key, x, y, reg, t, evaluation=eval_set(x, y, reg, t, rows))
+
+    def learn_one(s, r, kk, rows, valid, x, y, reg, t, trows, x_new, y_new, filed):
+        keep = valid[:, None]
+        x = x.at[rows].set(jnp.where(keep, x_new, x[rows]))
+        y = y.at[rows].set(jnp.where(keep, y_new, y[rows]))
+        reg = reg.at[rows].set(jnp.where(valid, filed, reg[rows]))
+        s, rec = explorer.learn(s, r, kk, rows, valid, x, y, reg, t,
+                                region_test_counts(reg, t, ex.n_regions),
+                                eval_set(x, y, reg, t, trows), filed=jnp.where(valid, filed, 0))
+        return s, rec, x, y, reg
+
+    x_d, y_d, reg_d, t_d = map(jnp.asarray, (inputs, targets, region, test))
+    state = jax.jit(jax.vmap(init_one))(keys, x_d, y_d, reg_d, t_d, test_rows)
+    initial = np.asarray(jax.vmap(lambda s, reg, t: jnp.sum(s.test_sse) / (
+        jnp.maximum(jnp.sum(t), 1) * out_dim))(state, reg_d, t_d))
+    choose = jax.jit(jax.vmap(explorer.choose))
+    learn = jax.jit(jax.vmap(learn_one))
+    route = jax.jit(jax.vmap(lambda lab, train, pts: route_points(
+        jnp.asarray(inputs_pool), lab, train, pts, min(cfg.neighbours, n), ex.n_regions)))
+    explorable = jnp.asarray(~test[:, :n])
+    labels_pool = jnp.asarray(region[:, :n])
+    method_of = np.repeat(np.arange(len(methods)), n_runs)
+    run_of = np.tile(np.arange(n_runs), len(methods))
+    out = {f: np.zeros((batch, steps), np.float32 if f == "mse" else np.int32)
+           for f in LIVE_FIELDS}
+    simulated = np.zeros(batch, np.int64)
+    for t in range(steps):
+        r, kk = choose(state, available)
+        r = np.asarray(r)
+        kept = [[] for _ in range(batch)]
+        rounds = np.zeros(batch, np.int32)
+        for rnd in range(cfg.rounds):
+            short = [b for b in range(batch) if len(kept[b]) < k]
+            if not short:
+                break
+            props = [cand_mod.propose(np.random.default_rng(
+                [sweep.preset.seed, int(method_of[b]), int(run_of[b]), t, rnd]),
+                cfg.proposals, configs) for b in range(batch)]
+            flat = cand_mod.Candidates(*(np.concatenate(a) for a in zip(*props, strict=True)))
+            codes = np.asarray(encode(state_cae, downsample(cand_mod.render(configs, flat),
+                                                            image_size)), np.float32)
+            acts = flat.action().astype(np.float32)
+            x = np.concatenate([apply_scaler(scalers[0], codes), apply_scaler(scalers[1], acts)],
+                               axis=1).reshape(batch, cfg.proposals, in_dim)
+            routed = np.asarray(route(labels_pool, explorable, jnp.asarray(x)))
+            for b in short:
+                rounds[b] = rnd + 1
+                for j in np.flatnonzero(routed[b] == r[b])[: k - len(kept[b])]:
+                    i = b * cfg.proposals + j
+                    kept[b].append((flat.take(i), codes[i], acts[i]))
+        # simulate every run's kept candidates in one batch
+        owners = np.array([b for b in range(batch) for _ in kept[b]], np.int64)
+        x_new = np.zeros((batch, k, in_dim), np.float32)
+        y_new = np.zeros((batch, k, out_dim), np.float32)
+        filed = np.zeros((batch, k), np.int32)
+        valid = np.zeros((batch, k), bool)
+        if len(owners):
+            sims = cand_mod.Candidates(*(np.stack(a) for a in zip(
+                *[c for b in range(batch) for c, _, _ in kept[b]], strict=True)))
+            outcome, _, ok = cand_mod.simulate(configs, sims)
+            codes_k = np.stack([c for b in range(batch) for _, c, _ in kept[b]])
+            acts_k = np.stack([a for b in range(batch) for _, _, a in kept[b]])
+            slot = np.concatenate([np.arange(len(kept[b])) for b in range(batch)]).astype(int)
+            for b in range(batch):
+                mine = owners == b
+                if not mine.any():
+                    continue
+                m, run = methods[method_of[b]], run_of[b]
+                if region_mod.METHODS[m].features is None:  # RandomIM: a uniform label
+                    f = np.random.default_rng([sweep.preset.seed, 7, int(run), t]).integers(
+                        0, ex.n_regions, mine.sum())
+                else:
+                    f = region_mod.apply_regions(region_mod.unstack(fits[m], int(run)),
+                                                 codes_k[mine], acts_k[mine],
+                                                 np.nan_to_num(outcome[mine]), variant.regions)
+                s_b = slot[mine]
+                filed[b, s_b] = f
+                valid[b, s_b] = ok[mine]
+                x_new[b, s_b] = np.concatenate([apply_scaler(scalers[0], codes_k[mine]),
+                                                apply_scaler(scalers[1], acts_k[mine])], axis=1)
+                y_new[b, s_b] = np.asarray(apply_scaler(scalers[2],
+                                                        np.nan_to_num(outcome[mine])))
+        simulated += np.array([len(c) for c in kept])
+        # valid rows first, as Explorer.learn expects
+        order = np.argsort(~valid, axis=1, kind="stable")
+        take = lambda a: np.take_along_axis(a, order if a.ndim == 2 else order[..., None],  # noqa
+                                            axis=1)
+        x_new, y_new, filed, valid = take(x_new), take(y_new), take(filed), take(valid)
+        rows = jnp.asarray(n + t * k + np.arange(k, dtype=np.int32)[None].repeat(batch, 0))
+        state, rec, x_d, y_d, reg_d = learn(state, jnp.asarray(r, jnp.int32), kk, rows,
+                                            jnp.asarray(valid), x_d, y_d, reg_d, t_d, test_rows,
+                                            jnp.asarray(x_new), jnp.asarray(y_new),
+                                            jnp.asarray(filed))
+        out["mse"][:, t] = np.asarray(rec.mse)
+        out["region"][:, t] = r
+        out["n_used"][:, t] = np.asarray(rec.n_used)
+        out["kept"][:, t] = [len(c) for c in kept]
+        out["rounds"][:, t] = rounds
+        out["filed_as_routed"][:, t] = ((filed == r[:, None]) & valid).sum(axis=1)
+        out["simulated"][:, t] = simulated
+        if log and (t + 1) % max(steps // 4, 1) == 0:
+            log(f"live: step {t + 1}/{steps}, mean MSE {out['mse'][:, t].mean():.5f}")
+    routed_mse = _routed_mse(explorer, state, inputs_pool, targets_pool, region[:, :n],
+                             test[:, :n], cfg, out_dim)
+    res = {}
+    for i, m in enumerate(methods):
+        sl = slice(i * n_runs, (i + 1) * n_runs)
+        res[m] = {f: out[f][sl] for f in LIVE_FIELDS}
+        res[m]["initial_mse"] = initial[sl]
+        res[m]["final_routed_mse"] = routed_mse[sl]
+    return res
+
+
+def _routed_mse(explorer, state, inputs, targets, labels, tests, cfg: LiveConfig, out_dim):
+    """Each run's final weighted MSE with every test row scored by the model of the region its
+    inputs route to (latent.routing's "jax" engine, cfg.neighbours)."""
+    from latent.routing import RoutingConfig
+
+    routed = route_tests_jax(labels, tests, inputs, RoutingConfig(cfg.neighbours, "jax"))
+    x, y = jnp.asarray(inputs), jnp.asarray(targets)
+    predict = jax.vmap(lambda p: explorer.predict(p, x))  # every region's model: [K, N, out]
+
+    def one(params, lab, t):
+        err = jnp.sum(jnp.square(predict(params) - y[None]), axis=-1)  # [K, N]
+        own = jnp.take_along_axis(err, lab[None], axis=0)[0]
+        return jnp.sum(jnp.where(t, own, 0.0)) / (jnp.maximum(jnp.sum(t), 1) * out_dim)
+
+    return np.asarray(jax.jit(jax.vmap(one))(state.params, jnp.asarray(routed),
+                                             jnp.asarray(tests)))
