@@ -323,8 +323,10 @@ def figures(experiment, results: dict, stats: dict, sweep) -> list:
     if "live" in experiment.analyses:
         curves = {v.label: {m: (r["n_used"], r["mse"]) for m, r in results[v.name].items()}
                   for v in experiment.variants}
-        made += fig_mod.mse_against_interactions(curves, f"{out}/{name}_mse",
-                                                 title=experiment.title)
+        lv = next(v for v in experiment.variants if v.live is not None)
+        made += fig_mod.live_curves(curves, {m: (r["filed_as_routed"], r["kept"])
+                                             for m, r in results[lv.name].items()},
+                                    f"{out}/{name}_mse", title=experiment.title)
     return made
 
 

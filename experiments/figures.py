@@ -195,11 +195,13 @@ def adaptation_curves(records: dict, path, title: str, refit_period: int):
     return save_figure(fig, _stem(path))
 
 
-def mse_against_interactions(curves: dict, path, title: str):
-    """curves: {variant label: {method: (n_used [runs, steps], mse [runs, steps])}}: the mean
-    MSE over runs against the mean number of interactions learnt from, one colour per method,
-    one line style per variant."""
-    fig, ax = _figure(7.0, 5.5)
+def live_curves(curves: dict, routing: dict, path, title: str):
+    """Left: curves {variant label: {method: (n_used [runs, steps], mse [runs, steps])}}, the
+    mean MSE over runs against the mean number of interactions learnt from, one colour per
+    method, one line style per variant. Right: routing {method: (filed_as_routed [runs, steps],
+    kept [runs, steps])}, the share of each step's kept candidates filed under the region they
+    were routed to (over all runs)."""
+    fig, (ax, ax2) = _figure(12.0, 5.5, ncols=2)
     styles = ("--", "-", ":", "-.")
     for (label, by_method), style in zip(curves.items(), styles, strict=False):
         for m, (used, mse) in by_method.items():
@@ -208,9 +210,18 @@ def mse_against_interactions(curves: dict, path, title: str):
                     label=f"{NAMES.get(m, m)}, {label}")
     ax.set_xlabel("interactions learnt from (mean over runs)")
     ax.set_ylabel("weighted MSE (test split)")
-    ax.set_title(title, fontsize=10)
     ax.legend(fontsize=7, ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.13),
               frameon=False)
+    for m, (agree, kept) in routing.items():
+        kept = np.asarray(kept, np.float64).sum(axis=0)
+        share = np.asarray(agree, np.float64).sum(axis=0) / np.maximum(kept, 1)
+        ax2.plot(np.arange(1, len(share) + 1), 100 * np.where(kept > 0, share, np.nan),
+                 color=COLOURS.get(m), label=NAMES.get(m, m))
+    ax2.set_xlabel("exploration step")
+    ax2.set_ylabel("kept candidates filed as routed (%)")
+    ax2.set_ylim(0, 105)
+    ax2.legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return save_figure(fig, _stem(path))
 

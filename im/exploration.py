@@ -433,19 +433,24 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
                 return ev._replace(region=s.regions.labels)
             return ev._replace(region=s.regions.labels[jnp.maximum(test_rows, 0)])
 
-        def steps(s, n):
-            return jax.lax.scan(lambda s, _: step(s, inputs, targets, region, test, n_test,
-                                                  ev_of(s)), s, None, length=n)
+        period_len = cfg.refit_period
+        n_periods = -(-cfg.steps // period_len)
 
-        def period(s, _):  # refit_period steps, then the regions adapt
-            s, records = steps(s, cfg.refit_period)
-            return adapt_regions(s, regions, inputs, targets, test, ev_of), records
+        def one_step(s, t):
+            new, record = step(s, inputs, targets, region, test, n_test, ev_of(s))
+            if cfg.steps % period_len:  # the last period's steps past cfg.steps change nothing
+                new = jax.tree.map(lambda a, b: jnp.where(t < cfg.steps, a, b), new, s)
+            return new, record
 
-        n_refits = (cfg.steps - 1) // cfg.refit_period  # no refit after the last step
-        s, records = jax.lax.scan(period, s, None, length=n_refits)
-        records = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), records)
-        s, tail = steps(s, cfg.steps - n_refits * cfg.refit_period)
-        records = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), records, tail)
+        def period(s, i):  # refit_period steps, then the regions adapt (not after the last)
+            s, records = jax.lax.scan(one_step, s, i * period_len + jnp.arange(period_len))
+            adapted = adapt_regions(s, regions, inputs, targets, test, ev_of)
+            last = (i + 1) * period_len >= cfg.steps
+            return jax.tree.map(lambda a, b: jnp.where(last, b, a), adapted, s), records
+
+        # one scan of periods, so the step is compiled once
+        s, records = jax.lax.scan(period, s, jnp.arange(n_periods))
+        records = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:])[:cfg.steps], records)
         return s, records, initial_mse
 
     return Explorer(init=init, step=step, run=run, cfg=cfg, choose=choose, learn=learn,

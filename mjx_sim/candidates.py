@@ -101,7 +101,8 @@ def _pad(a, size: int):
 
 def render(configs: dataset_mod.StageConfigs, cands: Candidates) -> np.ndarray:
     """Depth images [n, H, W] of each candidate's object at its nominal pose (no placement
-    noise), as the dataset renders its grid objects. Batches are padded to `bucket` lengths."""
+    noise), as the dataset renders its grid objects. Each type's batch is padded to a
+    `bucket` length (few shapes, few compiles)."""
     n = len(cands.value)
     out = np.zeros((n, configs.camera.height, configs.camera.width), np.float32)
     for t, name in enumerate(scene.OBJECT_TYPES):
@@ -135,8 +136,9 @@ def _planner(configs: dataset_mod.StageConfigs):
 
 def simulate(configs: dataset_mod.StageConfigs, cands: Candidates):
     """Simulate the candidates with C MuJoCo, one model per candidate size. Returns (outcome
-    [n, 5], lifted [n], valid [n]) as `rollout.outcomes` does for the dataset. The plans are
-    computed in `bucket`-padded batches, and only the candidates simulated."""
+    [n, 5], lifted [n], valid [n]) as `rollout.outcomes` does for the dataset. Each type's
+    plans are computed in a batch padded to `bucket(n)` (one compiled planner for every call
+    of the same size), and only the candidates simulated."""
     n = len(cands.value)
     planner = _planner(configs)
     sim = {}
@@ -148,7 +150,7 @@ def simulate(configs: dataset_mod.StageConfigs, cands: Candidates):
         models = dataset_mod.object_models(configs, name, values)
         engine = rollout.make_c_engine(models, configs.scene, configs.action,
                                        rollout_cfg=configs.rollout)
-        m = bucket(len(idx))
+        m = bucket(n)
         args = rollout.plan_inputs(
             configs.scene.objects, name, _pad(values, m), _pad(np.arange(len(idx)), m),
             _pad(np.asarray(cands.noise, np.float32)[idx], m),

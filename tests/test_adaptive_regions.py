@@ -185,9 +185,13 @@ def test_a_bimodal_region_splits_and_unimodal_ones_do_not(toy_pool):
     x, y, region, test = toy_pool
     points = blob_points(region, bimodal=True)
     params = gaussian_params(points, np.asarray(region), TOY_REGIONS)
-    cfg = dataclasses.replace(TOY_CONFIG, regions_mode="adaptive", refit_period=4,
+    # a period that does not divide the 12 steps: the last period's extra steps are no-ops
+    cfg = dataclasses.replace(TOY_CONFIG, regions_mode="adaptive", refit_period=5,
                               max_splits=3, split_min_points=8, split_lp=np.inf)
     state, rec, _ = toy_run(cfg, toy_pool, points, params)
+    assert rec.mse.shape == (cfg.steps,)
+    assert int(jnp.sum(state.count)) == int(state.regions.log_count)
+    assert int(state.regions.log_count) == TOY_REGIONS * cfg.initial_samples + cfg.steps * cfg.k
     split = np.asarray(rec.split)
     assert split[cfg.refit_period] == 0  # the first refit splits region 0
     assert np.flatnonzero(split >= 0).tolist() == [cfg.refit_period]  # and nothing else
