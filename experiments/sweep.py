@@ -541,15 +541,13 @@ def set_precision(precision: str) -> None:
 
 
 def downsample(images, size: int | None) -> np.ndarray:
-    """Block-average square images [N, S, S] to [N, size, size] (S divisible by size)."""
-    images = np.asarray(images, np.float32)
-    if size is None or images.shape[1] == size:
-        return images
-    s = images.shape[1]
-    if s % size:
-        raise SweepError(f"cae_image_size {size} does not divide the images' side {s}")
-    f = s // size
-    return images.reshape(len(images), size, f, size, f).mean(axis=(2, 4))
+    """`latent.cae.downsample`, its error a SweepError."""
+    from latent.cae import downsample as block_average
+
+    try:
+        return block_average(images, size)
+    except ValueError as e:
+        raise SweepError(str(e)) from None
 
 
 def flatten(res: dict) -> dict:

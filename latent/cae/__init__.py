@@ -46,6 +46,7 @@ from latent.cae.model import (
     Decoder,
     Encoder,
     check_images,
+    downsample,
     scale_depth,
     unscale_depth,
 )
@@ -62,6 +63,7 @@ from latent.cae.train import (
 )
 
 __all__ = ["CAE", "CAEConfig", "CAETrainer", "Decoder", "Encoder", "TrainState", "check_images",
+           "downsample",
            "encode", "fit_cae", "interaction_codes", "load_cae", "make_cae_trainer",
            "recalibrate_batch_stats", "reconstruct", "reconstruction_error", "save_cae",
            "scale_depth", "unscale_depth"]

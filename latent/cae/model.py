@@ -206,3 +206,16 @@ def scale_depth(depth, cfg: CAEConfig):
 def unscale_depth(x, cfg: CAEConfig):
     """[0, 1] -> depth (m), the inverse of `scale_depth` on [depth_min, depth_max]."""
     return cfg.depth_max - x * (cfg.depth_max - cfg.depth_min)
+
+
+def downsample(images, size: int | None) -> np.ndarray:
+    """Block-average square images [N, S, S] to [N, size, size] (S divisible by size; None or
+    S: unchanged), as the CAE's inputs are made smaller than the camera's."""
+    images = np.asarray(images, np.float32)
+    if size is None or images.shape[1] == size:
+        return images
+    s = images.shape[1]
+    if s % size:
+        raise ValueError(f"cae_image_size {size} does not divide the images' side {s}")
+    f = s // size
+    return images.reshape(len(images), size, f, size, f).mean(axis=(2, 4))
