@@ -36,7 +36,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.configs import LiveConfig
-from im.exploration import eval_set, evaluation_rows, make_explorer, region_test_counts
+from im.exploration import (
+    eval_set,
+    evaluation_rows,
+    make_explorer,
+    region_test_counts,
+    weighted_mse,
+)
 from latent import regions as region_mod
 from latent.routing import route_points, route_tests_jax
 from latent.triplet import apply_scaler, fit_scaler
@@ -128,8 +134,8 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None) -> dict:
 
     x_d, y_d, reg_d, t_d = map(jnp.asarray, (inputs, targets, region, test))
     state = jax.jit(jax.vmap(init_one))(keys, x_d, y_d, reg_d, t_d, test_rows)
-    initial = np.asarray(jax.vmap(lambda s, reg, t: jnp.sum(s.test_sse) / (
-        jnp.maximum(jnp.sum(t), 1) * out_dim))(state, reg_d, t_d))
+    initial = np.asarray(jax.vmap(lambda s, reg, t: weighted_mse(
+        s.test_sse, region_test_counts(reg, t, ex.n_regions), out_dim))(state, reg_d, t_d))
     choose = jax.jit(jax.vmap(explorer.choose))
     learn = jax.jit(jax.vmap(learn_one))
     route = jax.jit(jax.vmap(lambda lab, train, pts: route_points(
