@@ -194,7 +194,27 @@ def update_cost(entries) -> list[str]:
                    "compile s", "state traffic GB/s", "max |param diff| vs XLA loop"], rows)
 
 
-RENDERERS = {"sim": sim, "dataset": dataset, "scan": scan, "encoders": encoders,
+def live(entries) -> list[str]:
+    rows = []
+    for run, data in entries:
+        loop = data.get("loop") or {}
+        for r in data.get("rows", []):
+            a = r.get("agreement", {})
+            rows.append(_where(run) + [
+                r["type"], f"{r['batch']:,}", f"{r['sized_per_s']:,.0f}",
+                f"{r['grid_per_s']:,.0f}", f"{r['sized_over_grid']:.2f}",
+                f"{r['sized_compile_s']:.1f}", _num(a.get("same_lifted"), ".3f"),
+                _num(a.get("c_vs_grid_same_lifted"), ".3f")])
+        if loop:
+            rows.append(_where(run) + [
+                f"in the loop ({loop.get('engine', '?')})", f"{loop['simulated']:,}",
+                _num(loop.get("simulated_per_simulate_s"), ",.0f"), "", "", "", "", ""])
+    return _table(["device", "date", "object", "batch", "sized MJX /s", "grid MJX /s",
+                   "sized / grid", "compile s", "same lifted (sized vs grid)",
+                   "same lifted (C vs grid)"], rows)
+
+
+RENDERERS = {"sim": sim, "live": live, "dataset": dataset, "scan": scan, "encoders": encoders,
              "paper": paper, "determinism": determinism, "multi-device": multi_device,
              "scan-variants": scan, "update-cost": update_cost,
              "determinism-det": determinism}

@@ -70,6 +70,19 @@ def _encoders(size, run_dir, ctx):
     return [_script("encoder_training.py", *args, "--out", _json(run_dir, "encoders"))]
 
 
+def _live(size, run_dir, ctx):
+    """The live experiment alone through the sweep (its phases land in timings.json), then the
+    candidate simulator against the dataset's engine, reading those phases."""
+    preset = "paper" if size == "gpu" else "tiny"
+    sweep = os.path.join(run_dir, "live_sweep")
+    sizes = ([] if size == "gpu" else ["--types", "sphere", "--batch", 8, "--repeats", 1,
+                                       "--agreement", 8, "--c-interactions", 8])
+    return [[PY, "-m", "experiments.sweep", "--preset", preset, "--only", "live", "--until",
+             "explore", "--no-progress", "--out", sweep],
+            _script("live_throughput.py", *sizes, "--sweep-timings",
+                    os.path.join(sweep, "timings.json"), "--out", _json(run_dir, "live"))]
+
+
 PAPER_SWEEPS = ("paper_cold", "paper_warm")  # the paper suite's sweep directories
 
 
@@ -147,6 +160,9 @@ SUITES = {s.name: s for s in (
           _scan),
     Suite("encoders", "CAE training steps/s at paper and narrow width; the vmapped VAE fit",
           _encoders),
+    Suite("live", "live exploration: candidates of any size on MJX against the dataset's "
+          "engine, interactions/s inside the loop (paper preset; tiny on a CPU)", _live,
+          labels=lambda size: {"preset": "paper" if size == "gpu" else "tiny"}),
     Suite("paper", "the paper preset (smoke on a CPU) from an empty directory, timed by stage",
           _paper),
     Suite("determinism", "the smoke preset (tiny on a CPU) twice, each in its own process, "

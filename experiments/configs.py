@@ -33,16 +33,22 @@ class LiveConfig:
     """Live exploration (`experiments.live`): proposals, candidates drawn per run and proposal
     round; rounds, proposal rounds per step at most (a region that gets fewer than kappa
     candidates in them learns from fewer that step); neighbours, k of the routing k-NN (as
-    latent.routing.RoutingConfig)."""
+    latent.routing.RoutingConfig); engine, what simulates the kept candidates: "c" (C MuJoCo,
+    a model compiled per size), "mjx" (one jitted program per object type for every size,
+    `mjx_sim.sizing`) or "auto" (mjx on an accelerator, else c), as the dataset stage's."""
 
     proposals: int = 64
     rounds: int = 4
     neighbours: int = 15
+    engine: str = dataclasses.field(default="auto", metadata={"omit_when_default": True})
 
     def __post_init__(self):
         for name in ("proposals", "rounds", "neighbours"):
             if getattr(self, name) < 1:
                 raise ValueError(f"LiveConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.engine not in ("auto", "c", "mjx"):
+            raise ValueError(f"LiveConfig.engine must be 'auto', 'c' or 'mjx', got "
+                             f"{self.engine!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -215,7 +221,7 @@ class RunCounts:
     auto_theta: int = 30
     thetas: tuple[int, ...] = (4, 16, 64)  # fixed windows; the adaptive one spans their range
     adaptive_regions: int = 30
-    live: int = 2
+    live: int = 40
 
 
 def with_regions(explore: ExplorationConfig, regions: RegionConfigs, n: int):
@@ -334,8 +340,10 @@ def adaptive_regions(explore: ExplorationConfig) -> ExplorationConfig:
 
 def _paper() -> SweepPreset:
     explore, regions = ExplorationConfig(), RegionConfigs()
+    runs = RunCounts()
     return SweepPreset(name="paper", dataset=DatasetConfig(), cae=CAEConfig(), regions=regions,
-                       explore=explore, experiments=paper_experiments(explore, regions))
+                       explore=explore, experiments=paper_experiments(explore, regions, runs)
+                       + (live_experiment(explore, regions, runs.live),))
 
 
 def _smoke() -> SweepPreset:
@@ -369,7 +377,7 @@ def _tiny() -> SweepPreset:
                                 batch_size=8, epochs=1, initial_epochs=1, n_regions=3)
     regions = RegionConfigs(region=RegionConfig(bootstrap_size=40),
                             triplet=TripletConfig(epochs=10), cluster=ClusterConfig(n_regions=3))
-    runs = RunCounts(main=2, epsilon=2, epsilons=(1.0,))
+    runs = RunCounts(main=2, epsilon=2, epsilons=(1.0,), live=2)
     every = {e.name: e for e in paper_experiments(explore, regions, runs)}
     main, epsilon, routed = every["main"], every["epsilon"], every["routed"]
     return SweepPreset(

@@ -13,7 +13,8 @@ and each region's initial set from the pool), every step:
    (`latent.routing.route_points`), keeping the first kappa (`ExplorationConfig.k`) routed to
    the chosen region, over at most `LiveConfig.rounds` rounds; a step that finds fewer records
    how many, and nothing is swapped in;
-4. simulates the kept candidates (C MuJoCo, `mjx_sim.candidates.simulate`) and files each under
+4. simulates the kept candidates (`mjx_sim.candidates.simulate`: C MuJoCo, or on an
+   accelerator MJX with the object's model a function of its radius) and files each under
    the region the method gives its full triplet (object, action, outcome: the run's embedding
    and clusters, `latent.regions.apply_regions`; RandomIM a uniform label), which may differ
    from the region it was routed to (both recorded);
@@ -30,6 +31,7 @@ every method moves through one step together.
 from __future__ import annotations
 
 import os
+import time
 
 import jax
 import jax.numpy as jnp
@@ -76,12 +78,18 @@ def cae_state(sweep):
     return load_cae(path)[0]
 
 
-def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None) -> dict:
+PHASES = ("choose", "propose_render_encode", "route", "simulate", "file", "learn")
+
+
+def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
+             timings: dict | None = None) -> dict:
     """Every method's live runs of one variant. Returns {method: {"mse" [R, T], "initial_mse"
     [R], "region" [R, T], "n_used" [R, T], "kept" [R, T] (candidates kept per step), "rounds"
     [R, T] (proposal rounds used), "filed_as_routed" [R, T] (kept candidates filed under the
     region they were routed to), "simulated" [R, T] (interactions simulated so far, bootstrap
-    excluded), "final_routed_mse" [R]}} as numpy."""
+    excluded), "final_routed_mse" [R]}} as numpy. timings, when given, gains the seconds
+    spent in each of PHASES (wall time, results on the host), "simulated" (interactions) and
+    "engine"."""
     from experiments import pipeline
     from latent.cae import downsample, encode
 
@@ -90,6 +98,9 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None) -> dict:
     methods, n_runs, k, steps = list(variant.methods), variant.n_runs, ex.k, ex.steps
     pool = sweep.pool()
     configs = dataset_mod.configs_of(sweep.dataset())
+    engine = dataset_mod.resolve_engine(cfg.engine)
+    if log:
+        log(f"live: candidates simulated with the {engine} engine")
     # numpy scalers: new rows of any count scale without a compile per shape
     scalers = [jax.tree.map(np.asarray, fit_scaler(x))
                for x in (pool.codes, pool.actions, pool.outcomes)]
@@ -147,33 +158,43 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None) -> dict:
     out = {f: np.zeros((batch, steps), np.float32 if f == "mse" else np.int32)
            for f in LIVE_FIELDS}
     simulated = np.zeros(batch, np.int64)
+    clock = dict.fromkeys(PHASES, 0.0)
+    tick = [time.perf_counter()]
+
+    def lap(phase):
+        now = time.perf_counter()
+        clock[phase] += now - tick[0]
+        tick[0] = now
+
     for t in range(steps):
+        tick[0] = time.perf_counter()
         r, kk = choose(state, available)
         r = np.asarray(r)
+        lap("choose")
         kept = [[] for _ in range(batch)]
         rounds = np.zeros(batch, np.int32)
         for rnd in range(cfg.rounds):
             short = [b for b in range(batch) if len(kept[b]) < k]
             if not short:
                 break
-            # only the runs still short of kappa propose (each from its own seed), render and
-            # encode; routing runs for the whole batch (one shape), the others' rows unused
+            # every run proposes (each from its own seed), so that rendering, encoding and
+            # routing see one batch shape every round; only the runs still short keep any
             props = [cand_mod.propose(np.random.default_rng(
                 [sweep.preset.seed, int(method_of[b]), int(run_of[b]), t, rnd]),
-                cfg.proposals, configs) for b in short]
+                cfg.proposals, configs) for b in range(batch)]
             flat = cand_mod.Candidates(*(np.concatenate(a) for a in zip(*props, strict=True)))
             codes = np.asarray(encode(state_cae, downsample(cand_mod.render(configs, flat),
                                                             image_size)), np.float32)
             acts = flat.action().astype(np.float32)
-            x = np.zeros((batch, cfg.proposals, in_dim), np.float32)
-            x[short] = np.concatenate([apply_scaler(scalers[0], codes),
-                                       apply_scaler(scalers[1], acts)],
-                                      axis=1).reshape(len(short), cfg.proposals, in_dim)
+            lap("propose_render_encode")
+            x = np.concatenate([apply_scaler(scalers[0], codes), apply_scaler(scalers[1], acts)],
+                               axis=1).reshape(batch, cfg.proposals, in_dim)
             routed = np.asarray(route(labels_pool, explorable, jnp.asarray(x)))
-            for q, b in enumerate(short):
+            lap("route")
+            for b in short:
                 rounds[b] = rnd + 1
                 for j in np.flatnonzero(routed[b] == r[b])[: k - len(kept[b])]:
-                    i = q * cfg.proposals + j
+                    i = b * cfg.proposals + j
                     kept[b].append((flat.take(i), codes[i], acts[i]))
         # simulate every run's kept candidates in one batch
         owners = np.array([b for b in range(batch) for _ in kept[b]], np.int64)
@@ -184,30 +205,39 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None) -> dict:
         if len(owners):
             sims = cand_mod.Candidates(*(np.stack(a) for a in zip(
                 *[c for b in range(batch) for c, _, _ in kept[b]], strict=True)))
-            outcome, _, ok = cand_mod.simulate(configs, sims)
-            codes_k = np.stack([c for b in range(batch) for _, c, _ in kept[b]])
-            acts_k = np.stack([a for b in range(batch) for _, _, a in kept[b]])
+            outcome, _, ok = cand_mod.simulate(configs, sims, engine)
+            lap("simulate")
+            # every run's kept rows in its k slots (the rest zeros, left invalid)
             slot = np.concatenate([np.arange(len(kept[b])) for b in range(batch)]).astype(int)
-            for b in range(batch):
-                mine = owners == b
-                if not mine.any():
-                    continue
-                m, run = methods[method_of[b]], run_of[b]
+            codes_k = np.zeros((batch, k, codes.shape[1]), np.float32)
+            acts_k = np.zeros((batch, k, acts.shape[1]), np.float32)
+            outs_k = np.zeros((batch, k, outcome.shape[1]), np.float32)
+            codes_k[owners, slot] = np.stack([c for b in range(batch) for _, c, _ in kept[b]])
+            acts_k[owners, slot] = np.stack([a for b in range(batch) for _, _, a in kept[b]])
+            outs_k[owners, slot] = np.nan_to_num(outcome)
+            valid[owners, slot] = ok
+            for i, m in enumerate(methods):
+                sl = slice(i * n_runs, (i + 1) * n_runs)
                 if region_mod.METHODS[m].features is None:  # RandomIM: a uniform label
-                    f = np.random.default_rng([sweep.preset.seed, 7, int(run), t]).integers(
-                        0, ex.n_regions, mine.sum())
+                    for run in range(n_runs):
+                        b = i * n_runs + run
+                        filed[b, :len(kept[b])] = np.random.default_rng(
+                            [sweep.preset.seed, 7, run, t]).integers(0, ex.n_regions,
+                                                                     len(kept[b]))
                 else:
-                    f = region_mod.apply_regions(region_mod.unstack(fits[m], int(run)),
-                                                 codes_k[mine], acts_k[mine],
-                                                 np.nan_to_num(outcome[mine]), variant.regions)
-                s_b = slot[mine]
-                filed[b, s_b] = f
-                valid[b, s_b] = ok[mine]
-                x_new[b, s_b] = np.concatenate([apply_scaler(scalers[0], codes_k[mine]),
-                                                apply_scaler(scalers[1], acts_k[mine])], axis=1)
-                y_new[b, s_b] = np.asarray(apply_scaler(scalers[2],
-                                                        np.nan_to_num(outcome[mine])))
+                    filed[sl] = region_mod.apply_regions_batch(fits[m], codes_k[sl], acts_k[sl],
+                                                               outs_k[sl], variant.regions)
+            x_new = np.concatenate([apply_scaler(scalers[0], codes_k.reshape(-1, codes_k.shape[2])),
+                                    apply_scaler(scalers[1], acts_k.reshape(-1, acts_k.shape[2]))],
+                                   axis=1).reshape(batch, k, in_dim).astype(np.float32)
+            y_new = np.asarray(apply_scaler(scalers[2], outs_k.reshape(-1, out_dim)),
+                               np.float32).reshape(batch, k, out_dim)
+            filled = np.zeros((batch, k), bool)
+            filled[owners, slot] = True
+            x_new, y_new = np.where(filled[..., None], x_new, 0), np.where(filled[..., None],
+                                                                            y_new, 0)
         simulated += np.array([len(c) for c in kept])
+        lap("file")
         # valid rows first, as Explorer.learn expects
         order = np.argsort(~valid, axis=1, kind="stable")
         take = lambda a: np.take_along_axis(a, order if a.ndim == 2 else order[..., None],  # noqa
@@ -219,6 +249,7 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None) -> dict:
                                             jnp.asarray(x_new), jnp.asarray(y_new),
                                             jnp.asarray(filed))
         out["mse"][:, t] = np.asarray(rec.mse)
+        lap("learn")
         out["region"][:, t] = r
         out["n_used"][:, t] = np.asarray(rec.n_used)
         out["kept"][:, t] = [len(c) for c in kept]
@@ -227,6 +258,11 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None) -> dict:
         out["simulated"][:, t] = simulated
         if log and (t + 1) % max(steps // 4, 1) == 0:
             log(f"live: step {t + 1}/{steps}, mean MSE {out['mse'][:, t].mean():.5f}")
+    if timings is not None:
+        for phase in PHASES:
+            timings[phase] = timings.get(phase, 0.0) + clock[phase]
+        timings["simulated"] = timings.get("simulated", 0) + int(simulated.sum())
+        timings["engine"] = engine
     routed_mse = _routed_mse(explorer, state, inputs_pool, targets_pool, region[:, :n],
                              test[:, :n], cfg, out_dim)
     res = {}

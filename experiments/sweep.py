@@ -87,6 +87,7 @@ class Sweep:
         self.log = log or (lambda *args, **kwargs: None)
         self.dataset_path = dataset_path
         self.timings: dict = {}
+        self.live_timings: dict = {}  # experiments.live's phases, summed over live variants
         self._data = self._codes = self._pool = None
         self._routed: dict = {}
         self._fits: dict = {}  # (region config key, method) -> (labels, RegionFit) in memory
@@ -438,7 +439,8 @@ class Sweep:
         with self._timed("explore"):
             res = live.run_live(self, variant, variant.live,
                                 variant.key_stream or f"explore/{experiment.name}/"
-                                                      f"{variant.name}", log=self.log)
+                                                      f"{variant.name}", log=self.log,
+                                timings=self.live_timings)
             diverged = check_finite(res, experiment.name, variant.name, self.preset.seed,
                                     self.log)
             self.dir.forget(name)
@@ -519,7 +521,8 @@ class Sweep:
 
         return {"device": device_name(), "n_devices": jax.device_count(),
                 "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                "stages": self.timings, "dataset_stage_timings_s":
+                "stages": self.timings, "live_s": self.live_timings or None,
+                "dataset_stage_timings_s":
                 (self._data.metadata.get("timings_s") if self._data is not None else None)}
 
 

@@ -355,6 +355,31 @@ def apply_regions(fit: RegionFit, object_codes, actions, outcomes,
     return np.asarray(_assign(fit.clusters, z))
 
 
+@functools.cache
+def _batch_labeller(key: str, triplet_cfg: TripletConfig, scale_features: bool):
+    embed = _compiled(key, triplet_cfg, scale_features)[1]
+    return jax.jit(jax.vmap(lambda fit, clusters, codes, actions, outcomes: clustering.assign(
+        clusters, embed(fit, codes, actions, outcomes))))
+
+
+def apply_regions_batch(fits: RegionFit, object_codes, actions, outcomes,
+                        cfgs: RegionConfigs = RegionConfigs()):
+    """R runs' labels [R, n] at once, each run's own points through its own fit: fits batched
+    over runs (as `form_regions_batch` returns them), the points [R, n, d]. Equal to
+    `apply_regions` run by run; one compiled program per shape. Not for RandomIM (its labels
+    are no function of the points)."""
+    if METHODS[fits.method].features is None:
+        raise ValueError("RandomIM's labels are random draws, not a function of the points")
+    arrays = [np.asarray(a, np.float32) for a in (object_codes, actions, outcomes)]
+    if any(a.ndim != 3 for a in arrays) or len({a.shape[:2] for a in arrays}) != 1:
+        raise ValueError(f"the points must be [R, n, d] arrays with one R and n, got "
+                         f"{[a.shape for a in arrays]}")
+    if not all(np.isfinite(a).all() for a in arrays):
+        raise ValueError("the points have NaN or inf: drop invalid interactions")
+    label = _batch_labeller(fits.method, cfgs.triplet, cfgs.region.scale_features)
+    return np.asarray(label(fits.embedding, fits.clusters, *arrays))
+
+
 # ---------------------------------------------------------------------------------------------
 # from the simulated dataset
 

@@ -5,8 +5,10 @@ A candidate is (object type, object value, placement noise, r_path, phi_path, gr
 the value is the cup's yaw in [0, 2 pi) or the cylinder's or sphere's radius in its range
 (`scene.ObjectConfig`), continuous rather than one of the grid's `n_object_values`. Rendering
 changes the rendered geom's size in one compiled depth renderer per object type (no model is
-compiled per size); simulation compiles one MjModel per candidate size, so MuJoCo computes each
-object's mass and inertia from its own geometry.
+compiled per size). Simulation runs on either engine: C MuJoCo compiles one MjModel per
+candidate size, so MuJoCo computes each object's mass and inertia from its own geometry; MJX
+runs one compiled program per object type whose model is a function of the radius
+(`mjx_sim.sizing`, equal to the compiled model of that radius).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import jax
 import mujoco
 import numpy as np
 
-from mjx_sim import actions, camera, devices, rollout, scene
+from mjx_sim import actions, camera, devices, rollout, scene, sizing
 from mjx_sim import dataset as dataset_mod
 
 
@@ -70,27 +72,64 @@ def propose(rng: np.random.Generator, n: int, configs: dataset_mod.StageConfigs)
 
 @functools.lru_cache(maxsize=8)
 def _type_renderer(configs: dataset_mod.StageConfigs, object_type: str):
-    """(model, jitted vmapped renderer, id of the geom whose size is the value, object qpos
-    address) of one object type."""
+    """(jitted vmapped renderer, poses(values) -> (geom_xpos, geom_xmat, geom_size) [n, ...])
+    of one object type.
+
+    The poses are the scene's at one forward pass, with the object's geoms moved as its value
+    moves them: the cup's from MuJoCo's kinematics at its yaw (the quaternion as the dataset
+    sets it); the sphere's raised to rest on their radius; the sized geom (the sphere, or the
+    cylinder's exact visual) takes the radius."""
     lo, hi = value_range(configs.scene.objects, object_type)
     radius = None if object_type == "cup" else (lo + hi) / 2
     model = mujoco.MjModel.from_xml_string(scene.scene_xml(configs.scene, object_type, radius))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    body = model.body("object").id
+    obj = np.flatnonzero(model.geom_bodyid == body)
+    offset = data.geom_xpos[obj, 2] - data.xpos[body, 2]  # 0 for the sphere: exact below
+    qadr = model.joint("object").qposadr[0]
+    xpos0, xmat0 = data.geom_xpos.copy(), data.geom_xmat.copy()
     sized = None
     if object_type != "cup":  # the geom the camera sees: the exact cylinder, or the sphere
         sized = model.geom("obj_visual" if object_type == "cylinder"
                            and configs.scene.objects.cylinder_collider == "mesh"
                            else "obj_body").id
+
+    def poses(values):
+        v = np.asarray(values, np.float64)
+        n = len(v)
+        xpos = np.repeat(xpos0[None], n, axis=0)
+        xmat = np.repeat(xmat0[None], n, axis=0)
+        size = np.repeat(model.geom_size[None], n, axis=0)
+        if object_type == "cup":
+            # float32, as the dataset sets the cup's yaw; one compiled program per bucket
+            quats = np.asarray(_yaw_quats(_pad(v.astype(np.float32), bucket(n, 8))))[:n]
+            for i, q in enumerate(quats):
+                data.qpos[qadr + 3:qadr + 7] = q
+                mujoco.mj_kinematics(model, data)
+                xpos[i, obj], xmat[i, obj] = data.geom_xpos[obj], data.geom_xmat[obj]
+        else:
+            rest = np.array([scene.object_rest_height(configs.scene.objects, object_type, x)
+                             for x in v])
+            xpos[:, obj, 2] = rest[:, None] + offset
+            size[:, sized, 0] = v
+        return xpos, xmat, size
+
     render = jax.jit(jax.vmap(camera.make_depth_renderer(model, configs.camera)))
-    return model, render, sized, model.joint("object").qposadr[0]
+    return render, poses
 
 
 MIN_BUCKET = 16
+_yaw_quats = jax.jit(rollout.yaw_quat)
 
 
-def bucket(n: int) -> int:
-    """The padded batch length for n items: the next power of two, at least MIN_BUCKET (few
-    shapes, few compiles)."""
-    return max(1 << max(int(n) - 1, 0).bit_length(), MIN_BUCKET)
+def bucket(n: int, steps: int = 1) -> int:
+    """The padded batch length for n items: the next multiple of 1/steps of the next power of
+    two, in steps of at least MIN_BUCKET (few shapes, few compiles; for n >= steps MIN_BUCKET
+    the padding is below 2 n / steps)."""
+    power = 1 << max(int(n) - 1, 0).bit_length()
+    quantum = max(power // steps, MIN_BUCKET)
+    return max(-(-int(n) // quantum) * quantum, MIN_BUCKET)
 
 
 def _pad(a, size: int):
@@ -102,30 +141,16 @@ def _pad(a, size: int):
 def render(configs: dataset_mod.StageConfigs, cands: Candidates) -> np.ndarray:
     """Depth images [n, H, W] of each candidate's object at its nominal pose (no placement
     noise), as the dataset renders its grid objects. Each type's batch is padded to a
-    `bucket` length (few shapes, few compiles)."""
+    `bucket(n, 8)` length (few shapes, few compiles, little padding)."""
     n = len(cands.value)
     out = np.zeros((n, configs.camera.height, configs.camera.width), np.float32)
     for t, name in enumerate(scene.OBJECT_TYPES):
         idx = np.flatnonzero(cands.object_type == t)
         if not len(idx):
             continue
-        model, fn, sized, qadr = _type_renderer(configs, name)
-        data = mujoco.MjData(model)
-        xpos, xmat, size = [], [], []
-        for v in cands.value[idx]:
-            if name == "cup":
-                data.qpos[qadr + 3:qadr + 7] = np.asarray(rollout.yaw_quat(v))
-            else:
-                data.qpos[qadr + 2] = scene.object_rest_height(configs.scene.objects, name, v)
-            mujoco.mj_forward(model, data)
-            s = model.geom_size.copy()
-            if sized is not None:
-                s[sized, 0] = v
-            xpos.append(data.geom_xpos.copy())
-            xmat.append(data.geom_xmat.copy())
-            size.append(s)
-        m = bucket(len(idx))
-        out[idx] = np.asarray(fn(*(_pad(np.stack(a), m) for a in (xpos, xmat, size))))[:len(idx)]
+        fn, poses = _type_renderer(configs, name)
+        m = bucket(len(idx), 8)
+        out[idx] = np.asarray(fn(*(_pad(a, m) for a in poses(cands.value[idx]))))[:len(idx)]
     return out
 
 
@@ -134,11 +159,36 @@ def _planner(configs: dataset_mod.StageConfigs):
     return jax.jit(jax.vmap(rollout.make_planner(configs.scene, configs.action)))
 
 
-def simulate(configs: dataset_mod.StageConfigs, cands: Candidates):
-    """Simulate the candidates with C MuJoCo, one model per candidate size. Returns (outcome
-    [n, 5], lifted [n], valid [n]) as `rollout.outcomes` does for the dataset. Each type's
-    plans are computed in a batch padded to `bucket(n)` (one compiled planner for every call
-    of the same size), and only the candidates simulated."""
+ENGINES = ("c", "mjx")
+# MJX compiles once per batch length (seconds each): eighths of a power of two keep both the
+# number of lengths and the padding small when a step's count per type varies a little
+MJX_BUCKET_STEPS = 8
+
+
+@functools.lru_cache(maxsize=8)
+def _mjx_engine(configs: dataset_mod.StageConfigs, object_type: str):
+    """One object type's MJX engine, its model a function of the plan's radius (the cup: its
+    one model)."""
+    if object_type == "cup":
+        models, sized = dataset_mod.object_models(configs, "cup", np.zeros(1)), None
+    else:
+        reference, sized = sizing.make_sizer(configs.scene, object_type)
+        models = [reference]
+    return rollout.make_mjx_engine(models, configs.scene, configs.action,
+                                   rollout_cfg=configs.rollout, sized=sized)
+
+
+def simulate(configs: dataset_mod.StageConfigs, cands: Candidates, engine: str = "c"):
+    """Simulate the candidates. Returns (outcome [n, 5], lifted [n], valid [n]) as
+    `rollout.outcomes` does for the dataset.
+
+    engine: "c", C MuJoCo with one compiled model per candidate size; or "mjx", one jitted
+    program per object type for every size (`sizing`), each type's batch padded to a
+    `bucket(n, MJX_BUCKET_STEPS)` length. Plans are computed in a batch padded to `bucket(n)`
+    (one compiled planner for every call of the same size), and only the candidates simulated.
+    """
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
     n = len(cands.value)
     planner = _planner(configs)
     sim = {}
@@ -147,17 +197,21 @@ def simulate(configs: dataset_mod.StageConfigs, cands: Candidates):
         if not len(idx):
             continue
         values = np.asarray(cands.value, np.float64)[idx]
-        models = dataset_mod.object_models(configs, name, values)
-        engine = rollout.make_c_engine(models, configs.scene, configs.action,
-                                       rollout_cfg=configs.rollout)
-        m = bucket(n)
+        m = bucket(n) if engine == "c" else bucket(len(idx), MJX_BUCKET_STEPS)
         args = rollout.plan_inputs(
             configs.scene.objects, name, _pad(values, m), _pad(np.arange(len(idx)), m),
             _pad(np.asarray(cands.noise, np.float32)[idx], m),
             _pad(np.asarray(cands.r_path)[idx], m), _pad(np.asarray(cands.phi_path)[idx], m),
             _pad(np.asarray(cands.gripper)[idx], m))
-        plan = devices.unpad(jax.tree.map(np.asarray, planner(*args)), len(idx))
-        res = engine(plan)
+        plan = planner(*args)
+        if engine == "c":
+            models = dataset_mod.object_models(configs, name, values)
+            run = rollout.make_c_engine(models, configs.scene, configs.action,
+                                        rollout_cfg=configs.rollout)
+            res = run(devices.unpad(jax.tree.map(np.asarray, plan), len(idx)))
+        else:
+            res = devices.unpad(jax.tree.map(np.asarray, _mjx_engine(configs, name)(plan)),
+                                len(idx))
         for k in dataset_mod.SIM_FIELDS:
             v = np.asarray(getattr(res, k))
             if k not in sim:

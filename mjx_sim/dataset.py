@@ -180,7 +180,8 @@ def _package_versions() -> dict:
     return out
 
 
-def _resolve_engine(engine: str) -> str:
+def resolve_engine(engine: str) -> str:
+    """'auto' -> 'c' on a CPU, else 'mjx'; other names unchanged."""
     if engine == "auto":
         return "c" if jax.default_backend() == "cpu" else "mjx"
     return engine
@@ -341,7 +342,7 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
     from tqdm.auto import tqdm
 
     cfg = configs.dataset
-    engine_name = _resolve_engine(cfg.engine)
+    engine_name = resolve_engine(cfg.engine)
     rows, noise = _grid_rows(configs)
     t_type, t_val = rows["type"], rows["value"]
     n = len(t_type)
@@ -461,7 +462,7 @@ def resimulate(data: Dataset, rows: np.ndarray, noise: np.ndarray, engine: str |
     if engine is not None:
         configs = dataclasses.replace(configs, dataset=dataclasses.replace(configs.dataset,
                                                                            engine=engine))
-    engine_name = _resolve_engine(configs.dataset.engine)
+    engine_name = resolve_engine(configs.dataset.engine)
     rows = np.asarray(rows)
     gripper = data.gripper[rows]
     sub = {"type": data.object_type[rows].astype(np.int64),

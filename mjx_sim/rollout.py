@@ -71,6 +71,7 @@ class Plan:
     """Everything an engine needs for a batch of interactions (leading axis = interaction)."""
 
     variant: jax.Array  # int32 index of the object size variant (model)
+    radius: jax.Array  # the object's radius (m); an engine built with a sizer takes its model
     qpos0: jax.Array  # [nq] initial state: arm on the path start, fingers open, object placed
     arm_targets: jax.Array  # [n_ticks, 6] joint targets, one per control tick
     finger_open: jax.Array  # opening of the gripper state (half gap, m)
@@ -120,7 +121,8 @@ def make_planner(scene_cfg: scene.SceneConfig, action_cfg: actions.ActionConfig,
         obj = jnp.concatenate([centre + noise_xy, rest_z[None], yaw_quat(yaw)])
         g = half_gaps[gripper]
         qpos0 = jnp.concatenate([qs[0], jnp.stack([g, g]), obj])
-        return Plan(variant=jnp.asarray(variant, jnp.int32), qpos0=qpos0, arm_targets=qs[1:],
+        return Plan(variant=jnp.asarray(variant, jnp.int32), radius=radius, qpos0=qpos0,
+                    arm_targets=qs[1:],
                     finger_open=g, ik_error=errs.max())
 
     return plan
@@ -208,15 +210,19 @@ def _finger_step(gripper: scene.GripperConfig, action_cfg: actions.ActionConfig)
 
 def make_mjx_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
                     action_cfg: actions.ActionConfig, devices=None,
-                    rollout_cfg: RolloutConfig = RolloutConfig()):
+                    rollout_cfg: RolloutConfig = RolloutConfig(), sized=None):
     """Returns run(plan: Plan batch) -> Result batch, jitted, vmapped over interactions.
 
     `variants` are the compiled models of one object type (one per size); they must share their
     structure. Fields that differ (sizes, masses, inertias, bounding radii) are gathered per
     interaction, so mass and inertia stay right for every size (see shared/notes/mjx.md).
+    sized: instead, `sizing.make_sizer`'s function radius -> mjx.Model (variants: its reference
+    model alone); each interaction's model is then that of its `Plan.radius`, any radius.
     The interaction batch is split over `devices` (None: all of `jax.devices()`), padded inside
     the jitted function to a multiple of their count; any batch size works, one compile each.
     """
+    if sized is not None and len(variants) != 1:
+        raise ValueError("an engine with a sizer takes one model, the sizer's reference")
     mx = [mjx.put_model(m) for m in variants]
     treedef, stacked, varying = _stack_varying(mx)
     substeps = int(round(action_cfg.control_dt / scene_cfg.timestep))
@@ -230,12 +236,14 @@ def make_mjx_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig
     d_probe = jax.jit(mjx.collision)(mx[0], mjx.make_data(mx[0]))
     pair_mask = jnp.asarray(contact_pair_mask(variants[0], np.asarray(d_probe._impl.contact.geom)))
 
-    def model_of(variant):
+    def model_of(p: Plan):
+        if sized is not None:
+            return sized(p.radius)
         return jax.tree.unflatten(
-            treedef, [x[variant] if v else x for x, v in zip(stacked, varying, strict=True)])
+            treedef, [x[p.variant] if v else x for x, v in zip(stacked, varying, strict=True)])
 
     def run_one(p: Plan) -> Result:
-        m = model_of(p.variant)
+        m = model_of(p)
         d = mjx.make_data(m).replace(qpos=p.qpos0)
         d = d.replace(ctrl=jnp.concatenate([p.qpos0[:6], jnp.stack([p.finger_open] * 2)]))
         d = mjx.forward(m, d)

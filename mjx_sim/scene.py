@@ -269,21 +269,22 @@ def object_rest_height(objects: ObjectConfig, object_type: str, radius: float) -
     return (objects.cup_height if object_type == "cup" else objects.cylinder_height) / 2
 
 
-def object_mass_inertia(objects: ObjectConfig, object_type: str, radius) -> tuple:
+def object_mass_inertia(objects: ObjectConfig, object_type: str, radius, xp=np) -> tuple:
     """(mass kg, principal inertia [..., 3] kg m^2 about the centre, axes x y z) of a cylinder
     or sphere of any radius (array-like, so sizes off the grid too), as MuJoCo computes them
     from the geometry and `objects.density`: the cylinder's mass is its exact cylinder's (its
-    mesh collider has no mass). MuJoCo does not recompute these for a vmapped geom size."""
+    mesh collider has no mass). MuJoCo does not recompute these for a vmapped geom size.
+    xp: the array module (numpy, float64; or jax.numpy, traceable)."""
     if _check_type(object_type) == "cup":
         raise ValueError("the cup has one size; its mass and inertia are the compiled model's")
-    r = np.asarray(radius, np.float64)
+    r = np.asarray(radius, np.float64) if xp is np else xp.asarray(radius)
     if object_type == "sphere":
         mass = objects.density * 4.0 / 3.0 * np.pi * r**3
-        return mass, np.stack([0.4 * mass * r**2] * 3, axis=-1)
+        return mass, xp.stack([0.4 * mass * r**2] * 3, axis=-1)
     h = objects.cylinder_height
     mass = objects.density * np.pi * r**2 * h
     side = mass * (3.0 * r**2 + h**2) / 12.0
-    return mass, np.stack([side, side, 0.5 * mass * r**2], axis=-1)
+    return mass, xp.stack([side, side, 0.5 * mass * r**2], axis=-1)
 
 
 def _prism_mesh(name: str, radius: float, half_height: float, sides: int) -> str:

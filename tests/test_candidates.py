@@ -86,3 +86,14 @@ def test_off_grid_sizes_render_and_simulate(configs):
         assert np.all(np.diff(covered) > 0), covered
         outcome, _, valid = candidates.simulate(cfgs, c)
         assert valid.all() and np.isfinite(outcome).all()
+
+
+def test_buckets_are_few_and_pad_little():
+    for steps in (1, 8):
+        sizes = {candidates.bucket(n, steps) for n in range(1, 4097)}
+        for n in range(1, 4097):
+            b = candidates.bucket(n, steps)
+            assert b >= n and b % candidates.MIN_BUCKET == 0
+            if steps == 8 and n >= 8 * candidates.MIN_BUCKET:
+                assert b - n < 2 * n / 8
+        assert len(sizes) <= (9 if steps == 1 else 28)

@@ -119,6 +119,22 @@ def test_fit_reproduces_labels(batch, pool, method):
             regions.apply_regions(regions.unstack(fit, r), *pool, CFGS), labels[r])
 
 
+@pytest.mark.parametrize("method", [m for m in METHODS if m != "random"])
+def test_batched_labels_equal_run_by_run(batch, pool, method):
+    _, fit = batch[method]
+    # each run its own points: run 0 the pool's first 40 rows, run 1 the next 40
+    points = [np.stack([a[:40], a[40:80]]) for a in pool]
+    got = regions.apply_regions_batch(fit, *points, CFGS)
+    for r in range(2):
+        np.testing.assert_array_equal(
+            got[r], regions.apply_regions(regions.unstack(fit, r),
+                                          *(p[r] for p in points), CFGS))
+    with pytest.raises(ValueError, match=r"\[R, n, d\]"):
+        regions.apply_regions_batch(fit, *(p[0] for p in points), CFGS)
+    with pytest.raises(ValueError, match="RandomIM"):
+        regions.apply_regions_batch(batch["random"][1], *points, CFGS)
+
+
 def test_a_collapsed_encoder_is_retrained_alone(batch, pool, keys, monkeypatch):
     """Run 0's encoder 'collapses' once: it alone is retrained from a new key; run 1 is as it was.
     """

@@ -146,6 +146,8 @@ def test_bad_live_settings_are_one_line_errors(tiny_sweep, tmp_path):
 
     with pytest.raises(ValueError, match="rounds must be >= 1"):
         configs.LiveConfig(rounds=0)
+    with pytest.raises(ValueError, match="engine must be 'auto', 'c' or 'mjx'"):
+        configs.LiveConfig(engine="warp")
     preset = configs.get_preset("tiny")
     v = preset.experiment("live").variants[1]
     for bad, message in ((dataclasses.replace(v, live=configs.LiveConfig(proposals=1)),
