@@ -6,6 +6,7 @@
     scene.table_friction=0.8     the simulation (scene, action, rollout, camera) of the dataset's
                                  physics variant; the dataset's physics name becomes "<name>+custom"
     test_fraction=0.25
+    live.engine=mjx              every live variant's LiveConfig (experiments.configs)
 
 A variant that sets a field itself (a component row's encoder: its value differs from the
 preset's) or is a row of a sweep over it (the epsilon sweep's epsilon, the region-count sweep's
@@ -140,10 +141,18 @@ def apply(preset, assignments) -> object:
     must agree (explore.n_regions, regions.cluster.n_regions) can be set one after the other."""
     from mjx_sim import dataset as ds
 
+    from experiments.configs import LiveConfig
+
     base = preset
-    for_variants = []
+    for_variants, for_live = [], []
     for assignment in assignments:
         path, text = split(assignment)
+        if path[0] == "live":
+            if len(path) < 2:
+                raise OverrideError(f"--set {assignment!r}: name a field, e.g. live.engine")
+            _set(LiveConfig(), path[1:], text, "live.")  # validated now
+            for_live.append((path[1:], text))
+            continue
         if path[0] not in valid_roots(preset):
             raise OverrideError(f"unknown key {'.'.join(path)!r}; valid keys at the top level: "
                                 f"{', '.join(valid_roots(preset))}")
@@ -166,12 +175,17 @@ def apply(preset, assignments) -> object:
                                                  for u in experiment.variants}) > 1
             if not swept and _get(v, path) == _get(base, path):
                 parts[path[0]] = _set(parts[path[0]], path[1:], text, f"{path[0]}.")
+        if v.live is not None:
+            live = v.live
+            for path, text in for_live:
+                live = _set(live, path, text, "live.")
+            parts["live"] = live
         try:
             return dataclasses.replace(v, **parts)
         except ValueError as e:
             raise OverrideError(f"--set {', '.join(a for a, _, _ in for_variants)}: {e}") from None
 
-    if for_variants:
+    if for_variants or for_live:
         preset = dataclasses.replace(preset, experiments=tuple(
             dataclasses.replace(e, variants=tuple(variant(v, e) for v in e.variants))
             for e in preset.experiments))
@@ -192,4 +206,5 @@ def stage_configs(preset):
 def valid_roots(preset) -> list[str]:
     """The first parts a key may start with: the preset's config fields and the stage roots."""
     fixed = ("name", "experiments", "overrides", "stage_overrides")
-    return [f.name for f in dataclasses.fields(preset) if f.name not in fixed] + list(STAGE_ROOTS)
+    return ([f.name for f in dataclasses.fields(preset) if f.name not in fixed]
+            + list(STAGE_ROOTS) + ["live"])

@@ -184,33 +184,43 @@ def simulate(configs: dataset_mod.StageConfigs, cands: Candidates, engine: str =
 
     engine: "c", C MuJoCo with one compiled model per candidate size; or "mjx", one jitted
     program per object type for every size (`sizing`), each type's batch padded to a
-    `bucket(n, MJX_BUCKET_STEPS)` length. Plans are computed in a batch padded to `bucket(n)`
-    (one compiled planner for every call of the same size), and only the candidates simulated.
+    `bucket(n, MJX_BUCKET_STEPS)` length. Every type's plans are computed in one batch padded
+    to `bucket(n)` (one compiled planner for every call of the same size), and only the
+    candidates simulated.
     """
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
     n = len(cands.value)
-    planner = _planner(configs)
-    sim = {}
+    types = np.asarray(cands.object_type)
+    order, inputs = [], []
     for t, name in enumerate(scene.OBJECT_TYPES):
-        idx = np.flatnonzero(np.asarray(cands.object_type) == t)
-        if not len(idx):
-            continue
-        values = np.asarray(cands.value, np.float64)[idx]
-        m = bucket(n) if engine == "c" else bucket(len(idx), MJX_BUCKET_STEPS)
-        args = rollout.plan_inputs(
-            configs.scene.objects, name, _pad(values, m), _pad(np.arange(len(idx)), m),
-            _pad(np.asarray(cands.noise, np.float32)[idx], m),
-            _pad(np.asarray(cands.r_path)[idx], m), _pad(np.asarray(cands.phi_path)[idx], m),
-            _pad(np.asarray(cands.gripper)[idx], m))
-        plan = planner(*args)
+        idx = np.flatnonzero(types == t)
+        if len(idx):
+            order.append((t, name, idx))
+            inputs.append(rollout.plan_inputs(
+                configs.scene.objects, name, np.asarray(cands.value, np.float64)[idx],
+                np.arange(len(idx)), np.asarray(cands.noise, np.float32)[idx],
+                np.asarray(cands.r_path)[idx], np.asarray(cands.phi_path)[idx],
+                np.asarray(cands.gripper)[idx]))
+    if not order:
+        raise ValueError("no candidates to simulate")
+    m = bucket(n)
+    args = [_pad(np.concatenate([np.asarray(a[j]) for a in inputs]), m)
+            for j in range(len(inputs[0]))]
+    plans = jax.tree.map(np.asarray, _planner(configs)(*args))
+    sim, start = {}, 0
+    for t, name, idx in order:
+        plan = jax.tree.map(lambda a, s=start, e=start + len(idx): a[s:e], plans)
+        start += len(idx)
         if engine == "c":
-            models = dataset_mod.object_models(configs, name, values)
-            run = rollout.make_c_engine(models, configs.scene, configs.action,
+            values = np.asarray(cands.value, np.float64)[idx]
+            run = rollout.make_c_engine(dataset_mod.object_models(configs, name, values),
+                                        configs.scene, configs.action,
                                         rollout_cfg=configs.rollout)
-            res = run(devices.unpad(jax.tree.map(np.asarray, plan), len(idx)))
+            res = run(plan)
         else:
-            res = devices.unpad(jax.tree.map(np.asarray, _mjx_engine(configs, name)(plan)),
+            padded = jax.tree.map(lambda a: _pad(a, bucket(len(idx), MJX_BUCKET_STEPS)), plan)
+            res = devices.unpad(jax.tree.map(np.asarray, _mjx_engine(configs, name)(padded)),
                                 len(idx))
         for k in dataset_mod.SIM_FIELDS:
             v = np.asarray(getattr(res, k))

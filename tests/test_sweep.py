@@ -688,6 +688,23 @@ def test_physics_study_bad_arguments_give_one_line(args, message, tmp_path, caps
     assert not (tmp_path / "s").exists()
 
 
+def test_set_live_reaches_every_live_variant_and_only_those():
+    from experiments import overrides
+
+    tiny = configs.get_preset("tiny")
+    p = overrides.apply(tiny, ["live.engine=c", "live.rounds=2"])
+    pool, live = p.experiment("live").variants
+    assert pool.live is None and (live.live.engine, live.live.rounds) == ("c", 2)
+    assert p.experiment("main").variants == tiny.experiment("main").variants
+    assert configs.config_hash(live) != configs.config_hash(tiny.experiment("live").variants[1])
+    for bad, message in ((["live.engine=warp"], "engine must be 'auto', 'c' or 'mjx'"),
+                         (["live.nope=1"], "valid keys at live: proposals, rounds"),
+                         (["live=1"], "name a field")):
+        with pytest.raises(overrides.OverrideError, match=message) as e:
+            overrides.apply(tiny, bad)
+        assert "\n" not in str(e.value)
+
+
 def test_set_reaches_the_base_and_every_variant_that_does_not_sweep_the_field():
     from experiments import overrides
 
