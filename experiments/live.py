@@ -177,24 +177,27 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
             short = [b for b in range(batch) if len(kept[b]) < k]
             if not short:
                 break
-            # every run proposes (each from its own seed), so that rendering, encoding and
-            # routing see one batch shape every round; only the runs still short keep any
+            # only the runs still short of kappa propose (each from its own seed), render and
+            # encode (in batches padded to a few lengths); routing runs for the whole batch
+            # (one shape), the other runs' rows unused
             props = [cand_mod.propose(np.random.default_rng(
                 [sweep.preset.seed, int(method_of[b]), int(run_of[b]), t, rnd]),
-                cfg.proposals, configs) for b in range(batch)]
+                cfg.proposals, configs) for b in short]
             flat = cand_mod.Candidates(*(np.concatenate(a) for a in zip(*props, strict=True)))
             codes = np.asarray(encode(state_cae, downsample(cand_mod.render(configs, flat),
                                                             image_size)), np.float32)
             acts = flat.action().astype(np.float32)
             lap("propose_render_encode")
-            x = np.concatenate([apply_scaler(scalers[0], codes), apply_scaler(scalers[1], acts)],
-                               axis=1).reshape(batch, cfg.proposals, in_dim)
+            x = np.zeros((batch, cfg.proposals, in_dim), np.float32)
+            x[short] = np.concatenate([apply_scaler(scalers[0], codes),
+                                       apply_scaler(scalers[1], acts)],
+                                      axis=1).reshape(len(short), cfg.proposals, in_dim)
             routed = np.asarray(route(labels_pool, explorable, jnp.asarray(x)))
             lap("route")
-            for b in short:
+            for q, b in enumerate(short):
                 rounds[b] = rnd + 1
                 for j in np.flatnonzero(routed[b] == r[b])[: k - len(kept[b])]:
-                    i = b * cfg.proposals + j
+                    i = q * cfg.proposals + j
                     kept[b].append((flat.take(i), codes[i], acts[i]))
         # simulate every run's kept candidates in one batch
         owners = np.array([b for b in range(batch) for _ in kept[b]], np.int64)

@@ -464,6 +464,17 @@ def resimulate(data: Dataset, rows: np.ndarray, noise: np.ndarray, engine: str |
                                                                            engine=engine))
     engine_name = resolve_engine(configs.dataset.engine)
     rows = np.asarray(rows)
+    n = len(rows)
+    noise = np.asarray(noise, np.float32)
+    # every type's batch padded to the same length (copies of its first row, dropped after):
+    # one compiled planner (and MJX engine) shape for all types instead of one per type
+    types = data.object_type[rows]
+    counts = {t: int((types == t).sum()) for t in np.unique(types)}
+    longest = max(counts.values(), default=0)
+    extra = np.concatenate([np.full(longest - c, np.flatnonzero(types == t)[0], np.int64)
+                            for t, c in counts.items()] + [np.zeros(0, np.int64)])
+    noise = np.concatenate([noise, noise[extra]])
+    rows = np.concatenate([rows, rows[extra]])
     gripper = data.gripper[rows]
     sub = {"type": data.object_type[rows].astype(np.int64),
            "value": data.object_index[rows].astype(np.int64), "gripper": gripper,
@@ -473,10 +484,10 @@ def resimulate(data: Dataset, rows: np.ndarray, noise: np.ndarray, engine: str |
     prepared = _make_engines(configs, engine_name, sorted(set(sub["type"].tolist())), timings)
     bar = tqdm(total=len(rows), desc=f"resimulate ({engine_name})", disable=not progress,
                unit="int")
-    sim = simulate_rows(configs, engine_name, prepared, sub, np.asarray(noise, np.float32),
-                    timings, bar)
+    sim = simulate_rows(configs, engine_name, prepared, sub, noise, timings, bar)
     bar.close()
-    return rollout.outcomes(rollout.Result(**{k: sim[k] for k in SIM_FIELDS}), configs.rollout)
+    return rollout.outcomes(rollout.Result(**{k: sim[k][:n] for k in SIM_FIELDS}),
+                            configs.rollout)
 
 
 def lifted_fractions(data: Dataset) -> dict:
