@@ -72,13 +72,16 @@ def _encoders(size, run_dir, ctx):
 
 def _live(size, run_dir, ctx):
     """The live experiment alone through the sweep (its phases land in timings.json), then the
-    candidate simulator against the dataset's engine, reading those phases."""
+    candidate simulator against the dataset's engine, reading those phases. On a GPU the
+    paper preset's live experiment at 8 runs per method (400 steps: the per-step cost of the
+    40-run experiment at a fifth of its batch)."""
     preset = "paper" if size == "gpu" else "tiny"
     sweep = os.path.join(run_dir, "live_sweep")
     sizes = ([] if size == "gpu" else ["--types", "sphere", "--batch", 8, "--repeats", 1,
                                        "--agreement", 8, "--c-interactions", 8])
-    return [[PY, "-m", "experiments.sweep", "--preset", preset, "--only", "live", "--until",
-             "explore", "--no-progress", "--out", sweep],
+    runs = ["--runs", "8"] if size == "gpu" else []
+    return [[PY, "-m", "experiments.sweep", "--preset", preset, "--only", "live", *runs,
+             "--until", "explore", "--no-progress", "--out", sweep],
             _script("live_throughput.py", *sizes, "--sweep-timings",
                     os.path.join(sweep, "timings.json"), "--out", _json(run_dir, "live"))]
 

@@ -97,3 +97,41 @@ def test_buckets_are_few_and_pad_little():
             if steps == 8 and n >= 8 * candidates.MIN_BUCKET:
                 assert b - n < 2 * n / 8
         assert len(sizes) <= (9 if steps == 1 else 28)
+
+
+@pytest.mark.slow  # about a minute: two MJX engines compiled on the CPU
+def test_mjx_engine_simulates_each_candidate_at_its_own_size(configs, monkeypatch):
+    """A short action whose hand never reaches the object: every object stays where it was put. A
+    sphere rests on its radius only if its collision geometry has that radius (the sized
+    model's, not the reference's 0.0525 m); both engines agree; results keep the candidates'
+    order through the per-type batches and their padding."""
+    from mjx_sim import rollout
+
+    short = dataclasses.replace(configs.action, reach_time=0.04, enclose_time=0.0,
+                                withdraw_time=0.04, settle_time=0.04, slow_descent=0.0,
+                                slow_lift=0.0)
+    cfgs = dataclasses.replace(configs, action=short)
+    radii = np.array([0.031, 0.072, 0.02, 0.046])
+    types = np.array([2, 2, 1, 2])  # sphere, sphere, cylinder, sphere
+    c = candidates.Candidates(types, radii, np.zeros((4, 3), np.float32), np.full(4, 0.31),
+                              np.array([3.0, 3.0, 2.5, 3.0]), np.array([2, 0, 0, 2]))
+    seen = {}
+    real = rollout.outcomes
+
+    def spy(result, cfg):
+        seen[len(seen)] = result
+        return real(result, cfg)
+
+    monkeypatch.setattr(rollout, "outcomes", spy)
+    out = {e: candidates.simulate(cfgs, c, e) for e in ("c", "mjx")}
+    res = {e: seen[i] for i, e in enumerate(("c", "mjx"))}
+    for e in out:
+        outcome, lifted, valid = out[e]
+        assert valid.all() and not lifted.any()
+        z0, z = res[e].object_qpos0[:, 2], res[e].object_qpos[:, 2]
+        np.testing.assert_allclose(z0, np.where(types == 2, radii, 0.075), atol=1e-6)
+        np.testing.assert_allclose(z, z0, atol=2e-3, err_msg=e)
+        assert np.abs(outcome[:, :3]).max() < 2e-3
+    np.testing.assert_allclose(res["mjx"].object_qpos, res["c"].object_qpos, atol=1e-3)
+    with pytest.raises(ValueError, match="engine must be one of"):
+        candidates.simulate(cfgs, c, "warp")
