@@ -139,9 +139,8 @@ def apply(preset, assignments) -> object:
     regions keys also reach every variant that does not set the field itself (its value differs
     from the preset's). Variants are checked once all assignments are made, so that fields that
     must agree (explore.n_regions, regions.cluster.n_regions) can be set one after the other."""
-    from mjx_sim import dataset as ds
-
     from experiments.configs import LiveConfig
+    from mjx_sim import dataset as ds
 
     base = preset
     for_variants, for_live = [], []

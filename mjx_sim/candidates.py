@@ -196,7 +196,7 @@ def simulate(configs: dataset_mod.StageConfigs, cands: Candidates, engine: str =
     for t, name in enumerate(scene.OBJECT_TYPES):
         idx = np.flatnonzero(types == t)
         if len(idx):
-            order.append((t, name, idx))
+            order.append((name, idx))
             inputs.append(rollout.plan_inputs(
                 configs.scene.objects, name, np.asarray(cands.value, np.float64)[idx],
                 np.arange(len(idx)), np.asarray(cands.noise, np.float32)[idx],
@@ -209,9 +209,10 @@ def simulate(configs: dataset_mod.StageConfigs, cands: Candidates, engine: str =
             for j in range(len(inputs[0]))]
     plans = jax.tree.map(np.asarray, _planner(configs)(*args))
     sim, start = {}, 0
-    for t, name, idx in order:
-        plan = jax.tree.map(lambda a, s=start, e=start + len(idx): a[s:e], plans)
-        start += len(idx)
+    for name, idx in order:
+        stop = start + len(idx)
+        plan = jax.tree.map(lambda a, s=start, e=stop: a[s:e], plans)
+        start = stop
         if engine == "c":
             values = np.asarray(cands.value, np.float64)[idx]
             run = rollout.make_c_engine(dataset_mod.object_models(configs, name, values),
@@ -219,7 +220,8 @@ def simulate(configs: dataset_mod.StageConfigs, cands: Candidates, engine: str =
                                         rollout_cfg=configs.rollout)
             res = run(plan)
         else:
-            padded = jax.tree.map(lambda a: _pad(a, bucket(len(idx), MJX_BUCKET_STEPS)), plan)
+            size = bucket(len(idx), MJX_BUCKET_STEPS)
+            padded = jax.tree.map(lambda a, size=size: _pad(a, size), plan)
             res = devices.unpad(jax.tree.map(np.asarray, _mjx_engine(configs, name)(padded)),
                                 len(idx))
         for k in dataset_mod.SIM_FIELDS:
