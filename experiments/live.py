@@ -16,8 +16,8 @@ and each region's initial set from the pool), every step:
 4. simulates the kept candidates (`mjx_sim.candidates.simulate`: C MuJoCo, or on an
    accelerator MJX with the object's model a function of its radius) and files each under
    the region the method gives its full triplet (object, action, outcome: the run's embedding
-   and clusters, `latent.regions.apply_regions`; RandomIM a uniform label), which may differ
-   from the region it was routed to (both recorded);
+   and clusters, `latent.regions.apply_regions_batch`; RandomIM a uniform label), which may
+   differ from the region it was routed to (both recorded);
 5. measures the chosen region's model on them (e_n), trains it and updates learning progress
    (`Explorer.learn`).
 
@@ -212,13 +212,18 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
             lap("simulate")
             # every run's kept rows in its k slots (the rest zeros, left invalid)
             slot = np.concatenate([np.arange(len(kept[b])) for b in range(batch)]).astype(int)
-            codes_k = np.zeros((batch, k, codes.shape[1]), np.float32)
-            acts_k = np.zeros((batch, k, acts.shape[1]), np.float32)
+            codes_kept = np.stack([c for b in range(batch) for _, c, _ in kept[b]])
+            acts_kept = np.stack([a for b in range(batch) for _, _, a in kept[b]])
+            outcome = np.nan_to_num(outcome)
+            codes_k = np.zeros((batch, k, codes_kept.shape[1]), np.float32)
+            acts_k = np.zeros((batch, k, acts_kept.shape[1]), np.float32)
             outs_k = np.zeros((batch, k, outcome.shape[1]), np.float32)
-            codes_k[owners, slot] = np.stack([c for b in range(batch) for _, c, _ in kept[b]])
-            acts_k[owners, slot] = np.stack([a for b in range(batch) for _, _, a in kept[b]])
-            outs_k[owners, slot] = np.nan_to_num(outcome)
+            codes_k[owners, slot], acts_k[owners, slot] = codes_kept, acts_kept
+            outs_k[owners, slot] = outcome
             valid[owners, slot] = ok
+            x_new[owners, slot] = np.concatenate([apply_scaler(scalers[0], codes_kept),
+                                                  apply_scaler(scalers[1], acts_kept)], axis=1)
+            y_new[owners, slot] = np.asarray(apply_scaler(scalers[2], outcome))
             for i, m in enumerate(methods):
                 sl = slice(i * n_runs, (i + 1) * n_runs)
                 if region_mod.METHODS[m].features is None:  # RandomIM: a uniform label
@@ -227,18 +232,9 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
                         filed[b, :len(kept[b])] = np.random.default_rng(
                             [sweep.preset.seed, 7, run, t]).integers(0, ex.n_regions,
                                                                      len(kept[b]))
-                else:
+                else:  # all of a method's runs at once, each through its own fit
                     filed[sl] = region_mod.apply_regions_batch(fits[m], codes_k[sl], acts_k[sl],
                                                                outs_k[sl], variant.regions)
-            x_new = np.concatenate([apply_scaler(scalers[0], codes_k.reshape(-1, codes_k.shape[2])),
-                                    apply_scaler(scalers[1], acts_k.reshape(-1, acts_k.shape[2]))],
-                                   axis=1).reshape(batch, k, in_dim).astype(np.float32)
-            y_new = np.asarray(apply_scaler(scalers[2], outs_k.reshape(-1, out_dim)),
-                               np.float32).reshape(batch, k, out_dim)
-            filled = np.zeros((batch, k), bool)
-            filled[owners, slot] = True
-            x_new, y_new = np.where(filled[..., None], x_new, 0), np.where(filled[..., None],
-                                                                            y_new, 0)
         simulated += np.array([len(c) for c in kept])
         lap("file")
         # valid rows first, as Explorer.learn expects

@@ -70,6 +70,25 @@ def propose(rng: np.random.Generator, n: int, configs: dataset_mod.StageConfigs)
                       gripper=rng.integers(0, len(actions.GRIPPER_STATES), n))
 
 
+MIN_BUCKET = 16
+_yaw_quats = jax.jit(rollout.yaw_quat)
+
+
+def bucket(n: int, steps: int = 1) -> int:
+    """The padded batch length for n items: the next multiple of 1/steps of the next power of
+    two, in steps of at least MIN_BUCKET (few shapes, few compiles; for n >= steps MIN_BUCKET
+    the padding is below 2 n / steps)."""
+    power = 1 << max(int(n) - 1, 0).bit_length()
+    quantum = max(power // steps, MIN_BUCKET)
+    return max(-(-int(n) // quantum) * quantum, MIN_BUCKET)
+
+
+def _pad(a, size: int):
+    """a with its first row repeated up to `size` rows."""
+    a = np.asarray(a)
+    return np.concatenate([a, np.repeat(a[:1], size - len(a), axis=0)]) if len(a) < size else a
+
+
 @functools.lru_cache(maxsize=8)
 def _type_renderer(configs: dataset_mod.StageConfigs, object_type: str):
     """(jitted vmapped renderer, poses(values) -> (geom_xpos, geom_xmat, geom_size) [n, ...])
@@ -109,33 +128,14 @@ def _type_renderer(configs: dataset_mod.StageConfigs, object_type: str):
                 mujoco.mj_kinematics(model, data)
                 xpos[i, obj], xmat[i, obj] = data.geom_xpos[obj], data.geom_xmat[obj]
         else:
-            rest = np.array([scene.object_rest_height(configs.scene.objects, object_type, x)
-                             for x in v])
+            rest = np.broadcast_to(scene.object_rest_height(configs.scene.objects,
+                                                            object_type, v), v.shape)
             xpos[:, obj, 2] = rest[:, None] + offset
             size[:, sized, 0] = v
         return xpos, xmat, size
 
     render = jax.jit(jax.vmap(camera.make_depth_renderer(model, configs.camera)))
     return render, poses
-
-
-MIN_BUCKET = 16
-_yaw_quats = jax.jit(rollout.yaw_quat)
-
-
-def bucket(n: int, steps: int = 1) -> int:
-    """The padded batch length for n items: the next multiple of 1/steps of the next power of
-    two, in steps of at least MIN_BUCKET (few shapes, few compiles; for n >= steps MIN_BUCKET
-    the padding is below 2 n / steps)."""
-    power = 1 << max(int(n) - 1, 0).bit_length()
-    quantum = max(power // steps, MIN_BUCKET)
-    return max(-(-int(n) // quantum) * quantum, MIN_BUCKET)
-
-
-def _pad(a, size: int):
-    """a with its first row repeated up to `size` rows."""
-    a = np.asarray(a)
-    return np.concatenate([a, np.repeat(a[:1], size - len(a), axis=0)]) if len(a) < size else a
 
 
 def render(configs: dataset_mod.StageConfigs, cands: Candidates) -> np.ndarray:
