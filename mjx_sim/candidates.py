@@ -89,15 +89,68 @@ def _pad(a, size: int):
     return np.concatenate([a, np.repeat(a[:1], size - len(a), axis=0)]) if len(a) < size else a
 
 
+# MuJoCo's own quaternion arithmetic (engine_util_spatial.c), operation for operation, so that
+# poses computed for many yaws at once equal mj_kinematics' bit for bit (tested)
+def _normalize4(q):
+    norm = np.sqrt(q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2] + q[:, 3] * q[:, 3])
+    scale = np.abs(norm - 1) > mujoco.mjMINVAL  # mju_normalize4 leaves near-unit ones alone
+    out = q.copy()
+    out[scale] = q[scale] * (1 / norm[scale])[:, None]
+    return out
+
+
+def _quat2mat(q):
+    q0, q1, q2, q3 = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    q00, q01, q02, q03 = q0 * q0, q0 * q1, q0 * q2, q0 * q3
+    q11, q12, q13, q22, q23, q33 = q1 * q1, q1 * q2, q1 * q3, q2 * q2, q2 * q3, q3 * q3
+    mat = np.stack([q00 + q11 - q22 - q33, 2 * (q12 - q03), 2 * (q13 + q02),
+                    2 * (q12 + q03), q00 - q11 + q22 - q33, 2 * (q23 - q01),
+                    2 * (q13 - q02), 2 * (q23 + q01), q00 - q11 - q22 + q33], axis=1)
+    mat[(q0 == 1) & (q1 == 0) & (q2 == 0) & (q3 == 0)] = np.eye(3).ravel()
+    return mat
+
+
+def _mul_quat(a, b):
+    return np.stack([a[:, 0] * b[0] - a[:, 1] * b[1] - a[:, 2] * b[2] - a[:, 3] * b[3],
+                     a[:, 0] * b[1] + a[:, 1] * b[0] + a[:, 2] * b[3] - a[:, 3] * b[2],
+                     a[:, 0] * b[2] - a[:, 1] * b[3] + a[:, 2] * b[0] + a[:, 3] * b[1],
+                     a[:, 0] * b[3] + a[:, 1] * b[2] - a[:, 2] * b[1] + a[:, 3] * b[0]], axis=1)
+
+
+def _cup_geom_poses(model: mujoco.MjModel, geoms, body_pos, quats):
+    """(geom_xpos [n, g, 3], geom_xmat [n, g, 9]) of the object's geoms with its free joint at
+    body_pos and each of quats [n, 4], as mj_kinematics computes them."""
+    same = mujoco.mjtSameFrame
+    none, body, bodyrot = (int(f) for f in (same.mjSAMEFRAME_NONE, same.mjSAMEFRAME_BODY,
+                                            same.mjSAMEFRAME_BODYROT))
+    xquat = _normalize4(quats)
+    xmat = _quat2mat(xquat)
+    pos, mat = [], []
+    for g in geoms:
+        frame = int(model.geom_sameframe[g])
+        if frame == body:
+            pos.append(np.broadcast_to(body_pos, (len(quats), 3)))
+            mat.append(xmat)
+            continue
+        if frame not in (none, bodyrot):
+            raise ValueError(f"geom {g}: frame {frame} is not modelled here")
+        p = model.geom_pos[g]
+        pos.append(np.stack([xmat[:, 3 * i] * p[0] + xmat[:, 3 * i + 1] * p[1]
+                             + xmat[:, 3 * i + 2] * p[2] for i in range(3)], axis=1) + body_pos)
+        mat.append(xmat if frame == bodyrot else _quat2mat(_mul_quat(xquat, model.geom_quat[g])))
+    return np.stack(pos, axis=1), np.stack(mat, axis=1)
+
+
 @functools.lru_cache(maxsize=8)
 def _type_renderer(configs: dataset_mod.StageConfigs, object_type: str):
     """(jitted vmapped renderer, poses(values) -> (geom_xpos, geom_xmat, geom_size) [n, ...])
     of one object type.
 
     The poses are the scene's at one forward pass, with the object's geoms moved as its value
-    moves them: the cup's from MuJoCo's kinematics at its yaw (the quaternion as the dataset
-    sets it); the sphere's raised to rest on their radius; the sized geom (the sphere, or the
-    cylinder's exact visual) takes the radius."""
+    moves them: the cup's turned to its yaw (the quaternion as the dataset sets it, through
+    `_cup_geom_poses`: mj_kinematics' arithmetic, vectorised); the sphere's raised to rest on
+    their radius; the sized geom (the sphere, or the cylinder's exact visual) takes the
+    radius."""
     lo, hi = value_range(configs.scene.objects, object_type)
     radius = None if object_type == "cup" else (lo + hi) / 2
     model = mujoco.MjModel.from_xml_string(scene.scene_xml(configs.scene, object_type, radius))
@@ -106,7 +159,6 @@ def _type_renderer(configs: dataset_mod.StageConfigs, object_type: str):
     body = model.body("object").id
     obj = np.flatnonzero(model.geom_bodyid == body)
     offset = data.geom_xpos[obj, 2] - data.xpos[body, 2]  # 0 for the sphere: exact below
-    qadr = model.joint("object").qposadr[0]
     xpos0, xmat0 = data.geom_xpos.copy(), data.geom_xmat.copy()
     sized = None
     if object_type != "cup":  # the geom the camera sees: the exact cylinder, or the sphere
@@ -123,10 +175,8 @@ def _type_renderer(configs: dataset_mod.StageConfigs, object_type: str):
         if object_type == "cup":
             # float32, as the dataset sets the cup's yaw; one compiled program per bucket
             quats = np.asarray(_yaw_quats(_pad(v.astype(np.float32), bucket(n, 8))))[:n]
-            for i, q in enumerate(quats):
-                data.qpos[qadr + 3:qadr + 7] = q
-                mujoco.mj_kinematics(model, data)
-                xpos[i, obj], xmat[i, obj] = data.geom_xpos[obj], data.geom_xmat[obj]
+            xpos[:, obj], xmat[:, obj] = _cup_geom_poses(model, obj, data.xpos[body],
+                                                         quats.astype(np.float64))
         else:
             rest = np.broadcast_to(scene.object_rest_height(configs.scene.objects,
                                                             object_type, v), v.shape)

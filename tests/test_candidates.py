@@ -135,3 +135,24 @@ def test_mjx_engine_simulates_each_candidate_at_its_own_size(configs, monkeypatc
     np.testing.assert_allclose(res["mjx"].object_qpos, res["c"].object_qpos, atol=1e-3)
     with pytest.raises(ValueError, match="engine must be one of"):
         candidates.simulate(cfgs, c, "warp")
+
+
+def test_cup_poses_equal_mujocos_kinematics_bit_for_bit(configs):
+    import mujoco
+
+    from mjx_sim import rollout
+
+    model = mujoco.MjModel.from_xml_string(scene.scene_xml(configs.scene, "cup"))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    body = model.body("object").id
+    geoms = np.flatnonzero(model.geom_bodyid == body)
+    yaws = np.random.default_rng(5).uniform(0, 2 * np.pi, 300).astype(np.float32)
+    quats = np.asarray(rollout.yaw_quat(yaws), np.float64)
+    xpos, xmat = candidates._cup_geom_poses(model, geoms, data.xpos[body].copy(), quats)
+    qadr = model.joint("object").qposadr[0]
+    for i, q in enumerate(quats):
+        data.qpos[qadr + 3:qadr + 7] = q
+        mujoco.mj_kinematics(model, data)
+        np.testing.assert_array_equal(xpos[i], data.geom_xpos[geoms])
+        np.testing.assert_array_equal(xmat[i], data.geom_xmat[geoms])
