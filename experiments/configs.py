@@ -169,7 +169,8 @@ class SweepPreset:
     overrides: the `--set key=value` assignments made to this preset, in order (a record: they
     are applied to the fields already, see experiments.overrides); stage_overrides: those of
     them that set the simulation's stage configs (scene, action, rollout, camera), applied by
-    `overrides.stage_configs` when the dataset is made.
+    `overrides.stage_configs` when the dataset is made. fidelity_sample: rows the fidelity
+    report's chaos index re-simulates twice (0: skip it).
     """
 
     name: str
@@ -185,8 +186,11 @@ class SweepPreset:
     matmul_precision: str = "highest"
     overrides: tuple[str, ...] = ()
     stage_overrides: tuple[tuple[str, str], ...] = ()
+    fidelity_sample: int = 512
 
     def __post_init__(self):
+        if self.fidelity_sample < 0:
+            raise ValueError(f"fidelity_sample must be >= 0, got {self.fidelity_sample}")
         if self.matmul_precision not in MATMUL_PRECISIONS:
             raise ValueError(f"matmul_precision must be one of {MATMUL_PRECISIONS}, got "
                              f"{self.matmul_precision!r}")
@@ -367,7 +371,9 @@ def _smoke() -> SweepPreset:
         + (live_experiment(explore, regions, 1),),
         # 16 runs a call: main, routed, epsilon, regions (padded to 5), PCA / AE / k-means and
         # the fixed windows share one compiled scan (compile dominates on a CPU)
-        chunk=16)
+        chunk=16,
+        # a third of the 288 rows: C MuJoCo re-simulates each twice, seconds on a CPU
+        fidelity_sample=96)
 
 
 def _tiny() -> SweepPreset:

@@ -56,7 +56,7 @@ def variant_preset(preset: cfg_mod.SweepPreset, physics: str) -> cfg_mod.SweepPr
 
 def run_variant(preset, physics: str, out: str, base_physics: str, dataset_path=None,
                 until: str = "report", progress: bool = True, log=print,
-                fidelity_sample: int = 512, runs: int | None = None) -> dict | None:
+                fidelity_sample: int | None = None, runs: int | None = None) -> dict | None:
     """One variant's sweep; returns its row of the table (None when stopped before the
     statistics, e.g. `until="explore"` on a GPU machine). runs: the --runs the preset was
     given (None: the preset's own), which decides the variant's directory."""
@@ -104,8 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--until", default="report", choices=("explore", "report"),
                    help="explore: stop after the exploration (e.g. on a GPU machine)")
     p.add_argument("--runs", type=int, default=None, help="runs per method (quick looks)")
-    p.add_argument("--fidelity-sample", type=int, default=512,
-                   help="rows re-simulated for each fidelity report's chaos index")
+    p.add_argument("--fidelity-sample", type=int, default=None,
+                   help="rows re-simulated for each fidelity report's chaos index (default: "
+                        "the preset's)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     compile_cache.add_arguments(p)
     return p
@@ -138,7 +139,7 @@ def parse(args) -> tuple[cfg_mod.SweepPreset, str, list[str], dict]:
         if not os.path.isfile(path):
             raise SweepError(f"--variant-dataset {item!r}: no such file")
         paths[name] = path
-    if args.fidelity_sample < 0:
+    if args.fidelity_sample is not None and args.fidelity_sample < 0:
         raise SweepError(f"--fidelity-sample must be >= 0, got {args.fidelity_sample}")
     return preset, base, variants, paths
 

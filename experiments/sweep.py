@@ -79,10 +79,11 @@ class Sweep:
 
     def __init__(self, preset: cfg_mod.SweepPreset, out: str, progress: bool = True,
                  log=print, dataset_path: str | None = None, reuse_only: bool = False,
-                 fidelity_sample: int = 512, cae_from: tuple[str, ...] = ()):
+                 fidelity_sample: int | None = None, cae_from: tuple[str, ...] = ()):
         self.preset, self.dir, self.progress = preset, SweepDir(out), progress
         self.cae_from = tuple(cae_from)
-        self.fidelity_sample = fidelity_sample
+        self.fidelity_sample = (preset.fidelity_sample if fidelity_sample is None
+                                else fidelity_sample)
         self.reuse_only = reuse_only
         self.log = log or (lambda *args, **kwargs: None)
         self.dataset_path = dataset_path
@@ -636,8 +637,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="physics variant of the simulated world (mjx_sim.physics: "
                         + ", ".join(v + (" (the default)" if v == physics_mod.DEFAULT else "")
                                     for v in physics_mod.VARIANTS) + ")")
-    p.add_argument("--fidelity-sample", type=int, default=512,
-                   help="rows re-simulated for the fidelity report's chaos index (0: skip)")
+    p.add_argument("--fidelity-sample", type=int, default=None,
+                   help="rows re-simulated for the fidelity report's chaos index (0: skip; "
+                        "default: the preset's, 512, smoke 96)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="set",
                    help="set any preset or simulation field by dotted path, e.g. "
                         "explore.epsilon=0.5, regions.cluster.method=kmeans, "
@@ -654,7 +656,7 @@ def resolve_preset(args) -> cfg_mod.SweepPreset:
     changes = {}
     if args.seed is not None:
         changes["seed"] = args.seed
-    if args.fidelity_sample < 0:
+    if args.fidelity_sample is not None and args.fidelity_sample < 0:
         raise SweepError(f"--fidelity-sample must be >= 0, got {args.fidelity_sample}")
     if args.physics is not None:
         from mjx_sim import physics

@@ -790,3 +790,16 @@ def test_set_is_hashed_recorded_and_reported(tiny_sweep, tmp_path):
     assert "(`--set`): `explore.epochs=2`" in (out / "report.md").read_text()
     before = tiny_sweep[1]["experiments"]["main"]["main"]["latent"]["mean"]
     assert summary["experiments"]["main"]["main"]["latent"]["mean"] != before
+
+
+def test_the_chaos_sample_is_the_presets_unless_given(tmp_path):
+    from experiments import overrides
+
+    smoke = configs.get_preset("smoke")
+    assert smoke.fidelity_sample == 96 and configs.get_preset("paper").fidelity_sample == 512
+    assert sweep_mod.Sweep(smoke, str(tmp_path / "a"), log=None).fidelity_sample == 96
+    assert sweep_mod.Sweep(smoke, str(tmp_path / "b"), log=None,
+                           fidelity_sample=0).fidelity_sample == 0
+    assert overrides.apply(smoke, ["fidelity_sample=10"]).fidelity_sample == 10
+    with pytest.raises(overrides.OverrideError, match="fidelity_sample must be >= 0"):
+        overrides.apply(smoke, ["fidelity_sample=-1"])
