@@ -100,7 +100,8 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
     configs = dataset_mod.configs_of(sweep.dataset())
     engine = dataset_mod.resolve_engine(cfg.engine)
     if log:
-        log(f"live: candidates simulated with the {engine} engine")
+        log(f"live: up to {len(variant.methods) * variant.n_runs * ex.steps * ex.k:,} "
+            f"interactions to simulate with the {engine} engine")
     # numpy scalers: new rows of any count scale without a compile per shape
     scalers = [jax.tree.map(np.asarray, fit_scaler(x))
                for x in (pool.codes, pool.actions, pool.outcomes)]
