@@ -27,6 +27,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from bench_report import write_json  # noqa: E402
 
+from experiments.live import PHASES  # noqa: E402
 from experiments.store import read_json  # noqa: E402
 from mjx_sim import candidates, dataset, rollout, scene, sizing, xla_flags  # noqa: E402
 
@@ -120,8 +121,7 @@ def loop_rate(path: str) -> dict | None:
     if not live:
         return None
     sim = live["simulate"]
-    total = sum(live[p] for p in ("choose", "propose_render_encode", "route", "simulate",
-                                  "file", "learn"))
+    total = sum(live[p] for p in PHASES)
     return {**live, "simulated_per_simulate_s": live["simulated"] / sim if sim else None,
             "simulated_per_loop_s": live["simulated"] / total if total else None}
 
