@@ -262,16 +262,16 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         # unpadded
         key, k_models, k_regions = jax.random.split(key, 3)
         params, opt_state = init_models(k_models)
-        buffer = jnp.full((n_regions, cap), 0, jnp.int32)
-        count = jnp.zeros((n_regions,), jnp.int32)
-        seen = jnp.zeros(region.shape, bool)
         explorable = ~test
-        sse = jnp.zeros((n_regions,), inputs.dtype)
-        for r in range(n_regions):  # static: n_regions is small
+
+        def initial_set(r, carry):
+            """Region r's first interactions and its model's first training."""
+            params, opt_state, buffer, count, seen, sse, rs = carry
             k_sample, k_train = jax.random.split(jax.random.fold_in(k_regions, r))
             rows, valid = sample(k_sample, explorable & (region == r), cfg.initial_samples)
             n = jnp.sum(valid).astype(jnp.int32)
-            buffer = buffer.at[r, : cfg.initial_samples].set(jnp.where(valid, rows, 0))
+            buffer = jax.lax.dynamic_update_slice(buffer, jnp.where(valid, rows, 0)[None],
+                                                  (r, 0))
             count = count.at[r].set(n)
             seen = seen.at[jnp.where(valid, rows, region.shape[0])].set(True, mode="drop")
             if rs is not None:
@@ -279,6 +279,15 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
             params, opt_state = train(params, opt_state, r, inputs, targets, buffer[r], n,
                                       k_train, cfg.initial_epochs)
             sse = sse.at[r].set(region_test_sse(params, r, ev, inputs, targets, region, test))
+            return params, opt_state, buffer, count, seen, sse, rs
+
+        # a loop, not an unrolled Python for: the training is compiled once, not once per
+        # region (each copy costs seconds of compile)
+        params, opt_state, buffer, count, seen, sse, rs = jax.lax.fori_loop(
+            0, n_regions, initial_set,
+            (params, opt_state, jnp.full((n_regions, cap), 0, jnp.int32),
+             jnp.zeros((n_regions,), jnp.int32), jnp.zeros(region.shape, bool),
+             jnp.zeros((n_regions,), inputs.dtype), rs))
         return ExplorationState(
             params=params, opt_state=opt_state, buffer=buffer, count=count, seen=seen,
             errors=jnp.zeros((n_regions, cfg.steps), inputs.dtype),
