@@ -167,6 +167,7 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
         clock[phase] += now - tick[0]
         tick[0] = now
 
+    start = time.perf_counter()
     for t in range(steps):
         tick[0] = time.perf_counter()
         r, kk = choose(state, available)
@@ -256,8 +257,9 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
         out["rounds"][:, t] = rounds
         out["filed_as_routed"][:, t] = ((filed == r[:, None]) & valid).sum(axis=1)
         out["simulated"][:, t] = simulated
-        if log and (t + 1) % max(steps // 4, 1) == 0:
-            log(f"live: step {t + 1}/{steps}, mean MSE {out['mse'][:, t].mean():.5f}")
+        if log and (t == 0 or (t + 1) % max(steps // 4, 1) == 0):
+            log(f"live: step {t + 1}/{steps}, mean MSE {out['mse'][:, t].mean():.5f}"
+                + _pace(time.perf_counter() - start, t + 1, steps))
     if timings is not None:
         for phase in PHASES:
             timings[phase] = timings.get(phase, 0.0) + clock[phase]
@@ -272,6 +274,18 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
         res[m]["initial_mse"] = initial[sl]
         res[m]["final_routed_mse"] = routed_mse[sl]
     return res
+
+
+def _pace(elapsed: float, done: int, steps: int) -> str:
+    """", 2.1 s a step, about 14 min left" (the first step's compiles count in the pace)."""
+    per = elapsed / done
+    pace = f", {per:.2g} s a step" if per < 100 else f", {per:.0f} s a step"
+    if done >= steps:
+        return pace
+    left = per * (steps - done)
+    when = f"{left:.0f} s" if left < 120 else (f"{left / 60:.0f} min" if left < 7200
+                                               else f"{left / 3600:.1f} h")
+    return f"{pace}, about {when} left"
 
 
 def _routed_mse(explorer, state, inputs, targets, labels, tests, cfg: LiveConfig, out_dim):

@@ -803,3 +803,12 @@ def test_the_chaos_sample_is_the_presets_unless_given(tmp_path):
     assert overrides.apply(smoke, ["fidelity_sample=10"]).fidelity_sample == 10
     with pytest.raises(overrides.OverrideError, match="fidelity_sample must be >= 0"):
         overrides.apply(smoke, ["fidelity_sample=-1"])
+
+
+def test_live_progress_gives_the_pace_and_time_left():
+    from experiments.live import _pace
+
+    assert _pace(10.0, 1, 400) == ", 10 s a step, about 66 min left"
+    assert _pace(2.0, 1, 3) == ", 2 s a step, about 4 s left"
+    assert _pace(36000.0, 1, 3) == ", 36000 s a step, about 20.0 h left"
+    assert _pace(30.0, 12, 12) == ", 2.5 s a step"
