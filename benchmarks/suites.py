@@ -89,11 +89,23 @@ def _live(size, run_dir, ctx):
 PAPER_SWEEPS = ("paper_cold", "paper_warm")  # the paper suite's sweep directories
 
 
+def paper_suite_experiments(size: str) -> list[str]:
+    """The experiments the paper suite times: at the gpu size every experiment of the paper
+    preset but `live` (40 runs x 400 steps x 16 interactions simulated in the loop, timed by the
+    `live` suite at 8 runs instead); at the cpu size all of the smoke preset's."""
+    from experiments import configs
+
+    if size != "gpu":
+        return [e.name for e in configs.get_preset("smoke").experiments]
+    return [e.name for e in configs.get_preset("paper").experiments if e.name != "live"]
+
+
 def _paper(size, run_dir, ctx):
     """Cold (empty output directory, empty compilation cache), then warm (a new output
     directory, the cache the cold run filled)."""
     preset = "paper" if size == "gpu" else "smoke"
     until = [] if ctx.get("has_statistics") else ["--until", "explore"]
+    until += ["--only", ",".join(paper_suite_experiments(size))]
     cache = os.path.join(run_dir, "paper_compile_cache")
     dirs = [os.path.join(run_dir, d) for d in PAPER_SWEEPS]
     clear = [PY, "-c", "import shutil, sys; [shutil.rmtree(d, ignore_errors=True) "
@@ -166,8 +178,8 @@ SUITES = {s.name: s for s in (
     Suite("live", "live exploration: candidates of any size on MJX against the dataset's "
           "engine, interactions/s inside the loop (paper preset; tiny on a CPU)", _live,
           labels=lambda size: {"preset": "paper" if size == "gpu" else "tiny"}),
-    Suite("paper", "the paper preset (smoke on a CPU) from an empty directory, timed by stage",
-          _paper),
+    Suite("paper", "the paper preset (smoke on a CPU) from an empty directory, timed by stage "
+          "(at paper size every experiment but live, which the live suite times)", _paper),
     Suite("determinism", "the smoke preset (tiny on a CPU) twice, each in its own process, "
           "every array compared bit for bit", _determinism,
           labels=lambda size: {"preset": "smoke" if size == "gpu" else "tiny"}),

@@ -126,3 +126,15 @@ def test_performance_doc_tables_are_generated_from_the_stored_runs():
         assert marker in text, f"docs/performance.md has no table for {name}"
         block = text.split(marker, 1)[1].split(f"<!-- /benchmarks: {name} -->", 1)[0]
         assert block == "\n".join(lines) + "\n", f"{name}: run python -m benchmarks report"
+
+
+def test_the_paper_suite_times_every_experiment_but_live_at_paper_size(tmp_path):
+    from experiments import configs
+
+    gpu = suites.paper_suite_experiments("gpu")
+    assert "live" not in gpu and "main" in gpu and "adaptive_regions" in gpu
+    assert set(gpu) == {e.name for e in configs.get_preset("paper").experiments} - {"live"}
+    assert "live" in suites.paper_suite_experiments("cpu")
+    commands = suites.SUITES["paper"].commands("gpu", str(tmp_path), {})
+    sweeps = [c for c in commands if "experiments.sweep" in c]
+    assert len(sweeps) == 2 and all(c[c.index("--only") + 1] == ",".join(gpu) for c in sweeps)
