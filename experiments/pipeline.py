@@ -69,10 +69,12 @@ def test_masks(keys: RunKeys, run_ids, n: int, fraction: float) -> np.ndarray:
 
 
 def region_labels(keys: RunKeys, run_ids, method: str, pool: Pool,
-                  cfgs: region_mod.RegionConfigs) -> tuple[np.ndarray, object]:
-    """(labels [R, N], RegionFit) of the given runs; run r's regions depend on r alone."""
+                  cfgs: region_mod.RegionConfigs, embeddings: dict | None = None
+                  ) -> tuple[np.ndarray, object]:
+    """(labels [R, N], RegionFit) of the given runs; run r's regions depend on r alone.
+    embeddings: trained embeddings kept between calls (`regions.form_regions_batch`)."""
     return region_mod.form_regions_batch(keys.keys("regions", run_ids), method, pool.codes,
-                                         pool.actions, pool.outcomes, cfgs)
+                                         pool.actions, pool.outcomes, cfgs, embeddings)
 
 
 def fit_points(fit, pool: Pool, cfgs: region_mod.RegionConfigs):

@@ -92,6 +92,9 @@ class Sweep:
         self._data = self._codes = self._pool = None
         self._routed: dict = {}
         self._fits: dict = {}  # (region config key, method) -> (labels, RegionFit) in memory
+        # trained embeddings by run key: region configs that differ only in their clustering
+        # (region counts, k-means) train each run's VAE once (latent.regions.form_regions_batch)
+        self._embeddings: dict = {}
 
     # -- helpers ------------------------------------------------------------------------------
 
@@ -293,7 +296,8 @@ class Sweep:
         with self._timed("regions"):
             ids = np.arange(len(have), n_runs)
             labels, fit = pipeline.region_labels(pipeline.RunKeys(self.preset.seed), ids,
-                                                 method, self.pool(), region_cfgs)
+                                                 method, self.pool(), region_cfgs,
+                                                 self._embeddings)
             if not len(have):
                 self._fits[key, method] = labels, fit
             labels = np.concatenate([have, labels.astype(np.int8)])
@@ -337,7 +341,7 @@ class Sweep:
         with self._timed("regions"):
             labels, fit = pipeline.region_labels(pipeline.RunKeys(self.preset.seed),
                                                  np.arange(n_runs), method, self.pool(),
-                                                 region_cfgs)
+                                                 region_cfgs, self._embeddings)
         if not np.array_equal(labels, stored):
             raise RuntimeError(f"{method}: the recomputed regions differ from the stored ones "
                                f"({int((labels != stored).sum())} labels)")

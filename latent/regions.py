@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -259,13 +260,19 @@ _assign = jax.jit(clustering.assign)
 
 
 def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
-                       cfgs: RegionConfigs = RegionConfigs()):
+                       cfgs: RegionConfigs = RegionConfigs(), embeddings: dict | None = None):
     """Regions of R runs at once. keys [R] (one per run) -> (labels int32 [R, N], RegionFit with
     a leading run axis).
 
     object_codes [N, 8] (I_enc), actions [N, 5], outcomes [N, 5]: the pool, valid interactions
     only. Raises ValueError on bad shapes, NaN/inf, an unknown method, or a pool smaller than the
     bootstrap.
+
+    embeddings: a dict the caller keeps between calls (None: none kept). Each run's trained
+    embedding is stored in it under its key, its embedding settings and the pool, so that a later
+    call for runs already fitted with the same settings (another region count or clustering of
+    the same runs, or fewer of them) takes their fits instead of training again; a run's fit
+    depends on its own key alone, so the labels are the same either way (tested).
     """
     key = method_key(method)
     m = METHODS[key]
@@ -285,8 +292,22 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
     fit_embed, _ = _programs(key, cfgs)
     boot_np = np.asarray(boot)
     raw_keys = np.asarray(jax.random.key_data(k_embed))
+    store = None
+    if embeddings is not None and m.learnt:
+        store = embeddings.setdefault(
+            (key, cfgs.triplet, cfgs.region.scale_features, cfgs.region.bootstrap_size,
+             _fingerprint(codes, acts, outs)), {})
     for attempt in range(cfgs.region.max_refits + 1):
-        emb, z = fit_embed(jax.random.wrap_key_data(raw_keys), boot, codes, acts, outs)
+        run_keys = [k.tobytes() for k in raw_keys]
+        if store is not None and all(k in store for k in run_keys):
+            emb, z = jax.tree.map(lambda *a: jnp.asarray(np.stack(a)),
+                                  *[store[k] for k in run_keys])
+        else:
+            emb, z = fit_embed(jax.random.wrap_key_data(raw_keys), boot, codes, acts, outs)
+            if store is not None:  # host copies: slicing them compiles nothing
+                host = jax.tree.map(np.asarray, (emb, z))
+                for r, k in enumerate(run_keys):
+                    store[k] = jax.tree.map(lambda a, r=r: a[r], host)
         z_np = np.asarray(z)  # [R, N, d]
         if not np.isfinite(z_np).all():
             raise FloatingPointError(f"{m.name}: the embedding produced NaN/inf "
@@ -311,6 +332,15 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
     fit = RegionFit(bootstrap=boot, embedding=emb, clusters=params, cluster_key=cluster_key,
                     refits=refits, method=key)
     return np.asarray(labels), fit
+
+
+def _fingerprint(*arrays) -> str:
+    """A digest of the pool's arrays: stored embeddings are reused for the same pool only."""
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(str(a.shape).encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
 
 
 def _collapsed(z_boot, cfgs: RegionConfigs) -> bool:

@@ -1,5 +1,6 @@
 """Clustering, the five region methods and the region report, on a tiny synthetic pool."""
 
+import dataclasses
 import types
 
 import jax
@@ -133,6 +134,31 @@ def test_batched_labels_equal_run_by_run(batch, pool, method):
         regions.apply_regions_batch(fit, *(p[0] for p in points), CFGS)
     with pytest.raises(ValueError, match="RandomIM"):
         regions.apply_regions_batch(batch["random"][1], *points, CFGS)
+
+
+def test_stored_embeddings_are_reused_for_other_clusterings_and_fewer_runs(batch, pool, keys,
+                                                                          monkeypatch):
+    """With an embeddings store, another region count of the same runs (or a subset of them)
+    trains no VAE and gets the labels a fresh fit gives; another pool trains again."""
+    other = dataclasses.replace(CFGS, cluster=ClusterConfig(n_regions=K + 1))
+    fresh = regions.form_regions_batch(keys, "latent", *pool, other)[0]
+    store = {}
+    regions.form_regions_batch(keys, "latent", *pool, CFGS, store)
+    trained = regions._programs
+
+    def no_training(key, cfgs):
+        def refuse(*args):
+            raise AssertionError("trained a stored embedding again")
+        return refuse, trained(key, cfgs)[1]
+
+    monkeypatch.setattr(regions, "_programs", no_training)
+    np.testing.assert_array_equal(
+        regions.form_regions_batch(keys, "latent", *pool, other, store)[0], fresh)
+    np.testing.assert_array_equal(
+        regions.form_regions_batch(keys[:1], "latent", *pool, other, store)[0], fresh[:1])
+    moved = (pool[0] + 0.01,) + tuple(pool[1:])
+    with pytest.raises(AssertionError, match="again"):
+        regions.form_regions_batch(keys, "latent", *moved, other, store)
 
 
 def test_a_collapsed_encoder_is_retrained_alone(batch, pool, keys, monkeypatch):
