@@ -25,7 +25,9 @@ Each run's new interactions are appended to its own copy of the pool's model inp
 rows, and so the weighted MSE, are the pool experiments' (paper eqs. 3-4, own region). At the
 end every run's models are also scored with each test row routed by its inputs. The host
 drives the loop (the simulator and the CAE between two jitted halves of a step); every run of
-every method moves through one step together.
+every method moves through one step together. With a checkpoint folder the loop saves its
+state every `checkpoint_s` seconds, and a rerun continues from the last save: every draw of a
+step comes from the seed, the run and the step, so the resumed runs equal uninterrupted ones.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ from im.exploration import (
     region_test_counts,
     weighted_mse,
 )
+from latent import checkpoint as checkpoint_mod
 from latent import regions as region_mod
 from latent.routing import route_points, route_tests_jax
 from latent.triplet import apply_scaler, fit_scaler
@@ -81,15 +84,31 @@ def cae_state(sweep):
 PHASES = ("choose", "propose_render_encode", "route", "simulate", "file", "learn")
 
 
+def _to_saved(tree):
+    """PRNG key leaves as their raw data (orbax stores arrays only)."""
+    return jax.tree.map(lambda a: jax.random.key_data(a)
+                        if jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key) else a, tree)
+
+
+def _from_saved(saved, like):
+    """The inverse of _to_saved, with `like`'s structure and key types."""
+    return jax.tree.map(lambda a, ref: jax.random.wrap_key_data(a, impl=jax.random.key_impl(ref))
+                        if jax.dtypes.issubdtype(ref.dtype, jax.dtypes.prng_key) else a,
+                        saved, like)
+
+
 def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
-             timings: dict | None = None) -> dict:
+             timings: dict | None = None, checkpoint: str | None = None,
+             checkpoint_s: float = 300.0) -> dict:
     """Every method's live runs of one variant. Returns {method: {"mse" [R, T], "initial_mse"
     [R], "region" [R, T], "n_used" [R, T], "kept" [R, T] (candidates kept per step), "rounds"
     [R, T] (proposal rounds used), "filed_as_routed" [R, T] (kept candidates filed under the
     region they were routed to), "simulated" [R, T] (interactions simulated so far, bootstrap
     excluded), "final_routed_mse" [R]}} as numpy. timings, when given, gains the seconds
     spent in each of PHASES (wall time, results on the host), "simulated" (interactions) and
-    "engine"."""
+    "engine". checkpoint: a folder where the loop's state is saved after a step once
+    checkpoint_s seconds have passed since the last save (0: every step), and from which a
+    rerun of the same variant resumes."""
     from experiments import pipeline
     from latent.cae import downsample, encode
 
@@ -167,8 +186,23 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
         clock[phase] += now - tick[0]
         tick[0] = now
 
+    first, saved_at = 0, time.perf_counter()
+    if checkpoint and os.path.isdir(checkpoint):
+        like = {"state": _to_saved(state), "x": x_d[:, n:], "y": y_d[:, n:], "reg": reg_d[:, n:],
+                "out": out, "simulated": simulated}
+        saved, meta = checkpoint_mod.restore(checkpoint, target=like)
+        if meta.get("batch") != batch or meta.get("steps") != steps:
+            raise ValueError(f"{checkpoint}: a live checkpoint of another run batch "
+                             f"({meta}); delete it to start again")
+        state = _from_saved(saved["state"], state)
+        x_d, y_d = x_d.at[:, n:].set(saved["x"]), y_d.at[:, n:].set(saved["y"])
+        reg_d = reg_d.at[:, n:].set(saved["reg"])
+        out = {f: np.array(saved["out"][f]) for f in LIVE_FIELDS}
+        simulated, first = np.array(saved["simulated"]), int(meta["t"])
+        if log:
+            log(f"live: resumed after step {first}/{steps} from {checkpoint}")
     start = time.perf_counter()
-    for t in range(steps):
+    for t in range(first, steps):
         tick[0] = time.perf_counter()
         r, kk = choose(state, available)
         r = np.asarray(r)
@@ -257,9 +291,16 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
         out["rounds"][:, t] = rounds
         out["filed_as_routed"][:, t] = ((filed == r[:, None]) & valid).sum(axis=1)
         out["simulated"][:, t] = simulated
-        if log and (t == 0 or (t + 1) % max(steps // 4, 1) == 0):
+        if log and (t == first or (t + 1) % max(steps // 4, 1) == 0):
             log(f"live: step {t + 1}/{steps}, mean MSE {out['mse'][:, t].mean():.5f}"
-                + _pace(time.perf_counter() - start, t + 1, steps))
+                + _pace(time.perf_counter() - start, t + 1 - first, steps - first))
+        if checkpoint and t + 1 < steps and time.perf_counter() - saved_at >= checkpoint_s:
+            # only the rows the loop appends: the pool's part of x, y, reg never changes
+            checkpoint_mod.save(checkpoint, {
+                "state": _to_saved(state), "x": x_d[:, n:], "y": y_d[:, n:],
+                "reg": reg_d[:, n:], "out": out, "simulated": simulated},
+                {"t": t + 1, "batch": batch, "steps": steps}, overwrite=True)
+            saved_at = time.perf_counter()
     if timings is not None:
         for phase in PHASES:
             timings[phase] = timings.get(phase, 0.0) + clock[phase]

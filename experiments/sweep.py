@@ -95,6 +95,7 @@ class Sweep:
         # trained embeddings by run key: region configs that differ only in their clustering
         # (region counts, k-means) train each run's VAE once (latent.regions.form_regions_batch)
         self._embeddings: dict = {}
+        self.live_checkpoint_s = 300.0  # seconds between saves of a live run's loop state
 
     # -- helpers ------------------------------------------------------------------------------
 
@@ -441,17 +442,21 @@ class Sweep:
 
         self._compute(f"live exploration {experiment.name}/{variant.name}")
         t0 = time.perf_counter()
+        # the loop's state every few minutes, so that a killed sweep resumes mid-run
+        saved = self.dir.path(f"{name}.checkpoint-{key}")
         with self._timed("explore"):
             res = live.run_live(self, variant, variant.live,
                                 variant.key_stream or f"explore/{experiment.name}/"
                                                       f"{variant.name}", log=self.log,
-                                timings=self.live_timings)
+                                timings=self.live_timings, checkpoint=saved,
+                                checkpoint_s=self.live_checkpoint_s)
             diverged = check_finite(res, experiment.name, variant.name, self.preset.seed,
                                     self.log)
             self.dir.forget(name)
             write_npz(self.dir.path(f"{name}.npz"), flatten(res))
         took = time.perf_counter() - t0
         self.dir.finish(name, key, [f"{name}.npz"], took, diverged=diverged)
+        shutil.rmtree(saved, ignore_errors=True)  # the variant's file holds it all now
         self.log(f"explore {experiment.name}/{variant.name}: " + ", ".join(
             f"{METHOD_NAMES[m]} {np.nanmean(r['mse'][:, -1]):.5f}" for m, r in res.items())
             + f" ({took:.1f} s)")

@@ -812,3 +812,43 @@ def test_live_progress_gives_the_pace_and_time_left():
     assert _pace(2.0, 1, 3) == ", 2 s a step, about 4 s left"
     assert _pace(36000.0, 1, 3) == ", 36000 s a step, about 20.0 h left"
     assert _pace(30.0, 12, 12) == ", 2.5 s a step"
+
+
+def test_a_killed_live_run_resumes_from_its_checkpoint(tiny_sweep, tmp_path, monkeypatch):
+    """The live loop saves its state after every step (checkpoint_s = 0); a run that dies at
+    step 3 of 4 resumes after step 2 and ends bit-identical to the uninterrupted run, and the
+    checkpoint is removed once the variant's file is written."""
+    import shutil
+
+    from mjx_sim import candidates
+
+    out = tmp_path / "sweep"
+    shutil.copytree(tiny_sweep[0], out)
+    for f in ("live.npz", "live.stage.json"):
+        (out / "experiments/live" / f).unlink()
+    simulate, calls = candidates.simulate, []
+
+    def dies_at_step_3(*args, **kw):
+        calls.append(1)
+        if len(calls) == 3:
+            raise RuntimeError("killed")
+        return simulate(*args, **kw)
+
+    preset, lines = configs.get_preset("tiny"), []
+    sw = sweep_mod.Sweep(preset, str(out), progress=False, log=lines.append)
+    sw.live_checkpoint_s = 0.0
+    monkeypatch.setattr(candidates, "simulate", dies_at_step_3)
+    with pytest.raises(RuntimeError, match="killed"):
+        sw.run(only="live")
+    saved = [p for p in (out / "experiments/live").iterdir() if ".checkpoint-" in p.name]
+    assert len(saved) == 1
+    monkeypatch.setattr(candidates, "simulate", simulate)
+    sw = sweep_mod.Sweep(preset, str(out), progress=False, log=lines.append)
+    sw.run(only="live")
+    assert any("resumed after step 2/4" in line for line in lines)
+    assert not saved[0].exists()
+    a = read_npz(tiny_sweep[0] / "experiments/live/live.npz")
+    b = read_npz(out / "experiments/live/live.npz")
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
