@@ -186,11 +186,15 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
         clock[phase] += now - tick[0]
         tick[0] = now
 
+    def loop_state():
+        """What a resumed loop needs; of x, y and reg only the rows the loop appends (the
+        pool's part never changes)."""
+        return {"state": _to_saved(state), "x": x_d[:, n:], "y": y_d[:, n:], "reg": reg_d[:, n:],
+                "out": out, "simulated": simulated}
+
     first, saved_at = 0, time.perf_counter()
     if checkpoint and os.path.isdir(checkpoint):
-        like = {"state": _to_saved(state), "x": x_d[:, n:], "y": y_d[:, n:], "reg": reg_d[:, n:],
-                "out": out, "simulated": simulated}
-        saved, meta = checkpoint_mod.restore(checkpoint, target=like)
+        saved, meta = checkpoint_mod.restore(checkpoint, target=loop_state())
         if meta.get("batch") != batch or meta.get("steps") != steps:
             raise ValueError(f"{checkpoint}: a live checkpoint of another run batch "
                              f"({meta}); delete it to start again")
@@ -295,11 +299,8 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
             log(f"live: step {t + 1}/{steps}, mean MSE {out['mse'][:, t].mean():.5f}"
                 + _pace(time.perf_counter() - start, t + 1 - first, steps - first))
         if checkpoint and t + 1 < steps and time.perf_counter() - saved_at >= checkpoint_s:
-            # only the rows the loop appends: the pool's part of x, y, reg never changes
-            checkpoint_mod.save(checkpoint, {
-                "state": _to_saved(state), "x": x_d[:, n:], "y": y_d[:, n:],
-                "reg": reg_d[:, n:], "out": out, "simulated": simulated},
-                {"t": t + 1, "batch": batch, "steps": steps}, overwrite=True)
+            checkpoint_mod.save(checkpoint, loop_state(),
+                                {"t": t + 1, "batch": batch, "steps": steps}, overwrite=True)
             saved_at = time.perf_counter()
     if timings is not None:
         for phase in PHASES:
