@@ -369,9 +369,8 @@ def _smoke() -> SweepPreset:
         cae_image_size=32, regions=regions, explore=explore,
         experiments=paper_experiments(explore, regions, runs)
         + (live_experiment(explore, regions, 1),),
-        # 16 runs a call: main, routed, epsilon, regions (padded to 5), PCA / AE / k-means,
-        # the linear models and the fixed windows share one compiled scan (compile dominates
-        # on a CPU)
+        # 16 runs a call: main, routed, epsilon, regions (padded to 5), PCA / AE / k-means and
+        # the fixed windows share one compiled scan (compile dominates on a CPU)
         chunk=16,
         # a third of the 288 rows: C MuJoCo re-simulates each twice, seconds on a CPU
         fidelity_sample=96)

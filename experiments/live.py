@@ -337,13 +337,12 @@ def _routed_mse(explorer, state, inputs, targets, labels, tests, cfg: LiveConfig
 
     routed = route_tests_jax(labels, tests, inputs, RoutingConfig(cfg.neighbours, "jax"))
     x, y = jnp.asarray(inputs), jnp.asarray(targets)
+    predict = jax.vmap(lambda p: explorer.predict(p, x))  # every region's model: [K, N, out]
 
-    def one(params, relu, lab, t):
-        # every region's model: [K, N, out]
-        pred = jax.vmap(lambda p: explorer.predict(p, x, relu))(params)
-        err = jnp.sum(jnp.square(pred - y[None]), axis=-1)  # [K, N]
+    def one(params, lab, t):
+        err = jnp.sum(jnp.square(predict(params) - y[None]), axis=-1)  # [K, N]
         own = jnp.take_along_axis(err, lab[None], axis=0)[0]
         return jnp.sum(jnp.where(t, own, 0.0)) / (jnp.maximum(jnp.sum(t), 1) * out_dim)
 
-    return np.asarray(jax.jit(jax.vmap(one))(state.params, state.relu, jnp.asarray(routed),
+    return np.asarray(jax.jit(jax.vmap(one))(state.params, jnp.asarray(routed),
                                              jnp.asarray(tests)))

@@ -138,15 +138,12 @@ def _region_models(parts: list, program: ExplorationConfig) -> RegionModel:
 
 def program_config(cfg: ExplorationConfig) -> ExplorationConfig:
     """What must agree for variants to share one compiled program and batch: all of the config
-    but epsilon, a fixed theta and (with the XLA training loop) the activation, which are run
-    inputs, and n_regions (a batch runs with the largest count, the other runs padded with
-    empty regions that are never available, which changes none of their draws:
-    `im.exploration`). These are set to fixed values here."""
+    but epsilon and a fixed theta (run inputs) and n_regions (a batch runs with the largest
+    count, the other runs padded with empty regions that are never available, which changes
+    none of their draws: `im.exploration`). These are set to fixed values here."""
     fixed = cfg.theta_mode == "fixed"
-    activation = ExplorationConfig.activation if cfg.train_kernel == "xla" else cfg.activation
     return dataclasses.replace(cfg, epsilon=ExplorationConfig.epsilon, n_regions=1,
-                               theta=ExplorationConfig.theta if fixed else cfg.theta,
-                               activation=activation)
+                               theta=ExplorationConfig.theta if fixed else cfg.theta)
 
 
 def explore_methods(cfg: ExplorationConfig, pool: Pool, labels: dict, tests: np.ndarray,
@@ -201,13 +198,13 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
     for part in parts:
         if program_config(part.cfg) != program:
             raise ValueError("explore_parts: the parts' configs differ in more than epsilon, "
-                             "a fixed theta, the activation and n_regions")
+                             "a fixed theta and n_regions")
         _check_part(part)
     n_regions = max(part.cfg.n_regions for part in parts)
     program = dataclasses.replace(program, n_regions=n_regions)
     inputs, targets = model_io(program, *pool.scaled)
     explorer = _explorer(program, inputs.shape[1], targets.shape[1])
-    run_keys, all_labels, all_tests, epsilons, thetas, relus, spans = [], [], [], [], [], [], []
+    run_keys, all_labels, all_tests, epsilons, thetas, spans = [], [], [], [], [], []
     for part in parts:
         n_runs = np.asarray(part.tests).shape[0]
         for m in part.labels:
@@ -216,13 +213,11 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
             all_tests.append(np.asarray(part.tests))
             epsilons.append(np.full(n_runs, part.cfg.epsilon, np.float32))
             thetas.append(np.full(n_runs, part.cfg.theta, np.int32))
-            relus.append(np.full(n_runs, part.cfg.activation == "relu"))
         spans.append((list(part.labels), n_runs, part.cfg.region_slots))
     run_keys = jnp.concatenate(run_keys)
     all_labels = np.concatenate(all_labels).astype(np.int32)
     all_tests, epsilons = np.concatenate(all_tests), np.concatenate(epsilons)
     thetas = np.concatenate(thetas)
-    relus = np.concatenate(relus) if program.train_kernel == "xla" else None
     models = _region_models(parts, program) if program.adaptive_regions else None
     total = len(all_labels)
     # a given chunk is every call's size, a smaller batch padded up to it: batches of one
@@ -244,8 +239,6 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
                                            jnp.asarray(all_tests[rows]),
                                            epsilons=jnp.asarray(epsilons[rows]),
                                            thetas=jnp.asarray(thetas[rows]),
-                                           relus=None if relus is None else
-                                           jnp.asarray(relus[rows]),
                                            region_models=None if models is None else
                                            jax.tree.map(lambda a, rows=rows: a[rows], models))
             except Exception as e:  # noqa: BLE001  (XLA raises its own runtime error type)

@@ -40,8 +40,7 @@ class ExplorationConfig:
     max_batches_per_epoch: cap on minibatches per epoch (None: a full pass, as in the paper);
       a cap trades faithfulness for speed on large regions.
     hidden: hidden units of the one-hidden-layer model.
-    activation: "relu" (paper) or "linear" (the Appendix's ablation). With the XLA training
-      loop it is a run input, like epsilon: variants that differ only in it share one program.
+    activation: "relu" (paper) or "linear" (the Appendix's ablation).
     model: "forward" ([I_enc, A] -> O) or "inverse" ([I_enc, O] -> A, the Appendix).
     n_regions: number of regions (and local models).
     initial_samples: interactions each model is first trained on, from its own region.

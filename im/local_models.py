@@ -19,24 +19,17 @@ from im.minibatch import adam, epoch_order, put, take
 
 
 class LocalModel(nn.Module):
-    """inputs -> hidden (ReLU or linear) -> outputs: the paper's 13 -> 512 -> 5 forward model.
-
-    relu (at call): None for the module's `activation`, else a traced bool that picks ReLU
-    (True) or linear (False) at run time, so that one compiled program serves both; the
-    chosen branch's values are the same as the static form's."""
+    """inputs -> hidden (ReLU or linear) -> outputs: the paper's 13 -> 512 -> 5 forward model."""
 
     hidden: int
     outputs: int
     activation: str = "relu"
 
     @nn.compact
-    def __call__(self, x, relu=None):
+    def __call__(self, x):
         h = nn.Dense(self.hidden)(x)
-        if relu is None:
-            if self.activation == "relu":
-                h = nn.relu(h)
-        else:
-            h = jnp.where(relu, nn.relu(h), h)
+        if self.activation == "relu":
+            h = nn.relu(h)
         return nn.Dense(self.outputs)(h)
 
 
@@ -51,14 +44,12 @@ def make_local_models(cfg: ExplorationConfig, in_dim: int, out_dim: int):
     """Returns (init, predict, sq_error, train) for cfg.n_regions stacked models.
 
     init(key) -> (params, opt_state), each with a leading region axis.
-    predict(params_r, x[..., in_dim], relu=None) -> y[..., out_dim] for one region's params.
-    sq_error(params_r, x, y, relu=None) -> per-row mean squared error over the outputs.
-    train(params, opt_state, r, x_all, y_all, buffer_r[cap], count_r, key, epochs, relu=None)
+    predict(params_r, x[..., in_dim]) -> y[..., out_dim] for one region's params.
+    sq_error(params_r, x, y) -> per-row mean squared error over the outputs.
+    train(params, opt_state, r, x_all, y_all, buffer_r[cap], count_r, key, epochs)
       -> (params, opt_state): `epochs` passes over buffer_r[:count_r] (rows of x_all, y_all) in
       shuffled minibatches of cfg.batch_size; the last minibatch of a pass may be partial
       (masked). Only region r changes.
-    relu: None for cfg.activation, else a traced bool choosing ReLU or linear at run time
-    (`LocalModel`); the fused kernel takes cfg.activation only (it raises on a traced one).
     """
     module = LocalModel(cfg.hidden, out_dim, cfg.activation)
     tx = make_optimizer(cfg)
@@ -72,18 +63,18 @@ def make_local_models(cfg: ExplorationConfig, in_dim: int, out_dim: int):
         params = jax.vmap(lambda k: module.init(k, jnp.zeros((in_dim,))))(keys)
         return params, jax.vmap(tx.init)(params)
 
-    def predict(params_r, x, relu=None):
-        return module.apply(params_r, x, relu)
+    def predict(params_r, x):
+        return module.apply(params_r, x)
 
-    def sq_error(params_r, x, y, relu=None):
-        return jnp.mean(jnp.square(predict(params_r, x, relu) - y), axis=-1)
+    def sq_error(params_r, x, y):
+        return jnp.mean(jnp.square(predict(params_r, x) - y), axis=-1)
 
-    def loss(params_r, x, y, w, relu):
-        return jnp.sum(w * sq_error(params_r, x, y, relu)) / jnp.maximum(jnp.sum(w), 1.0)
+    def loss(params_r, x, y, w):
+        return jnp.sum(w * sq_error(params_r, x, y)) / jnp.maximum(jnp.sum(w), 1.0)
 
     grad = jax.grad(loss)
 
-    def train(params, opt_state, r, x_all, y_all, buffer_r, count_r, key, epochs, relu=None):
+    def train(params, opt_state, r, x_all, y_all, buffer_r, count_r, key, epochs):
         cap = buffer_r.shape[0]
         n_batches = (count_r + batch - 1) // batch
         if cfg.max_batches_per_epoch is not None:
@@ -100,7 +91,7 @@ def make_local_models(cfg: ExplorationConfig, in_dim: int, out_dim: int):
                 slots = jax.lax.dynamic_slice_in_dim(padded, b * batch, batch)
                 w = (slots < count_r).astype(x_all.dtype)
                 rows = buffer_r[jnp.minimum(slots, cap - 1)]
-                g = grad(p, x_all[rows], y_all[rows], w, relu)
+                g = grad(p, x_all[rows], y_all[rows], w)
                 updates, o = tx.update(g, o, p)
                 return optax.apply_updates(p, updates), o
 
@@ -123,12 +114,5 @@ def make_local_models(cfg: ExplorationConfig, in_dim: int, out_dim: int):
     if cfg.train_kernel == "fused":
         from im import fused_training  # imports Pallas: loaded only when asked for
 
-        fused = fused_training.make_fused_train(cfg, in_dim, out_dim)
-
-        def train(params, opt_state, r, x_all, y_all, buffer_r, count_r, key, epochs,
-                  relu=None):
-            if relu is not None:
-                raise ValueError("the fused kernel compiles its activation in "
-                                 "(cfg.activation); it takes no run-time one")
-            return fused(params, opt_state, r, x_all, y_all, buffer_r, count_r, key, epochs)
+        train = fused_training.make_fused_train(cfg, in_dim, out_dim)
     return init, predict, sq_error, train

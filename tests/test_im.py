@@ -93,28 +93,6 @@ def test_masked_update_leaves_other_regions_unchanged(pool):
         assert all(jax.tree.leaves(same_opt)) == (r != 2)
 
 
-@pytest.mark.parametrize("activation", ["relu", "linear"])
-def test_a_run_time_activation_equals_the_compiled_one(pool, activation):
-    """relu= as a traced flag (one program for both activations) gives the static form's
-    predictions and training bit for bit, and the two activations differ."""
-    x, y, _, _ = pool
-    cfg = dataclasses.replace(CFG, activation=activation)
-    init, predict, _, train = local_models.make_local_models(cfg, IN, OUT)
-    params, opt = init(jax.random.key(0))
-    buffer = jnp.arange(CFG.buffer_size, dtype=jnp.int32)
-    flag = jnp.asarray(activation == "relu")
-    fit = jax.jit(train, static_argnums=8)
-    static = fit(params, opt, 1, x, y, buffer, 40, jax.random.key(1), 2)
-    traced = fit(params, opt, 1, x, y, buffer, 40, jax.random.key(1), 2, flag)
-    other = fit(params, opt, 1, x, y, buffer, 40, jax.random.key(1), 2, ~flag)
-    same = jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), static, traced)
-    assert all(jax.tree.leaves(same))
-    differ = jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), static, other)
-    assert not all(jax.tree.leaves(differ))
-    p1 = jax.tree.map(lambda a: a[1], static[0])
-    np.testing.assert_array_equal(jax.jit(predict)(p1, x), jax.jit(predict)(p1, x, flag))
-
-
 def test_weighted_mse_formula():
     # two regions: n = (3, 1) test points, psi = (2, 10) per-output MSE with 2 outputs
     sse = jnp.array([3 * 2 * 2.0, 1 * 2 * 10.0])

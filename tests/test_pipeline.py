@@ -106,31 +106,3 @@ def test_a_chunk_pads_every_batch_to_one_compiled_shape():
     alone = pipeline.explore_methods(dataclasses.replace(small, theta=3), pool,
                                      {"random": labels["random"][:3]}, tests[:3], keys, "s")
     np.testing.assert_allclose(three["mse"], alone["random"]["mse"], rtol=1e-5)
-
-
-def test_activations_share_one_program_and_batch():
-    """A linear and a ReLU variant run as one batch of one compiled program (the activation is
-    a run input); the linear runs equal those of a batch of their own of the same shape, bit
-    for bit, and differ from the ReLU runs."""
-    from im import exploration
-    from mjx_sim import devices
-
-    rng = np.random.default_rng(2)
-    n = 200
-    scaled = tuple(rng.random((n, d)).astype(np.float32) for d in (8, 5, 5))
-    pool = pipeline.Pool(np.arange(n), *scaled, scaled)
-    small = dataclasses.replace(EXPLORE, steps=3, k=4, initial_samples=8, hidden=8)
-    linear = dataclasses.replace(small, activation="linear")
-    assert pipeline.program_config(linear) == pipeline.program_config(small)
-    keys = pipeline.RunKeys(0)
-    labels = {"random": rng.integers(0, 3, (2, n))}
-    tests = rng.random((2, n)) < 0.2
-    parts = [pipeline.ExplorePart(cfg, labels, tests, "s") for cfg in (small, linear)]
-    relu_res, linear_res = pipeline.explore_parts(parts, pool, keys, chunk=4)
-    alone = pipeline.explore_parts([parts[1]], pool, keys, chunk=4)[0]
-    explorer = pipeline._explorer(dataclasses.replace(pipeline.program_config(small),
-                                                      n_regions=3), 13, 5)
-    assert exploration._sharded_run(explorer.run, devices.runs_mesh(None))._cache_size() == 1
-    for field in ("mse", "region", "lp", "initial_mse"):
-        np.testing.assert_array_equal(linear_res["random"][field], alone["random"][field])
-    assert not np.array_equal(linear_res["random"]["mse"], relu_res["random"]["mse"])
