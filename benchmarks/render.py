@@ -21,6 +21,8 @@ from benchmarks.suites import ROOT
 from mjx_sim import files
 
 DEFAULT_GLOB = os.path.join("results", "paper", "bench", "*", "run.json")
+# the newest paper-suite measurement of each device, one file (`paper_suite`)
+PAPER_SUITE_JSON = os.path.join("results", "paper", "bench", "paper_suite.json")
 _MARK = re.compile(r"(<!-- benchmarks: ([\w-]+) -->\n)(.*?)(<!-- /benchmarks: \2 -->)", re.S)
 
 
@@ -149,6 +151,34 @@ def paper(entries) -> list[str]:
                    "wall s"], rows)
 
 
+def paper_suite(runs: list[dict]) -> dict:
+    """The newest paper-suite measurement of each device: {"devices": [{device, date, commit,
+    preset, run_dir, cold_s, warm_s, stages: {"cold"|"warm": {stage: {compile_s, run_s}}}}]},
+    run_s being a stage's seconds less its compile seconds; newest first."""
+    out, seen = [], set()
+    for run in runs:  # newest first
+        for _, data in run["data"].get("paper", []):
+            device = data.get("device") or run.get("device")
+            if device in seen or "cold_s" not in data:
+                continue
+            seen.add(device)
+            stages = {}
+            for kind in ("cold", "warm"):
+                total = data.get(f"{kind}_stages_s")
+                if total is None:
+                    continue
+                compile_s = data.get(f"{kind}_compile_s") or {}
+                stages[kind] = {k: {"compile_s": compile_s.get(k),
+                                    "run_s": v - (compile_s.get(k) or 0.0)}
+                                for k, v in total.items()}
+            out.append({"device": device, "date": run["date"], "commit": run.get("commit"),
+                        "preset": data.get("preset"),
+                        "run_dir": os.path.relpath(run["dir"], ROOT),
+                        "cold_s": data.get("cold_s"), "warm_s": data.get("warm_s"),
+                        "stages": stages})
+    return {"devices": out}
+
+
 def determinism(entries) -> list[str]:
     rows = []
     for run, data in entries:
@@ -263,7 +293,11 @@ def tables(runs: list[dict]) -> dict[str, list[str]]:
     return out
 
 
-def update_doc(run_dirs: list[str], doc: str, check: bool = False) -> int:
+def update_doc(run_dirs: list[str], doc: str, check: bool = False,
+               summary: str | None = None) -> int:
+    """Fill doc's tables from the run directories (default: every stored run) and, with
+    summary (a path), write the paper suite's newest measurement per device there as JSON;
+    check: only say whether both are up to date (exit 1 if not)."""
     try:
         with open(doc) as f:
             text = f.read()
@@ -282,13 +316,23 @@ def update_doc(run_dirs: list[str], doc: str, check: bool = False) -> int:
     new = _MARK.sub(fill, text)
     for name in sorted(set(generated) - shown):
         print(f"note: {doc} has no marker for suite {name!r}")
+    suite_text = json.dumps(paper_suite(runs), indent=1) + "\n" if summary else None
     if check:
-        if new != text:
-            print(f"{doc} is out of date: run python -m benchmarks report")
+        stale = [doc] if new != text else []
+        if summary:
+            try:
+                with open(summary) as f:
+                    stale += [summary] if f.read() != suite_text else []
+            except OSError:
+                stale.append(summary)
+        if stale:
+            print(f"{', '.join(stale)} out of date: run python -m benchmarks report")
             return 1
         print(f"{doc} is up to date")
         return 0
     if new != text:
         files.write_text(doc, new)
+    if summary:
+        files.write_text(summary, suite_text)
     print(f"{doc}: {len(shown)} tables from {len(runs)} run directories")
     return 0

@@ -206,8 +206,12 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("runs", nargs="*", metavar="RUN_DIR",
                      help=f"run directories (default: {render.DEFAULT_GLOB})")
     rep.add_argument("--doc", default=os.path.join(ROOT, "docs", "performance.md"))
+    rep.add_argument("--summary", default=os.path.join(ROOT, render.PAPER_SUITE_JSON),
+                     help="where the paper suite's newest measurement per device goes (JSON)")
+    rep.add_argument("--no-summary", dest="summary", action="store_const", const=None,
+                     help="leave the paper-suite JSON alone")
     rep.add_argument("--check", action="store_true",
-                     help="exit 1 if the doc's tables are not what the runs give")
+                     help="exit 1 if the doc's tables or the JSON are not what the runs give")
     return p
 
 
@@ -221,7 +225,7 @@ def main(argv=None) -> int:
             return 0
         if args.verb == "run":
             return run(args)
-        return render.update_doc(args.runs, args.doc, check=args.check)
+        return render.update_doc(args.runs, args.doc, check=args.check, summary=args.summary)
     except (RunError, render.RenderError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -89,14 +89,44 @@ def test_report_fills_the_markers_and_check_sees_stale_tables(fake_suites, tmp_p
     assert runner.main(["run", "scan", "--out", str(out)]) == 0
     doc = tmp_path / "doc.md"
     doc.write_text("# x\n<!-- benchmarks: scan -->\nold\n<!-- /benchmarks: scan -->\ntail\n")
-    assert runner.main(["report", str(out), "--doc", str(doc)]) == 0
+    summary = tmp_path / "paper_suite.json"
+    report = ["report", str(out), "--doc", str(doc), "--summary", str(summary)]
+    assert runner.main(report) == 0
     text = doc.read_text()
     assert "old" not in text and text.endswith("<!-- /benchmarks: scan -->\ntail\n")
     row = [line for line in text.splitlines() if line.startswith("| cpu |")]
     assert len(row) == 1 and "| 4 x 10 |" in row[0] and "**121x**" in row[0], text
-    assert runner.main(["report", str(out), "--doc", str(doc), "--check"]) == 0
+    assert json.loads(summary.read_text()) == {"devices": []}  # no paper suite in this run
+    assert runner.main(report + ["--check"]) == 0
     doc.write_text(text.replace("121x", "99x"))
-    assert runner.main(["report", str(out), "--doc", str(doc), "--check"]) == 1
+    assert runner.main(report + ["--check"]) == 1
+    doc.write_text(text)
+    summary.write_text("{}")
+    assert runner.main(report + ["--check"]) == 1
+
+
+def test_the_paper_suite_summary_keeps_each_devices_newest_run_and_splits_compile(tmp_path):
+    def run_dir(name, started, device, cold):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "paper.json").write_text(json.dumps({
+            "preset": "smoke", "device": device, "cold_s": cold, "warm_s": cold / 2,
+            "cold_stages_s": {"explore": 50.0, "cae": 7.0},
+            "cold_compile_s": {"explore": 36.0, "cae": 6.5},
+            "warm_stages_s": {"explore": 28.0}, "warm_compile_s": {"explore": 15.0}}))
+        (d / "run.json").write_text(json.dumps({
+            "device": device, "started": started, "commit": name,
+            "suites": {"paper": {"status": "done", "json": ["paper.json"]}}}))
+        return str(d)
+
+    dirs = [run_dir("a", "2026-12-16T10:00:00Z", "cpu", 97.0),
+            run_dir("b", "2026-12-17T10:00:00Z", "cpu", 90.0),
+            run_dir("c", "2026-12-15T10:00:00Z", "NVIDIA H100", 300.0)]
+    devices = render.paper_suite(render.load_runs(dirs))["devices"]
+    assert [(d["device"], d["commit"], d["cold_s"]) for d in devices] == [
+        ("cpu", "b", 90.0), ("NVIDIA H100", "c", 300.0)]
+    assert devices[0]["stages"]["cold"]["explore"] == {"compile_s": 36.0, "run_s": 14.0}
+    assert devices[0]["stages"]["warm"] == {"explore": {"compile_s": 15.0, "run_s": 13.0}}
 
 
 def test_every_suite_builds_its_commands_at_both_sizes(tmp_path):
@@ -126,6 +156,9 @@ def test_performance_doc_tables_are_generated_from_the_stored_runs():
         assert marker in text, f"docs/performance.md has no table for {name}"
         block = text.split(marker, 1)[1].split(f"<!-- /benchmarks: {name} -->", 1)[0]
         assert block == "\n".join(lines) + "\n", f"{name}: run python -m benchmarks report"
+    with open(os.path.join(ROOT, render.PAPER_SUITE_JSON)) as f:
+        assert json.load(f) == json.loads(json.dumps(render.paper_suite(runs))), \
+            "results/paper/bench/paper_suite.json: run python -m benchmarks report"
 
 
 def test_the_paper_suite_times_every_experiment_but_live_at_paper_size(tmp_path):
