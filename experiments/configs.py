@@ -160,9 +160,10 @@ class SweepPreset:
     dataset: the simulated grid (mjx_sim). cae: the object encoder; cae_image_size: images are
     block-averaged down to this side before the CAE (None: as rendered; the smoke preset uses
     small images so that the CAE trains in seconds on a CPU). test_fraction: share of the pool
-    each run holds out for the weighted MSE. chunk: runs per compiled call in the exploration
-    (None: all runs of a batch at once; a number: every call that many runs, smaller batches
-    padded up to it, so that the experiments' batches of one program share one compile). seed:
+    each run holds out for the weighted MSE. chunk: runs per device in each compiled call of the
+    exploration (None: all runs of a batch at once; a number: every call that many runs per
+    device, smaller batches padded up to it, so that the experiments' batches of one program
+    share one compile and results do not depend on the device count). seed:
     the root of every key. matmul_precision: JAX's
     default matmul precision for the whole sweep: "highest" (full float32, also on GPUs, whose
     default would use TF32 for float32 matmuls) or "default"; part of every stage's hash.

@@ -151,10 +151,13 @@ def explore_methods(cfg: ExplorationConfig, pool: Pool, labels: dict, tests: np.
                     checkpoint: str | None = None, log=None) -> dict:
     """Every method's runs of one exploration config as one vmapped batch (methods x runs).
 
-    chunk: runs per compiled call (None: all); halved automatically while a call runs out of
-    device memory. checkpoint: a folder where each finished chunk is saved with orbax and from
-    which a rerun restores it instead of recomputing (resume after a crash in the middle of a
-    long exploration), whatever chunk size the rerun uses.
+    chunk: runs per device in each compiled call (None: all runs in one call, split over the
+    devices); halved automatically while a call runs out of device memory. With a chunk, every
+    device runs the same program as a single device would, so results are bit-identical for any
+    device count; without one, a device's share, and so float32 rounding, depends on the count.
+    checkpoint: a folder where each finished chunk is saved with orbax and from which a rerun
+    restores it instead of recomputing (resume after a crash in the middle of a long
+    exploration), whatever chunk size the rerun uses.
 
     labels: {method: [R, N]}; tests [R, N]. Returns {method: {"mse" [R, T], "initial_mse" [R],
     "region" [R, T], "lp" [R, T, K], "error" [R, T, K], "n_used" [R, T]}} as numpy.
@@ -220,9 +223,11 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
     thetas = np.concatenate(thetas)
     models = _region_models(parts, program) if program.adaptive_regions else None
     total = len(all_labels)
-    # a given chunk is every call's size, a smaller batch padded up to it: batches of one
-    # program then share one compiled shape whatever their run counts
-    chunk = total if chunk is None else max(1, chunk)
+    # a given chunk is every device's share of every call, a smaller batch padded up to it:
+    # batches of one program then share one compiled shape whatever their run counts, and each
+    # device runs the program one device would, so results do not depend on the device count
+    n_devices = len(jax.devices())
+    per_call = total if chunk is None else max(1, chunk) * n_devices
     inputs, targets = jnp.asarray(inputs), jnp.asarray(targets)
     chunks, start = [], 0
     while start < total:
@@ -231,8 +236,8 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
             path, stop = found
             piece, _ = checkpoint_mod.restore(path)
         else:
-            stop = min(start + chunk, total)
-            rows = np.arange(start, start + chunk) % total  # the last chunk is padded: one shape
+            stop = min(start + per_call, total)
+            rows = np.arange(start, start + per_call) % total  # the last is padded: one shape
             try:
                 _, rec, initial = run_many(explorer, run_keys[rows], inputs, targets,
                                            jnp.asarray(all_labels[rows]),
@@ -242,12 +247,13 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
                                            region_models=None if models is None else
                                            jax.tree.map(lambda a, rows=rows: a[rows], models))
             except Exception as e:  # noqa: BLE001  (XLA raises its own runtime error type)
-                if not _out_of_memory(e) or chunk == 1:
+                per_device = -(-per_call // n_devices)
+                if not _out_of_memory(e) or per_device == 1:
                     raise
-                chunk = max(1, chunk // 2)
+                per_call = max(1, per_device // 2) * n_devices
                 if log:
                     log(f"out of device memory with {len(rows)} runs per call; retrying with "
-                        f"{chunk}")
+                        f"{per_call}")
                 continue
             piece = {f: np.asarray(getattr(rec, f))[:stop - start] for f in RECORD_FIELDS
                      + tuple(f for f in OPTIONAL_FIELDS if getattr(rec, f) is not None)}

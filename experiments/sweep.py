@@ -638,7 +638,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "highest: full float32; a GPU's default allows TF32, with which "
                         "--train-kernel fused ran 121x the sequential reference on an H100)")
     p.add_argument("--chunk", type=int, default=None,
-                   help="runs per compiled call in the exploration (default: all at once)")
+                   help="runs per device in each compiled call of the exploration (default: "
+                        "the preset's; the paper's: all at once)")
+    p.add_argument("--cpu-devices", type=int, default=None, metavar="N",
+                   help="split a CPU into N XLA devices, over which the exploration's runs are "
+                        "sharded (e.g. the number of cores; with a chunk the results are "
+                        "bit-identical for any N)")
     p.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() first (multi-host; docs/multi_host.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -703,10 +708,25 @@ def resolve_preset(args) -> cfg_mod.SweepPreset:
     return preset
 
 
+def set_cpu_devices(n: int) -> None:
+    """Split the CPU into n XLA devices; before jax's first computation, else a ValueError."""
+    import jax
+
+    if n < 1:
+        raise ValueError(f"--cpu-devices must be >= 1, got {n}")
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:
+        raise ValueError("--cpu-devices must be set before jax's first computation (in a "
+                         "fresh process)") from None
+
+
 def main(argv=None) -> int:
     xla_flags.set_cpu_flags()  # MJX on a CPU: before jax's first computation
     args = build_parser().parse_args(argv)
     try:
+        if args.cpu_devices is not None:
+            set_cpu_devices(args.cpu_devices)
         preset = resolve_preset(args)
         compile_cache.from_args(args)
         if args.distributed:  # before anything touches a device: docs/multi_host.md

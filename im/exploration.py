@@ -484,8 +484,10 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
     The run axis of each chunk is sharded over `devices` (None: all of `jax.devices()`) on a
     1-D mesh with axis "runs"; the pool (inputs, targets) is replicated. A chunk is rounded up to
     a multiple of the device count, padded by repeating its first run, and the padding dropped,
-    so any number of runs works. Results are bit-identical to one device's, for any device
-    count (tests/test_sharding.py, default Adam; this rests on `minibatch.adam`).
+    so any number of runs works. Results are bit-identical to one device's whenever each device
+    holds as many runs as the one device did (tests/test_sharding.py; this rests on
+    `minibatch.adam`): XLA's float32 rounding depends on a device's share of runs at wider
+    models, which is why the sweep's chunk counts runs per device.
     """
     mesh = devices_mod.runs_mesh(devices)
     n = keys.shape[0]

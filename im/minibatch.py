@@ -20,7 +20,8 @@ def adam(learning_rate: float, b1: float = ADAM_B1, b2: float = ADAM_B2,
     Why: XLA's single-device compile rewrites `x / broadcast(c)` into `x * broadcast(1 / c)`,
     its multi-device (SPMD) compile does not, so with optax.adam one device and several devices
     differed in the last bits. Written as products, both compile to the same arithmetic and runs
-    are bit-identical on any device count (tests/test_sharding.py). Equal to optax.adam to
+    are bit-identical on any device count, given each device the same share of runs
+    (tests/test_sharding.py). Equal to optax.adam to
     float32 rounding (tests/test_im.py).
     """
 

@@ -4,7 +4,8 @@ A batch (runs of the exploration, interactions of a rollout) is split along its 
 a 1-D `jax.sharding.Mesh` whose one axis is `AXIS`; arrays shared by every batch element (the
 interaction pool, the physics model) are replicated. Every device runs the same vmapped program
 on its own slice (`shard_map`, no communication between devices). Exploration results are
-bit-identical to one device's (tests/test_sharding.py); MJX rollouts agree to float32 rounding,
+bit-identical to one device's when each device holds as many runs as the one device did
+(tests/test_sharding.py); MJX rollouts agree to float32 rounding,
 since XLA's SPMD compile of a multi-device program rewrites a few float ops differently from the
 single-device compile (docs/multi_host.md). A batch
 is padded to a multiple of the device count by repeating its first element; the padding is

@@ -74,6 +74,28 @@ def _helper_fn(key, x):
             "index": jnp.round(x).astype(jnp.int32) * 2}
 
 
+def _explore_parts_results():
+    """The sweep's path (experiments.pipeline) with a chunk of 4 runs per device, at a width
+    (hidden 64) where a device's share of runs changes XLA's float32 rounding (splitting each
+    call of 4 runs over 4 devices changed both methods' MSE here): 5 runs of two methods make
+    3 calls of 4 (the last padded) on one device, 1 call of 16 on four."""
+    import dataclasses
+
+    from experiments import pipeline
+    from im.config import ExplorationConfig
+
+    rng = np.random.default_rng(3)
+    n = 96
+    scaled = tuple(rng.random((n, d)).astype(np.float32) for d in (8, 5, 5))
+    pool = pipeline.Pool(np.arange(n), *scaled, scaled)
+    cfg = dataclasses.replace(ExplorationConfig(), steps=3, k=4, initial_samples=8, hidden=64,
+                              n_regions=2, theta=2)
+    labels = {m: rng.integers(0, 2, (5, n)) for m in ("latent", "random")}
+    tests = rng.random((5, n)) < 0.2
+    res = pipeline.explore_methods(cfg, pool, labels, tests, pipeline.RunKeys(0), "s", chunk=4)
+    return {f"parts[{m}.{f}]": np.asarray(v) for m, d in res.items() for f, v in d.items()}
+
+
 def worker(n_devices: int, out: str):
     """Runs in a subprocess with `n_devices` host devices; saves the results to `out` (npz)."""
     import jax
@@ -89,6 +111,7 @@ def worker(n_devices: int, out: str):
     for n in (6, 3):
         keys, regions, tests = _run_inputs(n, region, test)
         res |= _flat(exploration.run_many(explorer, keys, x, y, regions, tests), f"runs{n}")
+    res |= _explore_parts_results()
     if n_devices == 4:
         keys, regions, tests = _run_inputs(6, region, test)
         # 2 devices x 2 runs per call, two calls (the second padded): same runs per device as
@@ -155,6 +178,13 @@ def test_four_devices_match_one_device(results, n_runs):
     four, one = results[4], results[1]
     _compare(four, one, f"runs{n_runs}")
     assert four[f"runs{n_runs}[1].mse"].shape == (n_runs, 3)
+
+
+@pytest.mark.slow  # shares the subprocesses of the tests above
+def test_the_sweeps_chunked_exploration_is_bit_identical_on_four_devices(results):
+    """With a chunk every device runs one device's program: the same bits at hidden 64, where
+    splitting one call's runs over the devices changes the float32 rounding."""
+    _compare(results[4], results[1], "parts")
 
 
 @pytest.mark.slow  # about 45 s: four host devices in a subprocess

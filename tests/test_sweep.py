@@ -189,12 +189,26 @@ def test_help_lists_every_experiment_of_the_paper_preset():
     (["--preset", "tiny", "--chunk", "0"], "--chunk must be >= 1"),
     (["--preset", "tiny", "--physics", "v9"], "unknown physics 'v9'"),
     (["--preset", "tiny", "--fidelity-sample", "-1"], "--fidelity-sample must be >= 0"),
+    (["--preset", "tiny", "--cpu-devices", "0"], "--cpu-devices must be >= 1"),
 ])
 def test_bad_arguments_give_one_line(args, message, tmp_path, capsys):
     assert sweep_mod.main([*args, "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "x").exists()
+
+
+def test_cpu_devices_split_the_cpu_in_a_fresh_process_and_refuse_a_started_jax():
+    import jax
+
+    jax.devices()  # this process's backend has started
+    with pytest.raises(ValueError, match="before jax's first computation"):
+        sweep_mod.set_cpu_devices(3)
+    code = ("from experiments.sweep import set_cpu_devices; set_cpu_devices(3); import jax; "
+            "print(jax.device_count())")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=ENV, capture_output=True,
+                       text=True)
+    assert r.returncode == 0 and r.stdout.strip() == "3", r.stderr
 
 
 def test_a_bad_argument_ends_the_process_with_one_line_and_status_2(tmp_path):
