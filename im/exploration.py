@@ -506,6 +506,8 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
         if region_models.adapt.shape != (n,):
             raise ValueError(f"region_models must have a leading run axis of {n}, got "
                              f"{region_models.adapt.shape}")
+        # jax arrays: a multi-process jit refuses numpy inputs with a sharding of several hosts
+        region_models = jax.tree.map(jnp.asarray, region_models)
         # regions change: each run's test rows as one set, [runs, M]
         test_rows = jnp.asarray(evaluation_rows(tests))
     else:

@@ -2,7 +2,8 @@
 
 What broke the sweep's `--distributed` run before (docs/multi_host.md): reading memory stats of
 `jax.devices()[0]`, which is the other process's device on process 1, and orbax refusing to save
-host-local jax.Arrays across processes (the CAE checkpoint). Each worker saves a checkpoint,
+host-local jax.Arrays across processes (the CAE checkpoint), and numpy region models of
+adaptive regions, which a multi-process jit refuses. Each worker saves a checkpoint,
 overwrites it, restores it and gathers a sharded exploration result; the test compares both.
 """
 
@@ -47,6 +48,9 @@ def test_two_processes_checkpoint_and_explore(tmp_path):
     # both processes hold every run's result (all-gathered), and the same one
     assert len(out[0]["mse"]) == 3
     np.testing.assert_array_equal(out[0]["mse"], out[1]["mse"])
+    # adaptive regions' numpy region models reach the multi-process program
+    assert len(out[0]["mse_adaptive"]) == 4
+    np.testing.assert_array_equal(out[0]["mse_adaptive"], out[1]["mse_adaptive"])
     # the checkpoint directory holds one checkpoint, no leftovers of the swap
     assert sorted(os.listdir(tmp_path / "ckpt_parent")) == ["ckpt"]
 
@@ -62,8 +66,9 @@ def _worker(folder: str) -> None:
 
     from experiments.sweep import peak_device_bytes
     from im.config import ExplorationConfig
-    from im.exploration import make_explorer, run_many
+    from im.exploration import make_explorer, region_model, run_many
     from latent import checkpoint
+    from latent.clustering import ClusterParams
 
     assert jax.process_count() == 2 and len(jax.devices()) == 2
     path = os.path.join(folder, "ckpt_parent", "ckpt")
@@ -81,9 +86,25 @@ def _worker(folder: str) -> None:
     keys = jax.random.split(key, 3)
     _, rec, _ = run_many(make_explorer(cfg, 3, 2), keys, x, y, jnp.stack([region] * 3),
                          jnp.stack([test] * 3))
+    # adaptive regions: each run's region model as numpy arrays, as the sweep builds them
+    adaptive = dataclasses.replace(cfg, steps=4, regions_mode="adaptive", refit_period=2,
+                                   split_min_points=16)
+    points = np.asarray(x[:, :2])
+    r = np.asarray(region)
+    clusters = ClusterParams(
+        np.log(np.bincount(r, minlength=2) / len(r)).astype(np.float32),
+        np.stack([points[r == k].mean(axis=0) for k in range(2)]).astype(np.float32),
+        np.stack([np.eye(2, dtype=np.float32) * 4.0] * 2))
+    one = region_model(points, clusters, adaptive.region_slots)
+    # four runs: no padding, which would have turned them into jax arrays
+    models = jax.tree.map(lambda a: np.stack([np.asarray(a)] * 4), one)
+    _, rec_adaptive, _ = run_many(make_explorer(adaptive, 3, 2), jax.random.split(key, 4), x,
+                                  y, jnp.stack([region] * 4), jnp.stack([test] * 4),
+                                  region_models=models)
     with open(os.path.join(folder, f"worker{jax.process_index()}.json"), "w") as f:
         json.dump({"restored": np.asarray(restored["w"]).tolist(), "metadata": meta,
-                   "peak": peak_device_bytes(), "mse": np.asarray(rec.mse).tolist()}, f)
+                   "peak": peak_device_bytes(), "mse": np.asarray(rec.mse).tolist(),
+                   "mse_adaptive": np.asarray(rec_adaptive.mse).tolist()}, f)
 
 
 if __name__ == "__main__" and sys.argv[1:2] == ["worker"]:
