@@ -18,6 +18,11 @@ jitted exploration):
    buffers are rebuilt from the log of seen interactions, each in the order it was seen. When
    the labels do not change, the buffers are exactly those of frozen regions.
 
+The small linear algebra (Cholesky factors, triangular inverses, the principal axis of a
+d x d covariance, d <= 8) is written out in JAX ops rather than calling LAPACK: XLA's CPU LAPACK
+kernels split a batch over the thread pool they run on and wait for it, which deadlocked the
+exploration sharded over two CPU devices (jaxlib 0.10.2, `--cpu-devices 2`).
+
 Points may carry padding dimensions (zeros) so that methods of different feature widths share
 one program: a padded dimension holds every point and every mean at 0 with variance
 reg_covar, which adds the same constant to every component's log-density; the BIC counts only
@@ -71,16 +76,56 @@ def assign(params: ClusterParams, active, x):
     return jnp.argmax(score, axis=-1).astype(jnp.int32)
 
 
+def cholesky(a):
+    """Lower Cholesky factors of symmetric positive-definite a [..., d, d] (NaN where a is not
+    positive definite, as LAPACK's), column by column."""
+    d = a.shape[-1]
+    low = jnp.zeros_like(a)
+    for j in range(d):
+        row = low[..., j, :j]
+        diag = jnp.sqrt(a[..., j, j] - jnp.sum(row * row, axis=-1))
+        low = low.at[..., j, j].set(diag)
+        if j + 1 < d:
+            below = a[..., j + 1:, j] - jnp.einsum("...ik,...k->...i", low[..., j + 1:, :j], row)
+            low = low.at[..., j + 1:, j].set(below / diag[..., None])
+    return low
+
+
+def lower_inverse(low):
+    """Inverses of lower-triangular low [..., d, d], row by row (forward substitution)."""
+    d = low.shape[-1]
+    eye = jnp.broadcast_to(jnp.eye(d, dtype=low.dtype), low.shape)
+    inv = jnp.zeros_like(low)
+    for i in range(d):
+        rest = eye[..., i, :] - jnp.einsum("...k,...kj->...j", low[..., i, :i], inv[..., :i, :])
+        inv = inv.at[..., i, :].set(rest / low[..., i, i, None])
+    return inv
+
+
+def principal_axis(cov, iterations: int = 64):
+    """(largest eigenvalue, its unit eigenvector) of a symmetric positive semi-definite cov
+    [d, d] by power iteration from cov's column of largest variance; the vector's sign makes its
+    largest-magnitude entry positive."""
+    start = cov[:, jnp.argmax(jnp.diagonal(cov))]
+
+    def body(_, v):
+        w = cov @ v
+        return w / jnp.maximum(jnp.linalg.norm(w), 1e-30)
+
+    v = jax.lax.fori_loop(0, iterations, body, start / jnp.maximum(jnp.linalg.norm(start), 1e-30))
+    v = v * jnp.where(v[jnp.argmax(jnp.abs(v))] < 0, -1.0, 1.0)
+    return v @ cov @ v, v
+
+
 def precision_cholesky(cov):
-    """scikit-learn's precisions_cholesky_ of covariances [..., d, d]."""
-    chol = jnp.linalg.cholesky(cov)
-    eye = jnp.broadcast_to(jnp.eye(cov.shape[-1], dtype=cov.dtype), cov.shape)
-    return jnp.swapaxes(jax.scipy.linalg.solve_triangular(chol, eye, lower=True), -1, -2)
+    """scikit-learn's precisions_cholesky_ of covariances [..., d, d]: the transposed inverse
+    of their lower Cholesky factor (upper triangular)."""
+    return jnp.swapaxes(lower_inverse(cholesky(cov)), -1, -2)
 
 
 def covariances(params: ClusterParams):
-    """(P P^T)^-1 with P the precisions' Cholesky factors: [K, d, d]."""
-    inv = jnp.linalg.inv(params.precisions_cholesky)
+    """(P P^T)^-1 with P the precisions' Cholesky factors (upper triangular): [K, d, d]."""
+    inv = jnp.swapaxes(lower_inverse(jnp.swapaxes(params.precisions_cholesky, -1, -2)), -1, -2)
     return jnp.einsum("kde,kdf->kef", inv, inv)
 
 
@@ -140,8 +185,7 @@ def split_gain(x, weight, dim, iterations: int, reg_covar: float):
     """
     n = jnp.sum(weight)
     ll_one, mean, cov = gaussian_loglik(x, weight, reg_covar)
-    lam, vec = jnp.linalg.eigh(cov)
-    top, v = lam[-1], vec[:, -1]
+    top, v = principal_axis(cov)
     offset = jnp.sqrt(jnp.maximum(top, 0.0)) * v
     child_cov = cov - 0.75 * top * jnp.outer(v, v)
     pair = ClusterParams(log_weights=jnp.log(jnp.full((2,), 0.5, x.dtype)),

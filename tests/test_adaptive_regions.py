@@ -197,7 +197,11 @@ def test_a_bimodal_region_splits_and_unimodal_ones_do_not(toy_pool):
     assert np.flatnonzero(split >= 0).tolist() == [cfg.refit_period]  # and nothing else
     labels = np.asarray(state.regions.labels)
     blob2 = (np.asarray(region) == 0) & (np.arange(len(labels)) % 2 == 1)
-    assert set(labels[blob2]) == {TOY_REGIONS} and 0 not in labels[blob2]
+    blob1 = (np.asarray(region) == 0) & ~blob2
+    # each blob is one region: one keeps the parent's slot, the other takes the free one
+    # (which is which follows the principal axis' sign convention)
+    assert {frozenset(labels[blob1]), frozenset(labels[blob2])} == {frozenset({0}),
+                                                                    frozenset({TOY_REGIONS})}
     np.testing.assert_array_equal(labels[np.asarray(region) != 0],
                                   np.asarray(region)[np.asarray(region) != 0])
     # the child has data and buffers that hold exactly its seen rows
@@ -206,3 +210,29 @@ def test_a_bimodal_region_splits_and_unimodal_ones_do_not(toy_pool):
     assert int(jnp.sum(state.count)) == int(seen.sum())
     sizes = np.asarray(rec.sizes)
     assert sizes[cfg.refit_period - 1, TOY_REGIONS] == 0 < sizes[cfg.refit_period, TOY_REGIONS]
+
+
+def test_small_linear_algebra_matches_lapack():
+    """The refit's Cholesky factors, triangular inverses, covariances and principal axes (JAX
+    ops, no LAPACK call) against numpy's LAPACK, on well-conditioned d x d covariances."""
+    rng = np.random.default_rng(5)
+    for d in (1, 3, 8):
+        a = rng.normal(size=(6, d, d))
+        cov = (a @ np.swapaxes(a, -1, -2) / d + 0.1 * np.eye(d)).astype(np.float32)
+        low = np.asarray(ra.cholesky(jnp.asarray(cov)))
+        np.testing.assert_allclose(low, np.linalg.cholesky(cov.astype(np.float64)), rtol=1e-4,
+                                   atol=1e-5)
+        np.testing.assert_allclose(np.asarray(ra.lower_inverse(jnp.asarray(low))),
+                                   np.linalg.inv(low.astype(np.float64)), rtol=1e-4, atol=1e-4)
+        pc = ra.precision_cholesky(jnp.asarray(cov))
+        assert np.allclose(np.tril(np.asarray(pc), -1), 0.0)  # upper triangular, as sklearn's
+        params = ClusterParams(jnp.zeros(6), jnp.zeros((6, d)), pc)
+        np.testing.assert_allclose(np.asarray(ra.covariances(params)), cov, rtol=1e-4, atol=1e-5)
+        for c in cov:
+            lam, vec = np.linalg.eigh(c.astype(np.float64))
+            if d > 1 and lam[-2] > 0.9 * lam[-1]:
+                continue  # no clear principal axis: power iteration converges slowly
+            top, v = (np.asarray(t) for t in ra.principal_axis(jnp.asarray(c)))
+            np.testing.assert_allclose(top, lam[-1], rtol=1e-4)
+            np.testing.assert_allclose(np.abs(v @ vec[:, -1]), 1.0, atol=1e-4)
+    assert np.isnan(np.asarray(ra.cholesky(jnp.asarray([[1.0, 2.0], [2.0, 1.0]])))).any()

@@ -252,3 +252,18 @@ if __name__ == "__main__" and sys.argv[1:2] == ["worker"]:
     xla_flags.set_cpu_flags()
 
     worker(int(sys.argv[2]), sys.argv[3])
+
+
+@pytest.mark.slow  # about 90 s: the smoke preset up to its adaptive regions, in a subprocess
+def test_adaptive_regions_on_two_cpu_devices_do_not_deadlock(tmp_path):
+    """The adaptive refit once called LAPACK (eigh), whose CPU kernel waits on the thread pool
+    it runs on: sharded over two CPU devices the smoke sweep hung there."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               XLA_FLAGS="--xla_cpu_use_fusion_emitters=false")
+    r = subprocess.run([sys.executable, "-m", "experiments.sweep", "--preset", "smoke", "--out",
+                        str(tmp_path / "s"), "--cpu-devices", "2", "--only", "adaptive_regions",
+                        "--until", "explore", "--no-progress", "--no-compile-cache"],
+                       cwd=root, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "explore adaptive_regions/adaptive" in r.stdout
