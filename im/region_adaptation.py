@@ -78,28 +78,32 @@ def assign(params: ClusterParams, active, x):
 
 def cholesky(a):
     """Lower Cholesky factors of symmetric positive-definite a [..., d, d] (NaN where a is not
-    positive definite, as LAPACK's), column by column."""
+    positive definite, as LAPACK's), one column per loop step."""
     d = a.shape[-1]
-    low = jnp.zeros_like(a)
-    for j in range(d):
-        row = low[..., j, :j]
+    idx = jnp.arange(d)
+
+    def column(j, low):
+        row = jnp.where(idx < j, low[..., j, :], 0.0)  # [..., d]: L[j, :j]
         diag = jnp.sqrt(a[..., j, j] - jnp.sum(row * row, axis=-1))
-        low = low.at[..., j, j].set(diag)
-        if j + 1 < d:
-            below = a[..., j + 1:, j] - jnp.einsum("...ik,...k->...i", low[..., j + 1:, :j], row)
-            low = low.at[..., j + 1:, j].set(below / diag[..., None])
-    return low
+        below = (a[..., :, j] - jnp.einsum("...ik,...k->...i", low, row)) / diag[..., None]
+        col = jnp.where(idx > j, below, jnp.where(idx == j, diag[..., None], 0.0))
+        return low.at[..., :, j].set(col)
+
+    return jax.lax.fori_loop(0, d, column, jnp.zeros_like(a))
 
 
 def lower_inverse(low):
-    """Inverses of lower-triangular low [..., d, d], row by row (forward substitution)."""
+    """Inverses of lower-triangular low [..., d, d], one row per loop step (forward
+    substitution)."""
     d = low.shape[-1]
-    eye = jnp.broadcast_to(jnp.eye(d, dtype=low.dtype), low.shape)
-    inv = jnp.zeros_like(low)
-    for i in range(d):
-        rest = eye[..., i, :] - jnp.einsum("...k,...kj->...j", low[..., i, :i], inv[..., :i, :])
-        inv = inv.at[..., i, :].set(rest / low[..., i, i, None])
-    return inv
+    idx = jnp.arange(d)
+
+    def row(i, inv):
+        coeff = jnp.where(idx < i, low[..., i, :], 0.0)  # [..., d]: L[i, :i]
+        rest = (idx == i).astype(low.dtype) - jnp.einsum("...k,...kj->...j", coeff, inv)
+        return inv.at[..., i, :].set(rest / low[..., i, i, None])
+
+    return jax.lax.fori_loop(0, d, row, jnp.zeros_like(low))
 
 
 def principal_axis(cov, iterations: int = 64):
