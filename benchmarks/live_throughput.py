@@ -6,7 +6,7 @@ interactions per second inside the live loop.
       [--types cup cylinder sphere] [--batch 1024]  candidates per object type and call
       [--agreement 512]   grid interactions run on both MJX engines (0: skip)
       [--c-interactions 256]  the same grid interactions in C MuJoCo (a parity yardstick)
-      [--sweep-timings DIR/timings.json]  a sweep's live phases: interactions/s in the loop
+      [--sweep-timings DIR/timings.json ...]  sweeps' live phases: interactions/s in the loop
 
 For each type: the sized engine's steady-state interactions/s on continuous candidates, the
 grid engine's on as many grid interactions (the dataset stage's engine), their ratio; on grid
@@ -116,10 +116,16 @@ def measure_type(args, configs, object_type, rng) -> dict:
 
 
 def loop_rate(path: str) -> dict | None:
-    """Interactions per second inside the live loop, from a sweep's timings.json."""
+    """Interactions per second inside the live loop, from a sweep's timings.json: of its
+    simulate phase and of the whole loop (the host loop), or of the compiled scan's run (its
+    compile apart; the scan has no separate simulate phase)."""
     live = read_json(path).get("live_s")
     if not live:
         return None
+    if live.get("loop") == "scan":
+        run = live.get("scan_run", 0.0)
+        return {**live, "simulated_per_simulate_s": None,
+                "simulated_per_loop_s": live["simulated"] / run if run else None}
     sim = live["simulate"]
     total = sum(live[p] for p in PHASES)
     return {**live, "simulated_per_simulate_s": live["simulated"] / sim if sim else None,
@@ -136,7 +142,7 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--agreement", type=int, default=512)
     parser.add_argument("--c-interactions", type=int, default=256)
-    parser.add_argument("--sweep-timings", default=None)
+    parser.add_argument("--sweep-timings", nargs="+", default=[])
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     if args.batch < 1:
@@ -150,13 +156,13 @@ def main(argv=None):
     for object_type in args.types:
         report["rows"].append(measure_type(args, configs, object_type, rng))
         write_json(report, args.out)
-    if args.sweep_timings:
-        report["loop"] = loop_rate(args.sweep_timings)
-        if report["loop"]:
-            lp = report["loop"]
-            print(f"  in the live loop ({lp['engine']}): {lp['simulated']} interactions, "
-                  f"{lp['simulated_per_simulate_s']:.0f}/s simulating, "
-                  f"{lp['simulated_per_loop_s']:.0f}/s of the whole loop")
+    report["loops"] = [lp for lp in map(loop_rate, args.sweep_timings) if lp]
+    for lp in report["loops"]:
+        simulating = ("" if lp["simulated_per_simulate_s"] is None
+                      else f"{lp['simulated_per_simulate_s']:.0f}/s simulating, ")
+        print(f"  in the live loop ({lp['engine']}, {lp.get('loop', 'host')} loop): "
+              f"{lp['simulated']} interactions, {simulating}"
+              f"{lp['simulated_per_loop_s']:.0f}/s of the whole loop")
     write_json(report, args.out)
 
 

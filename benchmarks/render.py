@@ -227,7 +227,7 @@ def update_cost(entries) -> list[str]:
 def live(entries) -> list[str]:
     rows = []
     for run, data in entries:
-        loop = data.get("loop") or {}
+        loops = data.get("loops") or ([data["loop"]] if data.get("loop") else [])
         for r in data.get("rows", []):
             a = r.get("agreement", {})
             rows.append(_where(run) + [
@@ -235,10 +235,11 @@ def live(entries) -> list[str]:
                 f"{r['grid_per_s']:,.0f}", f"{r['sized_over_grid']:.2f}",
                 f"{r['sized_compile_s']:.1f}", _num(a.get("same_lifted"), ".3f"),
                 _num(a.get("c_vs_grid_same_lifted"), ".3f")])
-        if loop:
+        for loop in loops:  # the simulate phase's rate (host loop), else the whole scan's
+            rate = loop.get("simulated_per_simulate_s") or loop.get("simulated_per_loop_s")
             rows.append(_where(run) + [
-                f"in the loop ({loop.get('engine', '?')})", f"{loop['simulated']:,}",
-                _num(loop.get("simulated_per_simulate_s"), ",.0f"), "", "", "", "", ""])
+                f"in the loop ({loop.get('engine', '?')}, {loop.get('loop', 'host')})",
+                f"{loop['simulated']:,}", _num(rate, ",.0f"), "", "", "", "", ""])
     return _table(["device", "date", "object", "batch", "sized MJX /s", "grid MJX /s",
                    "sized / grid", "compile s", "same lifted (sized vs grid)",
                    "same lifted (C vs grid)"], rows)

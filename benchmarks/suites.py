@@ -74,16 +74,20 @@ def _live(size, run_dir, ctx):
     """The live experiment alone through the sweep (its phases land in timings.json), then the
     candidate simulator against the dataset's engine, reading those phases. On a GPU the
     paper preset's live experiment at 8 runs per method (400 steps: the per-step cost of the
-    40-run experiment at a fifth of its batch)."""
+    40-run experiment at a fifth of its batch), on the compiled loop and on the host loop."""
     preset = "paper" if size == "gpu" else "tiny"
-    sweep = os.path.join(run_dir, "live_sweep")
     sizes = ([] if size == "gpu" else ["--types", "sphere", "--batch", 8, "--repeats", 1,
                                        "--agreement", 8, "--c-interactions", 8])
     runs = ["--runs", "8"] if size == "gpu" else []
-    return [[PY, "-m", "experiments.sweep", "--preset", preset, "--only", "live", *runs,
-             "--until", "explore", "--no-progress", "--out", sweep],
-            _script("live_throughput.py", *sizes, "--sweep-timings",
-                    os.path.join(sweep, "timings.json"), "--out", _json(run_dir, "live"))]
+    loops = {"live_sweep": []}
+    if size == "gpu":
+        loops["live_sweep_host"] = ["--set", "live.loop=host"]
+    sweeps = [[PY, "-m", "experiments.sweep", "--preset", preset, "--only", "live", *runs,
+               *extra, "--until", "explore", "--no-progress", "--out",
+               os.path.join(run_dir, name)] for name, extra in loops.items()]
+    return [*sweeps, _script("live_throughput.py", *sizes, "--sweep-timings",
+                             *(os.path.join(run_dir, name, "timings.json") for name in loops),
+                             "--out", _json(run_dir, "live"))]
 
 
 PAPER_SWEEPS = ("paper_cold", "paper_warm")  # the paper suite's sweep directories

@@ -35,12 +35,17 @@ class LiveConfig:
     candidates in them learns from fewer that step); neighbours, k of the routing k-NN (as
     latent.routing.RoutingConfig); engine, what simulates the kept candidates: "c" (C MuJoCo,
     a model compiled per size), "mjx" (one jitted program per object type for every size,
-    `mjx_sim.sizing`) or "auto" (mjx on an accelerator, else c), as the dataset stage's."""
+    `mjx_sim.sizing`) or "auto" (mjx on an accelerator, else c), as the dataset stage's; loop,
+    how a step runs: "host" (the host drives it, the simulator and the CAE between two jitted
+    halves), "scan" (the whole step compiled, MJX inside: `experiments.live_scan`; its
+    proposals are other draws of the same distribution) or "auto" (scan with the mjx engine,
+    else host)."""
 
     proposals: int = 64
     rounds: int = 4
     neighbours: int = 15
     engine: str = dataclasses.field(default="auto", metadata={"omit_when_default": True})
+    loop: str = dataclasses.field(default="auto", metadata={"omit_when_default": True})
 
     def __post_init__(self):
         for name in ("proposals", "rounds", "neighbours"):
@@ -49,6 +54,9 @@ class LiveConfig:
         if self.engine not in ("auto", "c", "mjx"):
             raise ValueError(f"LiveConfig.engine must be 'auto', 'c' or 'mjx', got "
                              f"{self.engine!r}")
+        if self.loop not in ("auto", "host", "scan"):
+            raise ValueError(f"LiveConfig.loop must be 'auto', 'host' or 'scan', got "
+                             f"{self.loop!r}")
 
 
 @dataclasses.dataclass(frozen=True)

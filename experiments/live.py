@@ -44,6 +44,7 @@ from im.exploration import (
     eval_set,
     evaluation_rows,
     make_explorer,
+    make_learn_new_rows,
     region_test_counts,
     weighted_mse,
 )
@@ -67,6 +68,12 @@ def _check(variant, cfg: LiveConfig) -> None:
                          "'frozen')")
     if cfg.proposals < ex.k:
         raise ValueError(f"LiveConfig.proposals ({cfg.proposals}) must be >= kappa = {ex.k}")
+
+
+def world_configs(sweep):
+    """The stage configs the live loop simulates with: those the sweep's dataset was made
+    with, so that live and pool interactions come from one world."""
+    return dataset_mod.configs_of(sweep.dataset())
 
 
 def cae_state(sweep):
@@ -97,9 +104,20 @@ def _from_saved(saved, like):
                         saved, like)
 
 
+def resolve_loop(cfg: LiveConfig) -> str:
+    """The loop that runs: cfg.loop, with "auto" the compiled scan where MJX simulates (on an
+    accelerator) and the host loop with the C engine."""
+    engine = dataset_mod.resolve_engine(cfg.engine)
+    loop = cfg.loop if cfg.loop != "auto" else ("scan" if engine == "mjx" else "host")
+    if loop == "scan" and engine != "mjx":
+        raise ValueError("LiveConfig.loop 'scan' simulates inside the compiled step with MJX: "
+                         "set live.engine=mjx (or auto on an accelerator), or live.loop=host")
+    return loop
+
+
 def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
              timings: dict | None = None, checkpoint: str | None = None,
-             checkpoint_s: float = 300.0) -> dict:
+             checkpoint_s: float = 300.0, scan_steps: int = 25, sim_chunk: int = 512) -> dict:
     """Every method's live runs of one variant. Returns {method: {"mse" [R, T], "initial_mse"
     [R], "region" [R, T], "n_used" [R, T], "kept" [R, T] (candidates kept per step), "rounds"
     [R, T] (proposal rounds used), "filed_as_routed" [R, T] (kept candidates filed under the
@@ -108,19 +126,23 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
     spent in each of PHASES (wall time, results on the host), "simulated" (interactions) and
     "engine". checkpoint: a folder where the loop's state is saved after a step once
     checkpoint_s seconds have passed since the last save (0: every step), and from which a
-    rerun of the same variant resumes."""
+    rerun of the same variant resumes. scan_steps, sim_chunk: the compiled loop's steps per
+    scan (the largest divisor of the step count up to it; a checkpoint can follow each scan)
+    and rollouts per simulator call (`live_scan.make_step`); neither changes what is
+    computed."""
     from experiments import pipeline
     from latent.cae import downsample, encode
 
     _check(variant, cfg)
+    resolve_loop(cfg)
     ex = variant.explore
     methods, n_runs, k, steps = list(variant.methods), variant.n_runs, ex.k, ex.steps
     pool = sweep.pool()
-    configs = dataset_mod.configs_of(sweep.dataset())
+    configs = world_configs(sweep)
     engine = dataset_mod.resolve_engine(cfg.engine)
     if log:
         log(f"live: up to {len(variant.methods) * variant.n_runs * ex.steps * ex.k:,} "
-            f"interactions to simulate with the {engine} engine")
+            f"interactions to simulate with the {engine} engine, {resolve_loop(cfg)} loop")
     # numpy scalers: new rows of any count scale without a compile per shape
     scalers = [jax.tree.map(np.asarray, fit_scaler(x))
                for x in (pool.codes, pool.actions, pool.outcomes)]
@@ -153,15 +175,7 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
     def init_one(key, x, y, reg, t, rows):
         return explorer.init(key, x, y, reg, t, evaluation=eval_set(x, y, reg, t, rows))
 
-    def learn_one(s, r, kk, rows, valid, x, y, reg, t, trows, x_new, y_new, filed):
-        keep = valid[:, None]
-        x = x.at[rows].set(jnp.where(keep, x_new, x[rows]))
-        y = y.at[rows].set(jnp.where(keep, y_new, y[rows]))
-        reg = reg.at[rows].set(jnp.where(valid, filed, reg[rows]))
-        s, rec = explorer.learn(s, r, kk, rows, valid, x, y, reg, t,
-                                region_test_counts(reg, t, ex.n_regions),
-                                eval_set(x, y, reg, t, trows), filed=jnp.where(valid, filed, 0))
-        return s, rec, x, y, reg
+    learn_one = make_learn_new_rows(explorer, ex.n_regions)
 
     x_d, y_d, reg_d, t_d = map(jnp.asarray, (inputs, targets, region, test))
     state = jax.jit(jax.vmap(init_one))(keys, x_d, y_d, reg_d, t_d, test_rows)
@@ -205,108 +219,144 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
         simulated, first = np.array(saved["simulated"]), int(meta["t"])
         if log:
             log(f"live: resumed after step {first}/{steps} from {checkpoint}")
-    start = time.perf_counter()
-    for t in range(first, steps):
-        tick[0] = time.perf_counter()
-        r, kk = choose(state, available)
-        r = np.asarray(r)
-        lap("choose")
-        kept = [[] for _ in range(batch)]
-        rounds = np.zeros(batch, np.int32)
-        for rnd in range(cfg.rounds):
-            short = [b for b in range(batch) if len(kept[b]) < k]
-            if not short:
-                break
-            # only the runs still short of kappa propose (each from its own seed), render and
-            # encode (in batches padded to a few lengths); routing runs for the whole batch
-            # (one shape), the other runs' rows unused
-            props = [cand_mod.propose(np.random.default_rng(
-                [sweep.preset.seed, int(method_of[b]), int(run_of[b]), t, rnd]),
-                cfg.proposals, configs) for b in short]
-            flat = cand_mod.Candidates(*(np.concatenate(a) for a in zip(*props, strict=True)))
-            codes = np.asarray(encode(state_cae, downsample(cand_mod.render(configs, flat),
-                                                            image_size)), np.float32)
-            acts = flat.action().astype(np.float32)
-            lap("propose_render_encode")
-            x = np.zeros((batch, cfg.proposals, in_dim), np.float32)
-            x[short] = np.concatenate([apply_scaler(scalers[0], codes),
-                                       apply_scaler(scalers[1], acts)],
-                                      axis=1).reshape(len(short), cfg.proposals, in_dim)
-            routed = np.asarray(route(labels_pool, explorable, jnp.asarray(x)))
-            lap("route")
-            for q, b in enumerate(short):
-                rounds[b] = rnd + 1
-                for j in np.flatnonzero(routed[b] == r[b])[: k - len(kept[b])]:
-                    i = q * cfg.proposals + j
-                    kept[b].append((flat.take(i), codes[i], acts[i]))
-        # simulate every run's kept candidates in one batch
-        owners = np.array([b for b in range(batch) for _ in kept[b]], np.int64)
-        x_new = np.zeros((batch, k, in_dim), np.float32)
-        y_new = np.zeros((batch, k, out_dim), np.float32)
-        filed = np.zeros((batch, k), np.int32)
-        valid = np.zeros((batch, k), bool)
-        if len(owners):
-            sims = cand_mod.Candidates(*(np.stack(a) for a in zip(
-                *[c for b in range(batch) for c, _, _ in kept[b]], strict=True)))
-            outcome, _, ok = cand_mod.simulate(configs, sims, engine)
-            lap("simulate")
-            # every run's kept rows in its k slots (the rest zeros, left invalid)
-            slot = np.concatenate([np.arange(len(kept[b])) for b in range(batch)]).astype(int)
-            codes_kept = np.stack([c for b in range(batch) for _, c, _ in kept[b]])
-            acts_kept = np.stack([a for b in range(batch) for _, _, a in kept[b]])
-            outcome = np.nan_to_num(outcome)
-            codes_k = np.zeros((batch, k, codes_kept.shape[1]), np.float32)
-            acts_k = np.zeros((batch, k, acts_kept.shape[1]), np.float32)
-            outs_k = np.zeros((batch, k, outcome.shape[1]), np.float32)
-            codes_k[owners, slot], acts_k[owners, slot] = codes_kept, acts_kept
-            outs_k[owners, slot] = outcome
-            valid[owners, slot] = ok
-            x_new[owners, slot] = np.concatenate([apply_scaler(scalers[0], codes_kept),
-                                                  apply_scaler(scalers[1], acts_kept)], axis=1)
-            y_new[owners, slot] = np.asarray(apply_scaler(scalers[2], outcome))
-            for i, m in enumerate(methods):
-                sl = slice(i * n_runs, (i + 1) * n_runs)
-                if region_mod.METHODS[m].features is None:  # RandomIM: a uniform label
-                    for run in range(n_runs):
-                        b = i * n_runs + run
-                        filed[b, :len(kept[b])] = np.random.default_rng(
-                            [sweep.preset.seed, 7, run, t]).integers(0, ex.n_regions,
-                                                                     len(kept[b]))
-                else:  # all of a method's runs at once, each through its own fit
-                    filed[sl] = region_mod.apply_regions_batch(fits[m], codes_k[sl], acts_k[sl],
-                                                               outs_k[sl], variant.regions)
-        simulated += np.array([len(c) for c in kept])
-        lap("file")
-        # valid rows first, as Explorer.learn expects
-        order = np.argsort(~valid, axis=1, kind="stable")
-        take = lambda a: np.take_along_axis(a, order if a.ndim == 2 else order[..., None],  # noqa
-                                            axis=1)
-        x_new, y_new, filed, valid = take(x_new), take(y_new), take(filed), take(valid)
-        rows = jnp.asarray(n + t * k + np.arange(k, dtype=np.int32)[None].repeat(batch, 0))
-        state, rec, x_d, y_d, reg_d = learn(state, jnp.asarray(r, jnp.int32), kk, rows,
-                                            jnp.asarray(valid), x_d, y_d, reg_d, t_d, test_rows,
-                                            jnp.asarray(x_new), jnp.asarray(y_new),
-                                            jnp.asarray(filed))
-        out["mse"][:, t] = np.asarray(rec.mse)
-        lap("learn")
-        out["region"][:, t] = r
-        out["n_used"][:, t] = np.asarray(rec.n_used)
-        out["kept"][:, t] = [len(c) for c in kept]
-        out["rounds"][:, t] = rounds
-        out["filed_as_routed"][:, t] = ((filed == r[:, None]) & valid).sum(axis=1)
-        out["simulated"][:, t] = simulated
-        if log and (t == first or (t + 1) % max(steps // 4, 1) == 0):
-            log(f"live: step {t + 1}/{steps}, mean MSE {out['mse'][:, t].mean():.5f}"
-                + _pace(time.perf_counter() - start, t + 1 - first, steps - first))
-        if checkpoint and t + 1 < steps and time.perf_counter() - saved_at >= checkpoint_s:
-            checkpoint_mod.save(checkpoint, loop_state(),
-                                {"t": t + 1, "batch": batch, "steps": steps}, overwrite=True)
-            saved_at = time.perf_counter()
+    loop = resolve_loop(cfg)
+    if loop == "scan":
+        from experiments import live_scan
+
+        length = live_scan.scan_length(steps - first, scan_steps)
+        spec = live_scan.ScanSpec(
+            configs=configs, live=cfg, explore=ex, methods=tuple(methods), n_runs=n_runs,
+            regions=variant.regions, image_size=image_size, n_pool=n, in_dim=in_dim,
+            out_dim=out_dim, seed=sweep.preset.seed, sim_chunk=sim_chunk, length=length)
+        consts = live_scan.ScanConsts(
+            available=available, labels_pool=labels_pool, explorable=explorable, test=t_d,
+            test_rows=test_rows, run_id=jnp.asarray(run_of, jnp.int32),
+            method_id=jnp.asarray(method_of, jnp.int32), inputs_pool=jnp.asarray(inputs_pool),
+            scalers=jax.tree.map(jnp.asarray, tuple(scalers)), cae=state_cae,
+            fits={m: (fits[m].embedding, fits[m].clusters) for m in methods
+                  if region_mod.METHODS[m].features is not None})
+        carry = (state, x_d, y_d, reg_d, jnp.asarray(simulated, jnp.int32))
+        scan, clock["scan_compile"] = live_scan.compiled_scan(spec, carry, jnp.int32(first),
+                                                              consts)
+        start = time.perf_counter()
+        for t in range(first, steps, length):
+            carry, records = scan(carry, jnp.int32(t), consts)
+            for f, v in live_scan.as_numpy(records).items():
+                out[f][:, t:t + length] = v
+            state, x_d, y_d, reg_d, sim_d = carry
+            simulated = np.asarray(sim_d, np.int64)
+            done = t + length
+            if log:
+                log(f"live: step {done}/{steps}, mean MSE {out['mse'][:, done - 1].mean():.5f}"
+                    + _pace(time.perf_counter() - start, done - first, steps - first))
+            if checkpoint and done < steps and time.perf_counter() - saved_at >= checkpoint_s:
+                checkpoint_mod.save(checkpoint, loop_state(),
+                                    {"t": done, "batch": batch, "steps": steps}, overwrite=True)
+                saved_at = time.perf_counter()
+        clock["scan_run"] = time.perf_counter() - start
+    else:
+        start = time.perf_counter()
+        for t in range(first, steps):
+            tick[0] = time.perf_counter()
+            r, kk = choose(state, available)
+            r = np.asarray(r)
+            lap("choose")
+            kept = [[] for _ in range(batch)]
+            rounds = np.zeros(batch, np.int32)
+            for rnd in range(cfg.rounds):
+                short = [b for b in range(batch) if len(kept[b]) < k]
+                if not short:
+                    break
+                # only the runs still short of kappa propose (each from its own seed), render and
+                # encode (in batches padded to a few lengths); routing runs for the whole batch
+                # (one shape), the other runs' rows unused
+                props = [cand_mod.propose(np.random.default_rng(
+                    [sweep.preset.seed, int(method_of[b]), int(run_of[b]), t, rnd]),
+                    cfg.proposals, configs) for b in short]
+                flat = cand_mod.Candidates(*(np.concatenate(a) for a in zip(*props, strict=True)))
+                codes = np.asarray(encode(state_cae, downsample(cand_mod.render(configs, flat),
+                                                                image_size)), np.float32)
+                acts = flat.action().astype(np.float32)
+                lap("propose_render_encode")
+                x = np.zeros((batch, cfg.proposals, in_dim), np.float32)
+                x[short] = np.concatenate([apply_scaler(scalers[0], codes),
+                                           apply_scaler(scalers[1], acts)],
+                                          axis=1).reshape(len(short), cfg.proposals, in_dim)
+                routed = np.asarray(route(labels_pool, explorable, jnp.asarray(x)))
+                lap("route")
+                for q, b in enumerate(short):
+                    rounds[b] = rnd + 1
+                    for j in np.flatnonzero(routed[b] == r[b])[: k - len(kept[b])]:
+                        i = q * cfg.proposals + j
+                        kept[b].append((flat.take(i), codes[i], acts[i]))
+            # simulate every run's kept candidates in one batch
+            owners = np.array([b for b in range(batch) for _ in kept[b]], np.int64)
+            x_new = np.zeros((batch, k, in_dim), np.float32)
+            y_new = np.zeros((batch, k, out_dim), np.float32)
+            filed = np.zeros((batch, k), np.int32)
+            valid = np.zeros((batch, k), bool)
+            if len(owners):
+                sims = cand_mod.Candidates(*(np.stack(a) for a in zip(
+                    *[c for b in range(batch) for c, _, _ in kept[b]], strict=True)))
+                outcome, _, ok = cand_mod.simulate(configs, sims, engine)
+                lap("simulate")
+                # every run's kept rows in its k slots (the rest zeros, left invalid)
+                slot = np.concatenate([np.arange(len(kept[b])) for b in range(batch)]).astype(int)
+                codes_kept = np.stack([c for b in range(batch) for _, c, _ in kept[b]])
+                acts_kept = np.stack([a for b in range(batch) for _, _, a in kept[b]])
+                outcome = np.nan_to_num(outcome)
+                codes_k = np.zeros((batch, k, codes_kept.shape[1]), np.float32)
+                acts_k = np.zeros((batch, k, acts_kept.shape[1]), np.float32)
+                outs_k = np.zeros((batch, k, outcome.shape[1]), np.float32)
+                codes_k[owners, slot], acts_k[owners, slot] = codes_kept, acts_kept
+                outs_k[owners, slot] = outcome
+                valid[owners, slot] = ok
+                x_new[owners, slot] = np.concatenate([apply_scaler(scalers[0], codes_kept),
+                                                      apply_scaler(scalers[1], acts_kept)], axis=1)
+                y_new[owners, slot] = np.asarray(apply_scaler(scalers[2], outcome))
+                for i, m in enumerate(methods):
+                    sl = slice(i * n_runs, (i + 1) * n_runs)
+                    if region_mod.METHODS[m].features is None:  # RandomIM: a uniform label
+                        for run in range(n_runs):
+                            b = i * n_runs + run
+                            filed[b, :len(kept[b])] = np.random.default_rng(
+                                [sweep.preset.seed, 7, run, t]).integers(0, ex.n_regions,
+                                                                         len(kept[b]))
+                    else:  # all of a method's runs at once, each through its own fit
+                        filed[sl] = region_mod.apply_regions_batch(fits[m], codes_k[sl], acts_k[sl],
+                                                                   outs_k[sl], variant.regions)
+            simulated += np.array([len(c) for c in kept])
+            lap("file")
+            # valid rows first, as Explorer.learn expects
+            order = np.argsort(~valid, axis=1, kind="stable")
+            take = lambda a: np.take_along_axis(a, order if a.ndim == 2 else order[..., None],  # noqa
+                                                axis=1)
+            x_new, y_new, filed, valid = take(x_new), take(y_new), take(filed), take(valid)
+            rows = jnp.asarray(n + t * k + np.arange(k, dtype=np.int32)[None].repeat(batch, 0))
+            state, rec, x_d, y_d, reg_d = learn(state, jnp.asarray(r, jnp.int32), kk, rows,
+                                                jnp.asarray(valid), x_d, y_d, reg_d, t_d, test_rows,
+                                                jnp.asarray(x_new), jnp.asarray(y_new),
+                                                jnp.asarray(filed))
+            out["mse"][:, t] = np.asarray(rec.mse)
+            lap("learn")
+            out["region"][:, t] = r
+            out["n_used"][:, t] = np.asarray(rec.n_used)
+            out["kept"][:, t] = [len(c) for c in kept]
+            out["rounds"][:, t] = rounds
+            out["filed_as_routed"][:, t] = ((filed == r[:, None]) & valid).sum(axis=1)
+            out["simulated"][:, t] = simulated
+            if log and (t == first or (t + 1) % max(steps // 4, 1) == 0):
+                log(f"live: step {t + 1}/{steps}, mean MSE {out['mse'][:, t].mean():.5f}"
+                    + _pace(time.perf_counter() - start, t + 1 - first, steps - first))
+            if checkpoint and t + 1 < steps and time.perf_counter() - saved_at >= checkpoint_s:
+                checkpoint_mod.save(checkpoint, loop_state(),
+                                    {"t": t + 1, "batch": batch, "steps": steps}, overwrite=True)
+                saved_at = time.perf_counter()
     if timings is not None:
-        for phase in PHASES:
-            timings[phase] = timings.get(phase, 0.0) + clock[phase]
+        for phase, seconds in clock.items():
+            timings[phase] = timings.get(phase, 0.0) + seconds
         timings["simulated"] = timings.get("simulated", 0) + int(simulated.sum())
-        timings["engine"] = engine
+        timings["engine"], timings["loop"] = engine, loop
     routed_mse = _routed_mse(explorer, state, inputs_pool, targets_pool, region[:, :n],
                              test[:, :n], cfg, out_dim)
     res = {}

@@ -96,6 +96,8 @@ class Sweep:
         # (region counts, k-means) train each run's VAE once (latent.regions.form_regions_batch)
         self._embeddings: dict = {}
         self.live_checkpoint_s = 300.0  # seconds between saves of a live run's loop state
+        # the compiled live loop's steps per scan and rollouts per simulator call
+        self.live_scan_steps, self.live_sim_chunk = 25, 512
 
     # -- helpers ------------------------------------------------------------------------------
 
@@ -368,9 +370,12 @@ class Sweep:
                                    len(self.pool().rows), self.preset.test_fraction)
 
     def variant_key(self, variant) -> str:
+        # a live variant's "auto" loop is the compiled scan on an accelerator (other draws)
+        scan = () if variant.live is None or _live_loop(variant.live) != "scan" else ("scan",)
         return cfg_mod.config_hash(self._dataset_key(), self.preset.cae,
                                    self.preset.cae_image_size, variant, self.preset.seed,
-                                   self.preset.test_fraction, self.preset.matmul_precision)
+                                   self.preset.test_fraction, self.preset.matmul_precision,
+                                   *scan)
 
     def explore(self, experiment: cfg_mod.Experiment) -> dict:
         """{variant name: {method: arrays}} of one experiment, computed or reused.
@@ -449,7 +454,8 @@ class Sweep:
                                 variant.key_stream or f"explore/{experiment.name}/"
                                                       f"{variant.name}", log=self.log,
                                 timings=self.live_timings, checkpoint=saved,
-                                checkpoint_s=self.live_checkpoint_s)
+                                checkpoint_s=self.live_checkpoint_s,
+                                scan_steps=self.live_scan_steps, sim_chunk=self.live_sim_chunk)
             diverged = check_finite(res, experiment.name, variant.name, self.preset.seed,
                                     self.log)
             self.dir.forget(name)
@@ -748,3 +754,13 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def _live_loop(cfg: cfg_mod.LiveConfig) -> str | None:
+    """The loop a live variant runs (None: a setting the run will refuse)."""
+    from experiments.live import resolve_loop
+
+    try:
+        return resolve_loop(cfg)
+    except ValueError:
+        return None

@@ -566,3 +566,22 @@ def region_model(points, clusters: ClusterParams, n_slots: int, dim: int | None 
     padded[:, :d] = points
     return RegionModel(points=padded, clusters=ClusterParams(logw, means, pc),
                        active=np.arange(n_slots) < k, dim=np.int32(d), adapt=np.bool_(adapt))
+
+
+def make_learn_new_rows(explorer: Explorer, n_regions: int):
+    """learn_one(state, r, keys, rows [k], valid [k], x, y, reg, test, test_rows, x_new [k],
+    y_new [k], filed [k]) -> (state, record, x, y, reg): one run's new interactions (live
+    exploration's, simulated during the step) written at `rows` of its arrays (the valid ones;
+    valid rows first) and filed under their regions, then `Explorer.learn`."""
+
+    def learn_one(s, r, kk, rows, valid, x, y, reg, t, trows, x_new, y_new, filed):
+        keep = valid[:, None]
+        x = x.at[rows].set(jnp.where(keep, x_new, x[rows]))
+        y = y.at[rows].set(jnp.where(keep, y_new, y[rows]))
+        reg = reg.at[rows].set(jnp.where(valid, filed, reg[rows]))
+        s, rec = explorer.learn(s, r, kk, rows, valid, x, y, reg, t,
+                                region_test_counts(reg, t, n_regions),
+                                eval_set(x, y, reg, t, trows), filed=jnp.where(valid, filed, 0))
+        return s, rec, x, y, reg
+
+    return learn_one

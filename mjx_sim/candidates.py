@@ -141,6 +141,36 @@ def _cup_geom_poses(model: mujoco.MjModel, geoms, body_pos, quats):
     return np.stack(pos, axis=1), np.stack(mat, axis=1)
 
 
+class TypeScene(NamedTuple):
+    """One object type's scene at one forward pass, what its renderers move per value."""
+
+    model: mujoco.MjModel
+    geom_xpos: np.ndarray  # [ngeom, 3]
+    geom_xmat: np.ndarray  # [ngeom, 9]
+    object_geoms: np.ndarray  # the object body's geoms
+    body_pos: np.ndarray  # [3] the object body's frame
+    offset: np.ndarray  # the object geoms' heights above the body frame (0 for the sphere)
+    sized: int | None  # the geom that takes the radius (the sphere, or the cylinder's exact one)
+
+
+@functools.lru_cache(maxsize=8)
+def type_scene(configs: dataset_mod.StageConfigs, object_type: str) -> TypeScene:
+    lo, hi = value_range(configs.scene.objects, object_type)
+    radius = None if object_type == "cup" else (lo + hi) / 2
+    model = mujoco.MjModel.from_xml_string(scene.scene_xml(configs.scene, object_type, radius))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    body = model.body("object").id
+    obj = np.flatnonzero(model.geom_bodyid == body)
+    sized = None
+    if object_type != "cup":  # the geom the camera sees: the exact cylinder, or the sphere
+        sized = model.geom("obj_visual" if object_type == "cylinder"
+                           and configs.scene.objects.cylinder_collider == "mesh"
+                           else "obj_body").id
+    return TypeScene(model, data.geom_xpos.copy(), data.geom_xmat.copy(), obj,
+                     data.xpos[body].copy(), data.geom_xpos[obj, 2] - data.xpos[body, 2], sized)
+
+
 @functools.lru_cache(maxsize=8)
 def _type_renderer(configs: dataset_mod.StageConfigs, object_type: str):
     """(jitted vmapped renderer, poses(values) -> (geom_xpos, geom_xmat, geom_size) [n, ...])
@@ -151,37 +181,25 @@ def _type_renderer(configs: dataset_mod.StageConfigs, object_type: str):
     `_cup_geom_poses`: mj_kinematics' arithmetic, vectorised); the sphere's raised to rest on
     their radius; the sized geom (the sphere, or the cylinder's exact visual) takes the
     radius."""
-    lo, hi = value_range(configs.scene.objects, object_type)
-    radius = None if object_type == "cup" else (lo + hi) / 2
-    model = mujoco.MjModel.from_xml_string(scene.scene_xml(configs.scene, object_type, radius))
-    data = mujoco.MjData(model)
-    mujoco.mj_forward(model, data)
-    body = model.body("object").id
-    obj = np.flatnonzero(model.geom_bodyid == body)
-    offset = data.geom_xpos[obj, 2] - data.xpos[body, 2]  # 0 for the sphere: exact below
-    xpos0, xmat0 = data.geom_xpos.copy(), data.geom_xmat.copy()
-    sized = None
-    if object_type != "cup":  # the geom the camera sees: the exact cylinder, or the sphere
-        sized = model.geom("obj_visual" if object_type == "cylinder"
-                           and configs.scene.objects.cylinder_collider == "mesh"
-                           else "obj_body").id
+    ts = type_scene(configs, object_type)
+    model, obj = ts.model, ts.object_geoms
 
     def poses(values):
         v = np.asarray(values, np.float64)
         n = len(v)
-        xpos = np.repeat(xpos0[None], n, axis=0)
-        xmat = np.repeat(xmat0[None], n, axis=0)
+        xpos = np.repeat(ts.geom_xpos[None], n, axis=0)
+        xmat = np.repeat(ts.geom_xmat[None], n, axis=0)
         size = np.repeat(model.geom_size[None], n, axis=0)
         if object_type == "cup":
             # float32, as the dataset sets the cup's yaw; one compiled program per bucket
             quats = np.asarray(_yaw_quats(_pad(v.astype(np.float32), bucket(n, 8))))[:n]
-            xpos[:, obj], xmat[:, obj] = _cup_geom_poses(model, obj, data.xpos[body],
+            xpos[:, obj], xmat[:, obj] = _cup_geom_poses(model, obj, ts.body_pos,
                                                          quats.astype(np.float64))
         else:
             rest = np.broadcast_to(scene.object_rest_height(configs.scene.objects,
                                                             object_type, v), v.shape)
-            xpos[:, obj, 2] = rest[:, None] + offset
-            size[:, sized, 0] = v
+            xpos[:, obj, 2] = rest[:, None] + ts.offset
+            size[:, ts.sized, 0] = v
         return xpos, xmat, size
 
     render = jax.jit(jax.vmap(camera.make_depth_renderer(model, configs.camera)))

@@ -211,15 +211,30 @@ def _finger_step(gripper: scene.GripperConfig, action_cfg: actions.ActionConfig)
 def make_mjx_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
                     action_cfg: actions.ActionConfig, devices=None,
                     rollout_cfg: RolloutConfig = RolloutConfig(), sized=None):
-    """Returns run(plan: Plan batch) -> Result batch, jitted, vmapped over interactions.
+    """Returns run(plan: Plan batch) -> Result batch, jitted, vmapped over interactions: the
+    rollout of `make_mjx_rollout` (which see for variants and sized).
+
+    The interaction batch is split over `devices` (None: all of `jax.devices()`), padded inside
+    the jitted function to a multiple of their count; any batch size works, one compile each.
+    """
+    run_one = make_mjx_rollout(variants, scene_cfg, action_cfg, rollout_cfg, sized)
+    # Data parallel over devices: inside jit the batch is padded (repeating its first plan) to
+    # a multiple of the device count, each device runs vmap(run_one) on its slice (shard_map),
+    # the padding is dropped. Plans in and results out are replicated, so callers keep the
+    # unsharded interface (`engine(plan)`, `engine.lower(plan).compile()`).
+    return devices_mod.jit_sharded_batch(run_one, devices_mod.runs_mesh(devices))
+
+
+def make_mjx_rollout(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
+                     action_cfg: actions.ActionConfig,
+                     rollout_cfg: RolloutConfig = RolloutConfig(), sized=None):
+    """Returns run_one(plan: Plan) -> Result: one interaction in MJX, pure JAX (vmap it).
 
     `variants` are the compiled models of one object type (one per size); they must share their
     structure. Fields that differ (sizes, masses, inertias, bounding radii) are gathered per
     interaction, so mass and inertia stay right for every size (see shared/notes/mjx.md).
     sized: instead, `sizing.make_sizer`'s function radius -> mjx.Model (variants: its reference
     model alone); each interaction's model is then that of its `Plan.radius`, any radius.
-    The interaction batch is split over `devices` (None: all of `jax.devices()`), padded inside
-    the jitted function to a multiple of their count; any batch size works, one compile each.
     """
     if sized is not None and len(variants) != 1:
         raise ValueError("an engine with a sizer takes one model, the sizer's reference")
@@ -291,11 +306,7 @@ def make_mjx_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig
                       object_qvel=v, contact_speed=contact_speed,
                       settle_s=ro.settle_s(i).astype(d.qvel.dtype))
 
-    # Data parallel over devices: inside jit the batch is padded (repeating its first plan) to
-    # a multiple of the device count, each device runs vmap(run_one) on its slice (shard_map),
-    # the padding is dropped. Plans in and results out are replicated, so callers keep the
-    # unsharded interface (`engine(plan)`, `engine.lower(plan).compile()`).
-    return devices_mod.jit_sharded_batch(run_one, devices_mod.runs_mesh(devices))
+    return run_one
 
 
 def make_c_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
@@ -364,23 +375,27 @@ def make_c_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
     return run
 
 
-def quat_yaw(q):
+def quat_yaw(q, xp=np):
     """Yaw (rotation about world z) of a wxyz quaternion."""
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return xp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
-def outcomes(result: Result, cfg: RolloutConfig = RolloutConfig()):
-    """Outcome O = (dx, dy, dz, sin dyaw, cos dyaw), lifted and valid flags (numpy)."""
-    q0 = np.asarray(result.object_qpos0, np.float64)
-    q1 = np.asarray(result.object_qpos, np.float64)
+def outcomes(result: Result, cfg: RolloutConfig = RolloutConfig(), xp=np):
+    """Outcome O = (dx, dy, dz, sin dyaw, cos dyaw), lifted and valid flags.
+
+    xp: numpy (float64 arithmetic, a float32 outcome) or jax.numpy (traceable, in the result's
+    precision: the live exploration's on-device loop)."""
+    f64 = xp is np
+    q0 = xp.asarray(result.object_qpos0, np.float64 if f64 else None)
+    q1 = xp.asarray(result.object_qpos, np.float64 if f64 else None)
     delta = q1[:, :3] - q0[:, :3]
-    dyaw = quat_yaw(q1[:, 3:]) - quat_yaw(q0[:, 3:])
-    outcome = np.concatenate([delta, np.sin(dyaw)[:, None], np.cos(dyaw)[:, None]], axis=1)
-    speed, spin = np.asarray(result.max_speed), np.asarray(result.max_spin)
-    finite = np.isfinite(q1).all(axis=1) & np.isfinite(speed) & np.isfinite(spin)
+    dyaw = quat_yaw(q1[:, 3:], xp) - quat_yaw(q0[:, 3:], xp)
+    outcome = xp.concatenate([delta, xp.sin(dyaw)[:, None], xp.cos(dyaw)[:, None]], axis=1)
+    speed, spin = xp.asarray(result.max_speed), xp.asarray(result.max_spin)
+    finite = xp.isfinite(q1).all(axis=1) & xp.isfinite(speed) & xp.isfinite(spin)
     valid = (finite & (speed < cfg.max_speed) & (spin < cfg.max_spin)
              & (q1[:, 2] > cfg.min_height)
-             & (np.linalg.norm(np.nan_to_num(delta, nan=1e9), axis=1) < cfg.max_travel))
+             & (xp.linalg.norm(xp.nan_to_num(delta, nan=1e9), axis=1) < cfg.max_travel))
     lifted = valid & (delta[:, 2] > cfg.lift_height)
     return outcome.astype(np.float32), lifted, valid

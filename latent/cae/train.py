@@ -188,6 +188,24 @@ def encode(state: TrainState, images) -> jax.Array:
     return make_cae_trainer(state.cfg).encode(state, images)
 
 
+def encode_traced(state: TrainState, images) -> jax.Array:
+    """`encode` as a pure function of jax arrays (no checks, no chunks): for programs that
+    render and encode inside jit. images [N, S, S] depth (m) at the CAE's image size."""
+    return CAE(state.cfg).apply({"params": state.params, "batch_stats": state.batch_stats},
+                                scale_depth(images, state.cfg)[..., None], method=CAE.encode)
+
+
+def downsample_traced(images, size: int | None) -> jax.Array:
+    """`model.downsample` on jax arrays [..., S, S] (traceable)."""
+    s = images.shape[-1]
+    if size is None or s == size:
+        return images
+    if s % size:
+        raise ValueError(f"cae_image_size {size} does not divide the images' side {s}")
+    f = s // size
+    return images.reshape(*images.shape[:-2], size, f, size, f).mean(axis=(-3, -1))
+
+
 def reconstruct(state: TrainState, images) -> jax.Array:
     """Reconstructed depth (m) [N, S, S] (eval mode)."""
     return make_cae_trainer(state.cfg).reconstruct(state, images)

@@ -1,0 +1,110 @@
+"""The live exploration compiled whole (experiments.live_scan, LiveConfig.loop = "scan") on the
+CPU: the tiny preset's live variant with MJX inside the step. The hand's moves are cut short
+(a reach that ends before the object, as in test_candidates' MJX test), so that the CPU
+simulates a step in seconds; what is tested is the loop, not the physics."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from experiments import configs, live, live_scan, overrides
+from experiments import sweep as sweep_mod
+
+pytestmark = pytest.mark.slow  # about 5 min on 2 cores: one scan compiled, MJX on the CPU
+
+SCAN = ["live.engine=mjx", "live.loop=scan"]
+
+
+@pytest.fixture(scope="module")
+def scan_sweep(tmp_path_factory):
+    """The tiny sweep with its live variant on the compiled loop; the world's moves short."""
+    mp = pytest.MonkeyPatch()
+    real = live.world_configs
+
+    def short_world(sweep):
+        cfgs = real(sweep)
+        return dataclasses.replace(cfgs, action=dataclasses.replace(
+            cfgs.action, reach_time=0.04, enclose_time=0.0, withdraw_time=0.04,
+            settle_time=0.04, slow_descent=0.0, slow_lift=0.0))
+
+    mp.setattr(live, "world_configs", short_world)
+    preset = overrides.apply(configs.get_preset("tiny"), SCAN)
+    out = tmp_path_factory.mktemp("scan") / "sweep"
+    sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
+    sw.live_scan_steps = 2  # two scans of the 4 steps: a checkpoint between them
+    sw.run(only="live")
+    yield sw, preset
+    mp.undo()
+
+
+def _run(sw, preset, **kw):
+    v = preset.experiment("live").variants[1]
+    return live.run_live(sw, v, v.live, v.key_stream or "explore/live/live", scan_steps=2, **kw)
+
+
+def test_the_scan_loop_records_what_it_kept_and_simulated(scan_sweep):
+    sw, preset = scan_sweep
+    v = preset.experiment("live").variants[1]
+    assert live.resolve_loop(v.live) == "scan"
+    res = sweep_mod.unflatten(sweep_mod.read_npz(sw.dir.path("experiments/live/live.npz")))
+    pool = sweep_mod.unflatten(sweep_mod.read_npz(sw.dir.path("experiments/live/pool.npz")))
+    k, rounds = v.explore.k, v.live.rounds
+    assert list(res) == list(v.methods)
+    for m, r in res.items():
+        kept, sim = r["kept"], r["simulated"]
+        assert kept.shape == (v.n_runs, v.explore.steps) and kept.max() <= k
+        np.testing.assert_array_equal(np.diff(sim, axis=1, prepend=0), kept)
+        used = np.diff(r["n_used"], axis=1)
+        assert np.all(used <= kept[:, 1:]) and np.all(used >= 0)
+        assert np.all(r["filed_as_routed"] <= kept)
+        assert np.all((r["rounds"] >= 1) & (r["rounds"] <= rounds))
+        assert np.all(r["rounds"][kept < k] == rounds)
+        np.testing.assert_array_equal(r["initial_mse"], pool[m]["initial_mse"])
+        assert np.isfinite(r["mse"]).all() and np.isfinite(r["final_routed_mse"]).all()
+    assert sum(r["kept"].sum() for r in res.values()) > 0
+
+
+def test_the_scan_loop_is_deterministic_and_resumes_bit_identical(scan_sweep, tmp_path,
+                                                                 monkeypatch):
+    """The same seed gives the same runs; a loop killed in its second scan resumes from the
+    checkpoint saved after the first and ends as the uninterrupted one."""
+    sw, preset = scan_sweep
+    stored = sweep_mod.unflatten(sweep_mod.read_npz(sw.dir.path("experiments/live/live.npz")))
+    again = _run(sw, preset)
+    for m in stored:
+        for f in stored[m]:
+            np.testing.assert_array_equal(again[m][f], stored[m][f], err_msg=f"{m}/{f}")
+    real, calls = live_scan.as_numpy, []
+
+    def dies_in_scan_2(records):
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("killed")
+        return real(records)
+
+    saved = str(tmp_path / "checkpoint")
+    monkeypatch.setattr(live_scan, "as_numpy", dies_in_scan_2)
+    with pytest.raises(RuntimeError, match="killed"):
+        _run(sw, preset, checkpoint=saved, checkpoint_s=0.0)
+    monkeypatch.setattr(live_scan, "as_numpy", real)
+    lines = []
+    resumed = _run(sw, preset, checkpoint=saved, checkpoint_s=0.0, log=lines.append)
+    assert any("resumed after step 2/4" in line for line in lines)
+    for m in stored:
+        for f in stored[m]:
+            np.testing.assert_array_equal(resumed[m][f], stored[m][f], err_msg=f"{m}/{f}")
+
+
+def test_scan_settings_that_cannot_run_are_one_line_errors():
+    with pytest.raises(ValueError, match="loop must be 'auto', 'host' or 'scan'"):
+        configs.LiveConfig(loop="gpu")
+    with pytest.raises(ValueError, match="live.engine=mjx") as e:
+        live.resolve_loop(configs.LiveConfig(engine="c", loop="scan"))
+    assert "\n" not in str(e.value)
+    assert live.resolve_loop(configs.LiveConfig(engine="c")) == "host"
+    assert live.resolve_loop(configs.LiveConfig(engine="mjx")) == "scan"
+    assert live.resolve_loop(configs.LiveConfig(engine="mjx", loop="host")) == "host"
+    assert live_scan.scan_length(400, 25) == 25 and live_scan.scan_length(12, 5) == 4
+    with pytest.raises(ValueError, match="scan_steps must be"):
+        live_scan.scan_length(4, 0)
