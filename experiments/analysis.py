@@ -17,8 +17,8 @@ from experiments import statistics as st
 from experiments.store import read_json, stage_records, write_json, write_text
 from latent.regions import METHOD_NAMES
 
-ANALYSIS_VERSION = 4  # 2: the region-mean reference; 3: the routed agreement; 4: paired
-# adaptive-regions differences
+ANALYSIS_VERSION = 5  # 2: the region-mean reference; 3: the routed agreement; 4: paired
+# adaptive-regions differences; 5: the adaptive window against the fixed ones
 STATS = st.StatsConfig()
 THREE = ("latent", "outcome", "random")
 
@@ -135,7 +135,26 @@ def _windows(experiment, results: dict) -> dict:
             out[v.name][m] = {"mean_by_step": theta.mean(axis=0).tolist(),
                               "late_mean": float(late.mean()), "late_std": float(
                                   late.mean(axis=1).std(ddof=1)) if len(late) > 1 else 0.0,
-                              "min": int(theta.min()), "max": int(theta.max())}
+                              "min": int(theta.min()), "max": int(theta.max()),
+                              "against_fixed": _against_fixed(experiment, results, v, m)}
+    return out
+
+
+def _against_fixed(experiment, results: dict, adaptive, method: str) -> dict:
+    """{fixed variant: final MSE difference (adaptive - fixed) of the method's means and Welch's
+    t-test p} against every variant without an adaptive window (independent runs)."""
+    from scipy import stats as sp_stats
+
+    final = np.asarray(results[adaptive.name][method]["mse"], np.float64)[:, -1]
+    out = {}
+    for v in experiment.variants:
+        r = results[v.name].get(method)
+        if v is adaptive or r is None or "theta" in r:
+            continue
+        other = np.asarray(r["mse"], np.float64)[:, -1]
+        p = (float(sp_stats.ttest_ind(final, other, equal_var=False).pvalue)
+             if len(final) > 1 and len(other) > 1 else float("nan"))
+        out[v.name] = {"diff": float(final.mean() - other.mean()), "p": p}
     return out
 
 
@@ -696,8 +715,15 @@ def _window_lines(name: str, s: dict) -> list[str]:
         lines += [f"The {label} window over the last quarter of the steps (mean over runs, "
                   f"std between runs; range over all steps): " + "; ".join(
                       f"{METHOD_NAMES.get(m, m)} {w['late_mean']:.1f} ± {w['late_std']:.1f} "
-                      f"({w['min']}-{w['max']})" for m, w in by_method.items()) + ".", "",
-                  f"![window](figures/{name}_{vname}.png)", ""]
+                      f"({w['min']}-{w['max']})" for m, w in by_method.items()) + ".", ""]
+        against = {m: w.get("against_fixed") for m, w in by_method.items()
+                   if w.get("against_fixed")}
+        if against:
+            lines += [f"Final MSE, {label} minus each fixed window (Welch's t-test p): "
+                      + "; ".join(f"{METHOD_NAMES.get(m, m)} " + ", ".join(
+                    f"{s['variants'][f]['label']} {c['diff']:+.5f} (p = {c['p']:.2g})"
+                    for f, c in by_fixed.items()) for m, by_fixed in against.items()) + ".", ""]
+        lines += [f"![window](figures/{name}_{vname}.png)", ""]
     return lines
 
 

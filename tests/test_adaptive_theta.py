@@ -133,9 +133,11 @@ def test_window_analysis_figure_and_report_lines(tmp_path):
     e = configs.get_preset("smoke").experiment("auto_theta")
     theta = np.array([[3, 4, 5, 6, 6, 6, 5, 4, 4, 4, 4, 4],
                       [3, 2, 1, 1, 1, 2, 3, 4, 5, 6, 6, 6]])
-    mse = np.ones((2, 12))
-    results = {v.name: {m: {"mse": mse} | ({"theta": theta} if v.name == "theta_adaptive"
-                                           else {}) for m in v.methods} for v in e.variants}
+    rng = np.random.default_rng(0)
+    finals = {v.name: rng.normal(1.0 + i, 0.1, 2) for i, v in enumerate(e.variants)}
+    results = {v.name: {m: {"mse": np.c_[np.ones((2, 11)), finals[v.name]]}
+                        | ({"theta": theta} if v.name == "theta_adaptive" else {})
+                        for m in v.methods} for v in e.variants}
     windows = analysis._windows(e, results)
     assert list(windows) == ["theta_adaptive"]
     w = windows["theta_adaptive"]["latent"]
@@ -144,7 +146,20 @@ def test_window_analysis_figure_and_report_lines(tmp_path):
                                                                                   ddof=1))
     made = figures.window_curves({"latent": theta}, str(tmp_path / "w"), "t", bounds=(1, 6))
     assert (tmp_path / "w.png").stat().st_size > 0 and made
-    stats = {"variants": {"theta_adaptive": {"label": "adaptive"}}, "window": windows}
+    # the final MSE against each fixed window: the difference of means, Welch's p
+    from scipy import stats as sp_stats
+
+    fixed = [v.name for v in e.variants if v.name != "theta_adaptive"]
+    assert list(w["against_fixed"]) == fixed
+    for f in fixed:
+        a, b = finals["theta_adaptive"], finals[f]
+        assert w["against_fixed"][f]["diff"] == pytest.approx(a.mean() - b.mean())
+        assert w["against_fixed"][f]["p"] == pytest.approx(
+            sp_stats.ttest_ind(a, b, equal_var=False).pvalue)
+    stats = {"variants": {v.name: {"label": v.label} for v in e.variants}, "window": windows}
     lines = analysis._window_lines("auto_theta", stats)
     assert "LatentIM 5.0 ± 1.4 (1-6)" in lines[0]
-    assert lines[2] == "![window](figures/auto_theta_theta_adaptive.png)"
+    c = w["against_fixed"][fixed[0]]
+    assert lines[2].startswith("Final MSE, adaptive theta in [1, 6] minus each fixed window")
+    assert f"theta = 1 {c['diff']:+.5f} (p = {c['p']:.2g})" in lines[2]
+    assert lines[4] == "![window](figures/auto_theta_theta_adaptive.png)"
