@@ -115,6 +115,9 @@ def run(args) -> int:
     names = selected(args.suites)
     if args.time_limit is not None and args.time_limit <= 0:
         raise RunError(f"--time-limit must be > 0, got {args.time_limit:g}")
+    dataset = getattr(args, "dataset", None)
+    if dataset and not os.path.isfile(dataset):
+        raise RunError(f"--dataset {dataset}: no such file")
     info = probe()
     size = args.size if args.size != "auto" else ("cpu" if info["platform"] == "cpu" else "gpu")
     run_dir = os.path.abspath(args.out)
@@ -158,7 +161,8 @@ def run(args) -> int:
             continue
         log_path = os.path.join(run_dir, f"{name}.log")
         open(log_path, "w").close()
-        ctx = {"n_devices": info["n_devices"], "has_statistics": info["has_statistics"]}
+        ctx = {"n_devices": info["n_devices"], "has_statistics": info["has_statistics"],
+               "dataset": os.path.abspath(dataset) if dataset else None}
         record["suites"][name] = entry
         for cmd in suite.commands(size, run_dir, ctx):
             argv, extra = cmd if isinstance(cmd, tuple) else (cmd, {})
@@ -202,6 +206,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--size", choices=("auto", "cpu", "gpu"), default="auto",
                    help="paper sizes (gpu) or minutes on a CPU (cpu); auto: by jax's platform")
     r.add_argument("--force", action="store_true", help="run suites already done again")
+    r.add_argument("--dataset", default=None, metavar="NPZ",
+                   help="the live suite's sweeps read this dataset instead of simulating one")
     rep = sub.add_parser("report", help="render docs/performance.md's tables from run dirs")
     rep.add_argument("runs", nargs="*", metavar="RUN_DIR",
                      help=f"run directories (default: {render.DEFAULT_GLOB})")

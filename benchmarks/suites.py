@@ -70,24 +70,33 @@ def _encoders(size, run_dir, ctx):
     return [_script("encoder_training.py", *args, "--out", _json(run_dir, "encoders"))]
 
 
+LIVE_GPU_STEPS = 25  # the live suite's steps on a GPU: the paper's batch, a sixteenth of its steps
+
+
 def _live(size, run_dir, ctx):
     """The live experiment alone through the sweep (its phases land in timings.json), then the
     candidate simulator against the dataset's engine, reading those phases. On a GPU the
-    paper preset's live experiment at 8 runs per method (400 steps: the per-step cost of the
-    40-run experiment at a fifth of its batch), on the compiled loop and on the host loop."""
-    preset = "paper" if size == "gpu" else "tiny"
-    sizes = ([] if size == "gpu" else ["--types", "sphere", "--batch", 8, "--repeats", 1,
-                                       "--agreement", 8, "--c-interactions", 8])
-    runs = ["--runs", "8"] if size == "gpu" else []
-    loops = {"live_sweep": []}
-    if size == "gpu":
-        loops["live_sweep_host"] = ["--set", "live.loop=host"]
-    sweeps = [[PY, "-m", "experiments.sweep", "--preset", preset, "--only", "live", *runs,
-               *extra, "--until", "explore", "--no-progress", "--out",
-               os.path.join(run_dir, name)] for name, extra in loops.items()]
-    return [*sweeps, _script("live_throughput.py", *sizes, "--sweep-timings",
-                             *(os.path.join(run_dir, name, "timings.json") for name in loops),
-                             "--out", _json(run_dir, "live"))]
+    paper preset's live experiment at its own 40 runs per method (the step's batch: 5 x 40 runs
+    x 16 candidates) for LIVE_GPU_STEPS steps, on the compiled loop and then on the host loop
+    in the same sweep directory (dataset, CAE and regions made once); on a CPU the tiny
+    preset's, host loop. The runner's --dataset, when given, is read instead of simulating."""
+    sweep = os.path.join(run_dir, "live_sweep")
+    data = ["--dataset", ctx["dataset"]] if ctx.get("dataset") else []
+    if size != "gpu":
+        return [[PY, "-m", "experiments.sweep", "--preset", "tiny", "--only", "live", *data,
+                 "--until", "explore", "--no-progress", "--out", sweep],
+                _script("live_throughput.py", "--types", "sphere", "--batch", 8, "--repeats", 1,
+                        "--agreement", 8, "--c-interactions", 8, "--sweep-timings",
+                        os.path.join(sweep, "timings.json"), "--out", _json(run_dir, "live"))]
+    steps = ["--set", f"explore.steps={LIVE_GPU_STEPS}"]
+    sweep_cmd = [PY, "-m", "experiments.sweep", "--preset", "paper", "--only", "live", *data,
+                 *steps, "--until", "explore", "--no-progress", "--out", sweep]
+    scan_timings = os.path.join(sweep, "timings_scan.json")
+    keep = [PY, "-c", "import shutil, sys; shutil.copy(sys.argv[1], sys.argv[2])",
+            os.path.join(sweep, "timings.json"), scan_timings]
+    return [sweep_cmd, keep, [*sweep_cmd, "--set", "live.loop=host"],
+            _script("live_throughput.py", "--sweep-timings", scan_timings,
+                    os.path.join(sweep, "timings.json"), "--out", _json(run_dir, "live"))]
 
 
 PAPER_SWEEPS = ("paper_cold", "paper_warm")  # the paper suite's sweep directories
@@ -96,7 +105,7 @@ PAPER_SWEEPS = ("paper_cold", "paper_warm")  # the paper suite's sweep directori
 def paper_suite_experiments(size: str) -> list[str]:
     """The experiments the paper suite times: at the gpu size every experiment of the paper
     preset but `live` (40 runs x 400 steps x 16 interactions simulated in the loop, timed by the
-    `live` suite at 8 runs instead); at the cpu size all of the smoke preset's."""
+    `live` suite for 25 steps instead); at the cpu size all of the smoke preset's."""
     from experiments import configs
 
     if size != "gpu":

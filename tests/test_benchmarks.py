@@ -74,6 +74,7 @@ def test_suite_needing_devices_is_skipped_with_its_reason(fake_suites, tmp_path)
 @pytest.mark.parametrize("args, message", [
     (["run", "nope", "--out", "X"], "unknown suite 'nope'"),
     (["run", "scan", "--out", "X", "--time-limit", "0"], "--time-limit must be > 0"),
+    (["run", "scan", "--out", "X", "--dataset", "nowhere.npz"], "--dataset nowhere.npz: no such"),
 ])
 def test_bad_arguments_give_one_line_and_write_nothing(fake_suites, tmp_path, capsys, args,
                                                        message):
@@ -140,6 +141,21 @@ def test_every_suite_builds_its_commands_at_both_sizes(tmp_path):
                 assert all(isinstance(a, str) for a in argv), argv
                 script = next((a for a in argv if a.endswith(".py")), None)
                 assert script is None or os.path.exists(os.path.join(ROOT, script)), script
+
+
+def test_the_live_suite_times_both_loops_on_a_gpu_and_reads_a_given_dataset(tmp_path):
+    """At the gpu size the paper preset's live experiment runs on the compiled scan, then on the
+    host loop in the same sweep directory, and the throughput script reads both timings."""
+    live = suites.SUITES["live"]
+    cmds = live.commands("gpu", str(tmp_path), {"n_devices": 1, "dataset": "/d/grid.npz"})
+    sweeps = [c for c in cmds if "experiments.sweep" in c]
+    assert len(sweeps) == 2 and all("/d/grid.npz" in c and "paper" in c for c in sweeps)
+    assert "live.loop=host" not in sweeps[0] and "live.loop=host" in sweeps[1]
+    assert sweeps[0][sweeps[0].index("--out") + 1] == sweeps[1][sweeps[1].index("--out") + 1]
+    timings = cmds[-1][cmds[-1].index("--sweep-timings") + 1:][:2]
+    assert timings[0].endswith("timings_scan.json") and timings[1].endswith("timings.json")
+    cpu = live.commands("cpu", str(tmp_path), {"n_devices": 1})
+    assert "--dataset" not in cpu[0] and "tiny" in cpu[0]
 
 
 def test_performance_doc_tables_are_generated_from_the_stored_runs():
