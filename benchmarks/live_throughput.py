@@ -157,7 +157,12 @@ def main(argv=None):
         report["rows"].append(measure_type(args, configs, object_type, rng))
         write_json(report, args.out)
     report["loops"] = [lp for lp in map(loop_rate, args.sweep_timings) if lp]
+    grid = [r["grid_per_s"] for r in report["rows"] if r.get("grid_per_s")]
     for lp in report["loops"]:
+        # the loop's rate against the dataset's engine standalone on this device (the goal's
+        # yardstick), whole-loop seconds for the scan, simulate-phase seconds for the host loop
+        rate = lp["simulated_per_simulate_s"] or lp["simulated_per_loop_s"]
+        lp["over_grid"] = rate / float(np.mean(grid)) if grid and rate else None
         simulating = ("" if lp["simulated_per_simulate_s"] is None
                       else f"{lp['simulated_per_simulate_s']:.0f}/s simulating, ")
         print(f"  in the live loop ({lp['engine']}, {lp.get('loop', 'host')} loop): "

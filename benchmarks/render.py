@@ -239,7 +239,8 @@ def live(entries) -> list[str]:
             rate = loop.get("simulated_per_simulate_s") or loop.get("simulated_per_loop_s")
             rows.append(_where(run) + [
                 f"in the loop ({loop.get('engine', '?')}, {loop.get('loop', 'host')})",
-                f"{loop['simulated']:,}", _num(rate, ",.0f"), "", "", "", "", ""])
+                f"{loop['simulated']:,}", _num(rate, ",.0f"), "",
+                _num(loop.get("over_grid"), ".2f", ""), "", "", ""])
     return _table(["device", "date", "object", "batch", "sized MJX /s", "grid MJX /s",
                    "sized / grid", "compile s", "same lifted (sized vs grid)",
                    "same lifted (C vs grid)"], rows)
