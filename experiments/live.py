@@ -117,7 +117,8 @@ def resolve_loop(cfg: LiveConfig) -> str:
 
 def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
              timings: dict | None = None, checkpoint: str | None = None,
-             checkpoint_s: float = 300.0, scan_steps: int = 25, sim_chunk: int = 512) -> dict:
+             checkpoint_s: float = 300.0, scan_steps: int = 25,
+             sim_chunk: int | None = None) -> dict:
     """Every method's live runs of one variant. Returns {method: {"mse" [R, T], "initial_mse"
     [R], "region" [R, T], "n_used" [R, T], "kept" [R, T] (candidates kept per step), "rounds"
     [R, T] (proposal rounds used), "filed_as_routed" [R, T] (kept candidates filed under the
@@ -128,8 +129,10 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
     checkpoint_s seconds have passed since the last save (0: every step), and from which a
     rerun of the same variant resumes. scan_steps, sim_chunk: the compiled loop's steps per
     scan (the largest divisor of the step count up to it; a checkpoint can follow each scan)
-    and rollouts per simulator call (`live_scan.make_step`); neither changes what is
-    computed."""
+    and rollouts per simulator call of one object type (`live_scan.make_step`; None: a third
+    of a step's kept candidates): the same computation in other batches, which XLA may round
+    differently (docs/multi_host.md), so a run is reproduced bit for bit with the same
+    values."""
     from experiments import pipeline
     from latent.cae import downsample, encode
 
@@ -227,7 +230,8 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
         spec = live_scan.ScanSpec(
             configs=configs, live=cfg, explore=ex, methods=tuple(methods), n_runs=n_runs,
             regions=variant.regions, image_size=image_size, n_pool=n, in_dim=in_dim,
-            out_dim=out_dim, seed=sweep.preset.seed, sim_chunk=sim_chunk, length=length)
+            out_dim=out_dim, seed=sweep.preset.seed,
+            sim_chunk=sim_chunk or live_scan.default_sim_chunk(batch * k), length=length)
         consts = live_scan.ScanConsts(
             available=available, labels_pool=labels_pool, explorable=explorable, test=t_d,
             test_rows=test_rows, run_id=jnp.asarray(run_of, jnp.int32),

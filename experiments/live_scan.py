@@ -35,6 +35,15 @@ _PROPOSALS, _RANDOM_LABELS = 1, 7
 PROPOSALS_AT_ONCE = 1024
 
 
+def default_sim_chunk(n: int) -> int:
+    """Rollouts per simulator call for n kept candidates a step: a third of them (rounded up
+    to a multiple of 8). A step of one object type then takes three calls; an even mix of the
+    three takes three to five, at most 5/3 n rollouts. Smaller chunks pad less but run more
+    calls one after another, which costs where a call's time hardly grows with its batch (MJX
+    on a GPU below some thousands of rollouts): a knob to measure, `Sweep.live_sim_chunk`."""
+    return max(8, -(-n // 24) * 8)
+
+
 def scan_length(steps: int, wanted: int) -> int:
     """The largest divisor of steps that is <= wanted: every scan has one length (one
     compile)."""

@@ -97,7 +97,7 @@ class Sweep:
         self._embeddings: dict = {}
         self.live_checkpoint_s = 300.0  # seconds between saves of a live run's loop state
         # the compiled live loop's steps per scan and rollouts per simulator call
-        self.live_scan_steps, self.live_sim_chunk = 25, 512
+        self.live_scan_steps, self.live_sim_chunk = 25, None
 
     # -- helpers ------------------------------------------------------------------------------
 

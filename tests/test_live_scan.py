@@ -106,5 +106,7 @@ def test_scan_settings_that_cannot_run_are_one_line_errors():
     assert live.resolve_loop(configs.LiveConfig(engine="mjx")) == "scan"
     assert live.resolve_loop(configs.LiveConfig(engine="mjx", loop="host")) == "host"
     assert live_scan.scan_length(400, 25) == 25 and live_scan.scan_length(12, 5) == 4
+    # a third of a step's candidates, in multiples of 8: the paper's 5 x 40 runs x 16
+    assert live_scan.default_sim_chunk(3200) == 1072 and live_scan.default_sim_chunk(20) == 8
     with pytest.raises(ValueError, match="scan_steps must be"):
         live_scan.scan_length(4, 0)
