@@ -288,7 +288,8 @@ class Sweep:
         name = f"regions/{key}-{method}"
         path = self.dir.path(f"{name}.npz")
         have = np.zeros((0, len(self.pool().rows)), np.int8)
-        if self.dir.done(name, key):
+        record = self.dir.done(name, key)
+        if record:
             have = read_npz(path)["labels"]
             if len(have) >= n_runs:
                 with self._timed("regions", reused=True):
@@ -307,8 +308,9 @@ class Sweep:
             refits = np.asarray(fit.refits)
             self.dir.forget(name)
             write_npz(path, {"labels": labels})
+        batches = _region_batches(record) + [[len(have), n_runs]]
         self.dir.finish(name, key, [f"{name}.npz"], time.perf_counter() - t0, runs=n_runs,
-                        refits=int(refits.sum()))
+                        refits=int(refits.sum()), batches=batches)
         return labels
 
     def evaluation_labels(self, variant, method: str) -> np.ndarray:
@@ -341,10 +343,18 @@ class Sweep:
         if (key, method) in self._fits and len(self._fits[key, method][0]) >= n_runs:
             labels, fit = self._fits[key, method]
             return labels[:n_runs], jax_take(fit, n_runs)
+        # in the batches of runs the stage fitted them in: XLA may round a vmapped fit of
+        # another batch size differently, and a label near a boundary would change
+        record = self.dir.done(f"regions/{key}-{method}", key)
+        batches = [b for b in _region_batches(record) if b[0] < n_runs]
         with self._timed("regions"):
-            labels, fit = pipeline.region_labels(pipeline.RunKeys(self.preset.seed),
-                                                 np.arange(n_runs), method, self.pool(),
-                                                 region_cfgs, self._embeddings)
+            parts = [pipeline.region_labels(pipeline.RunKeys(self.preset.seed),
+                                            np.arange(start, stop), method, self.pool(),
+                                            region_cfgs, self._embeddings)
+                     for start, stop in batches]
+        labels = np.concatenate([p[0] for p in parts])[:n_runs]
+        fit = parts[0][1] if len(parts) == 1 else _concat_fits([p[1] for p in parts])
+        fit = jax_take(fit, n_runs)
         if not np.array_equal(labels, stored):
             raise RuntimeError(f"{method}: the recomputed regions differ from the stored ones "
                                f"({int((labels != stored).sum())} labels)")
@@ -764,3 +774,18 @@ def _live_loop(cfg: cfg_mod.LiveConfig) -> str | None:
         return resolve_loop(cfg)
     except ValueError:
         return None
+
+
+def _region_batches(record: dict | None) -> list[list[int]]:
+    """The [start, stop) batches of runs a regions stage fitted together (a record written
+    before batches were kept: one batch of all its runs)."""
+    if not record:
+        return []
+    return [[int(a), int(b)] for a, b in record.get("batches") or [[0, record["runs"]]]]
+
+
+def _concat_fits(fits):
+    """RegionFits of consecutive run batches as one."""
+    import jax
+
+    return jax.tree.map(lambda *a: np.concatenate([np.asarray(x) for x in a]), *fits)

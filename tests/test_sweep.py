@@ -866,3 +866,37 @@ def test_a_killed_live_run_resumes_from_its_checkpoint(tiny_sweep, tmp_path, mon
     assert a.keys() == b.keys()
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_region_fits_are_recomputed_in_the_batches_the_regions_stage_used(tiny_sweep, tmp_path,
+                                                                           monkeypatch):
+    """A vmapped fit of another batch of runs may round differently, so the fits behind stored
+    labels are recomputed in the stored batches (the stage records them) and cut to the runs
+    asked for; the recomputed labels equal the stored ones."""
+    import shutil
+
+    from experiments import pipeline
+
+    out = tmp_path / "sweep"
+    shutil.copytree(tiny_sweep[0], out)
+    preset = configs.get_preset("tiny")
+    cfgs = preset.experiment("main").variants[0].regions
+    sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
+    stored = sw.regions(cfgs, "latent", 3)  # the main runs' 2, then run 2 alone
+    key = next(p.name for p in (out / "regions").iterdir() if p.name.endswith(
+        "-latent.stage.json"))
+    assert json.loads((out / "regions" / key).read_text())["batches"] == [[0, 2], [2, 3]]
+    real, calls = pipeline.region_labels, []
+
+    def spy(keys, run_ids, *args, **kw):
+        calls.append(list(run_ids))
+        return real(keys, run_ids, *args, **kw)
+
+    monkeypatch.setattr(pipeline, "region_labels", spy)
+    for n_runs in (1, 3):
+        sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
+        calls.clear()
+        labels, fit = sw.region_fit(cfgs, "latent", n_runs)
+        assert calls == [list(range(0, 2))] + ([[2]] if n_runs == 3 else [])
+        np.testing.assert_array_equal(labels, stored[:n_runs])
+        assert len(np.asarray(fit.refits)) == n_runs
