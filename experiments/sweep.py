@@ -762,10 +762,6 @@ def main(argv=None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
-
-
 def _live_loop(cfg: cfg_mod.LiveConfig) -> str | None:
     """The loop a live variant runs (None: a setting the run will refuse)."""
     from experiments.live import resolve_loop
@@ -789,3 +785,7 @@ def _concat_fits(fits):
     import jax
 
     return jax.tree.map(lambda *a: np.concatenate([np.asarray(x) for x in a]), *fits)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

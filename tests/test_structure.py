@@ -94,3 +94,22 @@ def test_xla_flags_are_set_by_entry_points_not_by_imports():
     assert seen["imported"] == "None"  # importing sets nothing
     if xla_flags._jaxlib_version() < (0, 12) and not xla_flags._has_gpu_plugin():
         assert xla_flags.CPU_FUSION_FLAG in seen["entry point"]  # the entry point did
+
+
+def test_a_modules_main_guard_is_its_last_statement():
+    """`python -m pkg.mod` runs main() where the guard stands: anything defined after it does
+    not exist yet then (a NameError that importing the module would never show)."""
+    late = []
+    for package in LAYERS:
+        for dirpath, _, files in os.walk(os.path.join(ROOT, package)):
+            for fn in files:
+                if not fn.endswith(".py"):
+                    continue
+                path = os.path.join(dirpath, fn)
+                with open(path) as f:
+                    body = ast.parse(f.read(), path).body
+                guards = [i for i, node in enumerate(body) if isinstance(node, ast.If)
+                          and "__name__" in ast.unparse(node.test)]
+                if guards and guards[-1] != len(body) - 1:
+                    late.append(os.path.relpath(path, ROOT))
+    assert not late, late
