@@ -356,8 +356,14 @@ class Sweep:
         fit = parts[0][1] if len(parts) == 1 else _concat_fits([p[1] for p in parts])
         fit = jax_take(fit, n_runs)
         if not np.array_equal(labels, stored):
-            raise RuntimeError(f"{method}: the recomputed regions differ from the stored ones "
-                               f"({int((labels != stored).sum())} labels)")
+            differ = labels != stored
+            runs = ", ".join(map(str, np.flatnonzero(differ.any(axis=1))))
+            raise RuntimeError(
+                f"{method}: the recomputed regions differ from the stored ones "
+                f"({int(differ.sum())} labels, runs {runs}): regions/{key}-{method} was made "
+                f"by other code or another machine, whose rounding moved points across a "
+                f"boundary; run this experiment in a new directory (or delete that stage and "
+                f"every experiment that used it)")
         self._fits[key, method] = labels, fit
         return labels, fit
 

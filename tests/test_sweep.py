@@ -900,3 +900,14 @@ def test_region_fits_are_recomputed_in_the_batches_the_regions_stage_used(tiny_s
         assert calls == [list(range(0, 2))] + ([[2]] if n_runs == 3 else [])
         np.testing.assert_array_equal(labels, stored[:n_runs])
         assert len(np.asarray(fit.refits)) == n_runs
+    # labels another version stored (here: one changed) cannot be refitted: a one-line error
+    from experiments.store import write_npz
+
+    path = out / "regions" / key.replace(".stage.json", ".npz")
+    changed = read_npz(path)["labels"].copy()
+    changed[1, 0] = (changed[1, 0] + 1) % 3
+    write_npz(str(path), {"labels": changed})
+    sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
+    with pytest.raises(RuntimeError, match=r"\(1 labels, runs 1\).*new directory") as e:
+        sw.region_fit(cfgs, "latent", 3)
+    assert "\n" not in str(e.value)
