@@ -40,7 +40,7 @@ def default_sim_chunk(n: int) -> int:
     to a multiple of 8). A step of one object type then takes three calls; an even mix of the
     three takes three to five, at most 5/3 n rollouts. Smaller chunks pad less but run more
     calls one after another, which costs where a call's time hardly grows with its batch (MJX
-    on a GPU below some thousands of rollouts): a knob to measure, `Sweep.live_sim_chunk`."""
+    on a GPU below some thousands of rollouts): a knob to measure, `--live-sim-chunk`."""
     return max(8, -(-n // 24) * 8)
 
 

@@ -666,6 +666,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="split a CPU into N XLA devices, over which the exploration's runs are "
                         "sharded (e.g. the number of cores; with a chunk the results are "
                         "bit-identical for any N)")
+    p.add_argument("--live-sim-chunk", type=int, default=None, metavar="N",
+                   help="the compiled live loop's rollouts per simulator call of one object type "
+                        "(default: a third of a step's kept candidates)")
+    p.add_argument("--live-scan-steps", type=int, default=25, metavar="N",
+                   help="the compiled live loop's steps per scan, between which it can save a "
+                        "checkpoint (default 25)")
     p.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() first (multi-host; docs/multi_host.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -755,8 +761,13 @@ def main(argv=None) -> int:
             from mjx_sim.devices import maybe_initialize_distributed
 
             maybe_initialize_distributed(True)
+        for flag, value in (("--live-sim-chunk", args.live_sim_chunk),
+                            ("--live-scan-steps", args.live_scan_steps)):
+            if value is not None and value < 1:
+                raise SweepError(f"{flag} must be >= 1, got {value}")
         sweep = Sweep(preset, args.out, progress=not args.no_progress,
                       dataset_path=args.dataset, fidelity_sample=args.fidelity_sample)
+        sweep.live_sim_chunk, sweep.live_scan_steps = args.live_sim_chunk, args.live_scan_steps
         t0 = time.perf_counter()
         sweep.run(args.only, args.until)
     except (SweepError, ValueError, KeyError, FileNotFoundError) as e:

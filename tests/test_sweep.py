@@ -190,6 +190,8 @@ def test_help_lists_every_experiment_of_the_paper_preset():
     (["--preset", "tiny", "--physics", "v9"], "unknown physics 'v9'"),
     (["--preset", "tiny", "--fidelity-sample", "-1"], "--fidelity-sample must be >= 0"),
     (["--preset", "tiny", "--cpu-devices", "0"], "--cpu-devices must be >= 1"),
+    (["--preset", "tiny", "--live-sim-chunk", "0"], "--live-sim-chunk must be >= 1"),
+    (["--preset", "tiny", "--live-scan-steps", "-2"], "--live-scan-steps must be >= 1"),
 ])
 def test_bad_arguments_give_one_line(args, message, tmp_path, capsys):
     assert sweep_mod.main([*args, "--out", str(tmp_path / "x")]) == 2
