@@ -124,12 +124,17 @@ def loop_rate(path: str) -> dict | None:
         return None
     if live.get("loop") == "scan":
         run = live.get("scan_run", 0.0)
-        return {**live, "simulated_per_simulate_s": None,
-                "simulated_per_loop_s": live["simulated"] / run if run else None}
-    sim = live["simulate"]
-    total = sum(live[p] for p in PHASES)
-    return {**live, "simulated_per_simulate_s": live["simulated"] / sim if sim else None,
-            "simulated_per_loop_s": live["simulated"] / total if total else None}
+        rates = {"simulated_per_simulate_s": None,
+                 "simulated_per_loop_s": live["simulated"] / run if run else None}
+    else:
+        sim = live["simulate"]
+        total = sum(live[p] for p in PHASES)
+        rates = {"simulated_per_simulate_s": live["simulated"] / sim if sim else None,
+                 "simulated_per_loop_s": live["simulated"] / total if total else None}
+    # the rate set against the dataset's engine standalone (the goal's yardstick): the host
+    # loop's simulate phase, the scan's whole run (it has no separate simulate phase)
+    of = "simulate" if rates["simulated_per_simulate_s"] is not None else "loop"
+    return {**live, **rates, "rate_of": of, "rate_per_s": rates[f"simulated_per_{of}_s"]}
 
 
 def main(argv=None):
@@ -159,9 +164,7 @@ def main(argv=None):
     report["loops"] = [lp for lp in map(loop_rate, args.sweep_timings) if lp]
     grid = [r["grid_per_s"] for r in report["rows"] if r.get("grid_per_s")]
     for lp in report["loops"]:
-        # the loop's rate against the dataset's engine standalone on this device (the goal's
-        # yardstick), whole-loop seconds for the scan, simulate-phase seconds for the host loop
-        rate = lp["simulated_per_simulate_s"] or lp["simulated_per_loop_s"]
+        rate = lp["rate_per_s"]
         lp["over_grid"] = rate / float(np.mean(grid)) if grid and rate else None
         simulating = ("" if lp["simulated_per_simulate_s"] is None
                       else f"{lp['simulated_per_simulate_s']:.0f}/s simulating, ")

@@ -235,8 +235,8 @@ def live(entries) -> list[str]:
                 f"{r['grid_per_s']:,.0f}", f"{r['sized_over_grid']:.2f}",
                 f"{r['sized_compile_s']:.1f}", _num(a.get("same_lifted"), ".3f"),
                 _num(a.get("c_vs_grid_same_lifted"), ".3f")])
-        for loop in loops:  # the simulate phase's rate (host loop), else the whole scan's
-            rate = loop.get("simulated_per_simulate_s") or loop.get("simulated_per_loop_s")
+        for loop in loops:
+            rate = loop.get("rate_per_s")
             rows.append(_where(run) + [
                 f"in the loop ({loop.get('engine', '?')}, {loop.get('loop', 'host')})",
                 f"{loop['simulated']:,}", _num(rate, ",.0f"), "",

@@ -178,16 +178,10 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
     def init_one(key, x, y, reg, t, rows):
         return explorer.init(key, x, y, reg, t, evaluation=eval_set(x, y, reg, t, rows))
 
-    learn_one = make_learn_new_rows(explorer, ex.n_regions)
-
     x_d, y_d, reg_d, t_d = map(jnp.asarray, (inputs, targets, region, test))
     state = jax.jit(jax.vmap(init_one))(keys, x_d, y_d, reg_d, t_d, test_rows)
     initial = np.asarray(jax.vmap(lambda s, reg, t: weighted_mse(
         s.test_sse, region_test_counts(reg, t, ex.n_regions), out_dim))(state, reg_d, t_d))
-    choose = jax.jit(jax.vmap(explorer.choose))
-    learn = jax.jit(jax.vmap(learn_one))
-    route = jax.jit(jax.vmap(lambda lab, train, pts: route_points(
-        jnp.asarray(inputs_pool), lab, train, pts, min(cfg.neighbours, n), ex.n_regions)))
     explorable = jnp.asarray(~test[:, :n])
     labels_pool = jnp.asarray(region[:, :n])
     method_of = np.repeat(np.arange(len(methods)), n_runs)
@@ -259,6 +253,10 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
                 saved_at = time.perf_counter()
         clock["scan_run"] = time.perf_counter() - start
     else:
+        choose = jax.jit(jax.vmap(explorer.choose))
+        learn = jax.jit(jax.vmap(make_learn_new_rows(explorer, ex.n_regions)))
+        route = jax.jit(jax.vmap(lambda lab, train, pts: route_points(
+            jnp.asarray(inputs_pool), lab, train, pts, min(cfg.neighbours, n), ex.n_regions)))
         start = time.perf_counter()
         for t in range(first, steps):
             tick[0] = time.perf_counter()

@@ -90,55 +90,56 @@ def _pad(a, size: int):
 
 
 # MuJoCo's own quaternion arithmetic (engine_util_spatial.c), operation for operation, so that
-# poses computed for many yaws at once equal mj_kinematics' bit for bit (tested)
-def _normalize4(q):
-    norm = np.sqrt(q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2] + q[:, 3] * q[:, 3])
-    scale = np.abs(norm - 1) > mujoco.mjMINVAL  # mju_normalize4 leaves near-unit ones alone
-    out = q.copy()
-    out[scale] = q[scale] * (1 / norm[scale])[:, None]
-    return out
+# poses computed for many yaws at once equal mj_kinematics' bit for bit (tested); xp is numpy on
+# the host or jax.numpy traced (`mjx_sim.live_world`), the same operations in either
+def _normalize4(q, xp=np):
+    norm = xp.sqrt(q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2] + q[:, 3] * q[:, 3])
+    scale = xp.abs(norm - 1) > mujoco.mjMINVAL  # mju_normalize4 leaves near-unit ones alone
+    return xp.where(scale[:, None], q * (1 / norm)[:, None], q)
 
 
-def _quat2mat(q):
+def _quat2mat(q, xp=np):
     q0, q1, q2, q3 = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
     q00, q01, q02, q03 = q0 * q0, q0 * q1, q0 * q2, q0 * q3
     q11, q12, q13, q22, q23, q33 = q1 * q1, q1 * q2, q1 * q3, q2 * q2, q2 * q3, q3 * q3
-    mat = np.stack([q00 + q11 - q22 - q33, 2 * (q12 - q03), 2 * (q13 + q02),
+    mat = xp.stack([q00 + q11 - q22 - q33, 2 * (q12 - q03), 2 * (q13 + q02),
                     2 * (q12 + q03), q00 - q11 + q22 - q33, 2 * (q23 - q01),
                     2 * (q13 - q02), 2 * (q23 + q01), q00 - q11 - q22 + q33], axis=1)
-    mat[(q0 == 1) & (q1 == 0) & (q2 == 0) & (q3 == 0)] = np.eye(3).ravel()
-    return mat
+    identity = (q0 == 1) & (q1 == 0) & (q2 == 0) & (q3 == 0)
+    return xp.where(identity[:, None], xp.eye(3, dtype=mat.dtype).ravel(), mat)
 
 
-def _mul_quat(a, b):
-    return np.stack([a[:, 0] * b[0] - a[:, 1] * b[1] - a[:, 2] * b[2] - a[:, 3] * b[3],
+def _mul_quat(a, b, xp=np):
+    return xp.stack([a[:, 0] * b[0] - a[:, 1] * b[1] - a[:, 2] * b[2] - a[:, 3] * b[3],
                      a[:, 0] * b[1] + a[:, 1] * b[0] + a[:, 2] * b[3] - a[:, 3] * b[2],
                      a[:, 0] * b[2] - a[:, 1] * b[3] + a[:, 2] * b[0] + a[:, 3] * b[1],
                      a[:, 0] * b[3] + a[:, 1] * b[2] - a[:, 2] * b[1] + a[:, 3] * b[0]], axis=1)
 
 
-def _cup_geom_poses(model: mujoco.MjModel, geoms, body_pos, quats):
+def cup_geom_poses(model: mujoco.MjModel, geoms, body_pos, quats, xp=np):
     """(geom_xpos [n, g, 3], geom_xmat [n, g, 9]) of the object's geoms with its free joint at
-    body_pos and each of quats [n, 4], as mj_kinematics computes them."""
+    body_pos and each of quats [n, 4], as mj_kinematics computes them (in quats' precision)."""
     same = mujoco.mjtSameFrame
     none, body, bodyrot = (int(f) for f in (same.mjSAMEFRAME_NONE, same.mjSAMEFRAME_BODY,
                                             same.mjSAMEFRAME_BODYROT))
-    xquat = _normalize4(quats)
-    xmat = _quat2mat(xquat)
+    xquat = _normalize4(quats, xp)
+    xmat = _quat2mat(xquat, xp)
+    n = quats.shape[0]
     pos, mat = [], []
     for g in geoms:
         frame = int(model.geom_sameframe[g])
         if frame == body:
-            pos.append(np.broadcast_to(body_pos, (len(quats), 3)))
+            pos.append(xp.broadcast_to(body_pos, (n, 3)))
             mat.append(xmat)
             continue
         if frame not in (none, bodyrot):
             raise ValueError(f"geom {g}: frame {frame} is not modelled here")
         p = model.geom_pos[g]
-        pos.append(np.stack([xmat[:, 3 * i] * p[0] + xmat[:, 3 * i + 1] * p[1]
+        pos.append(xp.stack([xmat[:, 3 * i] * p[0] + xmat[:, 3 * i + 1] * p[1]
                              + xmat[:, 3 * i + 2] * p[2] for i in range(3)], axis=1) + body_pos)
-        mat.append(xmat if frame == bodyrot else _quat2mat(_mul_quat(xquat, model.geom_quat[g])))
-    return np.stack(pos, axis=1), np.stack(mat, axis=1)
+        mat.append(xmat if frame == bodyrot
+                   else _quat2mat(_mul_quat(xquat, model.geom_quat[g], xp), xp))
+    return xp.stack(pos, axis=1), xp.stack(mat, axis=1)
 
 
 class TypeScene(NamedTuple):
@@ -178,7 +179,7 @@ def _type_renderer(configs: dataset_mod.StageConfigs, object_type: str):
 
     The poses are the scene's at one forward pass, with the object's geoms moved as its value
     moves them: the cup's turned to its yaw (the quaternion as the dataset sets it, through
-    `_cup_geom_poses`: mj_kinematics' arithmetic, vectorised); the sphere's raised to rest on
+    `cup_geom_poses`: mj_kinematics' arithmetic, vectorised); the sphere's raised to rest on
     their radius; the sized geom (the sphere, or the cylinder's exact visual) takes the
     radius."""
     ts = type_scene(configs, object_type)
@@ -193,7 +194,7 @@ def _type_renderer(configs: dataset_mod.StageConfigs, object_type: str):
         if object_type == "cup":
             # float32, as the dataset sets the cup's yaw; one compiled program per bucket
             quats = np.asarray(_yaw_quats(_pad(v.astype(np.float32), bucket(n, 8))))[:n]
-            xpos[:, obj], xmat[:, obj] = _cup_geom_poses(model, obj, ts.body_pos,
+            xpos[:, obj], xmat[:, obj] = cup_geom_poses(model, obj, ts.body_pos,
                                                          quats.astype(np.float64))
         else:
             rest = np.broadcast_to(scene.object_rest_height(configs.scene.objects,

@@ -15,12 +15,11 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 from mjx_sim import actions, camera, rollout, scene, sizing
 from mjx_sim import dataset as dataset_mod
-from mjx_sim.candidates import Candidates, type_scene, value_range
+from mjx_sim.candidates import Candidates, cup_geom_poses, type_scene, value_range
 
 
 def propose(key, n: int, configs: dataset_mod.StageConfigs) -> Candidates:
@@ -51,38 +50,12 @@ def action(c: Candidates) -> jax.Array:
                            axis=1).astype(jnp.float32)
 
 
-# MuJoCo's quaternion arithmetic (engine_util_spatial.c), as `candidates` vectorises it, traced
-def _normalize4(q):
-    norm = jnp.sqrt(q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2] + q[:, 3] * q[:, 3])
-    return jnp.where((jnp.abs(norm - 1) > 1e-15)[:, None], q / norm[:, None], q)
-
-
-def _quat2mat(q):
-    q0, q1, q2, q3 = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    q00, q01, q02, q03 = q0 * q0, q0 * q1, q0 * q2, q0 * q3
-    q11, q12, q13, q22, q23, q33 = q1 * q1, q1 * q2, q1 * q3, q2 * q2, q2 * q3, q3 * q3
-    return jnp.stack([q00 + q11 - q22 - q33, 2 * (q12 - q03), 2 * (q13 + q02),
-                      2 * (q12 + q03), q00 - q11 + q22 - q33, 2 * (q23 - q01),
-                      2 * (q13 - q02), 2 * (q23 + q01), q00 - q11 - q22 + q33], axis=1)
-
-
-def _mul_quat(a, b):
-    return jnp.stack([a[:, 0] * b[0] - a[:, 1] * b[1] - a[:, 2] * b[2] - a[:, 3] * b[3],
-                      a[:, 0] * b[1] + a[:, 1] * b[0] + a[:, 2] * b[3] - a[:, 3] * b[2],
-                      a[:, 0] * b[2] - a[:, 1] * b[3] + a[:, 2] * b[0] + a[:, 3] * b[1],
-                      a[:, 0] * b[3] + a[:, 1] * b[2] - a[:, 2] * b[1] + a[:, 3] * b[0]], axis=1)
-
-
 def _type_poses(configs: dataset_mod.StageConfigs, object_type: str):
     """poses(values [n]) -> (geom_xpos [n, g, 3], geom_xmat [n, g, 9], geom_size [n, g, 3]) of
     one type's scene with its object at each value: `candidates`' host poses, traced (float32
     arithmetic, so equal to them to float32 rounding)."""
     ts = type_scene(configs, object_type)
     model, obj = ts.model, ts.object_geoms
-    same = _sameframe()
-    frames = [int(model.geom_sameframe[g]) for g in obj]
-    if object_type == "cup" and any(f not in same.values() for f in frames):
-        raise ValueError(f"the cup's geom frames {frames} are not modelled here")
     xpos0, xmat0 = (jnp.asarray(a, jnp.float32) for a in (ts.geom_xpos, ts.geom_xmat))
     size0 = jnp.asarray(model.geom_size, jnp.float32)
     body_pos = jnp.asarray(ts.body_pos, jnp.float32)
@@ -93,19 +66,8 @@ def _type_poses(configs: dataset_mod.StageConfigs, object_type: str):
         xmat = jnp.broadcast_to(xmat0, (n, *xmat0.shape))
         size = jnp.broadcast_to(size0, (n, *size0.shape))
         if object_type == "cup":
-            xquat = _normalize4(rollout.yaw_quat(values))
-            xm = _quat2mat(xquat)
-            for g, frame in zip(obj, frames, strict=True):
-                if frame == same["body"]:
-                    p, m = jnp.broadcast_to(body_pos, (n, 3)), xm
-                else:
-                    gp = model.geom_pos[g]
-                    p = jnp.stack([xm[:, 3 * i] * gp[0] + xm[:, 3 * i + 1] * gp[1]
-                                   + xm[:, 3 * i + 2] * gp[2] for i in range(3)], axis=1)
-                    p = p + body_pos
-                    m = xm if frame == same["bodyrot"] else _quat2mat(
-                        _mul_quat(xquat, jnp.asarray(model.geom_quat[g], jnp.float32)))
-                xpos, xmat = xpos.at[:, g].set(p), xmat.at[:, g].set(m)
+            p, m = cup_geom_poses(model, obj, body_pos, rollout.yaw_quat(values), xp=jnp)
+            xpos, xmat = xpos.at[:, obj].set(p), xmat.at[:, obj].set(m)
         else:
             rest = values if object_type == "sphere" else jnp.full_like(
                 values, scene.object_rest_height(configs.scene.objects, object_type, 0.0))
@@ -114,12 +76,6 @@ def _type_poses(configs: dataset_mod.StageConfigs, object_type: str):
         return xpos, xmat, size
 
     return poses
-
-
-def _sameframe() -> dict[str, int]:
-    same = mujoco.mjtSameFrame
-    return {"none": int(same.mjSAMEFRAME_NONE), "body": int(same.mjSAMEFRAME_BODY),
-            "bodyrot": int(same.mjSAMEFRAME_BODYROT)}
 
 
 def make_renderer(configs: dataset_mod.StageConfigs):

@@ -149,7 +149,7 @@ def test_cup_poses_equal_mujocos_kinematics_bit_for_bit(configs):
     geoms = np.flatnonzero(model.geom_bodyid == body)
     yaws = np.random.default_rng(5).uniform(0, 2 * np.pi, 300).astype(np.float32)
     quats = np.asarray(rollout.yaw_quat(yaws), np.float64)
-    xpos, xmat = candidates._cup_geom_poses(model, geoms, data.xpos[body].copy(), quats)
+    xpos, xmat = candidates.cup_geom_poses(model, geoms, data.xpos[body].copy(), quats)
     qadr = model.joint("object").qposadr[0]
     for i, q in enumerate(quats):
         data.qpos[qadr + 3:qadr + 7] = q
