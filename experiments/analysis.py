@@ -557,7 +557,14 @@ def _verdicts(stats: dict) -> list[str]:
 
 def report(sweep, stats: dict) -> dict:
     """summary.json (per experiment, variant and method: final MSE mean, std, n) and report.md."""
-    summary = {"preset": sweep.preset.name, "seed": sweep.preset.seed, "experiments": {}}
+    data = sweep.dataset()
+    # the grid's array checksum: the same command gives other bits on another host
+    # (docs/reliability.md), so results name the grid they come from
+    summary = {"preset": sweep.preset.name, "seed": sweep.preset.seed,
+               "dataset": {"checksum": data.metadata["checksum"], "interactions": len(data),
+                           "engine": data.metadata.get("engine"),
+                           "physics": data.metadata.get("physics")},
+               "experiments": {}}
     for name, s in stats.items():
         summary["experiments"][name] = {
             vname: {r["method"]: {"mean": r["mean"], "std": r["std"], "n": r["n"]}
@@ -571,7 +578,9 @@ def report(sweep, stats: dict) -> dict:
     lines = [f"# Sweep report: preset `{sweep.preset.name}`, seed {sweep.preset.seed}", "",
              f"Devices: {', '.join(devices)} (per output: Stage times). Final weighted MSE "
              f"(eqs. 3-4) on each run's held-out test split, after "
-             f"{sweep.preset.explore.steps} exploration steps. Stars: post-hoc p against "
+             f"{sweep.preset.explore.steps} exploration steps, on {len(data):,} simulated "
+             f"interactions (dataset sha256 `{data.metadata['checksum'][:12]}`). Stars: "
+             f"post-hoc p against "
              f"LatentIM (*** < 0.001, ** < 0.01, * < 0.05, ns). Paper numbers are from its "
              f"Appendix tables; its MSE is on a different simulation and scaling, so compare "
              f"orderings and significance, not absolute values.", "",

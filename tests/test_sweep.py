@@ -51,6 +51,10 @@ def test_sweep_writes_every_output(tiny_sweep):
     assert "## Object encoder (CAE)" in report and "figures/cae_reconstruction.png" in report
     assert summary["cae"]["bce"] >= summary["cae"]["bce_floor"] > 0
     assert summary["fidelity"]["physics"] == "v3" and summary["fidelity"]["floor"] > 0
+    from mjx_sim import dataset as ds
+
+    checksum = ds.load(str(out / "dataset/dataset.npz")).metadata["checksum"]
+    assert summary["dataset"]["checksum"] == checksum and f"`{checksum[:12]}`" in report
     main = summary["experiments"]["main"]["main"]
     assert list(main) == ["latent", "object", "action", "outcome", "random"]
     for m, row in main.items():
