@@ -60,7 +60,7 @@ def run_variant(preset, physics: str, out: str, base_physics: str, dataset_path=
     """One variant's sweep; returns its row of the table (None when stopped before the
     statistics, e.g. `until="explore"` on a GPU machine). runs: the --runs the preset was
     given (None: the preset's own), which decides the variant's directory."""
-    from experiments import analysis
+    from experiments import report
     from experiments.sweep import Sweep, set_precision
 
     sweep = Sweep(variant_preset(preset, physics),
@@ -83,7 +83,7 @@ def run_variant(preset, physics: str, out: str, base_physics: str, dataset_path=
     if until == "explore":
         return None
     return table_row(physics, sweep.dataset().metadata, world, stats,
-                     analysis.claim_verdicts(stats))
+                     report.claim_verdicts(stats))
 
 
 def build_parser() -> argparse.ArgumentParser:

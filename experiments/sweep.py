@@ -505,6 +505,7 @@ class Sweep:
         separated, in the preset's order); returns the summary (None when stopped before the
         report)."""
         from experiments import analysis
+        from experiments import report as report_mod
 
         last = STAGES.index(until)
         set_precision(self.preset.matmul_precision)
@@ -531,7 +532,7 @@ class Sweep:
             with self._timed("figures"):
                 analysis.figures(e, results, stats[e.name], self)
         with self._timed("report"):
-            summary = analysis.report(self, stats)
+            summary = report_mod.report(self, stats)
         self._write_timings()
         return summary
 

@@ -128,7 +128,7 @@ def test_window_analysis_figure_and_report_lines(tmp_path):
     """The auto_theta experiment's own analysis on made-up results: the window's late mean
     and range per adaptive variant, its figure, and the report's line; fixed variants
     (no recorded window) are skipped."""
-    from experiments import analysis, configs, figures
+    from experiments import analysis, configs, figures, report
 
     e = configs.get_preset("smoke").experiment("auto_theta")
     theta = np.array([[3, 4, 5, 6, 6, 6, 5, 4, 4, 4, 4, 4],
@@ -157,7 +157,7 @@ def test_window_analysis_figure_and_report_lines(tmp_path):
         assert w["against_fixed"][f]["p"] == pytest.approx(
             sp_stats.ttest_ind(a, b, equal_var=False).pvalue)
     stats = {"variants": {v.name: {"label": v.label} for v in e.variants}, "window": windows}
-    lines = analysis._window_lines("auto_theta", stats)
+    lines = report._window_lines("auto_theta", stats)
     assert "LatentIM 5.0 ± 1.4 (1-6)" in lines[0]
     c = w["against_fixed"][fixed[0]]
     assert lines[2].startswith("Final MSE, adaptive theta in [1, 6] minus each fixed window")
