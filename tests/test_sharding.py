@@ -2,11 +2,12 @@
 
 The device count is fixed when jax starts, so the multi-device checks run this file as a script
 in two subprocesses at once (4 host devices, 1 host device), which save their results for the
-tests here to compare. Results are bit-identical across device counts, padding included. That
-needed one change: optax.adam divides by the scalar bias correction, which XLA's single-device
-compile rewrites into a product with its reciprocal and its multi-device (SPMD) compile does
-not; `im.minibatch.adam` writes the products itself (with optax.adam, 4-device and 1-device
-results agreed only to float32 rounding).
+tests here to compare. Results are bit-identical across device counts, padding included, when
+every device holds as many runs per call (the sweep's chunk); otherwise they agree to float32
+rounding. Bit-identity needed one change: optax.adam divides by the scalar bias correction,
+which XLA's single-device compile rewrites into a product with its reciprocal and its
+multi-device (SPMD) compile does not; `im.minibatch.adam` writes the products itself (with
+optax.adam, 4-device and 1-device results agreed only to float32 rounding).
 """
 
 from __future__ import annotations
@@ -172,11 +173,28 @@ def _compare(a, b, prefix):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # bit for bit, floats included
 
 
+def _agree(a, b, prefix):
+    """Integer fields (regions chosen, counts, keys) bit for bit; floats to float32 rounding."""
+    names = sorted(k for k in a if k.startswith(prefix + "["))
+    assert names and names == sorted(k for k in b if k.startswith(prefix + "["))
+    for k in names:
+        assert a[k].shape == b[k].shape, k
+        if np.issubdtype(a[k].dtype, np.floating):
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-6, atol=1e-8, err_msg=k)
+        else:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
 @pytest.mark.slow  # about 45 s: four host devices in a subprocess
 @pytest.mark.parametrize("n_runs", [6, 3])  # 6: not a multiple of 4; 3: fewer than the devices
 def test_four_devices_match_one_device(results, n_runs):
+    """Without a chunk a device's share of the runs depends on the device count (here 2 or 1
+    runs against all on one device), and so may XLA's float32 rounding: on a 2-core AMD EPYC
+    host (2026-12-17) 3 runs, one a device, differed from one device in 3 of 48 values of
+    Adam's first moment by 1 ulp, where other hosts gave the same bits. The bit-for-bit
+    guarantee is for equal shares (the tests below)."""
     four, one = results[4], results[1]
-    _compare(four, one, f"runs{n_runs}")
+    _agree(four, one, f"runs{n_runs}")
     assert four[f"runs{n_runs}[1].mse"].shape == (n_runs, 3)
 
 
