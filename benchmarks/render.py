@@ -122,11 +122,25 @@ def scan(entries) -> list[str]:
 def encoders(entries) -> list[str]:
     rows = []
     for run, data in entries:
+        # float32 runs at the matmul precision (JAX's "default" allows TF32 on a GPU);
+        # bfloat16 whatever it is
+        precision = data.get("matmul_precision") or "default"
         for r in data.get("cae", []):
+            flops = f", {r['tflops_per_s']:.3g} TFLOP/s" if r.get("tflops_per_s") else ""
+            dtype = r.get("dtype", "float32")
+            if dtype == "float32":
+                dtype += f" (matmul {precision})"
             rows.append(_where(run) + [
-                f"CAE, {r['params']:,} params, {r['image_size']}x{r['image_size']}",
-                f"batch {r['batch']}", f"{r['steps_per_s']:.2f} steps/s",
+                f"CAE, {r['params']:,} params, {r['image_size']}x{r['image_size']}, {dtype}",
+                f"batch {r['batch']}", f"{r['steps_per_s']:.2f} steps/s{flops}",
                 f"{r['compile_s']:.1f}"])
+        for r in data.get("fit", []):
+            dtype = r["dtype"] + (f" (matmul {precision})" if r["dtype"] == "float32" else "")
+            rows.append(_where(run) + [
+                f"CAE fit ({r['preset']} preset), {dtype}",
+                f"{r['images']} images, {r['epochs']} epochs",
+                f"{r['fit_s'] - r['compile_s']:.1f} s (BCE {r['bce']:.4f}, floor "
+                f"{r['bce_floor']:.4f})", f"{r['compile_s']:.1f}"])
         v = data.get("vae")
         if v:
             rows.append(_where(run) + [

@@ -65,8 +65,14 @@ def _scan(size, run_dir, ctx):
 
 
 def _encoders(size, run_dir, ctx):
+    """Steps/s in each CAE dtype; with a dataset (the runner's --dataset, else the dataset
+    suite's grid when it ran first) also the whole fit_cae in each dtype on its images: the
+    paper preset's CAE on a GPU, the smoke preset's on a CPU."""
     args = (["--cae-steps", 20] if size == "gpu"
             else ["--skip-paper-cae", "--cae-steps", 3, "--vae-runs", 8, "--vae-epochs", 20])
+    data = ctx.get("dataset") or os.path.join(run_dir, "dataset.npz")
+    if ctx.get("dataset") or os.path.isfile(data):
+        args += ["--fit", data, "--fit-preset", "paper" if size == "gpu" else "smoke"]
     return [_script("encoder_training.py", *args, "--out", _json(run_dir, "encoders"))]
 
 
@@ -186,8 +192,8 @@ SUITES = {s.name: s for s in (
           "times, compile apart", _dataset),
     Suite("scan", "the IM loop as one vmapped scan against a sequential per-step reference",
           _scan),
-    Suite("encoders", "CAE training steps/s at paper and narrow width; the vmapped VAE fit",
-          _encoders),
+    Suite("encoders", "CAE training steps/s at paper and narrow width in float32 and bfloat16, "
+          "the whole CAE fit in each (time, BCE); the vmapped VAE fit", _encoders),
     Suite("live", "live exploration: candidates of any size on MJX against the dataset's "
           "engine, interactions/s inside the loop (paper preset; tiny on a CPU)", _live,
           labels=lambda size: {"preset": "paper" if size == "gpu" else "tiny"}),

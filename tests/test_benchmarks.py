@@ -143,6 +143,31 @@ def test_every_suite_builds_its_commands_at_both_sizes(tmp_path):
                 assert script is None or os.path.exists(os.path.join(ROOT, script)), script
 
 
+def test_the_encoders_suite_fits_the_cae_in_each_dtype_when_it_has_a_dataset(tmp_path):
+    """With the runner's --dataset, or the dataset suite's grid in the run directory, the
+    encoders suite also runs the whole fit_cae (paper preset on a GPU, smoke on a CPU); with
+    neither it times steps only. Its rows render with their dtype."""
+    enc = suites.SUITES["encoders"]
+    argv = enc.commands("gpu", str(tmp_path), {"dataset": "/d/grid.npz"})[0]
+    assert argv[argv.index("--fit") + 1] == "/d/grid.npz" and "paper" in argv
+    assert "--fit" not in enc.commands("cpu", str(tmp_path), {})[0]
+    (tmp_path / "dataset.npz").write_bytes(b"")
+    argv = enc.commands("cpu", str(tmp_path), {})[0]
+    assert argv[argv.index("--fit") + 1] == str(tmp_path / "dataset.npz") and "smoke" in argv
+    row = {"channels": [8], "image_size": 128, "batch": 32, "params": 10, "compile_s": 1.0,
+           "steps_per_s": 2.0}
+    fit = {"preset": "paper", "dtype": "bfloat16", "images": 36, "epochs": 1000,
+           "fit_s": 25.0, "compile_s": 5.0, "bce": 0.0112, "bce_floor": 0.0057}
+    lines = render.encoders([({"device": "d", "date": "2026-12-17"},
+                              {"cae": [row, dict(row, dtype="bfloat16", tflops_per_s=81.234)],
+                               "fit": [fit]})])
+    text = "\n".join(lines)
+    assert "128x128, float32 (matmul default)" in text
+    assert "bfloat16 | batch 32 | 2.00 steps/s, 81.2 TFLOP/s" in text
+    assert "CAE fit (paper preset), bfloat16 | 36 images, 1000 epochs | 20.0 s (BCE 0.0112" \
+        in text
+
+
 def test_the_live_suite_times_both_loops_on_a_gpu_and_reads_a_given_dataset(tmp_path):
     """At the gpu size the paper preset's live experiment runs on the compiled scan, then on the
     host loop in the same sweep directory, and the throughput script reads both timings."""

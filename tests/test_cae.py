@@ -6,6 +6,7 @@ import json
 import os
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -67,6 +68,7 @@ def test_config_defaults_are_the_papers():
     (dict(depth_min=0.75, depth_max=0.6), "depth_min < depth_max"),
     (dict(learning_rate=0.0), "learning_rate"),
     (dict(batch_size=0), "batch_size"),
+    (dict(dtype="float16"), "dtype must be one of"),
 ])
 def test_bad_config_raises(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -109,6 +111,56 @@ def test_loss_falls_on_discs(fitted, images, trainer):
     assert after["bce"] - floor < 0.25 * (before["bce"] - floor)
     assert after["object_rmse_m"] < before["object_rmse_m"]
     assert after["rmse_m"] < 0.5 * before["rmse_m"]
+
+
+def _conv_dtypes(cfg, images):
+    """The operand dtype of every convolution in one training step's forward and backward."""
+    trainer = cae.make_cae_trainer(cfg)
+    st = trainer.init(jax.random.PRNGKey(0), images)
+    jaxpr = jax.make_jaxpr(lambda s, x: trainer.train_step(s, x, validate=False))(st, images)
+    found = []
+
+    def walk(jx):
+        for eqn in jx.eqns:
+            if eqn.primitive.name == "conv_general_dilated":
+                found.append(str(eqn.invars[0].aval.dtype))
+            for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+                walk(sub)
+
+    walk(jaxpr.jaxpr)
+    return st, found
+
+
+def test_mixed_precision_computes_in_bfloat16_and_trains_like_float32(fitted, images):
+    """dtype="bfloat16": the wide convolutions run in bfloat16, parameters, codes and loss stay
+    float32, and training on the discs ends near float32's loss (the same steps and keys)."""
+    bf16 = dataclasses.replace(CFG, dtype="bfloat16")
+    st, convs = _conv_dtypes(bf16, images[:16])
+    _, convs32 = _conv_dtypes(CFG, images[:16])
+    assert set(convs32) == {"float32"}
+    assert convs.count("bfloat16") >= len(convs) - 3  # all but the output layer's (fwd, bwd)
+    assert "float32" in convs  # the output layer
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves((st.params, st.batch_stats)))
+    state16, history16 = cae.fit_cae(images, bf16, progress=False)
+    codes = cae.encode(state16, images)
+    assert codes.dtype == jnp.float32 and np.isfinite(np.asarray(codes)).all()
+    floor = fitted[1]["final"]["bce_floor"]
+    excess32 = fitted[1]["final"]["bce"] - floor
+    excess16 = history16["final"]["bce"] - floor
+    assert history16["loss"][-1] < 0.5 * history16["loss"][0]
+    assert abs(excess16 - excess32) < 0.25 * excess32, (excess16, excess32)
+
+
+def test_default_dtype_leaves_stored_cae_keys_unchanged():
+    """dtype joined CAEConfig later: at its default it is left out of the stage hash (every
+    stored CAE stays reusable); set, it changes the hash."""
+    from experiments import configs
+
+    assert "dtype" not in configs._hashed_fields(cae.CAEConfig())
+    assert configs.config_hash(cae.CAEConfig(dtype="bfloat16")) != \
+        configs.config_hash(cae.CAEConfig())
+    assert cae.CAEConfig.from_dict({k: v for k, v in cae.CAEConfig().to_dict().items()
+                                    if k != "dtype"}) == cae.CAEConfig()
 
 
 def test_codes_separate_disc_sizes(state, images):

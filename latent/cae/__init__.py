@@ -42,6 +42,7 @@ every interaction gets its object's code through `interaction_codes` (images[ima
 from latent.cae.checkpoint import load_cae, save_cae
 from latent.cae.model import (
     CAE,
+    DTYPES,
     CAEConfig,
     Decoder,
     Encoder,
@@ -62,8 +63,8 @@ from latent.cae.train import (
     reconstruction_error,
 )
 
-__all__ = ["CAE", "CAEConfig", "CAETrainer", "Decoder", "Encoder", "TrainState", "check_images",
-           "downsample",
+__all__ = ["CAE", "DTYPES", "CAEConfig", "CAETrainer", "Decoder", "Encoder", "TrainState",
+           "check_images", "downsample",
            "encode", "fit_cae", "interaction_codes", "load_cae", "make_cae_trainer",
            "recalibrate_batch_stats", "reconstruct", "reconstruction_error", "save_cae",
            "scale_depth", "unscale_depth"]

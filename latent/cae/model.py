@@ -9,6 +9,8 @@ import flax.linen as nn
 import jax.numpy as jnp
 import numpy as np
 
+DTYPES = ("float32", "bfloat16")  # CAEConfig.dtype's values
+
 
 @dataclasses.dataclass(frozen=True)
 class CAEConfig:
@@ -27,6 +29,11 @@ class CAEConfig:
     depth_min, depth_max: depth (m) mapped to 1 and to 0; depths outside are clipped.
     recalibrate_bn: whether `fit_cae` recomputes BatchNorm's running statistics at the end.
     seed: PRNG seed for initialisation and shuffling in `fit_cae`.
+    dtype: what the wide layers compute in: "float32", or "bfloat16" (mixed precision: the
+      convolutions, BatchNorm outputs and activations of every layer but the code layer and the
+      output layer in bfloat16; parameters, BatchNorm statistics, the optimiser's state, the
+      code and the loss in float32). bfloat16 runs on a GPU's tensor cores whatever the matmul
+      precision; "float32" under matmul precision "highest" is full float32.
     """
 
     channels: tuple[int, ...] = (512, 256, 128, 64, 32, 16, 8)
@@ -44,6 +51,7 @@ class CAEConfig:
     depth_max: float = 0.75
     recalibrate_bn: bool = True
     seed: int = 0
+    dtype: str = dataclasses.field(default="float32", metadata={"omit_when_default": True})
 
     def __post_init__(self):
         try:
@@ -71,6 +79,8 @@ class CAEConfig:
             raise ValueError("CAEConfig needs learning_rate > 0, 0 < rho < 1 and eps > 0")
         if not (0 <= self.bn_momentum < 1 and self.bn_epsilon > 0):
             raise ValueError("CAEConfig needs 0 <= bn_momentum < 1 and bn_epsilon > 0")
+        if self.dtype not in DTYPES:
+            raise ValueError(f"CAEConfig.dtype must be one of {DTYPES}, got {self.dtype!r}")
         if not (math.isfinite(self.depth_min) and math.isfinite(self.depth_max)
                 and self.depth_max > self.depth_min):
             raise ValueError(f"CAEConfig needs finite depth_min < depth_max, got "
@@ -116,18 +126,21 @@ class Encoder(nn.Module):
         cfg = self.cfg
         momentum = cfg.bn_momentum if self.bn_momentum is None else self.bn_momentum
         conv_code = cfg.bottleneck == "conv"
+        last = len(cfg.channels) - 1
         for i, c in enumerate(cfg.channels):
+            # the code layer computes in float32: the code is the 8D object feature
+            dtype = jnp.float32 if conv_code and i == last else cfg.dtype
             x = nn.Conv(c, (cfg.kernel, cfg.kernel), padding="SAME", use_bias=False,
-                        name=f"conv{i}")(x)
+                        dtype=dtype, name=f"conv{i}")(x)
             x = nn.BatchNorm(use_running_average=not train, momentum=momentum,
-                             epsilon=cfg.bn_epsilon, name=f"bn{i}")(x)
-            if not (conv_code and i == len(cfg.channels) - 1):
+                             epsilon=cfg.bn_epsilon, dtype=dtype, name=f"bn{i}")(x)
+            if not (conv_code and i == last):
                 x = nn.relu(x)
             x = nn.max_pool(x, (2, 2), strides=(2, 2))
         x = x.reshape(x.shape[0], -1)
         if not conv_code:
-            x = nn.Dense(cfg.code_dim, name="code")(x)
-        return x
+            x = nn.Dense(cfg.code_dim, dtype=jnp.float32, name="code")(x)
+        return x.astype(jnp.float32)
 
 
 class Decoder(nn.Module):
@@ -144,16 +157,18 @@ class Decoder(nn.Module):
         if cfg.bottleneck == "conv":
             x = z.reshape(n, 1, 1, cfg.code_dim)
         else:
-            x = nn.relu(nn.Dense(s * s * cfg.channels[-1], name="uncode")(z))
+            x = nn.relu(nn.Dense(s * s * cfg.channels[-1], dtype=cfg.dtype, name="uncode")(z))
             x = x.reshape(n, s, s, cfg.channels[-1])
         last = len(cfg.channels) - 1
         for j, c in enumerate(reversed(cfg.channels)):
             x = nn.Conv(c, (cfg.kernel, cfg.kernel), padding="SAME", use_bias=False,
-                        name=f"conv{last - j}")(x)
+                        dtype=cfg.dtype, name=f"conv{last - j}")(x)
             x = nn.BatchNorm(use_running_average=not train, momentum=momentum,
-                             epsilon=cfg.bn_epsilon, name=f"bn{last - j}")(x)
+                             epsilon=cfg.bn_epsilon, dtype=cfg.dtype, name=f"bn{last - j}")(x)
             x = _upsample(nn.relu(x))
-        x = nn.Conv(1, (cfg.kernel, cfg.kernel), padding="SAME", name="out")(x)
+        # the logits in float32: the loss and the reconstructions are read from them
+        x = nn.Conv(1, (cfg.kernel, cfg.kernel), padding="SAME", dtype=jnp.float32,
+                    name="out")(x)
         return x[..., 0]
 
 
