@@ -215,15 +215,26 @@ class Sweep:
             return self._codes
         for source in self.cae_from:
             src = SweepDir(source)
-            if os.path.abspath(src.root) != os.path.abspath(self.dir.root) and src.done(
-                    "cae", key, ["cae/codes.npz"]):
-                with self._timed("cae", reused=True):
-                    self._codes = read_npz(src.path("cae", "codes.npz"))["codes"]
-                    self.dir.forget("cae")
-                    write_npz(codes_path, {"codes": self._codes})
-                self.dir.finish("cae", key, ["cae/codes.npz"], 0.0, copied_from=src.root)
-                self.log(f"cae: codes of the same images copied from {src.root}")
-                return self._codes
+            if os.path.abspath(src.root) == os.path.abspath(self.dir.root):
+                continue
+            record = src.done("cae", key, ["cae/codes.npz"])
+            if not record:
+                self.log(f"cae: {src.root} holds no CAE of these images and this CAE config")
+                continue
+            with self._timed("cae", reused=True):
+                self._codes = read_npz(src.path("cae", "codes.npz"))["codes"]
+                self.dir.forget("cae")
+                write_npz(codes_path, {"codes": self._codes})
+                # the checkpoint too where the source kept one: live exploration encodes with it
+                checkpoint = src.path("cae", "checkpoint")
+                if os.path.isdir(checkpoint):
+                    shutil.rmtree(self.dir.path("cae", "checkpoint"), ignore_errors=True)
+                    shutil.copytree(checkpoint, self.dir.path("cae", "checkpoint"))
+            extra = ({"reconstruction": record["reconstruction"]}
+                     if "reconstruction" in record else {})
+            self.dir.finish("cae", key, ["cae/codes.npz"], 0.0, copied_from=src.root, **extra)
+            self.log(f"cae: codes of the same images copied from {src.root}")
+            return self._codes
         self._compute("the CAE")
         self.dir.forget("cae")
         t0 = time.perf_counter()
@@ -650,6 +661,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop after this stage (the regions stage runs inside explore)")
     p.add_argument("--dataset", default=None,
                    help="use this dataset .npz instead of simulating (checksum verified)")
+    p.add_argument("--cae-from", action="append", default=[], metavar="DIR",
+                   help="reuse the CAE of another sweep directory (its codes, and its "
+                        "checkpoint where it has one) when it trained this CAE config on the "
+                        "same images, e.g. a sweep of another physics variant; repeatable")
     p.add_argument("--seed", type=int, default=None, help="root seed (default: the preset's, 0)")
     p.add_argument("--runs", type=int, default=None,
                    help="override every experiment's runs per method (quick looks)")
@@ -766,8 +781,13 @@ def main(argv=None) -> int:
                             ("--live-scan-steps", args.live_scan_steps)):
             if value is not None and value < 1:
                 raise SweepError(f"{flag} must be >= 1, got {value}")
+        for source in args.cae_from:
+            if not os.path.isfile(SweepDir(source).path("cae.stage.json")):
+                raise SweepError(f"--cae-from {source}: no finished CAE stage there "
+                                 f"(cae.stage.json)")
         sweep = Sweep(preset, args.out, progress=not args.no_progress,
-                      dataset_path=args.dataset, fidelity_sample=args.fidelity_sample)
+                      dataset_path=args.dataset, fidelity_sample=args.fidelity_sample,
+                      cae_from=tuple(args.cae_from))
         sweep.live_sim_chunk, sweep.live_scan_steps = args.live_sim_chunk, args.live_scan_steps
         t0 = time.perf_counter()
         sweep.run(args.only, args.until)

@@ -168,6 +168,32 @@ def test_bad_live_settings_are_one_line_errors(tiny_sweep, tmp_path):
 
 
 @pytest.mark.slow  # about 6 s
+def test_cae_from_reuses_the_codes_and_checkpoint_of_the_same_images_and_config(
+        tiny_sweep, tmp_path, capsys):
+    """--cae-from DIR copies a finished sweep's CAE (codes, checkpoint, reconstruction) when it
+    trained the same config on the same images; of another config it says so and trains."""
+    ref, _ = tiny_sweep
+    out = tmp_path / "reuse"
+    assert sweep_mod.main(["--preset", "tiny", "--out", str(out), "--dataset",
+                           str(ref / "dataset/dataset.npz"), "--cae-from", str(ref),
+                           "--until", "cae", "--no-progress"]) == 0
+    assert f"codes of the same images copied from {ref}" in capsys.readouterr().out
+    np.testing.assert_array_equal(read_npz(str(out / "cae/codes.npz"))["codes"],
+                                  read_npz(str(ref / "cae/codes.npz"))["codes"])
+    record = json.loads((out / "cae.stage.json").read_text())
+    assert record["copied_from"] == str(ref) and record["seconds"] == 0.0
+    assert record["reconstruction"] == json.loads((ref / "cae.stage.json").read_text())[
+        "reconstruction"]
+    assert sorted(os.listdir(out / "cae/checkpoint")) == sorted(os.listdir(ref / "cae/checkpoint"))
+    other = tmp_path / "other"
+    assert sweep_mod.main(["--preset", "tiny", "--out", str(other), "--dataset",
+                           str(ref / "dataset/dataset.npz"), "--cae-from", str(ref),
+                           "--set", "cae.seed=1", "--until", "cae", "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert f"{ref} holds no CAE of these images and this CAE config" in text
+    assert "copied_from" not in json.loads((other / "cae.stage.json").read_text())
+
+
 def test_different_seed_gives_different_runs(tiny_sweep, tmp_path):
     ref, _ = tiny_sweep
     preset = configs.get_preset("tiny")
@@ -196,6 +222,8 @@ def test_help_lists_every_experiment_of_the_paper_preset():
     (["--preset", "tiny", "--cpu-devices", "0"], "--cpu-devices must be >= 1"),
     (["--preset", "tiny", "--live-sim-chunk", "0"], "--live-sim-chunk must be >= 1"),
     (["--preset", "tiny", "--live-scan-steps", "-2"], "--live-scan-steps must be >= 1"),
+    (["--preset", "tiny", "--cae-from", "/nowhere/sweep"], "--cae-from /nowhere/sweep: no "
+     "finished CAE stage"),
 ])
 def test_bad_arguments_give_one_line(args, message, tmp_path, capsys):
     assert sweep_mod.main([*args, "--out", str(tmp_path / "x")]) == 2
