@@ -118,6 +118,9 @@ def run(args) -> int:
     dataset = getattr(args, "dataset", None)
     if dataset and not os.path.isfile(dataset):
         raise RunError(f"--dataset {dataset}: no such file")
+    cae_from = getattr(args, "cae_from", None)
+    if cae_from and not os.path.isfile(os.path.join(cae_from, "cae.stage.json")):
+        raise RunError(f"--cae-from {cae_from}: no finished CAE stage there (cae.stage.json)")
     info = probe()
     size = args.size if args.size != "auto" else ("cpu" if info["platform"] == "cpu" else "gpu")
     run_dir = os.path.abspath(args.out)
@@ -162,7 +165,8 @@ def run(args) -> int:
         log_path = os.path.join(run_dir, f"{name}.log")
         open(log_path, "w").close()
         ctx = {"n_devices": info["n_devices"], "has_statistics": info["has_statistics"],
-               "dataset": os.path.abspath(dataset) if dataset else None}
+               "dataset": os.path.abspath(dataset) if dataset else None,
+               "cae_from": os.path.abspath(cae_from) if cae_from else None}
         record["suites"][name] = entry
         for cmd in suite.commands(size, run_dir, ctx):
             argv, extra = cmd if isinstance(cmd, tuple) else (cmd, {})
@@ -208,6 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true", help="run suites already done again")
     r.add_argument("--dataset", default=None, metavar="NPZ",
                    help="the live suite's sweeps read this dataset instead of simulating one")
+    r.add_argument("--cae-from", default=None, metavar="SWEEP_DIR",
+                   help="the live suite's sweeps reuse this sweep's CAE of the same images "
+                        "(experiments.sweep --cae-from) instead of training one")
     rep = sub.add_parser("report", help="render docs/performance.md's tables from run dirs")
     rep.add_argument("runs", nargs="*", metavar="RUN_DIR",
                      help=f"run directories (default: {render.DEFAULT_GLOB})")

@@ -245,7 +245,9 @@ class Sweep:
             if not np.isfinite(codes).all():
                 raise SweepError("cae: the encoder produced NaN/inf codes (training diverged)")
             write_npz(codes_path, {"codes": codes, "loss": history["loss"]})
-            cae.save_cae(self.dir.path("cae", "checkpoint"), state, overwrite=True)
+            # without Adadelta's accumulators (a third of the size): it is only encoded with
+            cae.save_cae(self.dir.path("cae", "checkpoint"), state, overwrite=True,
+                         optimizer=False)
             write_json(self.dir.path("cae", "reconstruction.json"), history["final"])
         self.log(f"cae: {len(images)} images, final BCE {history['final']['bce']:.4f} "
                  f"(floor {history['final']['bce_floor']:.4f}), object RMSE "

@@ -75,6 +75,8 @@ def test_suite_needing_devices_is_skipped_with_its_reason(fake_suites, tmp_path)
     (["run", "nope", "--out", "X"], "unknown suite 'nope'"),
     (["run", "scan", "--out", "X", "--time-limit", "0"], "--time-limit must be > 0"),
     (["run", "scan", "--out", "X", "--dataset", "nowhere.npz"], "--dataset nowhere.npz: no such"),
+    (["run", "scan", "--out", "X", "--cae-from", "/no/sweep"], "--cae-from /no/sweep: no "
+     "finished CAE stage"),
 ])
 def test_bad_arguments_give_one_line_and_write_nothing(fake_suites, tmp_path, capsys, args,
                                                        message):
@@ -180,7 +182,11 @@ def test_the_live_suite_times_both_loops_on_a_gpu_and_reads_a_given_dataset(tmp_
     timings = cmds[-1][cmds[-1].index("--sweep-timings") + 1:][:2]
     assert timings[0].endswith("timings_scan.json") and timings[1].endswith("timings.json")
     cpu = live.commands("cpu", str(tmp_path), {"n_devices": 1})
-    assert "--dataset" not in cpu[0] and "tiny" in cpu[0]
+    assert "--dataset" not in cpu[0] and "tiny" in cpu[0] and "--cae-from" not in cpu[0]
+    cmds = live.commands("gpu", str(tmp_path), {"n_devices": 1, "dataset": "/d/grid.npz",
+                                                "cae_from": "/s/v3"})
+    sweeps = [c for c in cmds if "experiments.sweep" in c]
+    assert all(c[c.index("--cae-from") + 1] == "/s/v3" for c in sweeps)
 
 
 def test_performance_doc_tables_are_generated_from_the_stored_runs():

@@ -235,6 +235,33 @@ def test_save_restore_gives_identical_codes(state, images, tmp_path):
         cae.save_cae(str(path), state)
 
 
+def test_a_checkpoint_without_the_optimizer_is_smaller_and_encodes_the_same(state, images,
+                                                                            tmp_path):
+    """optimizer=False leaves Adadelta's two accumulators out: the restored state encodes and
+    reconstructs bit for bit, and its optimiser state is the fresh one."""
+    full, lean = tmp_path / "full", tmp_path / "lean"
+    cae.save_cae(str(full), state)
+    cae.save_cae(str(lean), state, optimizer=False)
+
+    def size(p):
+        return sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+
+    assert size(lean) < 0.6 * size(full)
+    restored, _ = cae.load_cae(str(lean))
+    for name in ("params", "batch_stats", "step"):
+        for u, v in zip(jax.tree.leaves(getattr(state, name)),
+                        jax.tree.leaves(getattr(restored, name)), strict=True):
+            np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+    fresh = cae.make_cae_trainer(CFG).init(jax.random.PRNGKey(5), images).opt_state
+    assert jax.tree.structure(restored.opt_state) == jax.tree.structure(state.opt_state)
+    for u, v in zip(jax.tree.leaves(fresh), jax.tree.leaves(restored.opt_state), strict=True):
+        np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+    np.testing.assert_array_equal(np.asarray(cae.encode(state, images)),
+                                  np.asarray(cae.encode(restored, images)))
+    np.testing.assert_array_equal(np.asarray(cae.reconstruct(state, images[:8])),
+                                  np.asarray(cae.reconstruct(restored, images[:8])))
+
+
 def test_checkpoint_generic(tmp_path):
     tree = {"w": jnp.arange(6.0).reshape(2, 3), "n": np.int32(4), "l": [np.ones(2, np.float16)]}
     path = checkpoint.save(tmp_path / "t", tree, {"a": (1, 2)})

@@ -64,11 +64,16 @@ def _pool_stats(stats: list, weights: list):
     return {k: _pool_stats([s[k] for s in stats], weights) for k in first}
 
 
+def optimizer(cfg: CAEConfig) -> optax.GradientTransformation:
+    """The CAE's optimiser: Adadelta, as the paper's."""
+    return optax.adadelta(cfg.learning_rate, rho=cfg.rho, eps=cfg.eps)
+
+
 @functools.lru_cache(maxsize=16)
 def make_cae_trainer(cfg: CAEConfig) -> CAETrainer:
     """Build (and cache, per config) the CAE's jitted init, training and inference functions."""
     model = CAE(cfg)
-    tx = optax.adadelta(cfg.learning_rate, rho=cfg.rho, eps=cfg.eps)
+    tx = optimizer(cfg)
     chunk = cfg.batch_size
 
     def prep(images):
