@@ -28,6 +28,7 @@ from bench_report import add_precision_arg, apply_precision, write_json  # noqa:
 
 from latent import cae  # noqa: E402
 from latent.triplet import TripletConfig, make_triplet_encoder  # noqa: E402
+from mjx_sim import xla_flags  # noqa: E402
 
 
 def _step_flops(trainer, state, images) -> float | None:
@@ -116,6 +117,7 @@ def time_vae(runs: int, epochs: int, bootstrap: int = 700):
 
 
 def main(argv=None):
+    xla_flags.set_cpu_flags()  # the sweep's CPU flags: time what it runs
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results/bench/encoders.json")
     parser.add_argument("--cae-steps", type=int, default=5)

@@ -42,6 +42,7 @@ from im.exploration import (  # noqa: E402
     region_test_counts,
 )
 from im.synthetic import synthetic_pool  # noqa: E402
+from mjx_sim import xla_flags  # noqa: E402
 
 
 def estimated_work(cfg, rec, rows):
@@ -81,6 +82,7 @@ def estimated_work(cfg, rec, rows):
 
 
 def main(argv=None):
+    xla_flags.set_cpu_flags()  # the sweep's CPU flags: time what it runs
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=200)
     parser.add_argument("--steps", type=int, default=400)

@@ -1,15 +1,26 @@
-"""XLA flags MJX needs on CPU: entry points call `set_cpu_flags()` before jax's first
+"""XLA flags for a CPU-only install: entry points call `set_cpu_flags()` before jax's first
 computation (XLA reads XLA_FLAGS when its backend starts, not when jax is imported).
 
 Without `--xla_cpu_use_fusion_emitters=false`, XLA's CPU backend takes time exponential in the depth
 of the kinematic tree (shared/notes/mjx.md: 320 ms vs 0.37 ms per step at depth 7). Newer jaxlib
 releases dropped the flag and abort on unknown flags, so it is only added where it exists.
+
+`--xla_backend_optimization_level=1` (LLVM's -O1 instead of XLA's default 3) cuts compile time
+without slowing the programs down. Measured on a 2-core AMD EPYC, 2026-12-17: compiling
+`jax.random.bits` of 288 values 2.15 s at 3, 0.19 s at 1 (small shapes are unrolled); the smoke
+sweep from an empty cache 209.5 s at 3, 156.1 s at 1; the fast test tier 452 s against 410 s;
+the exploration scan (8 runs x 50 steps) and the planner ran as fast within their spread. It
+changes the last bits: the tiny sweep's final MSEs differ by up to 2e-6 relative between the two
+levels. A level already in XLA_FLAGS is kept (`--xla_backend_optimization_level=3` reproduces a
+run made at XLA's default). Accelerator installs get neither flag.
 """
 
 import os
 from importlib import metadata
 
 CPU_FUSION_FLAG = "--xla_cpu_use_fusion_emitters=false"
+OPT_LEVEL_FLAG = "--xla_backend_optimization_level"
+CPU_OPT_LEVEL = 1
 
 
 def _jaxlib_version() -> tuple[int, ...]:
@@ -26,7 +37,12 @@ def _has_gpu_plugin() -> bool:
 
 
 def set_cpu_flags() -> None:
+    if _has_gpu_plugin():
+        return
     flags = os.environ.get("XLA_FLAGS", "")
-    if CPU_FUSION_FLAG not in flags and _jaxlib_version() < (0, 12) and not _has_gpu_plugin():
-        os.environ["XLA_FLAGS"] = f"{flags} {CPU_FUSION_FLAG}".strip()
+    if CPU_FUSION_FLAG not in flags and _jaxlib_version() < (0, 12):
+        flags = f"{flags} {CPU_FUSION_FLAG}"
+    if OPT_LEVEL_FLAG not in flags:
+        flags = f"{flags} {OPT_LEVEL_FLAG}={CPU_OPT_LEVEL}"
+    os.environ["XLA_FLAGS"] = flags.strip()
 
