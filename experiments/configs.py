@@ -401,7 +401,9 @@ def _tiny() -> SweepPreset:
                               engine="c"),
         cae=CAEConfig(channels=(4, 4, 8), image_size=8, epochs=3, batch_size=8),
         cae_image_size=8, regions=regions, explore=explore,
-        experiments=(main, epsilon, routed, live_experiment(explore, regions, runs.live)))
+        experiments=(main, epsilon, routed, live_experiment(explore, regions, runs.live)),
+        # 2 runs a call: main and epsilon share one compiled scan (bit-identical to unchunked)
+        chunk=2)
 
 
 PRESETS = {"tiny": _tiny, "smoke": _smoke, "paper": _paper}
