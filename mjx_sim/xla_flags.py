@@ -12,7 +12,8 @@ sweep from an empty cache 209.5 s at 3, 156.1 s at 1; the fast test tier 452 s a
 the exploration scan (8 runs x 50 steps) and the planner ran as fast within their spread. It
 changes the last bits: the tiny sweep's final MSEs differ by up to 2e-6 relative between the two
 levels. A level already in XLA_FLAGS is kept (`--xla_backend_optimization_level=3` reproduces a
-run made at XLA's default). Accelerator installs get neither flag.
+run made at XLA's default). Accelerator installs get neither flag, and a machine with a GPU's
+device files not the level (it would reach the GPU kernels' LLVM too).
 """
 
 import os
@@ -36,13 +37,18 @@ def _has_gpu_plugin() -> bool:
     return any(n.startswith(("jax-cuda", "jax_cuda", "jax-rocm")) for n in names)
 
 
+def _has_gpu_device() -> bool:
+    """An NVIDIA or AMD GPU's device files: the level flag would reach its kernels' LLVM too."""
+    return any(os.path.exists(p) for p in ("/dev/nvidiactl", "/dev/nvidia0", "/dev/kfd"))
+
+
 def set_cpu_flags() -> None:
     if _has_gpu_plugin():
         return
     flags = os.environ.get("XLA_FLAGS", "")
     if CPU_FUSION_FLAG not in flags and _jaxlib_version() < (0, 12):
         flags = f"{flags} {CPU_FUSION_FLAG}"
-    if OPT_LEVEL_FLAG not in flags:
+    if OPT_LEVEL_FLAG not in flags and not _has_gpu_device():
         flags = f"{flags} {OPT_LEVEL_FLAG}={CPU_OPT_LEVEL}"
     os.environ["XLA_FLAGS"] = flags.strip()
 

@@ -94,7 +94,7 @@ def test_xla_flags_are_set_by_entry_points_not_by_imports():
     assert seen["imported"] == "None"  # importing sets nothing
     if xla_flags._jaxlib_version() < (0, 12) and not xla_flags._has_gpu_plugin():
         assert xla_flags.CPU_FUSION_FLAG in seen["entry point"]  # the entry point did
-    if not xla_flags._has_gpu_plugin():
+    if not (xla_flags._has_gpu_plugin() or xla_flags._has_gpu_device()):
         assert f"{xla_flags.OPT_LEVEL_FLAG}=1" in seen["entry point"]
 
 
@@ -104,6 +104,7 @@ def test_a_level_in_xla_flags_is_kept(monkeypatch):
     from mjx_sim import xla_flags
 
     monkeypatch.setattr(xla_flags, "_has_gpu_plugin", lambda: False)
+    monkeypatch.setattr(xla_flags, "_has_gpu_device", lambda: False)
     monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=3 --foo")
     xla_flags.set_cpu_flags()
     assert "--xla_backend_optimization_level=3" in os.environ["XLA_FLAGS"]
@@ -113,6 +114,10 @@ def test_a_level_in_xla_flags_is_kept(monkeypatch):
     xla_flags.set_cpu_flags()
     assert os.environ["XLA_FLAGS"].count("--xla_backend_optimization_level=1") == 1
     assert os.environ["XLA_FLAGS"].startswith("--foo")
+    monkeypatch.setattr(xla_flags, "_has_gpu_device", lambda: True)
+    monkeypatch.setenv("XLA_FLAGS", "--foo")
+    xla_flags.set_cpu_flags()
+    assert "optimization_level" not in os.environ["XLA_FLAGS"]
     monkeypatch.setattr(xla_flags, "_has_gpu_plugin", lambda: True)
     monkeypatch.setenv("XLA_FLAGS", "--foo")
     xla_flags.set_cpu_flags()
