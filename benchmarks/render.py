@@ -119,25 +119,26 @@ def scan(entries) -> list[str]:
                    "us per update", "lock-step", "peak GiB", "final MSE"], rows)
 
 
+def _dtype_label(dtype: str, precision: str) -> str:
+    """float32 runs at the matmul precision (JAX's "default" allows TF32 on a GPU); bfloat16
+    whatever it is."""
+    return dtype + (f" (matmul {precision})" if dtype == "float32" else "")
+
+
 def encoders(entries) -> list[str]:
     rows = []
     for run, data in entries:
-        # float32 runs at the matmul precision (JAX's "default" allows TF32 on a GPU);
-        # bfloat16 whatever it is
         precision = data.get("matmul_precision") or "default"
         for r in data.get("cae", []):
             flops = f", {r['tflops_per_s']:.3g} TFLOP/s" if r.get("tflops_per_s") else ""
-            dtype = r.get("dtype", "float32")
-            if dtype == "float32":
-                dtype += f" (matmul {precision})"
+            dtype = _dtype_label(r.get("dtype", "float32"), precision)
             rows.append(_where(run) + [
                 f"CAE, {r['params']:,} params, {r['image_size']}x{r['image_size']}, {dtype}",
                 f"batch {r['batch']}", f"{r['steps_per_s']:.2f} steps/s{flops}",
                 f"{r['compile_s']:.1f}"])
         for r in data.get("fit", []):
-            dtype = r["dtype"] + (f" (matmul {precision})" if r["dtype"] == "float32" else "")
             rows.append(_where(run) + [
-                f"CAE fit ({r['preset']} preset), {dtype}",
+                f"CAE fit ({r['preset']} preset), {_dtype_label(r['dtype'], precision)}",
                 f"{r['images']} images, {r['epochs']} epochs",
                 f"{r['fit_s'] - r['compile_s']:.1f} s (BCE {r['bce']:.4f}, floor "
                 f"{r['bce_floor']:.4f})", f"{r['compile_s']:.1f}"])

@@ -119,7 +119,9 @@ def run(args) -> int:
     if dataset and not os.path.isfile(dataset):
         raise RunError(f"--dataset {dataset}: no such file")
     cae_from = getattr(args, "cae_from", None)
-    if cae_from and not os.path.isfile(os.path.join(cae_from, "cae.stage.json")):
+    from experiments.store import SweepDir
+
+    if cae_from and not SweepDir(cae_from).recorded("cae"):
         raise RunError(f"--cae-from {cae_from}: no finished CAE stage there (cae.stage.json)")
     info = probe()
     size = args.size if args.size != "auto" else ("cpu" if info["platform"] == "cpu" else "gpu")

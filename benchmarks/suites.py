@@ -70,8 +70,9 @@ def _encoders(size, run_dir, ctx):
     paper preset's CAE on a GPU, the smoke preset's on a CPU."""
     args = (["--cae-steps", 20] if size == "gpu"
             else ["--skip-paper-cae", "--cae-steps", 3, "--vae-runs", 8, "--vae-epochs", 20])
-    data = ctx.get("dataset") or os.path.join(run_dir, "dataset.npz")
-    if ctx.get("dataset") or os.path.isfile(data):
+    grid = os.path.join(run_dir, "dataset.npz")
+    data = ctx.get("dataset") or (grid if os.path.isfile(grid) else None)
+    if data:
         args += ["--fit", data, "--fit-preset", "paper" if size == "gpu" else "smoke"]
     return [_script("encoder_training.py", *args, "--out", _json(run_dir, "encoders"))]
 

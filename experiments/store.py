@@ -100,6 +100,10 @@ class SweepDir:
     def _record(self, name: str) -> str:
         return self.path(f"{name}.stage.json")
 
+    def recorded(self, name: str) -> bool:
+        """Whether stage `name` has a record here (finished with some config)."""
+        return os.path.isfile(self._record(name))
+
     def done(self, name: str, key: str, files=()) -> dict | None:
         """The record of stage `name` if it finished with config hash `key` and its files exist."""
         rec = self._record(name)

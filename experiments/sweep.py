@@ -225,10 +225,11 @@ class Sweep:
                 self._codes = read_npz(src.path("cae", "codes.npz"))["codes"]
                 self.dir.forget("cae")
                 write_npz(codes_path, {"codes": self._codes})
-                # the checkpoint too where the source kept one: live exploration encodes with it
+                # the checkpoint too where the source kept one (live exploration encodes with
+                # it); none left of an earlier CAE here either way
                 checkpoint = src.path("cae", "checkpoint")
+                shutil.rmtree(self.dir.path("cae", "checkpoint"), ignore_errors=True)
                 if os.path.isdir(checkpoint):
-                    shutil.rmtree(self.dir.path("cae", "checkpoint"), ignore_errors=True)
                     shutil.copytree(checkpoint, self.dir.path("cae", "checkpoint"))
             extra = ({"reconstruction": record["reconstruction"]}
                      if "reconstruction" in record else {})
@@ -784,7 +785,7 @@ def main(argv=None) -> int:
             if value is not None and value < 1:
                 raise SweepError(f"{flag} must be >= 1, got {value}")
         for source in args.cae_from:
-            if not os.path.isfile(SweepDir(source).path("cae.stage.json")):
+            if not SweepDir(source).recorded("cae"):
                 raise SweepError(f"--cae-from {source}: no finished CAE stage there "
                                  f"(cae.stage.json)")
         sweep = Sweep(preset, args.out, progress=not args.no_progress,
