@@ -4,6 +4,9 @@
 # The virtual environment is built once, on first use, and rebuilt when pyproject.toml changes.
 
 PYTHON ?= python3
+# test processes (pytest-xdist); whole test files go to one process, so that module fixtures
+# (the tiny sweep) are built once; compile is single-threaded, so two processes use two cores
+TEST_WORKERS ?= 2
 VENV   := .venv
 VPY    := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
@@ -24,10 +27,10 @@ run: $(STAMP)
 	$(VPY) -m experiments.sweep --preset smoke --out results/smoke_sweep
 
 test: $(STAMP)
-	$(VPY) -m pytest -m "not slow"
+	$(VPY) -m pytest -m "not slow" -n $(TEST_WORKERS) --dist loadfile
 
 test-all: $(STAMP)
-	$(VPY) -m pytest
+	$(VPY) -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 bench: $(STAMP)
 	$(VPY) -m benchmarks run all --out results/paper/bench/local

@@ -387,12 +387,15 @@ def _region_figures(experiment, results, stats, sweep, out) -> list:
             made += fig_mod.region_composition(stats["regions"][m]["first_run"],
                                                f"{out}/regions_{m}",
                                                f"{METHOD_NAMES[m]} regions, run 0")
-    # the latent space of LatentIM's run 0 (its encoder refitted: same key, same fit)
+    # the latent space of LatentIM's run 0: the regions stage's fit where this process made it,
+    # else run 0's encoder refitted alone (same key, same fit up to XLA's rounding of a batch
+    # of one)
     from experiments import pipeline
 
     pool = sweep.pool()
-    labels, fit = pipeline.region_labels(pipeline.RunKeys(sweep.preset.seed), [0], "latent",
-                                         pool, v.regions)
+    fitted = sweep.fitted_regions(v.regions, "latent", 1)
+    labels, fit = fitted if fitted is not None else pipeline.region_labels(
+        pipeline.RunKeys(sweep.preset.seed), [0], "latent", pool, v.regions)
     z = region_mod.embed_points(region_mod.unstack(fit, 0), pool.codes, pool.actions,
                                 pool.outcomes, v.regions)
     if z is not None and z.shape[1] == 3:

@@ -32,8 +32,11 @@ step comes from the seed, the run and the step, so the resumed runs equal uninte
 
 from __future__ import annotations
 
+import functools
 import os
 import time
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -173,15 +176,10 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
                                             n_regions=ex.n_regions))
     available = jnp.asarray(np.stack([np.bincount(r[:n], minlength=ex.n_regions) > 0
                                       for r in region]))
-    explorer = make_explorer(ex, in_dim, out_dim)
-
-    def init_one(key, x, y, reg, t, rows):
-        return explorer.init(key, x, y, reg, t, evaluation=eval_set(x, y, reg, t, rows))
-
+    programs = host_programs(ex, in_dim, out_dim, min(cfg.neighbours, n))
     x_d, y_d, reg_d, t_d = map(jnp.asarray, (inputs, targets, region, test))
-    state = jax.jit(jax.vmap(init_one))(keys, x_d, y_d, reg_d, t_d, test_rows)
-    initial = np.asarray(jax.vmap(lambda s, reg, t: weighted_mse(
-        s.test_sse, region_test_counts(reg, t, ex.n_regions), out_dim))(state, reg_d, t_d))
+    state = programs.init(keys, x_d, y_d, reg_d, t_d, test_rows)
+    initial = np.asarray(programs.initial_mse(state, reg_d, t_d))
     explorable = jnp.asarray(~test[:, :n])
     labels_pool = jnp.asarray(region[:, :n])
     method_of = np.repeat(np.arange(len(methods)), n_runs)
@@ -253,10 +251,9 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
                 saved_at = time.perf_counter()
         clock["scan_run"] = time.perf_counter() - start
     else:
-        choose = jax.jit(jax.vmap(explorer.choose))
-        learn = jax.jit(jax.vmap(make_learn_new_rows(explorer, ex.n_regions)))
-        route = jax.jit(jax.vmap(lambda lab, train, pts: route_points(
-            jnp.asarray(inputs_pool), lab, train, pts, min(cfg.neighbours, n), ex.n_regions)))
+        choose, learn = programs.choose, programs.learn
+        pool_d = jnp.asarray(inputs_pool)
+        route = lambda lab, train, pts: programs.route(pool_d, lab, train, pts)  # noqa: E731
         start = time.perf_counter()
         for t in range(first, steps):
             tick[0] = time.perf_counter()
@@ -359,8 +356,8 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
             timings[phase] = timings.get(phase, 0.0) + seconds
         timings["simulated"] = timings.get("simulated", 0) + int(simulated.sum())
         timings["engine"], timings["loop"] = engine, loop
-    routed_mse = _routed_mse(explorer, state, inputs_pool, targets_pool, region[:, :n],
-                             test[:, :n], cfg, out_dim)
+    routed_mse = _routed_mse(programs, state, inputs_pool, targets_pool, region[:, :n],
+                             test[:, :n], cfg)
     res = {}
     for i, m in enumerate(methods):
         sl = slice(i * n_runs, (i + 1) * n_runs)
@@ -382,19 +379,53 @@ def _pace(elapsed: float, done: int, steps: int) -> str:
     return f"{pace}, about {when} left"
 
 
-def _routed_mse(explorer, state, inputs, targets, labels, tests, cfg: LiveConfig, out_dim):
+class HostPrograms(NamedTuple):
+    """The host loop's compiled programs, each vmapped over a batch of runs."""
+
+    init: Callable  # (keys, x, y, reg, test, test_rows) -> explorer state
+    initial_mse: Callable  # (state, reg, test) -> weighted MSE [B]
+    choose: Callable  # (state, available) -> (region [B], key)
+    learn: Callable  # make_learn_new_rows' arguments -> (state, record, x, y, reg)
+    route: Callable  # (pool inputs [N, D], labels, train, points) -> region [B, Q]
+    routed_mse: Callable  # (params, routed labels, tests, x, y) -> weighted MSE [B]
+
+
+@functools.lru_cache(maxsize=8)
+def host_programs(ex, in_dim: int, out_dim: int, neighbours: int) -> HostPrograms:
+    """The host loop's programs for one exploration config and shape, built once a process:
+    a rerun (a resumed run, another sweep of the same preset) finds them compiled. The pool's
+    inputs are arguments, not constants, so one compiled routing serves any pool of a size."""
+    explorer = make_explorer(ex, in_dim, out_dim)
+
+    def init_one(key, x, y, reg, t, rows):
+        return explorer.init(key, x, y, reg, t, evaluation=eval_set(x, y, reg, t, rows))
+
+    def initial_one(s, reg, t):
+        return weighted_mse(s.test_sse, region_test_counts(reg, t, ex.n_regions), out_dim)
+
+    def route_one(pool, lab, train, pts):
+        return route_points(pool, lab, train, pts, neighbours, ex.n_regions)
+
+    def routed_one(params, lab, t, x, y):
+        # every region's model on every row: [K, N, out]
+        err = jnp.sum(jnp.square(jax.vmap(lambda p: explorer.predict(p, x))(params) - y[None]),
+                      axis=-1)
+        own = jnp.take_along_axis(err, lab[None], axis=0)[0]
+        return jnp.sum(jnp.where(t, own, 0.0)) / (jnp.maximum(jnp.sum(t), 1) * out_dim)
+
+    return HostPrograms(
+        init=jax.jit(jax.vmap(init_one)), initial_mse=jax.jit(jax.vmap(initial_one)),
+        choose=jax.jit(jax.vmap(explorer.choose)),
+        learn=jax.jit(jax.vmap(make_learn_new_rows(explorer, ex.n_regions))),
+        route=jax.jit(jax.vmap(route_one, in_axes=(None, 0, 0, 0))),
+        routed_mse=jax.jit(jax.vmap(routed_one, in_axes=(0, 0, 0, None, None))))
+
+
+def _routed_mse(programs: HostPrograms, state, inputs, targets, labels, tests, cfg: LiveConfig):
     """Each run's final weighted MSE with every test row scored by the model of the region its
     inputs route to (latent.routing's "jax" engine, cfg.neighbours)."""
     from latent.routing import RoutingConfig
 
     routed = route_tests_jax(labels, tests, inputs, RoutingConfig(cfg.neighbours, "jax"))
-    x, y = jnp.asarray(inputs), jnp.asarray(targets)
-    predict = jax.vmap(lambda p: explorer.predict(p, x))  # every region's model: [K, N, out]
-
-    def one(params, lab, t):
-        err = jnp.sum(jnp.square(predict(params) - y[None]), axis=-1)  # [K, N]
-        own = jnp.take_along_axis(err, lab[None], axis=0)[0]
-        return jnp.sum(jnp.where(t, own, 0.0)) / (jnp.maximum(jnp.sum(t), 1) * out_dim)
-
-    return np.asarray(jax.jit(jax.vmap(one))(state.params, jnp.asarray(routed),
-                                             jnp.asarray(tests)))
+    return np.asarray(programs.routed_mse(state.params, jnp.asarray(routed), jnp.asarray(tests),
+                                          jnp.asarray(inputs), jnp.asarray(targets)))

@@ -354,9 +354,9 @@ class Sweep:
         key = cfg_mod.config_hash(self._dataset_key(), self.preset.cae, region_cfgs,
                                   self.preset.seed, self.preset.matmul_precision)
         stored = self.regions(region_cfgs, method, n_runs)
-        if (key, method) in self._fits and len(self._fits[key, method][0]) >= n_runs:
-            labels, fit = self._fits[key, method]
-            return labels[:n_runs], jax_take(fit, n_runs)
+        fitted = self.fitted_regions(region_cfgs, method, n_runs)
+        if fitted is not None:
+            return fitted
         # in the batches of runs the stage fitted them in: XLA may round a vmapped fit of
         # another batch size differently, and a label near a boundary would change
         record = self.dir.done(f"regions/{key}-{method}", key)
@@ -380,6 +380,17 @@ class Sweep:
                 f"every experiment that used it)")
         self._fits[key, method] = labels, fit
         return labels, fit
+
+    def fitted_regions(self, region_cfgs, method: str, n_runs: int):
+        """(labels [n_runs, N], RegionFit) where this process's regions stage fitted them (the
+        stored labels, exactly), else None: for callers for whom a refit costs more than it
+        is worth."""
+        key = cfg_mod.config_hash(self._dataset_key(), self.preset.cae, region_cfgs,
+                                  self.preset.seed, self.preset.matmul_precision)
+        if (key, method) in self._fits and len(self._fits[key, method][0]) >= n_runs:
+            labels, fit = self._fits[key, method]
+            return labels[:n_runs], jax_take(fit, n_runs)
+        return None
 
     def region_points(self, variant, method: str):
         """(points [R, N, d], clusters) of a variant's runs (None, None for RandomIM): where its

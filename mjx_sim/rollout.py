@@ -152,10 +152,11 @@ def plan_inputs(objects: scene.ObjectConfig, object_type: str, values, value_ind
     radius = np.full(n, objects.cup_radius) if cup else value
     yaw = (value if cup else 0.0) + noise[:, 2]
     variant = np.zeros(n, np.int32) if cup else value_index.astype(np.int32)
-    return (jnp.asarray(variant), jnp.full(n, scene.OBJECT_TYPES.index(object_type)),
-            jnp.asarray(radius, jnp.float32), jnp.asarray(yaw, jnp.float32),
-            jnp.asarray(noise[:, :2]), jnp.asarray(r_path, jnp.float32),
-            jnp.asarray(phi_path, jnp.float32), jnp.asarray(gripper))
+    # numpy in the planner's dtypes: jnp.full and friends would compile a program per length
+    return (variant, np.full(n, scene.OBJECT_TYPES.index(object_type), np.int32),
+            np.asarray(radius, np.float32), np.asarray(yaw, np.float32),
+            np.ascontiguousarray(noise[:, :2]), np.asarray(r_path, np.float32),
+            np.asarray(phi_path, np.float32), np.asarray(gripper, np.int32))
 
 
 def contact_pair_mask(mj_model: mujoco.MjModel, geom_pairs: np.ndarray) -> np.ndarray:
