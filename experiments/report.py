@@ -94,7 +94,7 @@ def claim_verdicts(stats: dict) -> list[dict]:
             s_lat = {r["method"]: r["mean"] for r in s["table"]}
             lower = s_lat.get("latent", np.inf) < s_lat.get("outcome", -np.inf)
             say(paper.CLAIMS["main_significance"], t is not None and t <= 50 and lower,
-                ("LatentIM vs OutcomeIM not significant (p < 0.001) at the last step"
+                ("LatentIM vs OutcomeIM not different at p < 0.001 at the last step"
                  if t is None else f"LatentIM vs OutcomeIM significant (p < 0.001) from step "
                  f"{t + 1} to the end") + "; LatentIM "
                 f"{'lower' if lower else 'higher'} at the end.")
