@@ -929,11 +929,17 @@ def test_region_fits_are_recomputed_in_the_batches_the_regions_stage_used(tiny_s
     monkeypatch.setattr(pipeline, "region_labels", spy)
     for n_runs in (1, 3):
         sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
+        assert sw.fitted_regions(cfgs, "latent", n_runs) is None  # nothing fitted here yet
         calls.clear()
         labels, fit = sw.region_fit(cfgs, "latent", n_runs)
         assert calls == [list(range(0, 2))] + ([[2]] if n_runs == 3 else [])
         np.testing.assert_array_equal(labels, stored[:n_runs])
         assert len(np.asarray(fit.refits)) == n_runs
+        # what the figures take: the fit this process made, cut to the runs asked for, no refit
+        again, fit_again = sw.fitted_regions(cfgs, "latent", 1)
+        np.testing.assert_array_equal(again, stored[:1])
+        assert len(np.asarray(fit_again.refits)) == 1 and calls == [[0, 1]] + (
+            [[2]] if n_runs == 3 else [])
     # labels another version stored (here: one changed) cannot be refitted: a one-line error
     from experiments.store import write_npz
 
