@@ -58,8 +58,17 @@ def _table(head: list[str], rows: list[list[str]]) -> list[str]:
     return out + ["| " + " | ".join(r) + " |" for r in rows]
 
 
+def device_label(run: dict, device: str | None = None) -> str:
+    """The device a run measured on; a CPU's with its model and core count, which set CPU
+    times (runs recorded before the model was probed name the CPU alone)."""
+    device = device or run["device"]
+    if run.get("platform") == "cpu" and run.get("cpu_model"):
+        return f"{device} ({run['cpu_model']}, {run.get('cpu_count')} cores)"
+    return device
+
+
 def _where(run: dict) -> list[str]:
-    return [run["device"], run["date"]]
+    return [device_label(run), run["date"]]
 
 
 def sim(entries) -> list[str]:
@@ -173,7 +182,7 @@ def paper_suite(runs: list[dict]) -> dict:
     out, seen = [], set()
     for run in runs:  # newest first
         for _, data in run["data"].get("paper", []):
-            device = data.get("device") or run.get("device")
+            device = device_label(run, data.get("device") or run.get("device"))
             if device in seen or "cold_s" not in data:
                 continue
             seen.add(device)

@@ -21,9 +21,15 @@ _PROBE = """
 import json, os, platform, importlib.util
 import jax
 d = jax.devices()
+model = platform.processor() or None
+try:
+    with open("/proc/cpuinfo") as f:
+        model = next((l.split(":", 1)[1].strip() for l in f if l.startswith("model name")), model)
+except OSError:
+    pass
 print(json.dumps({"platform": d[0].platform, "device": d[0].device_kind, "n_devices": len(d),
-                  "cpu_count": os.cpu_count(), "host": platform.node(), "jax": jax.__version__,
-                  "python": platform.python_version(),
+                  "cpu_count": os.cpu_count(), "cpu_model": model, "host": platform.node(),
+                  "jax": jax.__version__, "python": platform.python_version(),
                   "has_statistics": importlib.util.find_spec("pingouin") is not None}))
 """
 
@@ -138,6 +144,7 @@ def run(args) -> int:
                            f"{record.get('device')}; choose another --out")
     record |= {"device": info["device"], "platform": info["platform"],
                "n_devices": info["n_devices"], "cpu_count": info["cpu_count"],
+               "cpu_model": info.get("cpu_model"),
                "host": info["host"], "python": info["python"], "jax": info["jax"],
                "size": size, "commit": _commit(), "updated": _now()}
     record.setdefault("started", _now())

@@ -130,6 +130,30 @@ def test_the_paper_suite_summary_keeps_each_devices_newest_run_and_splits_compil
         ("cpu", "b", 90.0), ("NVIDIA H100", "c", 300.0)]
     assert devices[0]["stages"]["cold"]["explore"] == {"compile_s": 36.0, "run_s": 14.0}
     assert devices[0]["stages"]["warm"] == {"explore": {"compile_s": 15.0, "run_s": 13.0}}
+    # a CPU run that names its model is another device than the CPUs that did not
+    d = run_dir("d", "2026-12-18T10:00:00Z", "cpu", 160.0)
+    run = json.loads((tmp_path / "d" / "run.json").read_text())
+    (tmp_path / "d" / "run.json").write_text(json.dumps(
+        dict(run, platform="cpu", cpu_model="AMD EPYC", cpu_count=2)))
+    devices = render.paper_suite(render.load_runs(dirs + [d]))["devices"]
+    assert [(x["device"], x["cold_s"]) for x in devices] == [
+        ("cpu (AMD EPYC, 2 cores)", 160.0), ("cpu", 90.0), ("NVIDIA H100", 300.0)]
+    assert render.paper(render.load_runs([d])[0]["data"]["paper"])[2].startswith(
+        "| cpu (AMD EPYC, 2 cores) | 2026-12-18 | smoke | cold |")
+
+
+def test_the_device_probe_names_the_cpu():
+    info = runner.probe()
+    assert info["platform"] == "cpu" and info["cpu_count"] >= 1
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f
+                          if line.startswith("model name")), None)
+    except OSError:
+        model = None
+    if model is None:
+        pytest.skip("no model name in /proc/cpuinfo here")
+    assert info["cpu_model"] == model
 
 
 def test_every_suite_builds_its_commands_at_both_sizes(tmp_path):
