@@ -251,9 +251,8 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
                 saved_at = time.perf_counter()
         clock["scan_run"] = time.perf_counter() - start
     else:
-        choose, learn = programs.choose, programs.learn
+        choose, learn, route = programs.choose, programs.learn, programs.route
         pool_d = jnp.asarray(inputs_pool)
-        route = lambda lab, train, pts: programs.route(pool_d, lab, train, pts)  # noqa: E731
         start = time.perf_counter()
         for t in range(first, steps):
             tick[0] = time.perf_counter()
@@ -281,7 +280,7 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
                 x[short] = np.concatenate([apply_scaler(scalers[0], codes),
                                            apply_scaler(scalers[1], acts)],
                                           axis=1).reshape(len(short), cfg.proposals, in_dim)
-                routed = np.asarray(route(labels_pool, explorable, jnp.asarray(x)))
+                routed = np.asarray(route(pool_d, labels_pool, explorable, jnp.asarray(x)))
                 lap("route")
                 for q, b in enumerate(short):
                     rounds[b] = rnd + 1

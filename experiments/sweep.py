@@ -292,13 +292,17 @@ class Sweep:
             self._pool = pipeline.make_pool(self.dataset(), self.cae())
         return self._pool
 
+    def _regions_key(self, region_cfgs) -> str:
+        """The regions stage's key: the dataset, the CAE, the region configs, seed, precision."""
+        return cfg_mod.config_hash(self._dataset_key(), self.preset.cae, region_cfgs,
+                                   self.preset.seed, self.preset.matmul_precision)
+
     def regions(self, region_cfgs, method: str, n_runs: int) -> np.ndarray:
         """Labels [n_runs, N] of runs 0..n_runs-1; runs already in DIR are reused, only the
         missing ones computed (run r's regions depend on r alone)."""
         from experiments import pipeline
 
-        key = cfg_mod.config_hash(self._dataset_key(), self.preset.cae, region_cfgs,
-                                  self.preset.seed, self.preset.matmul_precision)
+        key = self._regions_key(region_cfgs)
         name = f"regions/{key}-{method}"
         path = self.dir.path(f"{name}.npz")
         have = np.zeros((0, len(self.pool().rows)), np.int8)
@@ -351,8 +355,7 @@ class Sweep:
         stored) and checked against the stored labels."""
         from experiments import pipeline
 
-        key = cfg_mod.config_hash(self._dataset_key(), self.preset.cae, region_cfgs,
-                                  self.preset.seed, self.preset.matmul_precision)
+        key = self._regions_key(region_cfgs)
         stored = self.regions(region_cfgs, method, n_runs)
         fitted = self.fitted_regions(region_cfgs, method, n_runs)
         if fitted is not None:
@@ -385,8 +388,7 @@ class Sweep:
         """(labels [n_runs, N], RegionFit) where this process's regions stage fitted them (the
         stored labels, exactly), else None: for callers for whom a refit costs more than it
         is worth."""
-        key = cfg_mod.config_hash(self._dataset_key(), self.preset.cae, region_cfgs,
-                                  self.preset.seed, self.preset.matmul_precision)
+        key = self._regions_key(region_cfgs)
         if (key, method) in self._fits and len(self._fits[key, method][0]) >= n_runs:
             labels, fit = self._fits[key, method]
             return labels[:n_runs], jax_take(fit, n_runs)
