@@ -34,13 +34,13 @@ from mjx_sim import candidates, dataset, rollout, scene, sizing, xla_flags  # no
 
 def _plans(configs, object_type, values, value_index, rng):
     n = len(value_index)
-    planner = candidates._planner(configs)
+    planner = rollout.row_planner(configs.scene, configs.action)
     noise = np.c_[rng.normal(0, configs.dataset.noise_xy, (n, 2)),
                   rng.normal(0, configs.dataset.noise_yaw, n)].astype(np.float32)
     args = rollout.plan_inputs(configs.scene.objects, object_type, values, value_index, noise,
                                rng.uniform(*configs.action.r_path_range, n),
                                rng.uniform(0, 2 * np.pi, n), rng.integers(0, 3, n))
-    return jax.block_until_ready(planner(*args))
+    return planner(*args)
 
 
 def _timed(engine, plan, repeats):

@@ -53,7 +53,7 @@ def make_plans(configs, object_type, n, seed=0):
     values = scene.object_size_values(configs.scene.objects, object_type, 12)
     models = dataset.object_models(configs, object_type, values)
     vi = rng.integers(0, len(values), n)
-    planner = jax.jit(jax.vmap(rollout.make_planner(configs.scene, configs.action)))
+    planner = rollout.row_planner(configs.scene, configs.action)
     noise = np.c_[rng.normal(0, 0.005, (n, 2)), np.zeros(n)]
     plan = rollout.plan_batch(planner, configs.scene.objects, object_type, values, vi, noise,
                               rng.uniform(*configs.action.r_path_range, n),

@@ -70,23 +70,8 @@ def propose(rng: np.random.Generator, n: int, configs: dataset_mod.StageConfigs)
                       gripper=rng.integers(0, len(actions.GRIPPER_STATES), n))
 
 
-MIN_BUCKET = 16
 _yaw_quats = jax.jit(rollout.yaw_quat)
-
-
-def bucket(n: int, steps: int = 1) -> int:
-    """The padded batch length for n items: the next multiple of 1/steps of the next power of
-    two, in steps of at least MIN_BUCKET (few shapes, few compiles; for n >= steps MIN_BUCKET
-    the padding is below 2 n / steps)."""
-    power = 1 << max(int(n) - 1, 0).bit_length()
-    quantum = max(power // steps, MIN_BUCKET)
-    return max(-(-int(n) // quantum) * quantum, MIN_BUCKET)
-
-
-def _pad(a, size: int):
-    """a with its first row repeated up to `size` rows."""
-    a = np.asarray(a)
-    return np.concatenate([a, np.repeat(a[:1], size - len(a), axis=0)]) if len(a) < size else a
+bucket, _pad = devices.bucket, devices.pad_rows
 
 
 # MuJoCo's own quaternion arithmetic (engine_util_spatial.c), operation for operation, so that
@@ -223,11 +208,6 @@ def render(configs: dataset_mod.StageConfigs, cands: Candidates) -> np.ndarray:
     return out
 
 
-@functools.lru_cache(maxsize=8)
-def _planner(configs: dataset_mod.StageConfigs):
-    return jax.jit(jax.vmap(rollout.make_planner(configs.scene, configs.action)))
-
-
 ENGINES = ("c", "mjx")
 # MJX compiles once per batch length (seconds each): eighths of a power of two keep both the
 # number of lengths and the padding small when a step's count per type varies a little
@@ -253,9 +233,8 @@ def simulate(configs: dataset_mod.StageConfigs, cands: Candidates, engine: str =
 
     engine: "c", C MuJoCo with one compiled model per candidate size; or "mjx", one jitted
     program per object type for every size (`sizing`), each type's batch padded to a
-    `bucket(n, MJX_BUCKET_STEPS)` length. Every type's plans are computed in one batch padded
-    to `bucket(n)` (one compiled planner for every call of the same size), and only the
-    candidates simulated.
+    `bucket(n, MJX_BUCKET_STEPS)` length. Every type's plans are computed in one batch by the
+    process's shared `rollout.row_planner`, and only the candidates simulated.
     """
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
@@ -273,10 +252,8 @@ def simulate(configs: dataset_mod.StageConfigs, cands: Candidates, engine: str =
                 np.asarray(cands.gripper)[idx]))
     if not order:
         raise ValueError("no candidates to simulate")
-    m = bucket(n)
-    args = [_pad(np.concatenate([np.asarray(a[j]) for a in inputs]), m)
-            for j in range(len(inputs[0]))]
-    plans = jax.tree.map(np.asarray, _planner(configs)(*args))
+    args = [np.concatenate([a[j] for a in inputs]) for j in range(len(inputs[0]))]
+    plans = rollout.row_planner(configs.scene, configs.action)(*args)
     sim, start = {}, 0
     for name, idx in order:
         stop = start + len(idx)

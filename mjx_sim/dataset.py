@@ -278,13 +278,13 @@ def simulate_rows(configs: StageConfigs, engine_name: str, prepared: dict, rows:
     t_type, t_val, t_grip = rows["type"], rows["value"], rows["gripper"]
     r_path, phi_path = rows["r_path"], rows["phi_path"]
     n = len(t_type)
-    planner = jax.jit(jax.vmap(rollout.make_planner(configs.scene, configs.action)))
-    planners = {}  # batch length -> compiled planner
+    planner = rollout.row_planner(configs.scene, configs.action)
     engines = {}  # (type id, batch length) -> compiled MJX engine
     if engine_name == "mjx":
-        t0 = time.perf_counter()
+        t0 = time.perf_counter()  # the plans' shapes from a trace (nothing compiled for them)
         engines = _compile_engines(configs, prepared, t_type, t_val, noise, r_path, phi_path,
-                                   t_grip, planner)
+                                   t_grip, jax.vmap(rollout.make_planner(configs.scene,
+                                                                         configs.action)))
         timings["compile"] += time.perf_counter() - t0
     out = {"ik_error": np.zeros(n, np.float32)}
     for type_id, (values, _, engine) in prepared.items():
@@ -293,13 +293,11 @@ def simulate_rows(configs: StageConfigs, engine_name: str, prepared: dict, rows:
             plan_args = rollout.plan_inputs(configs.scene.objects, object_type, values,
                                             t_val[idx], noise[idx], r_path[idx],
                                             phi_path[idx], t_grip[idx])
-            if len(idx) not in planners:  # compiled ahead of time, apart from plan
-                t0 = time.perf_counter()
-                planners[len(idx)] = planner.lower(*plan_args).compile()
-                timings["compile"] += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            plan = jax.block_until_ready(planners[len(idx)](*plan_args))
-            timings["plan"] += time.perf_counter() - t0
+            t0, compiled = time.perf_counter(), planner.compile_s
+            plan = planner(*plan_args)
+            compile_s = planner.compile_s - compiled  # new lengths compile ahead of running
+            timings["compile"] += compile_s
+            timings["plan"] += time.perf_counter() - t0 - compile_s
             run = engines[type_id, len(idx)] if engine_name == "mjx" else engine
             t0 = time.perf_counter()
             res = jax.tree.map(np.asarray, run(plan))
@@ -466,15 +464,16 @@ def resimulate(data: Dataset, rows: np.ndarray, noise: np.ndarray, engine: str |
     rows = np.asarray(rows)
     n = len(rows)
     noise = np.asarray(noise, np.float32)
-    # every type's batch padded to the same length (copies of its first row, dropped after):
-    # one compiled planner (and MJX engine) shape for all types instead of one per type
-    types = data.object_type[rows]
-    counts = {t: int((types == t).sum()) for t in np.unique(types)}
-    longest = max(counts.values(), default=0)
-    extra = np.concatenate([np.full(longest - c, np.flatnonzero(types == t)[0], np.int64)
-                            for t, c in counts.items()] + [np.zeros(0, np.int64)])
-    noise = np.concatenate([noise, noise[extra]])
-    rows = np.concatenate([rows, rows[extra]])
+    if engine_name == "mjx":
+        # every type's batch padded to the same length (copies of its first row, dropped
+        # after): one compiled MJX engine shape for all types instead of one per type
+        types = data.object_type[rows]
+        counts = {t: int((types == t).sum()) for t in np.unique(types)}
+        longest = max(counts.values(), default=0)
+        extra = np.concatenate([np.full(longest - c, np.flatnonzero(types == t)[0], np.int64)
+                                for t, c in counts.items()] + [np.zeros(0, np.int64)])
+        noise = np.concatenate([noise, noise[extra]])
+        rows = np.concatenate([rows, rows[extra]])
     gripper = data.gripper[rows]
     sub = {"type": data.object_type[rows].astype(np.int64),
            "value": data.object_index[rows].astype(np.int64), "gripper": gripper,

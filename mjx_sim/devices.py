@@ -42,6 +42,24 @@ def padded_size(n: int, multiple: int) -> int:
     return -(-n // multiple) * multiple
 
 
+MIN_BUCKET = 16
+
+
+def bucket(n: int, steps: int = 1) -> int:
+    """The padded batch length for n items: the next multiple of 1/steps of the next power of
+    two, in steps of at least MIN_BUCKET (few shapes, few compiles; for n >= steps MIN_BUCKET
+    the padding is below 2 n / steps)."""
+    power = 1 << max(int(n) - 1, 0).bit_length()
+    quantum = max(power // steps, MIN_BUCKET)
+    return max(-(-int(n) // quantum) * quantum, MIN_BUCKET)
+
+
+def pad_rows(a, size: int) -> np.ndarray:
+    """a (numpy) with its first row repeated up to `size` rows."""
+    a = np.asarray(a)
+    return np.concatenate([a, np.repeat(a[:1], size - len(a), axis=0)]) if len(a) < size else a
+
+
 def batch_size(tree) -> int:
     """The common leading-axis length of every leaf of `tree`."""
     sizes = {np.shape(a)[0] for a in jax.tree.leaves(tree)}

@@ -7,6 +7,7 @@ body frames coincide (checked in tests/test_kinematics.py).
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -95,7 +96,10 @@ def make_ik_solver(base_pos, tool_offset, cfg: IKConfig = IKConfig()):
 
     def solve_point(q, pos_t, rot_t, iterations):
         q = jax.lax.fori_loop(0, iterations, lambda _, q: gn_step(q, pos_t, rot_t), q)
-        return q, jnp.linalg.norm(residual(q, pos_t, rot_t))
+        r = residual(q, pos_t, rot_t)
+        # summed in a fixed order (a vectorised reduction's order varies with the batch
+        # length), so that a path's residual does not depend on the batch it is solved in
+        return q, jnp.sqrt(functools.reduce(lambda a, b: a + b, [x * x for x in r]))
 
     def solve(pos_targets, rot_targets):
         seed = jnp.asarray(cfg.seed, jnp.float32)

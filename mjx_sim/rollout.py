@@ -18,8 +18,11 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import dataclasses
+import functools
 import io
 import os
+import threading
+import time
 
 import jax
 import jax.numpy as jnp
@@ -97,35 +100,112 @@ def yaw_quat(yaw):
     return jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)], axis=-1)
 
 
-def make_planner(scene_cfg: scene.SceneConfig, action_cfg: actions.ActionConfig,
-                 ik_cfg: kinematics.IKConfig | None = None):
-    """Returns plan(variant, object_type, radius, yaw, noise_xy, r_path, phi_path, gripper) -> Plan.
-
-    One interaction's arguments; vmap it for a batch. `radius` sets the object's resting height,
-    `yaw` its orientation, `noise_xy` the placement perturbation ("simulation noise"). The
-    semicircle is centred on the nominal object position, so noise misaligns hand and object.
-    """
+def make_arm_planner(scene_cfg: scene.SceneConfig, action_cfg: actions.ActionConfig,
+                     ik_cfg: kinematics.IKConfig | None = None):
+    """Returns arm_path(r_path, phi_path) -> (q [n_ticks + 1, 6], err [n_ticks + 1]): the joint
+    path of one action's tool path and its IK residuals. It depends on the action alone (the
+    semicircle is centred on the nominal object position), not on the object or its noise."""
     solve = kinematics.make_ik_solver(scene_cfg.base_pos, scene_cfg.gripper.tcp_offset,
                                       ik_cfg or kinematics.IKConfig())
+    centre = jnp.asarray(scene_cfg.object_xy, jnp.float32)
+
+    def arm_path(r_path, phi_path):
+        return solve(*actions.tool_path(action_cfg, centre, r_path, phi_path))
+
+    return arm_path
+
+
+def make_placement(scene_cfg: scene.SceneConfig):
+    """Returns place(q, err, variant, object_type, radius, yaw, noise_xy, gripper) -> Plan: one
+    interaction's plan from its arm's joint path (`make_arm_planner`) and its object."""
     half_gaps = jnp.asarray(scene_cfg.gripper.half_gaps, jnp.float32)
     centre = jnp.asarray(scene_cfg.object_xy, jnp.float32)
     # resting heights of the upright objects (the sphere's depends on its radius)
     upright_heights = jnp.asarray([scene.object_rest_height(scene_cfg.objects, t, 0.0)
                                    for t in scene.OBJECT_TYPES], jnp.float32)
 
-    def plan(variant, object_type, radius, yaw, noise_xy, r_path, phi_path, gripper):
-        pos, rot = actions.tool_path(action_cfg, centre, r_path, phi_path)
-        qs, errs = solve(pos, rot)
+    def place(qs, errs, variant, object_type, radius, yaw, noise_xy, gripper):
         rest_z = jnp.where(object_type == scene.OBJECT_TYPES.index("sphere"), radius,
                            upright_heights[object_type])
         obj = jnp.concatenate([centre + noise_xy, rest_z[None], yaw_quat(yaw)])
         g = half_gaps[gripper]
         qpos0 = jnp.concatenate([qs[0], jnp.stack([g, g]), obj])
         return Plan(variant=jnp.asarray(variant, jnp.int32), radius=radius, qpos0=qpos0,
-                    arm_targets=qs[1:],
-                    finger_open=g, ik_error=errs.max())
+                    arm_targets=qs[1:], finger_open=g, ik_error=errs.max())
+
+    return place
+
+
+def make_planner(scene_cfg: scene.SceneConfig, action_cfg: actions.ActionConfig,
+                 ik_cfg: kinematics.IKConfig | None = None):
+    """Returns plan(variant, object_type, radius, yaw, noise_xy, r_path, phi_path, gripper) -> Plan.
+
+    One interaction's arguments; vmap it for a batch (or, on the host, `row_planner`, which
+    solves each distinct action's path once). `radius` sets the object's resting height, `yaw`
+    its orientation, `noise_xy` the placement perturbation ("simulation noise"). The semicircle
+    is centred on the nominal object position, so noise misaligns hand and object.
+    """
+    arm_path, place = make_arm_planner(scene_cfg, action_cfg, ik_cfg), make_placement(scene_cfg)
+
+    def plan(variant, object_type, radius, yaw, noise_xy, r_path, phi_path, gripper):
+        qs, errs = arm_path(r_path, phi_path)
+        return place(qs, errs, variant, object_type, radius, yaw, noise_xy, gripper)
 
     return plan
+
+
+class RowPlanner:
+    """plan(*plan_inputs(...)) -> Plan (numpy) for a batch of any length, equal to
+    jit(vmap(make_planner(...))) on it bit for bit (tested): the arm's joint path is solved once
+    per distinct (r_path, phi_path) of the batch, since it depends on the action alone (the
+    grid has n_path_radii x n_directions of them: 432 for the paper's 46,656 rows), then each
+    row's object is placed. Both parts run padded to `devices.bucket` lengths, each length
+    compiled once per process and shared by every caller (`row_planner`); `compile_s` counts
+    the seconds spent compiling."""
+
+    def __init__(self, scene_cfg: scene.SceneConfig, action_cfg: actions.ActionConfig):
+        self._arm = jax.jit(jax.vmap(make_arm_planner(scene_cfg, action_cfg)))
+        self._place = jax.jit(jax.vmap(make_placement(scene_cfg)))
+        self._compiled = {}
+        self._lock = threading.Lock()
+        self.compile_s = 0.0
+
+    def _run(self, fn, *args):
+        key = (fn, tuple((a.shape, a.dtype) for a in args))
+        with self._lock:
+            if key not in self._compiled:
+                t0 = time.perf_counter()
+                self._compiled[key] = fn.lower(*args).compile()
+                self.compile_s += time.perf_counter() - t0
+            exe = self._compiled[key]
+        return exe(*args)
+
+    def __call__(self, variant, object_type, radius, yaw, noise_xy, r_path, phi_path,
+                 gripper) -> Plan:
+        r_path, phi_path = np.asarray(r_path, np.float32), np.asarray(phi_path, np.float32)
+        n = len(r_path)
+        if n == 0:
+            raise ValueError("no interactions to plan")
+        # distinct by their bits (so 0.0 and -0.0 stay apart, as they would in the batch)
+        bits = r_path.view(np.uint32).astype(np.uint64) << 32 | phi_path.view(np.uint32)
+        _, first, inverse = np.unique(bits, return_index=True, return_inverse=True)
+        m = devices_mod.bucket(len(first), 8)
+        qs, errs = self._run(self._arm, devices_mod.pad_rows(r_path[first], m),
+                             devices_mod.pad_rows(phi_path[first], m))
+        qs, errs = np.asarray(qs)[inverse], np.asarray(errs)[inverse]
+        m = devices_mod.bucket(n, 8)
+        rows = (qs, errs, np.asarray(variant, np.int32), np.asarray(object_type, np.int32),
+                np.asarray(radius, np.float32), np.asarray(yaw, np.float32),
+                np.asarray(noise_xy, np.float32), np.asarray(gripper, np.int32))
+        plan = self._run(self._place, *(devices_mod.pad_rows(a, m) for a in rows))
+        return jax.tree.map(lambda a: np.asarray(a)[:n], plan)
+
+
+@functools.lru_cache(maxsize=8)
+def row_planner(scene_cfg: scene.SceneConfig, action_cfg: actions.ActionConfig) -> RowPlanner:
+    """The process's one RowPlanner of a scene and action config (compiles shared by the
+    dataset, the fidelity report's re-simulation and the live exploration)."""
+    return RowPlanner(scene_cfg, action_cfg)
 
 
 def plan_batch(planner, objects: scene.ObjectConfig, object_type: str, values, value_index,

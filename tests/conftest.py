@@ -12,7 +12,6 @@ from mjx_sim import xla_flags  # noqa: E402
 
 xla_flags.set_cpu_flags()  # MJX on a CPU; every test process starts here
 
-import jax  # noqa: E402
 import pytest  # noqa: E402
 
 from mjx_sim import dataset, rollout  # noqa: E402
@@ -34,8 +33,8 @@ def configs():
 
 @pytest.fixture(scope="session")
 def planner(configs):
-    """The jitted, vmapped planner (one compile per batch size)."""
-    return jax.jit(jax.vmap(rollout.make_planner(configs.scene, configs.action)))
+    """The process's shared row planner (`rollout.row_planner`)."""
+    return rollout.row_planner(configs.scene, configs.action)
 
 
 @pytest.fixture(scope="session")

@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from mjx_sim import actions, candidates, dataset, scene
+from mjx_sim import actions, candidates, dataset, devices, scene
 
 TINY = dataset.DatasetConfig(n_object_values=2, n_path_radii=2, n_directions=2, engine="c",
                              seed=4)
@@ -90,11 +90,11 @@ def test_off_grid_sizes_render_and_simulate(configs):
 
 def test_buckets_are_few_and_pad_little():
     for steps in (1, 8):
-        sizes = {candidates.bucket(n, steps) for n in range(1, 4097)}
+        sizes = {devices.bucket(n, steps) for n in range(1, 4097)}
         for n in range(1, 4097):
-            b = candidates.bucket(n, steps)
-            assert b >= n and b % candidates.MIN_BUCKET == 0
-            if steps == 8 and n >= 8 * candidates.MIN_BUCKET:
+            b = devices.bucket(n, steps)
+            assert b >= n and b % devices.MIN_BUCKET == 0
+            if steps == 8 and n >= 8 * devices.MIN_BUCKET:
                 assert b - n < 2 * n / 8
         assert len(sizes) <= (9 if steps == 1 else 28)
 

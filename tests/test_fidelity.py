@@ -39,9 +39,8 @@ def v2_configs():
 
 @pytest.fixture(scope="module")
 def v2_plan(v2_configs):
-    import jax
 
-    planner = jax.jit(jax.vmap(rollout.make_planner(v2_configs.scene, v2_configs.action)))
+    planner = rollout.row_planner(v2_configs.scene, v2_configs.action)
 
     def make(object_type, value, phis, gripper):
         n = len(phis)
@@ -84,12 +83,11 @@ def test_fingers_closing_at_1_m_s_hold_a_thin_cylinder_that_v2s_slam_squeezes_ou
     """A 1.5 cm cylinder, open gripper, eight directions, C MuJoCo: v2's fingers reach several
     m/s within a tick and pass through it (they end closed on nothing, past the axis, and the
     cylinder lies on the table); v3's hold it in every direction."""
-    import jax
 
     lifted, fingers = {}, {}
     for name in ("v2", "v3"):
         cfg = dataset.StageConfigs.for_dataset(dataset.DatasetConfig(physics=name))
-        planner = jax.jit(jax.vmap(rollout.make_planner(cfg.scene, cfg.action)))
+        planner = rollout.row_planner(cfg.scene, cfg.action)
         phis = np.linspace(0, 2 * np.pi, 8, endpoint=False)
         plan = rollout.plan_batch(planner, cfg.scene.objects, "cylinder", np.array([0.015]),
                                   np.zeros(8, int), np.zeros((8, 3)), np.full(8, 0.27), phis,

@@ -29,6 +29,27 @@ def c_engines(configs):
     return out
 
 
+def test_row_planner_equals_the_vmapped_planner(configs):
+    """The row planner solves each distinct action's arm path once and pads to bucket lengths;
+    its plans equal jit(vmap(make_planner)) on the same batch bit for bit, ik_error included
+    (a path's residual does not depend on the batch it is solved in), for any sub-batch."""
+    rng = np.random.default_rng(3)
+    n = 40  # 15 distinct grid paths repeated, and 10 off the grid
+    r_path = np.r_[rng.choice([0.26, 0.285, 0.31], 30), rng.uniform(0.26, 0.31, 10)]
+    phi = np.r_[rng.choice(PHIS[:5], 30), rng.uniform(0, 2 * np.pi, 10)]
+    radii = np.array([SMALL_CYLINDER, 0.045, 0.06])
+    args = rollout.plan_inputs(configs.scene.objects, "cylinder", radii, rng.integers(0, 3, n),
+                               rng.normal(0, 0.005, (n, 3)), r_path, phi, rng.integers(0, 3, n))
+    reference = jax.jit(jax.vmap(rollout.make_planner(configs.scene, configs.action)))(*args)
+    planner = rollout.row_planner(configs.scene, configs.action)
+    assert planner is rollout.row_planner(configs.scene, configs.action)  # one per process
+    for rows in (slice(None), slice(25, 32), [0]):
+        plan = planner(*(a[rows] for a in args))
+        for field in ("variant", "radius", "qpos0", "arm_targets", "finger_open", "ik_error"):
+            np.testing.assert_array_equal(getattr(plan, field),
+                                          np.asarray(getattr(reference, field))[rows], field)
+
+
 def test_closed_gripper_never_lifts(c_engines, make_plan, configs):
     for t, (values, engine) in c_engines.items():
         rows = [(t, i % len(values), values[i % len(values)], 0.28, phi, 0)

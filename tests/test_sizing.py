@@ -98,7 +98,7 @@ def test_sized_sphere_feels_the_same_forces_as_the_compiled_one(scene_cfg):
     sized model's accelerations are the compiled model's. (A cylinder's table contacts are 4 of
     its 20 bottom vertices, picked in the hull's vertex order, which MuJoCo's hull numbering
     varies with the radius: equally valid supports, different contact points.)"""
-    from mjx_sim import candidates, rollout
+    from mjx_sim import rollout
 
     configs = dataset_mod.StageConfigs()
     _, sized = sizing.make_sizer(scene_cfg, "sphere")
@@ -107,7 +107,7 @@ def test_sized_sphere_feels_the_same_forces_as_the_compiled_one(scene_cfg):
     args = rollout.plan_inputs(scene_cfg.objects, "sphere", np.array([r]), np.array([0]),
                                np.zeros((1, 3), np.float32), np.array([0.28]),
                                np.array([1.0]), np.array([2]))
-    plan = jax.tree.map(lambda a: np.asarray(a)[0], candidates._planner(configs)(*args))
+    plan = jax.tree.map(lambda a: a[0], rollout.row_planner(configs.scene, configs.action)(*args))
     d = mujoco.MjData(compiled)
     d.qpos[:] = plan.qpos0
     d.ctrl[:] = np.r_[plan.qpos0[:6], [plan.finger_open] * 2]
