@@ -146,6 +146,13 @@ def program_config(cfg: ExplorationConfig) -> ExplorationConfig:
                                theta=ExplorationConfig.theta if fixed else cfg.theta)
 
 
+def explorer_config(cfg: ExplorationConfig) -> ExplorationConfig:
+    """The config an Explorer is built from: the program config with the model kind fixed. The
+    inputs and targets are the program's arguments, so forward and inverse models of the same
+    widths ([I_enc, A] -> O and [I_enc, O] -> A: 13 -> 5 both) run one compiled program."""
+    return dataclasses.replace(cfg, model="forward")
+
+
 def explore_methods(cfg: ExplorationConfig, pool: Pool, labels: dict, tests: np.ndarray,
                     keys: RunKeys, stream: str, chunk: int | None = None,
                     checkpoint: str | None = None, log=None) -> dict:
@@ -206,7 +213,7 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
     n_regions = max(part.cfg.n_regions for part in parts)
     program = dataclasses.replace(program, n_regions=n_regions)
     inputs, targets = model_io(program, *pool.scaled)
-    explorer = _explorer(program, inputs.shape[1], targets.shape[1])
+    explorer = _explorer(explorer_config(program), inputs.shape[1], targets.shape[1])
     run_keys, all_labels, all_tests, epsilons, thetas, spans = [], [], [], [], [], []
     for part in parts:
         n_runs = np.asarray(part.tests).shape[0]

@@ -32,6 +32,7 @@ from flax import struct
 from latent import clustering, triplet
 from latent.clustering import ClusterConfig, ClusterParams
 from latent.triplet import TripletConfig
+from mjx_sim import devices
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,7 +213,11 @@ def check_inputs(object_codes, actions, outcomes, min_rows: int = 1):
 
 
 def _programs(key: str, cfgs: RegionConfigs):
-    return _compiled(key, cfgs.triplet, cfgs.region.scale_features)
+    # a feature embedding reads only min_range of the triplet config: one program for every
+    # triplet config (say the components' PCA and AE rows) instead of one each
+    triplet_cfg = (cfgs.triplet if METHODS[key].learnt
+                   else TripletConfig(min_range=cfgs.triplet.min_range))
+    return _compiled(key, triplet_cfg, cfgs.region.scale_features)
 
 
 @functools.cache
@@ -278,20 +283,32 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
     m = METHODS[key]
     keys = _as_keys(keys, batched=True)
     codes, acts, outs = check_inputs(object_codes, actions, outcomes, cfgs.region.bootstrap_size)
-    n = acts.shape[0]
-    boot, k_embed, k_cluster, seeds = _draw(keys, n, cfgs.region.bootstrap_size)
-    cluster_key = jax.random.key_data(k_cluster)
+    n, runs = acts.shape[0], len(keys)
+    # the device programs run on a bucket of runs (copies of run 0 after the real ones, cut
+    # off on return): one compile serves every run count up to it
+    size = devices.bucket(runs, 8)
 
-    refits = np.zeros(len(keys), np.int32)
+    def padded(a):
+        return devices.pad_rows(np.asarray(a), size)
+
+    def real(tree):  # sliced on the host: slicing on the device compiles per shape
+        return jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[:runs]), tree)
+
+    raw_keys = np.asarray(jax.random.key_data(keys))
+    boot, k_embed, k_cluster, seeds = _draw(jax.random.wrap_key_data(padded(raw_keys)), n,
+                                            cfgs.region.bootstrap_size)
+    cluster_key = real(jax.random.key_data(k_cluster))
+
+    refits = np.zeros(runs, np.int32)
     if m.features is None:
-        labels = _random_labels(k_cluster, n, cfgs.n_regions)
-        fit = RegionFit(bootstrap=boot, embedding=None, clusters=None, cluster_key=cluster_key,
-                        refits=refits, method=key)
-        return np.asarray(labels), fit
+        labels = np.asarray(_random_labels(k_cluster, n, cfgs.n_regions))[:runs]
+        fit = RegionFit(bootstrap=real(boot), embedding=None, clusters=None,
+                        cluster_key=cluster_key, refits=refits, method=key)
+        return labels, fit
 
     fit_embed, _ = _programs(key, cfgs)
-    boot_np = np.asarray(boot)
-    raw_keys = np.asarray(jax.random.key_data(k_embed))
+    boot_np = np.asarray(boot)[:runs]
+    raw_keys = np.asarray(jax.random.key_data(k_embed))[:runs]
     store = None
     if embeddings is not None and m.learnt:
         store = embeddings.setdefault(
@@ -303,7 +320,8 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
             emb, z = jax.tree.map(lambda *a: jnp.asarray(np.stack(a)),
                                   *[store[k] for k in run_keys])
         else:
-            emb, z = fit_embed(jax.random.wrap_key_data(raw_keys), boot, codes, acts, outs)
+            emb, z = real(fit_embed(jax.random.wrap_key_data(padded(raw_keys)), boot, codes,
+                                    acts, outs))
             if store is not None:  # host copies: slicing them compiles nothing
                 host = jax.tree.map(np.asarray, (emb, z))
                 for r, k in enumerate(run_keys):
@@ -312,8 +330,8 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
         if not np.isfinite(z_np).all():
             raise FloatingPointError(f"{m.name}: the embedding produced NaN/inf "
                                      f"(diverged training?)")
-        bad = (np.array([_collapsed(z_np[r, boot_np[r]], cfgs) for r in range(len(keys))])
-               if m.learnt else np.zeros(len(keys), bool))
+        bad = (np.array([_collapsed(z_np[r, boot_np[r]], cfgs) for r in range(runs)])
+               if m.learnt else np.zeros(runs, bool))
         if not bad.any():
             break
         if attempt == cfgs.region.max_refits:
@@ -322,16 +340,17 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
                              f"distinct points than regions) {attempt + 1} times")
         # retrain only the collapsed runs from new keys; the others recompute identically
         folded = np.asarray(jax.random.key_data(jax.vmap(jax.random.fold_in, in_axes=(0, None))(
-            k_embed, attempt + 1)))
+            k_embed, attempt + 1)))[:runs]
         raw_keys = np.where(bad[:, None], folded, raw_keys)
         refits = refits + bad
-    params = clustering.fit_clusters_many([z_np[r, boot_np[r]] for r in range(len(keys))],
-                                          cfgs.cluster, np.asarray(seeds))
-    params = jax.tree.map(lambda *a: jnp.stack(a), *params)
-    labels = _assign_batch(params, z)
-    fit = RegionFit(bootstrap=boot, embedding=emb, clusters=params, cluster_key=cluster_key,
+    params = clustering.fit_clusters_many([z_np[r, boot_np[r]] for r in range(runs)],
+                                          cfgs.cluster, np.asarray(seeds)[:runs])
+    params = jax.tree.map(lambda *a: np.stack(a), *params)
+    labels = np.asarray(_assign_batch(jax.tree.map(padded, params), padded(z_np)))[:runs]
+    fit = RegionFit(bootstrap=real(boot), embedding=emb,
+                    clusters=jax.tree.map(jnp.asarray, params), cluster_key=cluster_key,
                     refits=refits, method=key)
-    return np.asarray(labels), fit
+    return labels, fit
 
 
 def _fingerprint(*arrays) -> str:
