@@ -378,8 +378,9 @@ def form_regions(key, method: str, object_codes, actions, outcomes,
 
 
 def unstack(fit: RegionFit, r: int) -> RegionFit:
-    """Run r of a batched RegionFit."""
-    return jax.tree.map(lambda a: a[r], fit)
+    """Run r of a batched RegionFit (sliced on the host: slicing on the device compiles a
+    program per leaf shape)."""
+    return jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[r]), fit)
 
 
 def embed_points(fit: RegionFit, object_codes, actions, outcomes,

@@ -192,19 +192,24 @@ def _type_renderer(configs: dataset_mod.StageConfigs, object_type: str):
     return render, poses
 
 
+# objects per renderer call: every call renders this many (padded), so each type's renderer
+# compiles once whatever a step's count of candidates of that type
+RENDER_CHUNK = 32
+
+
 def render(configs: dataset_mod.StageConfigs, cands: Candidates) -> np.ndarray:
     """Depth images [n, H, W] of each candidate's object at its nominal pose (no placement
-    noise), as the dataset renders its grid objects. Each type's batch is padded to a
-    `bucket(n, 8)` length (few shapes, few compiles, little padding)."""
+    noise), as the dataset renders its grid objects, in calls of RENDER_CHUNK objects of a
+    type."""
     n = len(cands.value)
     out = np.zeros((n, configs.camera.height, configs.camera.width), np.float32)
     for t, name in enumerate(scene.OBJECT_TYPES):
-        idx = np.flatnonzero(cands.object_type == t)
-        if not len(idx):
-            continue
         fn, poses = _type_renderer(configs, name)
-        m = bucket(len(idx), 8)
-        out[idx] = np.asarray(fn(*(_pad(a, m) for a in poses(cands.value[idx]))))[:len(idx)]
+        of_type = np.flatnonzero(cands.object_type == t)
+        for start in range(0, len(of_type), RENDER_CHUNK):
+            idx = of_type[start:start + RENDER_CHUNK]
+            padded = _pad(cands.value[idx], RENDER_CHUNK)
+            out[idx] = np.asarray(fn(*poses(padded)))[:len(idx)]
     return out
 
 
