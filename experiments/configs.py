@@ -19,6 +19,7 @@ from latent.clustering import ClusterConfig
 from latent.regions import METHODS, RegionConfig, RegionConfigs
 from latent.routing import RoutingConfig
 from latent.triplet import TripletConfig
+from mjx_sim import files
 from mjx_sim.dataset import DatasetConfig
 
 ALL_METHODS = tuple(METHODS)  # the registry's order: latent, object, action, outcome, random
@@ -179,7 +180,8 @@ class SweepPreset:
     are applied to the fields already, see experiments.overrides); stage_overrides: those of
     them that set the simulation's stage configs (scene, action, rollout, camera), applied by
     `overrides.stage_configs` when the dataset is made. fidelity_sample: rows the fidelity
-    report's chaos index re-simulates twice (0: skip it).
+    report's chaos index re-simulates twice (0: skip it). figure_formats: the files each
+    figure is written as (png always; pdf for a paper's figures).
     """
 
     name: str
@@ -196,8 +198,10 @@ class SweepPreset:
     overrides: tuple[str, ...] = ()
     stage_overrides: tuple[tuple[str, str], ...] = ()
     fidelity_sample: int = 512
+    figure_formats: tuple[str, ...] = ("png", "pdf")
 
     def __post_init__(self):
+        files.check_figure_formats(self.figure_formats)
         if self.fidelity_sample < 0:
             raise ValueError(f"fidelity_sample must be >= 0, got {self.fidelity_sample}")
         if self.matmul_precision not in MATMUL_PRECISIONS:
@@ -382,7 +386,9 @@ def _smoke() -> SweepPreset:
         # the fixed windows share one compiled scan (compile dominates on a CPU)
         chunk=16,
         # a third of the 288 rows: C MuJoCo re-simulates each twice, seconds on a CPU
-        fidelity_sample=96)
+        fidelity_sample=96,
+        # a quick look: PNGs only (the PDFs took a third of the figures' 10 s on 2 cores)
+        figure_formats=("png",))
 
 
 def _tiny() -> SweepPreset:
@@ -403,7 +409,7 @@ def _tiny() -> SweepPreset:
         cae_image_size=8, regions=regions, explore=explore,
         experiments=(main, epsilon, routed, live_experiment(explore, regions, runs.live)),
         # 2 runs a call: main and epsilon share one compiled scan (bit-identical to unchunked)
-        chunk=2)
+        chunk=2, figure_formats=("png",))
 
 
 PRESETS = {"tiny": _tiny, "smoke": _smoke, "paper": _paper}

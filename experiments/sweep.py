@@ -39,7 +39,7 @@ from experiments.store import (
     write_json,
     write_npz,
 )
-from mjx_sim import compile_cache, xla_flags
+from mjx_sim import compile_cache, files, xla_flags
 from mjx_sim import physics as physics_mod
 
 STAGES = ("dataset", "cae", "regions", "explore", "statistics", "figures", "report")
@@ -531,6 +531,10 @@ class Sweep:
         """Every stage up to `until`, for every experiment or those named in `only` (comma
         separated, in the preset's order); returns the summary (None when stopped before the
         report)."""
+        with files.figure_formats(self.preset.figure_formats):
+            return self._run(only, until)
+
+    def _run(self, only: str | None, until: str) -> dict | None:
         from experiments import analysis
         from experiments import report as report_mod
 

@@ -4,9 +4,14 @@ Every package writes its files through here."""
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import json
 import os
 import tempfile
+
+FIGURE_FORMATS = ("png", "pdf", "svg")
+_formats = contextvars.ContextVar("figure_formats", default=("png", "pdf"))
 
 
 def atomic_write(path, write) -> str:
@@ -44,6 +49,30 @@ def write_figure(fig, path, dpi: int = 120) -> str:
     return atomic_write(path, lambda f: fig.savefig(f, format=fmt, dpi=dpi))
 
 
-def save_figure(fig, stem: str, formats=("png", "pdf"), dpi: int = 120) -> list[str]:
-    """A matplotlib figure as stem.<format> for each format, each written atomically."""
+def save_figure(fig, stem: str, formats=None, dpi: int = 120) -> list[str]:
+    """A matplotlib figure as stem.<format> for each format, each written atomically; formats
+    None: the current `figure_formats` (png and pdf unless set)."""
+    formats = _formats.get() if formats is None else formats
     return [write_figure(fig, f"{stem}.{fmt}", dpi) for fmt in formats]
+
+
+@contextlib.contextmanager
+def figure_formats(formats):
+    """Within the block, `save_figure` writes these formats by default (e.g. ("png",): a
+    PDF costs more than its PNG to draw)."""
+    formats = check_figure_formats(formats)
+    token = _formats.set(formats)
+    try:
+        yield formats
+    finally:
+        _formats.reset(token)
+
+
+def check_figure_formats(formats) -> tuple[str, ...]:
+    """formats as a tuple; ValueError unless a non-empty list of FIGURE_FORMATS with png."""
+    formats = (formats,) if isinstance(formats, str) else tuple(formats)
+    unknown = [f for f in formats if f not in FIGURE_FORMATS]
+    if unknown or "png" not in formats:
+        raise ValueError(f"figure formats must include png (the report shows PNGs) and be "
+                         f"among {', '.join(FIGURE_FORMATS)}; got {list(formats)}")
+    return formats

@@ -41,10 +41,12 @@ def test_sweep_writes_every_output(tiny_sweep):
     for f in ("sweep.json", "summary.json", "report.md", "timings.json", "dataset/dataset.npz",
               "cae/codes.npz", "figures/cae_reconstruction.png", "statistics/main.json",
               "experiments/main/main.npz", "experiments/epsilon/eps_1.npz",
-              "figures/main_mse.png", "figures/main_mse.pdf", "figures/lp_mean.png",
+              "figures/main_mse.png", "figures/lp_mean.png",
               "figures/epsilon.png", "figures/latent_regions.png", "dataset/fidelity.json",
               "figures/world_orientation.png", "figures/world_contact.png"):
         assert (out / f).stat().st_size > 0, f
+    # the tiny preset's figure_formats: PNGs only (the paper preset's also PDFs)
+    assert not list((out / "figures").glob("*.pdf"))
     report = (out / "report.md").read_text()
     assert "## Simulated world" in report and "Physics `v3`" in report
     # the encoder's section: its figure is drawn from the CAE checkpoint the cae stage saved
@@ -851,6 +853,35 @@ def test_the_chaos_sample_is_the_presets_unless_given(tmp_path):
     assert overrides.apply(smoke, ["fidelity_sample=10"]).fidelity_sample == 10
     with pytest.raises(overrides.OverrideError, match="fidelity_sample must be >= 0"):
         overrides.apply(smoke, ["fidelity_sample=-1"])
+
+
+def test_figure_formats_are_the_presets_and_checked(tmp_path):
+    """Figures are written in the preset's formats (the paper's PNG and PDF, the quick presets'
+    PNG); a --set chooses others; a list without png, or an unknown format, is refused."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from experiments import overrides
+    from mjx_sim import files
+
+    assert configs.get_preset("paper").figure_formats == ("png", "pdf")
+    assert configs.get_preset("smoke").figure_formats == ("png",)
+    fig = plt.figure()
+    assert [os.path.basename(p) for p in files.save_figure(fig, str(tmp_path / "a"))] == [
+        "a.png", "a.pdf"]
+    with files.figure_formats(("png", "svg")):
+        assert [os.path.basename(p) for p in files.save_figure(fig, str(tmp_path / "b"))] == [
+            "b.png", "b.svg"]
+    assert [os.path.basename(p) for p in files.save_figure(fig, str(tmp_path / "c"))] == [
+        "c.png", "c.pdf"]  # the default again after the block
+    plt.close(fig)
+    assert overrides.apply(configs.get_preset("smoke"),
+                           ['figure_formats=["png", "pdf"]']).figure_formats == ("png", "pdf")
+    for bad in ('["pdf"]', '["png", "jpeg"]'):
+        with pytest.raises(overrides.OverrideError, match="figure formats must include png"):
+            overrides.apply(configs.get_preset("smoke"), [f"figure_formats={bad}"])
 
 
 def test_live_progress_gives_the_pace_and_time_left():
