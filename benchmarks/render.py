@@ -168,11 +168,12 @@ def paper(entries) -> list[str]:
             if f"{kind}_s" not in data:
                 continue
             s = data.get(f"{kind}_stages_s", {})
-            rows.append(_where(run) + [data.get("preset") or "?", kind]
+            rows.append(_where(run) + [(run.get("commit") or "?")[:7],
+                                       data.get("preset") or "?", kind]
                         + [_num(s.get(k), ".1f", "-") for k in stages]
                         + [f"**{data[f'{kind}_s']:.0f}**"])
-    return _table(["device", "date", "preset", "compilation cache", *(f"{k} s" for k in stages),
-                   "wall s"], rows)
+    return _table(["device", "date", "commit", "preset", "compilation cache",
+                   *(f"{k} s" for k in stages), "wall s"], rows)
 
 
 def paper_suite(runs: list[dict]) -> dict:

@@ -139,7 +139,7 @@ def test_the_paper_suite_summary_keeps_each_devices_newest_run_and_splits_compil
     assert [(x["device"], x["cold_s"]) for x in devices] == [
         ("cpu (AMD EPYC, 2 cores)", 160.0), ("cpu", 90.0), ("NVIDIA H100", 300.0)]
     assert render.paper(render.load_runs([d])[0]["data"]["paper"])[2].startswith(
-        "| cpu (AMD EPYC, 2 cores) | 2026-12-18 | smoke | cold |")
+        "| cpu (AMD EPYC, 2 cores) | 2026-12-18 | d | smoke | cold |")
 
 
 def test_the_device_probe_names_the_cpu():
