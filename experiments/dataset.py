@@ -16,7 +16,9 @@ def main(argv=None) -> int:
         prog="python -m experiments.dataset",
         description="Simulate the reach-and-enclose interaction grid and write one .npz file.")
     parser.add_argument("--preset", choices=sorted(dataset.PRESETS), default="smoke",
-                        help="grid size: smoke (108 interactions, CPU minutes) or paper (46,656)")
+                        help="grid size: " + " or ".join(
+                            f"{name} ({len(dataset.grid(cfg)[0]):,} interactions)"
+                            for name, cfg in sorted(dataset.PRESETS.items())))
     parser.add_argument("--out", required=True, help="output .npz path")
     parser.add_argument("--engine", choices=("auto", "mjx", "c"), default=None,
                         help="physics engine (default 'auto': mjx on an accelerator, c on CPU)")
