@@ -212,9 +212,10 @@ def plan_batch(planner, objects: scene.ObjectConfig, object_type: str, values, v
                noise, r_path, phi_path, gripper) -> Plan:
     """Plans for a batch of interactions with one object type.
 
-    planner: jit(vmap(make_planner(...))). values: the type's object values (cup yaws, else
-    radii), one engine model each except for the cup, whose yaw is a pose; value_index [n] picks
-    each interaction's value; noise [n, 3] = placement perturbation (dx, dy, dyaw).
+    planner: `row_planner(...)` or jit(vmap(make_planner(...))). values: the type's object
+    values (cup yaws, else radii), one engine model each except for the cup, whose yaw is a
+    pose; value_index [n] picks each interaction's value; noise [n, 3] = placement
+    perturbation (dx, dy, dyaw).
     """
     return planner(*plan_inputs(objects, object_type, values, value_index, noise, r_path,
                                 phi_path, gripper))
