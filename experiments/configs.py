@@ -198,7 +198,7 @@ class SweepPreset:
     overrides: tuple[str, ...] = ()
     stage_overrides: tuple[tuple[str, str], ...] = ()
     fidelity_sample: int = 512
-    figure_formats: tuple[str, ...] = ("png", "pdf")
+    figure_formats: tuple[str, ...] = files.DEFAULT_FIGURE_FORMATS
 
     def __post_init__(self):
         files.check_figure_formats(self.figure_formats)
@@ -387,7 +387,7 @@ def _smoke() -> SweepPreset:
         chunk=16,
         # a third of the 288 rows: C MuJoCo re-simulates each twice, seconds on a CPU
         fidelity_sample=96,
-        # a quick look: PNGs only (the PDFs took a third of the figures' 10 s on 2 cores)
+        # a quick look: PNGs only (the PDFs took 3.2 s of the figures' 11 s on 2 cores)
         figure_formats=("png",))
 
 

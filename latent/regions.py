@@ -289,25 +289,24 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
     size = devices.bucket(runs, 8)
 
     def padded(a):
-        return devices.pad_rows(np.asarray(a), size)
+        return devices.pad_rows(a, size)
 
     def real(tree):  # sliced on the host: slicing on the device compiles per shape
         return jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[:runs]), tree)
 
-    raw_keys = np.asarray(jax.random.key_data(keys))
-    boot, k_embed, k_cluster, seeds = _draw(jax.random.wrap_key_data(padded(raw_keys)), n,
-                                            cfgs.region.bootstrap_size)
+    padded_keys = jax.random.wrap_key_data(padded(jax.random.key_data(keys)))
+    boot, k_embed, k_cluster, seeds = _draw(padded_keys, n, cfgs.region.bootstrap_size)
+    boot_np = np.asarray(boot)[:runs]
     cluster_key = real(jax.random.key_data(k_cluster))
 
     refits = np.zeros(runs, np.int32)
     if m.features is None:
         labels = np.asarray(_random_labels(k_cluster, n, cfgs.n_regions))[:runs]
-        fit = RegionFit(bootstrap=real(boot), embedding=None, clusters=None,
+        fit = RegionFit(bootstrap=jnp.asarray(boot_np), embedding=None, clusters=None,
                         cluster_key=cluster_key, refits=refits, method=key)
         return labels, fit
 
     fit_embed, _ = _programs(key, cfgs)
-    boot_np = np.asarray(boot)[:runs]
     raw_keys = np.asarray(jax.random.key_data(k_embed))[:runs]
     store = None
     if embeddings is not None and m.learnt:
@@ -347,7 +346,7 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
                                           cfgs.cluster, np.asarray(seeds)[:runs])
     params = jax.tree.map(lambda *a: np.stack(a), *params)
     labels = np.asarray(_assign_batch(jax.tree.map(padded, params), padded(z_np)))[:runs]
-    fit = RegionFit(bootstrap=real(boot), embedding=emb,
+    fit = RegionFit(bootstrap=jnp.asarray(boot_np), embedding=emb,
                     clusters=jax.tree.map(jnp.asarray, params), cluster_key=cluster_key,
                     refits=refits, method=key)
     return labels, fit

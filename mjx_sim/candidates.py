@@ -71,7 +71,6 @@ def propose(rng: np.random.Generator, n: int, configs: dataset_mod.StageConfigs)
 
 
 _yaw_quats = jax.jit(rollout.yaw_quat)
-bucket, _pad = devices.bucket, devices.pad_rows
 
 
 # MuJoCo's own quaternion arithmetic (engine_util_spatial.c), operation for operation, so that
@@ -178,7 +177,8 @@ def _type_renderer(configs: dataset_mod.StageConfigs, object_type: str):
         size = np.repeat(model.geom_size[None], n, axis=0)
         if object_type == "cup":
             # float32, as the dataset sets the cup's yaw; one compiled program per bucket
-            quats = np.asarray(_yaw_quats(_pad(v.astype(np.float32), bucket(n, 8))))[:n]
+            padded = devices.pad_rows(v.astype(np.float32), devices.bucket(n, 8))
+            quats = np.asarray(_yaw_quats(padded))[:n]
             xpos[:, obj], xmat[:, obj] = cup_geom_poses(model, obj, ts.body_pos,
                                                          quats.astype(np.float64))
         else:
@@ -208,7 +208,7 @@ def render(configs: dataset_mod.StageConfigs, cands: Candidates) -> np.ndarray:
         of_type = np.flatnonzero(cands.object_type == t)
         for start in range(0, len(of_type), RENDER_CHUNK):
             idx = of_type[start:start + RENDER_CHUNK]
-            padded = _pad(cands.value[idx], RENDER_CHUNK)
+            padded = devices.pad_rows(cands.value[idx], RENDER_CHUNK)
             out[idx] = np.asarray(fn(*poses(padded)))[:len(idx)]
     return out
 
@@ -238,8 +238,8 @@ def simulate(configs: dataset_mod.StageConfigs, cands: Candidates, engine: str =
 
     engine: "c", C MuJoCo with one compiled model per candidate size; or "mjx", one jitted
     program per object type for every size (`sizing`), each type's batch padded to a
-    `bucket(n, MJX_BUCKET_STEPS)` length. Every type's plans are computed in one batch by the
-    process's shared `rollout.row_planner`, and only the candidates simulated.
+    `devices.bucket(n, MJX_BUCKET_STEPS)` length. Every type's plans are computed in one batch
+    by the process's shared `rollout.row_planner`, and only the candidates simulated.
     """
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
@@ -271,8 +271,8 @@ def simulate(configs: dataset_mod.StageConfigs, cands: Candidates, engine: str =
                                         rollout_cfg=configs.rollout)
             res = run(plan)
         else:
-            size = bucket(len(idx), MJX_BUCKET_STEPS)
-            padded = jax.tree.map(lambda a, size=size: _pad(a, size), plan)
+            size = devices.bucket(len(idx), MJX_BUCKET_STEPS)
+            padded = jax.tree.map(lambda a, size=size: devices.pad_rows(a, size), plan)
             res = devices.unpad(jax.tree.map(np.asarray, _mjx_engine(configs, name)(padded)),
                                 len(idx))
         for k in dataset_mod.SIM_FIELDS:

@@ -55,7 +55,8 @@ def bucket(n: int, steps: int = 1) -> int:
 
 
 def pad_rows(a, size: int) -> np.ndarray:
-    """a (numpy) with its first row repeated up to `size` rows."""
+    """a (numpy) with its first row repeated up to `size` rows: `pad_batch` on the host for one
+    array, which compiles nothing (eager jnp ops compile a program per shape)."""
     a = np.asarray(a)
     return np.concatenate([a, np.repeat(a[:1], size - len(a), axis=0)]) if len(a) < size else a
 

@@ -11,7 +11,8 @@ import os
 import tempfile
 
 FIGURE_FORMATS = ("png", "pdf", "svg")
-_formats = contextvars.ContextVar("figure_formats", default=("png", "pdf"))
+DEFAULT_FIGURE_FORMATS = ("png", "pdf")
+_formats = contextvars.ContextVar("figure_formats", default=DEFAULT_FIGURE_FORMATS)
 
 
 def atomic_write(path, write) -> str:

@@ -39,7 +39,6 @@ def v2_configs():
 
 @pytest.fixture(scope="module")
 def v2_plan(v2_configs):
-
     planner = rollout.row_planner(v2_configs.scene, v2_configs.action)
 
     def make(object_type, value, phis, gripper):
