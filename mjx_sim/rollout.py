@@ -35,7 +35,7 @@ from flax import struct
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
-from mjx_sim import actions, kinematics, scene
+from mjx_sim import actions, kinematics, mjx_contacts, scene
 from mjx_sim import devices as devices_mod
 
 
@@ -292,14 +292,16 @@ def _finger_step(gripper: scene.GripperConfig, action_cfg: actions.ActionConfig)
 
 def make_mjx_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
                     action_cfg: actions.ActionConfig, devices=None,
-                    rollout_cfg: RolloutConfig = RolloutConfig(), sized=None):
+                    rollout_cfg: RolloutConfig = RolloutConfig(), sized=None,
+                    unique_contacts: bool = True):
     """Returns run(plan: Plan batch) -> Result batch, jitted, vmapped over interactions: the
-    rollout of `make_mjx_rollout` (which see for variants and sized).
+    rollout of `make_mjx_rollout` (which see for variants, sized and unique_contacts).
 
     The interaction batch is split over `devices` (None: all of `jax.devices()`), padded inside
     the jitted function to a multiple of their count; any batch size works, one compile each.
     """
-    run_one = make_mjx_rollout(variants, scene_cfg, action_cfg, rollout_cfg, sized)
+    run_one = make_mjx_rollout(variants, scene_cfg, action_cfg, rollout_cfg, sized,
+                               unique_contacts)
     # Data parallel over devices: inside jit the batch is padded (repeating its first plan) to
     # a multiple of the device count, each device runs vmap(run_one) on its slice (shard_map),
     # the padding is dropped. Plans in and results out are replicated, so callers keep the
@@ -309,7 +311,8 @@ def make_mjx_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig
 
 def make_mjx_rollout(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
                      action_cfg: actions.ActionConfig,
-                     rollout_cfg: RolloutConfig = RolloutConfig(), sized=None):
+                     rollout_cfg: RolloutConfig = RolloutConfig(), sized=None,
+                     unique_contacts: bool = True):
     """Returns run_one(plan: Plan) -> Result: one interaction in MJX, pure JAX (vmap it).
 
     `variants` are the compiled models of one object type (one per size); they must share their
@@ -317,6 +320,8 @@ def make_mjx_rollout(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfi
     interaction, so mass and inertia stay right for every size (see shared/notes/mjx.md).
     sized: instead, `sizing.make_sizer`'s function radius -> mjx.Model (variants: its reference
     model alone); each interaction's model is then that of its `Plan.radius`, any radius.
+    unique_contacts: each contact point of a geom pair once, as C MuJoCo reports it
+    (`mjx_contacts`); False: MJX's own colliders, which repeat contact points.
     """
     if sized is not None and len(variants) != 1:
         raise ValueError("an engine with a sizer takes one model, the sizer's reference")
@@ -340,6 +345,11 @@ def make_mjx_rollout(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfi
             treedef, [x[p.variant] if v else x for x, v in zip(stacked, varying, strict=True)])
 
     def run_one(p: Plan) -> Result:
+        # MJX picks its colliders while this traces
+        with mjx_contacts.unique_contacts(unique_contacts):
+            return _run_one(p)
+
+    def _run_one(p: Plan) -> Result:
         m = model_of(p)
         d = mjx.make_data(m).replace(qpos=p.qpos0)
         d = d.replace(ctrl=jnp.concatenate([p.qpos0[:6], jnp.stack([p.finger_open] * 2)]))

@@ -1,0 +1,66 @@
+"""MJX's contacts made to match C MuJoCo's: each contact point of a geom pair reported once.
+
+MJX's colliders return a fixed number of contact slots per geom pair (4 for box-convex and
+convex-convex, 2 for capsule-convex, ...). Where the contact has fewer points they repeat some:
+a finger pad's face on a vertical edge of the objects' prism collider touches along a segment
+whose two ends C MuJoCo reports once each, and MJX reports four times in all, at the same two
+points (two and two, or three and one; `tests/test_contacts.py`). Each repeat is one more
+constraint row at that point, so MJX's grip was stiffer than C MuJoCo's: with the open gripper it
+lifted more cups (0.775 against 0.696 on 1,080 sampled rows of v3, docs/simulation.md).
+
+`unique_contacts()` switches the repeats off while an MJX program is traced: a contact slot
+within `TOLERANCE` of an earlier slot of the same pair gets MJX's own "no contact" distance, so
+it makes no constraint (MJX scales an inactive contact's constraint row by zero). The slots and
+the program's shapes stay as they are.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+
+import jax.numpy as jnp
+from mujoco.mjx._src import collision_driver
+
+TOLERANCE = 1e-6  # m; MJX's repeats are exact copies
+_lock = threading.RLock()  # re-entrant: a traced program may enter the context again
+
+
+def _first_of_each_point(collide):
+    """The collider `collide` (MJX's signature, `ncon` slots per pair) with every slot that
+    repeats an earlier slot's point marked as no contact."""
+    n = collide.ncon
+
+    def unique(m, d, key, geom):
+        dist, pos, frame = collide(m, d, key, geom)
+        p = pos.reshape(-1, n, 3)
+        close = jnp.linalg.norm(p[:, :, None] - p[:, None, :], axis=-1) < TOLERANCE
+        earlier = jnp.tril(jnp.ones((n, n), bool), -1)  # [j, k]: slot k comes before slot j
+        repeat = (close & earlier).any(-1).reshape(dist.shape)
+        return jnp.where(repeat, jnp.finfo(dist.dtype).max, dist), pos, frame
+
+    unique.ncon = n
+    unique.repeats_removed = True
+    return unique
+
+
+@contextlib.contextmanager
+def unique_contacts(enabled: bool = True):
+    """Within this context, MJX programs traced (mjx.step, mjx.forward, mjx.collision) report
+    each contact point of a geom pair once. MJX looks its colliders up while it traces, so the
+    compiled program keeps the behaviour after the context ends; programs traced outside are
+    MJX's own. enabled=False: a context that changes nothing."""
+    if not enabled:
+        yield
+        return
+    table = collision_driver._COLLISION_FUNC
+    with _lock:
+        saved = dict(table)
+        try:
+            for k, fn in saved.items():
+                if getattr(fn, "ncon", 1) > 1 and not getattr(fn, "repeats_removed", False):
+                    table[k] = _first_of_each_point(fn)
+            yield
+        finally:
+            table.clear()
+            table.update(saved)
