@@ -53,7 +53,12 @@ def unique_contacts(enabled: bool = True):
     if not enabled:
         yield
         return
-    table = collision_driver._COLLISION_FUNC
+    table = getattr(collision_driver, "_COLLISION_FUNC", None)
+    if not isinstance(table, dict):
+        raise RuntimeError("mjx_contacts.unique_contacts needs MJX's collider table "
+                           "(mujoco.mjx._src.collision_driver._COLLISION_FUNC, as in "
+                           "mujoco-mjx 3.17), which this MJX does not have: pin mujoco-mjx "
+                           "or build the engine with unique_contacts=False")
     with _lock:
         saved = dict(table)
         try:

@@ -125,3 +125,14 @@ def test_unique_contacts_restores_mjx_colliders():
     changed = {k for k in before if inside[k] is not before[k]}
     assert changed == {k for k, f in before.items() if f.ncon > 1}
     assert all(inside[k].ncon == before[k].ncon for k in before)
+
+
+def test_unique_contacts_without_mjxs_table_is_a_clear_error(monkeypatch):
+    from mujoco.mjx._src import collision_driver
+
+    monkeypatch.delattr(collision_driver, "_COLLISION_FUNC")
+    with pytest.raises(RuntimeError, match="unique_contacts=False"):
+        with mjx_contacts.unique_contacts():
+            pass
+    with mjx_contacts.unique_contacts(False):  # switched off: nothing needed
+        pass
