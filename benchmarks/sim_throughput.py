@@ -7,6 +7,8 @@ Prints a table and writes JSON. Compile time is reported apart from steady-state
       [--set KEY=VALUE]      a simulation config field, e.g. scene.gripper.finger_shape=capsule
       [--dataset-out PATH]   generate the paper dataset with MJX and report its stage times
       [--batches 4096 16384] MJX rollouts of random interactions at these batch sizes
+      [--contacts both]      MJX with each contact point once (unique, the engine's default),
+                             with MJX's own repeated contacts (repeats), or both side by side
       [--chain-depth]        MJX kinematics time for hinge chains of depth 1-8
 The C engine runs on every core of the same machine (threads), same scene, same steps.
 """
@@ -32,6 +34,8 @@ from experiments import overrides  # noqa: E402
 from mjx_sim import camera, dataset, physics, rollout, scene, xla_flags  # noqa: E402
 
 mjx = rollout.mjx  # imported there with its optional-backend notice silenced
+# --contacts: the MJX engine's contact handling (mjx_sim.mjx_contacts) measured
+CONTACTS = {"unique": ("unique",), "repeats": ("repeats",), "both": ("unique", "repeats")}
 
 
 def timed(fn, *args, repeats=2):
@@ -90,6 +94,9 @@ def main(argv=None):
     parser.add_argument("--types", nargs="+", default=list(scene.OBJECT_TYPES))
     parser.add_argument("--c-interactions", type=int, default=512)
     parser.add_argument("--chain-depth", action="store_true")
+    parser.add_argument("--contacts", choices=sorted(CONTACTS), default="unique",
+                        help="MJX with each contact point once (the engine's default), with "
+                             "MJX's own repeated contacts, or both side by side")
     parser.add_argument("--physics", nargs="+", default=[physics.DEFAULT],
                         choices=list(physics.VARIANTS))
     parser.add_argument("--set", dest="assignments", action="append", default=[],
@@ -149,20 +156,22 @@ def measure(args, configs, name, rows):
               f" {c_rate:10.0f} int/s {c_rate * steps / 1e6:7.3f} M steps/s")
         for batch in args.batches:
             models, plan = make_plans(configs, object_type, batch)
-            t0 = time.perf_counter()
-            engine = rollout.make_mjx_engine(models, configs.scene, configs.action,
-                                             rollout_cfg=configs.rollout)
-            build = time.perf_counter() - t0
-            first, best, _ = timed(engine, plan, repeats=1)
-            rate = batch / best
-            row = {"physics": name, "object": object_type, "engine": "mjx", "batch": batch,
-                   "build_s": build,
-                   "compile_s": first - best, "run_s": best, "interactions_per_s": rate,
-                   "env_steps_per_s": rate * steps, "speedup_vs_c": rate / c_rate}
-            report["rows"].append(row)
-            print(f"  {object_type:8s} MJX             batch {batch:6d}: {rate:10.0f} int/s "
-                  f"{rate * steps / 1e6:7.3f} M steps/s  compile {first - best:5.1f} s  "
-                  f"x{rate / c_rate:.2f} vs C")
+            for contacts in CONTACTS[args.contacts]:
+                t0 = time.perf_counter()
+                engine = rollout.make_mjx_engine(models, configs.scene, configs.action,
+                                                 rollout_cfg=configs.rollout,
+                                                 unique_contacts=contacts == "unique")
+                build = time.perf_counter() - t0
+                first, best, _ = timed(engine, plan, repeats=1)
+                rate = batch / best
+                row = {"physics": name, "object": object_type, "engine": "mjx",
+                       "contacts": contacts, "batch": batch, "build_s": build,
+                       "compile_s": first - best, "run_s": best, "interactions_per_s": rate,
+                       "env_steps_per_s": rate * steps, "speedup_vs_c": rate / c_rate}
+                report["rows"].append(row)
+                print(f"  {object_type:8s} MJX {contacts:7s}     batch {batch:6d}: {rate:10.0f} "
+                      f"int/s {rate * steps / 1e6:7.3f} M steps/s  compile "
+                      f"{first - best:5.1f} s  x{rate / c_rate:.2f} vs C")
 
     c_rates = {r["object"]: r["interactions_per_s"] for r in rows
                if r["engine"] == "c" and r["physics"] == name}

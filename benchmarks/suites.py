@@ -45,7 +45,8 @@ def _sim(size, run_dir, ctx):
     out = _json(run_dir, "sim")
     if size == "gpu":
         return [_script("sim_throughput.py", "--out", out, "--physics", "v1", "v3",
-                        "--batches", 4096, 16384, "--c-interactions", 1024)]
+                        "--batches", 4096, 16384, "--c-interactions", 1024,
+                        "--contacts", "both")]
     return [_script("sim_throughput.py", "--out", out, "--physics", "v1", "v3", "--types",
                     "sphere", "--batches", 8, "--c-interactions", 16)]
 
