@@ -373,6 +373,8 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
         "object_types": list(scene.OBJECT_TYPES),
         "gripper_states": list(actions.GRIPPER_STATES),
         "engine": engine_name,
+        # MJX's contact handling (mjx_sim.mjx_contacts); C MuJoCo reports each point once
+        **({"mjx_contacts": "unique"} if engine_name == "mjx" else {}),
         "device": str(jax.devices()[0].device_kind),
         "configs": dataclasses.asdict(configs),
         "physics": physics_name(configs),

@@ -42,6 +42,9 @@ def agreement(a: dataset_mod.Dataset, b: dataset_mod.Dataset) -> dict:
     return {
         "n": len(a),
         "engines": [a.metadata.get("engine"), b.metadata.get("engine")],
+        # MJX datasets: "unique" (mjx_sim.mjx_contacts); None for C MuJoCo and for MJX files
+        # without the field, which were made with MJX's own repeated contacts
+        "mjx_contacts": [a.metadata.get("mjx_contacts"), b.metadata.get("mjx_contacts")],
         "devices": [a.metadata.get("device"), b.metadata.get("device")],
         "invalid": [int((~a.valid).sum()), int((~b.valid).sum())],
         "valid_in_both": int(both.sum()),

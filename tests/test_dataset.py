@@ -43,6 +43,7 @@ def test_generated_arrays(tiny):
     assert np.isfinite(tiny.outcome[tiny.valid]).all()
     np.testing.assert_allclose(np.square(tiny.outcome[tiny.valid, 3:]).sum(1), 1.0, atol=1e-5)
     assert tiny.metadata["engine"] == "c" and tiny.metadata["seed"] == 3
+    assert "mjx_contacts" not in tiny.metadata  # an MJX option: C files stay as they were
     assert not tiny.lifted[tiny.gripper == 0].any()
     # noise is per interaction and seeded
     assert np.std(tiny.noise[:, 0]) > 0 and abs(np.std(tiny.noise[:, 0]) - 0.005) < 0.003
@@ -168,3 +169,19 @@ def test_parity_refuses_other_grids(tiny):
                      if f.name not in ("images", "metadata")}))
     with pytest.raises(ValueError, match="actions differ"):
         parity.agreement(tiny, dataclasses.replace(tiny, action=tiny.action + 0.1))
+
+
+@pytest.mark.slow  # about a minute: compiles the MJX engine of the sphere scene on the CPU
+def test_mjx_dataset_records_its_contacts_and_agrees_with_c(configs):
+    """An MJX dataset names its contact handling (each point once, mjx_sim.mjx_contacts);
+    sphere interactions, whose contacts MJX never repeats, lift alike in both engines."""
+    from mjx_sim import parity
+
+    grid = dataclasses.replace(TINY, object_types=("sphere",), n_directions=4)
+    made = {e: dataset.generate(dataclasses.replace(
+        configs, dataset=dataclasses.replace(grid, engine=e)), progress=False, log=None)
+        for e in ("mjx", "c")}
+    assert made["mjx"].metadata["mjx_contacts"] == "unique"
+    r = parity.agreement(made["mjx"], made["c"])
+    assert r["mjx_contacts"] == ["unique", None]
+    assert r["same_lifted_flag"] == 1.0
