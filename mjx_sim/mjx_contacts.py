@@ -20,10 +20,11 @@ import contextlib
 import threading
 
 import jax.numpy as jnp
-from mujoco.mjx._src import collision_driver
 
 TOLERANCE = 1e-6  # m; MJX's repeats are exact copies
-_lock = threading.RLock()  # re-entrant: a traced program may enter the context again
+# one thread's trace at a time (the dataset stage lowers its engines in threads), re-entrant
+# (a traced program may enter the context again)
+_lock = threading.RLock()
 
 
 def _first_of_each_point(collide):
@@ -53,6 +54,8 @@ def unique_contacts(enabled: bool = True):
     if not enabled:
         yield
         return
+    from mujoco.mjx._src import collision_driver  # after mjx itself (rollout imports it quietly)
+
     table = getattr(collision_driver, "_COLLISION_FUNC", None)
     if not isinstance(table, dict):
         raise RuntimeError("mjx_contacts.unique_contacts needs MJX's collider table "
