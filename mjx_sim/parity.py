@@ -61,7 +61,10 @@ def agreement(a: dataset_mod.Dataset, b: dataset_mod.Dataset) -> dict:
 
 
 def format_agreement(r: dict) -> str:
-    lines = [f"{r['n']} interactions: engines {r['engines'][0]} / {r['engines'][1]} on "
+    contacts = r.get("mjx_contacts") or [None, None]
+    engines = [e + (f" ({c} contacts)" if c else "") for e, c in zip(
+        [str(e) for e in r["engines"]], contacts, strict=True)]
+    lines = [f"{r['n']} interactions: engines {engines[0]} / {engines[1]} on "
              f"{r['devices'][0]} / {r['devices'][1]}",
              f"invalid: {r['invalid'][0]} / {r['invalid'][1]}; valid in both {r['valid_in_both']}",
              "lifted fraction (a / b):"]

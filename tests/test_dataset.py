@@ -184,4 +184,6 @@ def test_mjx_dataset_records_its_contacts_and_agrees_with_c(configs):
     assert made["mjx"].metadata["mjx_contacts"] == "unique"
     r = parity.agreement(made["mjx"], made["c"])
     assert r["mjx_contacts"] == ["unique", None]
+    assert parity.format_agreement(r).startswith(f"{len(made['c'])} interactions: engines "
+                                                 "mjx (unique contacts) / c on")
     assert r["same_lifted_flag"] == 1.0
