@@ -61,9 +61,9 @@ def agreement(a: dataset_mod.Dataset, b: dataset_mod.Dataset) -> dict:
 
 
 def format_agreement(r: dict) -> str:
-    contacts = r.get("mjx_contacts") or [None, None]
-    engines = [e + (f" ({c} contacts)" if c else "") for e, c in zip(
-        [str(e) for e in r["engines"]], contacts, strict=True)]
+    contacts = r.get("mjx_contacts") or [None, None]  # JSONs written before the field
+    engines = [f"{e} ({c} contacts)" if c else f"{e}"
+               for e, c in zip(r["engines"], contacts, strict=True)]
     lines = [f"{r['n']} interactions: engines {engines[0]} / {engines[1]} on "
              f"{r['devices'][0]} / {r['devices'][1]}",
              f"invalid: {r['invalid'][0]} / {r['invalid'][1]}; valid in both {r['valid_in_both']}",
