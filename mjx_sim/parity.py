@@ -61,7 +61,7 @@ def agreement(a: dataset_mod.Dataset, b: dataset_mod.Dataset) -> dict:
 
 
 def format_agreement(r: dict) -> str:
-    contacts = r.get("mjx_contacts") or [None, None]  # JSONs written before the field
+    contacts = r.get("mjx_contacts") or [None, None]  # a report read from JSON may lack it
     engines = [f"{e} ({c} contacts)" if c else f"{e}"
                for e, c in zip(r["engines"], contacts, strict=True)]
     lines = [f"{r['n']} interactions: engines {engines[0]} / {engines[1]} on "
