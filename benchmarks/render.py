@@ -251,6 +251,19 @@ def update_cost(entries) -> list[str]:
                    "compile s", "state traffic GB/s", "max |param diff| vs XLA loop"], rows)
 
 
+def routing(entries) -> list[str]:
+    rows = []
+    for run, data in entries:
+        rows.append(_where(run) + [
+            f"{data['runs']} x {data['test_rows'] // data['runs']:,} of {data['pool']:,}",
+            data["inputs"], f"{data['sklearn_s']:.1f}", f"{data['jax_s']:.2f}",
+            f"{data['jax_first_s']:.1f}", f"{data['labels_differing']}",
+            f"{data['raw_labels_differing']}", f"{data['quantised_vs_raw_differing']}"])
+    return _table(["device", "date", "runs x test rows of pool", "inputs", "scikit-learn s",
+                   "JAX s", "JAX first call s", "labels differing", "raw inputs: differing",
+                   "quantised vs raw"], rows)
+
+
 def live(entries) -> list[str]:
     rows = []
     for run, data in entries:
@@ -276,7 +289,7 @@ def live(entries) -> list[str]:
 RENDERERS = {"sim": sim, "live": live, "dataset": dataset, "scan": scan, "encoders": encoders,
              "paper": paper, "determinism": determinism, "multi-device": multi_device,
              "scan-variants": scan, "update-cost": update_cost,
-             "determinism-det": determinism}
+             "determinism-det": determinism, "routing": routing}
 # suites whose tables also read another suite's JSON (a sim run with --dataset-out)
 _ALSO = {"dataset": ("sim",)}
 

@@ -185,6 +185,14 @@ def _scan_variants(size, run_dir, ctx):
             for name, args in variants.items() if size == "gpu" or "fused" not in name]
 
 
+def _routing(size, run_dir, ctx):
+    """Both routing engines on the paper-sized pool (the runner's --dataset grid, else a
+    synthetic one of its shape): 200 runs (5 methods x 40) on a GPU, 4 on a CPU."""
+    data = ["--dataset", ctx["dataset"]] if ctx.get("dataset") else []
+    return [_script("routing.py", "--runs", 200 if size == "gpu" else 4, *data,
+                    "--out", _json(run_dir, "routing"))]
+
+
 def _update_cost(size, run_dir, ctx):
     runs = [200, 1, 25] if size == "gpu" else [4, 1]
     return [_script(os.path.join("experimental", "update_cost.py"), "--runs", *runs,
@@ -203,6 +211,8 @@ SUITES = {s.name: s for s in (
     Suite("live", "live exploration: candidates of any size on MJX against the dataset's "
           "engine, interactions/s inside the loop (paper preset; tiny on a CPU)", _live,
           labels=lambda size: {"preset": "paper" if size == "gpu" else "tiny"}),
+    Suite("routing", "routing test rows by their inputs: the scikit-learn k-d tree against "
+          "the JAX brute force on the device, the same labels", _routing),
     Suite("paper", "the paper preset (smoke on a CPU) from an empty directory, timed by stage "
           "(at paper size every experiment but live, which the live suite times)", _paper),
     Suite("determinism", "the smoke preset (tiny on a CPU) twice, each in its own process, "

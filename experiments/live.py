@@ -422,9 +422,11 @@ def host_programs(ex, in_dim: int, out_dim: int, neighbours: int) -> HostProgram
 
 def _routed_mse(programs: HostPrograms, state, inputs, targets, labels, tests, cfg: LiveConfig):
     """Each run's final weighted MSE with every test row scored by the model of the region its
-    inputs route to (latent.routing's "jax" engine, cfg.neighbours)."""
+    inputs route to (latent.routing's "jax" engine, cfg.neighbours, on the raw inputs as the
+    candidates are routed: `route_points`)."""
     from latent.routing import RoutingConfig
 
-    routed = route_tests_jax(labels, tests, inputs, RoutingConfig(cfg.neighbours, "jax"))
+    routed = route_tests_jax(labels, tests, inputs,
+                             RoutingConfig(cfg.neighbours, levels=0, engine="jax"))
     return np.asarray(programs.routed_mse(state.params, jnp.asarray(routed), jnp.asarray(tests),
                                           jnp.asarray(inputs), jnp.asarray(targets)))

@@ -7,6 +7,7 @@
                                  physics variant; the dataset's physics name becomes "<name>+custom"
     test_fraction=0.25
     live.engine=mjx              every live variant's LiveConfig (experiments.configs)
+    routing.levels=0             every routed variant's RoutingConfig (latent.routing)
 
 A variant that sets a field itself (a component row's encoder: its value differs from the
 preset's) or is a row of a sweep over it (the epsilon sweep's epsilon, the region-count sweep's
@@ -139,18 +140,21 @@ def apply(preset, assignments) -> object:
     regions keys also reach every variant that does not set the field itself (its value differs
     from the preset's). Variants are checked once all assignments are made, so that fields that
     must agree (explore.n_regions, regions.cluster.n_regions) can be set one after the other."""
-    from experiments.configs import LiveConfig
+    from experiments.configs import LiveConfig, RoutingConfig
     from mjx_sim import dataset as ds
 
     base = preset
-    for_variants, for_live = [], []
+    for_variants, for_live, for_routing = [], [], []
     for assignment in assignments:
         path, text = split(assignment)
-        if path[0] == "live":
+        if path[0] in ("live", "routing"):
             if len(path) < 2:
-                raise OverrideError(f"--set {assignment!r}: name a field, e.g. live.engine")
-            _set(LiveConfig(), path[1:], text, "live.")  # validated now
-            for_live.append((path[1:], text))
+                raise OverrideError(f"--set {assignment!r}: name a field, e.g. live.engine "
+                                    f"or routing.levels")
+            cls, into = (LiveConfig, for_live) if path[0] == "live" else (RoutingConfig,
+                                                                            for_routing)
+            _set(cls(), path[1:], text, f"{path[0]}.")  # validated now
+            into.append((path[1:], text))
             continue
         if path[0] not in valid_roots(preset):
             raise OverrideError(f"unknown key {'.'.join(path)!r}; valid keys at the top level: "
@@ -179,12 +183,17 @@ def apply(preset, assignments) -> object:
             for path, text in for_live:
                 live = _set(live, path, text, "live.")
             parts["live"] = live
+        if v.routing is not None:
+            routing = v.routing
+            for path, text in for_routing:
+                routing = _set(routing, path, text, "routing.")
+            parts["routing"] = routing
         try:
             return dataclasses.replace(v, **parts)
         except ValueError as e:
             raise OverrideError(f"--set {', '.join(a for a, _, _ in for_variants)}: {e}") from None
 
-    if for_variants or for_live:
+    if for_variants or for_live or for_routing:
         preset = dataclasses.replace(preset, experiments=tuple(
             dataclasses.replace(e, variants=tuple(variant(v, e) for v in e.variants))
             for e in preset.experiments))
@@ -206,4 +215,4 @@ def valid_roots(preset) -> list[str]:
     """The first parts a key may start with: the preset's config fields and the stage roots."""
     fixed = ("name", "experiments", "overrides", "stage_overrides")
     return ([f.name for f in dataclasses.fields(preset) if f.name not in fixed]
-            + list(STAGE_ROOTS) + ["live"])
+            + list(STAGE_ROOTS) + ["live", "routing"])

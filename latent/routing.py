@@ -7,16 +7,22 @@ model in use sees only its inputs, so routing gives each test point the region t
 majority of its nearest explorable rows in the model's input space (I_enc, action, as scaled
 for the models) belong to. Only test rows change; what exploration samples keeps its labels.
 
-Two engines (`RoutingConfig.engine`): "sklearn" (the default), scikit-learn's
-KNeighborsClassifier (k-d tree, float64, Euclidean, uniform votes, a tied vote to the lowest
-label), its queries spread over the host's cores; and "jax", the same k-NN as brute force in
-blocks of test rows, every run in one compiled program on the device, float32, a distance tie at
-the k-th place to the lower row index. They agree wherever no two explorable rows are equally
-far at the k-th place (tested). The paper's inputs are a grid (one code per object, actions on
-a grid of radii, directions and gripper states), so such ties are common there: on the paper
-preset's v2 pool, 8 runs, the engines' routed labels differed in 9 (LatentIM) and 346
-(OutcomeIM) of 73,915 test rows. A scikit-learn k-d tree leaves the order of tied neighbours
-unspecified, so no rule reproduces it; keep one engine within a study.
+The metric (`RoutingConfig.levels`): the inputs are first mapped to integers 0..levels-1, one
+scale for every column (so distances keep their proportions, the translation per column does not
+matter), and squared Euclidean distances are taken between those. They are then exact integers
+below 2**24, the same in float32 and float64 and in any order of summation, so equal distances
+are ties on any device; a tie at the k-th place goes to the lower row index, a tied vote to the
+lowest label. The paper's inputs are a grid (one code per object, actions on a grid of radii,
+directions and gripper states), where such ties are common. `levels=0` takes the distances of
+the raw float inputs instead (the metric of results made before `levels` existed): ties then
+depend on rounding, and the engines may disagree on them (on the paper preset's v2 pool, 8
+runs, in 9 (LatentIM) and 346 (OutcomeIM) of 73,915 test rows).
+
+Two engines (`RoutingConfig.engine`), with `levels` > 0 giving the same labels (tested):
+"sklearn", scikit-learn's k-d tree (float64) for the k-th distance and every row within it,
+ranked here by (distance, row index); and "jax", brute force in blocks of test rows, every run
+in one compiled program on the device. "auto" (the default) takes "jax" on an accelerator,
+"sklearn" on a CPU, where the k-d tree is faster.
 """
 
 from __future__ import annotations
@@ -28,24 +34,61 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+ENGINES = ("auto", "sklearn", "jax")
+EXACT_BELOW = 2 ** 24  # integers below it are exact in float32, and so are their sums
+
 
 @dataclasses.dataclass(frozen=True)
 class RoutingConfig:
     """neighbours: explorable rows that vote for a test point's region (k of a k-NN classifier,
-    Euclidean, fitted per run on that run's explorable rows and their region labels)."""
+    Euclidean, fitted per run on that run's explorable rows and their region labels).
+    levels: integer levels of the inputs the distances are taken on (module docstring); 0:
+    the raw float inputs. At most those that keep a squared distance exact (below 2**24: 1,137
+    for the models' 13 inputs).
+    engine: "auto", "sklearn" or "jax" (module docstring); with levels > 0 a choice of speed
+    only, so it is hashed only when set."""
 
     neighbours: int = 15
-    engine: str = dataclasses.field(default="sklearn", metadata={"omit_when_default": True})
+    # omitted at 0: configs from before this field hash as they did, their metric unchanged
+    levels: int = dataclasses.field(default=1024, metadata={"omit_when": 0})
+    engine: str = dataclasses.field(default="auto", metadata={"omit_when_default": True})
 
     def __post_init__(self):
         if self.neighbours < 1:
             raise ValueError(f"RoutingConfig.neighbours must be >= 1, got {self.neighbours}")
-        if self.engine not in ("sklearn", "jax"):
-            raise ValueError(f"RoutingConfig.engine must be 'sklearn' or 'jax', got "
+        if self.levels < 0 or self.levels == 1:
+            raise ValueError(f"RoutingConfig.levels must be 0 (raw inputs) or >= 2, got "
+                             f"{self.levels}")
+        if self.engine not in ENGINES:
+            raise ValueError(f"RoutingConfig.engine must be one of {ENGINES}, got "
                              f"{self.engine!r}")
 
+    def resolved_engine(self) -> str:
+        """The engine that runs: "auto" is "jax" on an accelerator, else "sklearn"; with the
+        raw inputs (levels 0) "auto" is "sklearn", the engine those results were made with."""
+        if self.engine != "auto":
+            return self.engine
+        return "jax" if self.levels and jax.default_backend() != "cpu" else "sklearn"
 
-def _check(labels, tests, inputs):
+
+def quantised(inputs, levels: int) -> np.ndarray:
+    """inputs [N, D] -> float32 integers in 0..levels-1: (x - column minimum) times one scale
+    for all columns, (levels - 1) over the widest column's range, rounded. Raises where a
+    squared distance could exceed the exact range (D (levels - 1)**2 >= 2**24)."""
+    x = np.asarray(inputs, np.float64)
+    if x.shape[1] * (levels - 1) ** 2 >= EXACT_BELOW:
+        top = int(np.sqrt((EXACT_BELOW - 1) / x.shape[1])) + 1
+        raise ValueError(f"RoutingConfig.levels = {levels} is too many for {x.shape[1]} inputs: "
+                         f"squared distances would not be exact; at most {top}")
+    lo = x.min(axis=0)
+    span = float((x.max(axis=0) - lo).max())
+    scale = (levels - 1) / span if span > 0 else 0.0
+    return np.rint((x - lo) * scale).astype(np.float32)
+
+
+def _check(labels, tests, inputs, levels: int = 0):
+    """Checked labels, tests and the inputs the distances are taken on (quantised where
+    levels > 0)."""
     labels, tests = np.asarray(labels), np.asarray(tests, bool)
     x = np.asarray(inputs, np.float32)
     if labels.shape != tests.shape or labels.ndim != 2 or labels.shape[1] != len(x):
@@ -56,7 +99,7 @@ def _check(labels, tests, inputs):
     empty = np.flatnonzero(tests.all(axis=1))
     if len(empty):
         raise ValueError(f"run {empty[0]} has no explorable rows to route its test rows by")
-    return labels, tests, x
+    return labels, tests, (quantised(x, levels) if levels else x)
 
 
 @functools.partial(jax.jit, static_argnames=("k", "n_labels", "block"))
@@ -96,8 +139,8 @@ def route_points(x, labels, train, points, k: int, n_labels: int):
 def route_tests(labels, tests, inputs, cfg: RoutingConfig = RoutingConfig()) -> np.ndarray:
     """labels [R, N] int, tests [R, N] bool, inputs [N, D] -> labels [R, N] whose test rows hold
     the region their inputs' neighbours vote for (ties: the lowest label); other rows as given.
-    By cfg.engine."""
-    if cfg.engine == "jax":
+    By cfg's engine (`RoutingConfig.resolved_engine`)."""
+    if cfg.resolved_engine() == "jax":
         return route_tests_jax(labels, tests, inputs, cfg)
     return route_tests_sklearn(labels, tests, inputs, cfg)
 
@@ -106,7 +149,7 @@ def route_tests_jax(labels, tests, inputs, cfg: RoutingConfig = RoutingConfig(),
                     block: int = 128) -> np.ndarray:
     """`route_tests` on the device (block: test rows per distance block; memory block x N x D
     floats)."""
-    labels, tests, x = _check(labels, tests, inputs)
+    labels, tests, x = _check(labels, tests, inputs, cfg.levels)
     out = labels.copy()
     n_test = tests.sum(axis=1)
     if not n_test.any():
@@ -126,19 +169,38 @@ def route_tests_jax(labels, tests, inputs, cfg: RoutingConfig = RoutingConfig(),
 
 
 def route_tests_sklearn(labels, tests, inputs, cfg: RoutingConfig = RoutingConfig()):
-    """`route_tests` with scikit-learn's KNeighborsClassifier, one run after another, each run's
-    queries on every core."""
-    from sklearn.neighbors import KNeighborsClassifier
+    """`route_tests` with scikit-learn, one run after another: with levels > 0 its k-d tree
+    finds each test row's k-th distance and every explorable row within it, which are ranked
+    by (distance, row index); with levels 0 its KNeighborsClassifier votes (ties as its k-d
+    tree leaves them)."""
+    from sklearn.neighbors import KDTree, KNeighborsClassifier
 
-    labels, tests, x = _check(labels, tests, inputs)
+    labels, tests, x = _check(labels, tests, inputs, cfg.levels)
     out = labels.copy()
+    n_labels = int(labels.max()) + 1 if labels.size else 1
     for r, (lab, test) in enumerate(zip(labels, tests, strict=True)):
         train = ~test
-        if not train.any():
-            raise ValueError(f"run {r} has no explorable rows to route its test rows by")
         if not test.any():
             continue
         k = min(cfg.neighbours, int(train.sum()))
-        clf = KNeighborsClassifier(k, algorithm="kd_tree", n_jobs=-1).fit(x[train], lab[train])
-        out[r, test] = clf.predict(x[test])
+        if not cfg.levels:
+            clf = KNeighborsClassifier(k, algorithm="kd_tree", n_jobs=-1)
+            out[r, test] = clf.fit(x[train], lab[train]).predict(x[test])
+            continue
+        xt, xq = x[train].astype(np.float64), x[test].astype(np.float64)
+        tree = KDTree(xt)
+        kth = np.rint(tree.query(xq, k=k)[0][:, -1] ** 2)  # an exact integer
+        # every row within the k-th distance: the squared distances are integers, so half a
+        # unit more takes in all rows tied at the k-th place and none beyond
+        within = tree.query_radius(xq, r=np.sqrt(kth + 0.5))
+        query = np.repeat(np.arange(len(xq)), [len(w) for w in within])
+        row = np.concatenate(within)
+        d2 = np.sum(np.square(xt[row] - xq[query]), axis=1)
+        order = np.lexsort((row, d2, query))  # by query, then distance, then row index
+        query, row = query[order], row[order]
+        rank = np.arange(len(row)) - np.searchsorted(query, query)
+        keep = rank < k
+        votes = np.zeros((len(xq), n_labels), np.int64)
+        np.add.at(votes, (query[keep], lab[train][row[keep]]), 1)
+        out[r, test] = np.argmax(votes, axis=1)  # a tied vote: the lowest label
     return out

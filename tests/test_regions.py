@@ -453,3 +453,62 @@ def test_jax_routing_equals_scikit_learns():
         assert impl(lt, tt, xt, RoutingConfig(neighbours=2))[0, 0] == 1
     with pytest.raises(ValueError, match="engine"):
         RoutingConfig(engine="faiss")
+
+
+def _routing_reference(labels, tests, q, k):
+    """The rule of `latent.routing` written out per test row: the k explorable rows nearest in
+    squared distance of the quantised inputs q, a distance tie to the lower row index, then the
+    most common label, a tied vote to the lowest."""
+    out = labels.copy()
+    for r in range(len(labels)):
+        train = np.flatnonzero(~tests[r])
+        for j in np.flatnonzero(tests[r]):
+            d2 = np.sum(np.square(q[train].astype(np.int64) - q[j].astype(np.int64)), axis=1)
+            nearest = train[np.lexsort((train, d2))[:min(k, len(train))]]
+            out[r, j] = np.argmax(np.bincount(labels[r, nearest], minlength=labels.max() + 1))
+    return out
+
+
+def test_routing_engines_agree_where_distances_tie():
+    """On grid inputs, where most distances tie, both engines give the labels of the rule
+    written out (distance ties to the lower row index), for k of 1 to above the explorable
+    rows; a tie of two neighbours at k = 1 goes to the lower row index; the legacy raw-input
+    metric keeps the keys of configs made before `levels`."""
+    from experiments.configs import config_hash
+    from latent.routing import (
+        RoutingConfig,
+        quantised,
+        route_tests,
+        route_tests_jax,
+        route_tests_sklearn,
+    )
+
+    rng = np.random.default_rng(1)
+    grid = np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    x = np.concatenate([grid, grid[:, :1] * 0 + 2], axis=1) * np.float32(0.37) + 0.1
+    labels = rng.integers(0, 4, (3, len(x)))
+    tests = rng.uniform(size=(3, len(x))) < 0.3
+    q = quantised(x, 1024)
+    assert q.min() == 0 and q.max() == 1023 and np.array_equal(q[:, :3] / 341, grid)
+    for k in (1, 2, 6, 15, 200):
+        cfg = RoutingConfig(neighbours=k)
+        want = _routing_reference(labels, tests, q, k)
+        assert np.array_equal(route_tests_sklearn(labels, tests, x, cfg), want), k
+        assert np.array_equal(route_tests_jax(labels, tests, x, cfg, block=16), want), k
+        assert np.array_equal(route_tests(labels, tests, x, cfg), want), k
+    # two neighbours 1 away at k = 1: the lower row index (row 1, label 5) wins in both
+    xt, lt = np.array([[0.0], [1.0], [-1.0]]), np.array([[0, 5, 3]])
+    tt = np.array([[True, False, False]])
+    for impl in (route_tests_jax, route_tests_sklearn):
+        assert impl(lt, tt, xt, RoutingConfig(neighbours=1))[0, 0] == 5
+    # the raw-input metric hashes as configs made before `levels` did
+    assert config_hash(RoutingConfig(levels=0)) == "7cf40746082aedeb"
+    assert config_hash(RoutingConfig(15, levels=0, engine="jax")) == "2b669a508116b3d8"
+    assert config_hash(RoutingConfig()) != "7cf40746082aedeb"
+    assert config_hash(RoutingConfig(engine="auto")) == config_hash(RoutingConfig())
+    assert RoutingConfig().resolved_engine() == "sklearn"  # on this CPU
+    with pytest.raises(ValueError, match="too many for 13 inputs: .* at most 1137"):
+        quantised(np.zeros((2, 13)), 1138)
+    quantised(np.zeros((2, 13)), 1137)
+    with pytest.raises(ValueError, match="levels must be 0"):
+        RoutingConfig(levels=1)

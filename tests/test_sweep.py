@@ -755,6 +755,22 @@ def test_set_live_reaches_every_live_variant_and_only_those():
         assert "\n" not in str(e.value)
 
 
+def test_set_routing_reaches_every_routed_variant_and_only_those():
+    from experiments import overrides
+
+    tiny = configs.get_preset("tiny")
+    p = overrides.apply(tiny, ["routing.levels=0", "routing.neighbours=7"])
+    (routed,) = p.experiment("routed").variants
+    assert (routed.routing.levels, routed.routing.neighbours) == (0, 7)
+    assert p.experiment("main").variants == tiny.experiment("main").variants
+    for bad, message in ((["routing.levels=1"], "levels must be 0"),
+                         (["routing.nope=1"], "valid keys at routing: neighbours, levels"),
+                         (["routing=1"], "name a field")):
+        with pytest.raises(overrides.OverrideError, match=message) as e:
+            overrides.apply(tiny, bad)
+        assert "\n" not in str(e.value)
+
+
 def test_set_reaches_the_base_and_every_variant_that_does_not_sweep_the_field():
     from experiments import overrides
 
