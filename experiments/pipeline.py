@@ -23,6 +23,7 @@ import numpy as np
 
 from im.config import ExplorationConfig
 from im.exploration import make_explorer, model_io, region_model, run_many
+from im.local_models import LEAKS
 from im.region_adaptation import RegionModel
 from latent import checkpoint as checkpoint_mod
 from latent import regions as region_mod
@@ -138,12 +139,15 @@ def _region_models(parts: list, program: ExplorationConfig) -> RegionModel:
 
 def program_config(cfg: ExplorationConfig) -> ExplorationConfig:
     """What must agree for variants to share one compiled program and batch: all of the config
-    but epsilon and a fixed theta (run inputs) and n_regions (a batch runs with the largest
-    count, the other runs padded with empty regions that are never available, which changes
-    none of their draws: `im.exploration`). These are set to fixed values here."""
+    but epsilon, a fixed theta and the activation (run inputs; the fused training kernel
+    compiles the activation in) and n_regions (a batch runs with the largest count, the other
+    runs padded with empty regions that are never available, which changes none of their
+    draws: `im.exploration`). These are set to fixed values here."""
     fixed = cfg.theta_mode == "fixed"
+    activation = ExplorationConfig.activation if cfg.train_kernel == "xla" else cfg.activation
     return dataclasses.replace(cfg, epsilon=ExplorationConfig.epsilon, n_regions=1,
-                               theta=ExplorationConfig.theta if fixed else cfg.theta)
+                               theta=ExplorationConfig.theta if fixed else cfg.theta,
+                               activation=activation)
 
 
 def explorer_config(cfg: ExplorationConfig) -> ExplorationConfig:
@@ -214,7 +218,7 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
     program = dataclasses.replace(program, n_regions=n_regions)
     inputs, targets = model_io(program, *pool.scaled)
     explorer = _explorer(explorer_config(program), inputs.shape[1], targets.shape[1])
-    run_keys, all_labels, all_tests, epsilons, thetas, spans = [], [], [], [], [], []
+    run_keys, all_labels, all_tests, epsilons, thetas, leaks, spans = [], [], [], [], [], [], []
     for part in parts:
         n_runs = np.asarray(part.tests).shape[0]
         for m in part.labels:
@@ -223,11 +227,12 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
             all_tests.append(np.asarray(part.tests))
             epsilons.append(np.full(n_runs, part.cfg.epsilon, np.float32))
             thetas.append(np.full(n_runs, part.cfg.theta, np.int32))
+            leaks.append(np.full(n_runs, LEAKS[part.cfg.activation], np.float32))
         spans.append((list(part.labels), n_runs, part.cfg.region_slots))
     run_keys = jnp.concatenate(run_keys)
     all_labels = np.concatenate(all_labels).astype(np.int32)
     all_tests, epsilons = np.concatenate(all_tests), np.concatenate(epsilons)
-    thetas = np.concatenate(thetas)
+    thetas, leaks = np.concatenate(thetas), np.concatenate(leaks)
     models = _region_models(parts, program) if program.adaptive_regions else None
     total = len(all_labels)
     # a given chunk is every device's share of every call, a smaller batch padded up to it:
@@ -251,6 +256,7 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
                                            jnp.asarray(all_tests[rows]),
                                            epsilons=jnp.asarray(epsilons[rows]),
                                            thetas=jnp.asarray(thetas[rows]),
+                                           leaks=jnp.asarray(leaks[rows]),
                                            region_models=None if models is None else
                                            jax.tree.map(lambda a, rows=rows: a[rows], models))
             except Exception as e:  # noqa: BLE001  (XLA raises its own runtime error type)

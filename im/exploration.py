@@ -58,6 +58,8 @@ class ExplorationState:
     trend: jax.Array  # [theta_trend] the overall error of the latest steps, newest last
     trend_count: jax.Array  # steps recorded in trend (may exceed its length)
     regions: RegionState | None = None  # adaptive regions only
+    # the local models' hidden slope below zero (0 ReLU, 1 linear), an input like epsilon
+    leak: jax.Array | None = None
 
 
 @struct.dataclass
@@ -174,18 +176,19 @@ def evaluation_rows(tests, multiple: int = 512, regions=None, n_regions: int | N
 
 
 class Explorer(NamedTuple):
-    """init(key, inputs, targets, region, test, epsilon=None, evaluation=None, theta=None)
-      -> state;
+    """init(key, inputs, targets, region, test, epsilon=None, evaluation=None, theta=None,
+      regions=None, leak=None) -> state;
     step(state, inputs, targets, region, test, n_test, evaluation=None) -> (state, StepRecord);
     run(key, inputs[N, in], targets[N, out], region[N], test[N], epsilon=None, test_rows=None,
-      theta=None, regions=None) -> (final state, StepRecord stacked over steps, MSE after the
-      initial training). regions: the run's RegionModel, for adaptive regions (which then
+      theta=None, regions=None, leak=None) -> (final state, StepRecord stacked over steps, MSE
+      after the initial training). regions: the run's RegionModel, for adaptive regions (which then
       take test_rows [M] or None).
-    epsilon None: cfg.epsilon; theta None: cfg.theta (the adaptive window's start). Both are
-    traced, not compiled in, so runs of different rates or windows can share one program and
-    one batch. test_rows (see `evaluation_rows`): [M] evaluate on the
-    gathered test rows only instead of the whole pool under the mask, or [n_regions, M_r] on
-    the updated region's test rows only (same value either way). evaluation: an EvalSet or a
+    epsilon None: cfg.epsilon; theta None: cfg.theta (the adaptive window's start); leak None:
+    cfg.activation's (`local_models.LEAKS`). All three are traced, not compiled in, so runs of
+    different rates, windows or activations can share one program and one batch. test_rows
+    (see `evaluation_rows`): [M] evaluate on the gathered test rows only instead of the whole
+    pool under the mask, or [n_regions, M_r] on the updated region's test rows only (same value
+    either way). evaluation: an EvalSet or a
     RegionTestRows (see `eval_set`); None: the whole pool under the mask."""
 
     init: callable
@@ -198,7 +201,8 @@ class Explorer(NamedTuple):
     # filed=None) -> (state, StepRecord). step = choose, sample the pool, learn.
     choose: callable = None
     learn: callable = None
-    predict: callable = None  # predict(params of one region, x [..., in]) -> [..., out]
+    # predict(params of one region, x [..., in], leak=None) -> [..., out]
+    predict: callable = None
 
 
 def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer:
@@ -216,7 +220,7 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         vals, rows = jax.lax.top_k(scores, k)
         return rows.astype(jnp.int32), vals >= 0
 
-    def region_test_sse(params, r, ev, inputs, targets, region, test):
+    def region_test_sse(params, r, ev, inputs, targets, region, test, leak):
         """Summed squared error of region r's model on region r's test rows."""
         if isinstance(ev, RegionTestRows):
             # only region r's M_r rows, gathered like a run's test rows, not every test row:
@@ -224,7 +228,7 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
             # masks below still apply, so the value is the masked pool's even for rows that do
             # not match the labels.
             ev = eval_set(inputs, targets, region, test, ev.rows[r])
-        err = sq_error(minibatch.take(params, r), ev.inputs, ev.targets) * out_dim
+        err = sq_error(minibatch.take(params, r), ev.inputs, ev.targets, leak) * out_dim
         return jnp.sum(jnp.where(ev.mask & (ev.region == r), err, 0.0))
 
     def check(ev):
@@ -243,10 +247,12 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
                           log_count=rs.log_count + jnp.sum(valid).astype(jnp.int32))
 
     def init(key, inputs, targets, region, test, epsilon=None, evaluation=None, theta=None,
-             regions: RegionModel | None = None):
+             regions: RegionModel | None = None, leak=None):
         ev = check(eval_set(inputs, targets, region, test) if evaluation is None else evaluation)
         epsilon = jnp.asarray(cfg.epsilon if epsilon is None else epsilon, inputs.dtype)
         theta = jnp.asarray(cfg.theta if theta is None else theta, jnp.int32)
+        leak = jnp.asarray(local_models.LEAKS[cfg.activation] if leak is None else leak,
+                           inputs.dtype)
         if adaptive_regions and regions is None:
             raise ValueError("adaptive regions need the run's RegionModel (regions=)")
         rs = None
@@ -277,8 +283,9 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
             if rs is not None:
                 rs = log_rows(rs, rows, valid)
             params, opt_state = train(params, opt_state, r, inputs, targets, buffer[r], n,
-                                      k_train, cfg.initial_epochs)
-            sse = sse.at[r].set(region_test_sse(params, r, ev, inputs, targets, region, test))
+                                      k_train, cfg.initial_epochs, leak)
+            sse = sse.at[r].set(region_test_sse(params, r, ev, inputs, targets, region, test,
+                                                leak))
             return params, opt_state, buffer, count, seen, sse, rs
 
         # a loop, not an unrolled Python for: the training is compiled once, not once per
@@ -294,7 +301,7 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
             cycles=jnp.zeros((n_regions,), jnp.int32), lp=jnp.zeros((n_regions,), inputs.dtype),
             test_sse=sse, epsilon=epsilon, key=key, theta=theta,
             trend=jnp.zeros((cfg.theta_trend,), inputs.dtype),
-            trend_count=jnp.zeros((), jnp.int32), regions=rs)
+            trend_count=jnp.zeros((), jnp.int32), regions=rs, leak=leak)
 
     def choose(s: ExplorationState, available):
         """The step's region among the `available` ones [K] (learning progress, epsilon-greedy)
@@ -328,7 +335,7 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         n_new = jnp.sum(valid).astype(jnp.int32)
         active = n_new > 0
         # e_n: error on the fresh interactions before learning from them
-        err_rows = sq_error(minibatch.take(s.params, r), inputs[rows], targets[rows])
+        err_rows = sq_error(minibatch.take(s.params, r), inputs[rows], targets[rows], s.leak)
         e = jnp.sum(jnp.where(valid, err_rows, 0.0)) / jnp.maximum(n_new, 1)
         if filed is None:
             slot = jnp.where(valid, s.count[r] + jnp.arange(cfg.k), cap)
@@ -346,7 +353,7 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         # epochs, so that the epoch loop's trip count stays static: on a GPU a loop of known
         # trip count does not read its predicate back to the host every iteration
         params, opt_state = train(s.params, s.opt_state, r, inputs, targets, buffer[r],
-                                  jnp.where(active, count[r], 0), k_train, cfg.epochs)
+                                  jnp.where(active, count[r], 0), k_train, cfg.epochs, s.leak)
         cyc = s.cycles[r]
         errors = s.errors.at[r, jnp.where(active, cyc, cfg.steps)].set(e, mode="drop")
         cycles = s.cycles.at[r].add(active.astype(jnp.int32))
@@ -365,7 +372,7 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         else:
             lp = s.lp.at[r].set(lp_mod.learning_progress(errors[r], cycles[r], s.theta))
         sse = s.test_sse.at[r].set(region_test_sse(params, r, ev, inputs, targets, region,
-                                                     test))
+                                                     test, s.leak))
         extra = {}
         if rs is not None:
             extra = {"sizes": count, "relabelled": rs.relabelled, "split": rs.split}
@@ -374,7 +381,7 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         new = ExplorationState(params=params, opt_state=opt_state, buffer=buffer, count=count,
                                seen=seen, errors=errors, cycles=cycles, lp=lp, test_sse=sse,
                                epsilon=s.epsilon, key=key, theta=theta, trend=trend,
-                               trend_count=trend_count, regions=rs)
+                               trend_count=trend_count, regions=rs, leak=s.leak)
         record = StepRecord(region=r, lp=lp, error=latest,
                             mse=weighted_mse(sse, n_test, out_dim), n_new=n_new,
                             n_used=jnp.sum(count), theta=theta if adaptive else None, **extra)
@@ -420,16 +427,16 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         s = s.replace(params=params, opt_state=opt_state, errors=errors, cycles=cycles, lp=lp,
                       buffer=buffer, count=count, regions=rs)
         ev = ev_of(s)
-        sse = jnp.stack([region_test_sse(params, r, ev, inputs, targets, labels, test)
+        sse = jnp.stack([region_test_sse(params, r, ev, inputs, targets, labels, test, s.leak)
                          for r in range(n_regions)])
         return s.replace(test_sse=sse)
 
     def run(key, inputs, targets, region, test, epsilon=None, test_rows=None, theta=None,
-            regions: RegionModel | None = None):
+            regions: RegionModel | None = None, leak=None):
         region = region.astype(jnp.int32)
         n_test = region_test_counts(region, test, n_regions)
         ev = eval_set(inputs, targets, region, test, test_rows)
-        s = init(key, inputs, targets, region, test, epsilon, ev, theta, regions)
+        s = init(key, inputs, targets, region, test, epsilon, ev, theta, regions, leak)
         initial_mse = weighted_mse(s.test_sse, n_test, out_dim)
         if not adaptive_regions:
             s, records = jax.lax.scan(
@@ -474,11 +481,13 @@ def model_io(cfg: ExplorationConfig, object_codes, actions, outcomes):
 
 
 def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: int | None = None,
-             devices=None, epsilons=None, thetas=None, region_models: RegionModel | None = None):
-    """Runs vmapped over a leading run axis of keys, regions, tests, epsilons, thetas and
+             devices=None, epsilons=None, thetas=None, region_models: RegionModel | None = None,
+             leaks=None):
+    """Runs vmapped over a leading run axis of keys, regions, tests, epsilons, thetas, leaks and
     region_models (shared pool), in chunks of `chunk` runs so that a batch that would not fit on
-    the device is split; one compile. epsilons: [R] exploration rates, thetas: [R] LP windows
-    (None: the explorer's cfg.epsilon, cfg.theta for all). region_models: each run's
+    the device is split; one compile. epsilons: [R] exploration rates, thetas: [R] LP windows,
+    leaks: [R] the local models' hidden slopes (None: the explorer's cfg.epsilon, cfg.theta,
+    cfg.activation's leak for all). region_models: each run's
     RegionModel (leaves with a leading run axis), needed by adaptive regions only.
 
     The run axis of each chunk is sharded over `devices` (None: all of `jax.devices()`) on a
@@ -500,6 +509,10 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
                          jnp.int32)
     if thetas.shape != (n,):
         raise ValueError(f"thetas must have shape ({n},), got {thetas.shape}")
+    leaks = jnp.asarray(jnp.full((n,), local_models.LEAKS[explorer.cfg.activation])
+                        if leaks is None else leaks, inputs.dtype)
+    if leaks.shape != (n,):
+        raise ValueError(f"leaks must have shape ({n},), got {leaks.shape}")
     if explorer.cfg.adaptive_regions:
         if region_models is None:
             raise ValueError("adaptive regions need region_models (each run's RegionModel)")
@@ -522,11 +535,11 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
     for start in range(0, n, chunk):
         sl = slice(start, start + chunk)
         batch = (keys[sl], regions[sl], tests[sl], epsilons[sl], test_rows[sl], thetas[sl],
-                 jax.tree.map(lambda a, sl=sl: a[sl], region_models))
+                 jax.tree.map(lambda a, sl=sl: a[sl], region_models), leaks[sl])
         m = batch[0].shape[0]
         # keep one shape, one compile: pad the chunk by repeating its first run
-        k, r, t, eps, rows, th, rm = devices_mod.pad_batch(batch, chunk)
-        outs.append(devices_mod.unpad(fn(k, inputs, targets, r, t, eps, rows, th, rm), m))
+        k, r, t, eps, rows, th, rm, lk = devices_mod.pad_batch(batch, chunk)
+        outs.append(devices_mod.unpad(fn(k, inputs, targets, r, t, eps, rows, th, rm, lk), m))
     out = outs[0] if len(outs) == 1 else jax.tree.map(lambda *a: jnp.concatenate(a), *outs)
     return devices_mod.gather_to_host(out)
 
@@ -534,9 +547,9 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
 @functools.lru_cache(maxsize=16)
 def _sharded_run(run, mesh):
     """jit(shard_map(vmap(run))) per (explorer, mesh): repeated run_many calls reuse the compile.
-    Axis 0 of keys, regions, tests, epsilons, test rows (by region too), thetas and region
-    models is the run axis."""
-    return devices_mod.jit_sharded_vmap(run, mesh, in_axes=(0, None, None, 0, 0, 0, 0, 0, 0))
+    Axis 0 of keys, regions, tests, epsilons, test rows (by region too), thetas, region
+    models and leaks is the run axis."""
+    return devices_mod.jit_sharded_vmap(run, mesh, in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, 0))
 
 
 def region_model(points, clusters: ClusterParams, n_slots: int, dim: int | None = None,

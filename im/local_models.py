@@ -17,19 +17,23 @@ from flax import linen as nn
 from im.config import ExplorationConfig
 from im.minibatch import adam, epoch_order, put, take
 
+# the hidden units' slope below zero per ExplorationConfig.activation: as a number, not a
+# branch, it can be an input, so that ReLU and linear runs share one compiled program
+LEAKS = {"relu": 0.0, "linear": 1.0}
+
 
 class LocalModel(nn.Module):
-    """inputs -> hidden (ReLU or linear) -> outputs: the paper's 13 -> 512 -> 5 forward model."""
+    """inputs -> hidden -> outputs: the paper's 13 -> 512 -> 5 forward model. Hidden units are
+    h where h > 0, else leak * h: leak 0 is ReLU (the paper's), 1 linear (the Appendix's
+    ablation); a ReLU's value and gradient exactly either way."""
 
     hidden: int
     outputs: int
-    activation: str = "relu"
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, leak=0.0):
         h = nn.Dense(self.hidden)(x)
-        if self.activation == "relu":
-            h = nn.relu(h)
+        h = jnp.where(h > 0, h, leak * h)
         return nn.Dense(self.outputs)(h)
 
 
@@ -44,14 +48,17 @@ def make_local_models(cfg: ExplorationConfig, in_dim: int, out_dim: int):
     """Returns (init, predict, sq_error, train) for cfg.n_regions stacked models.
 
     init(key) -> (params, opt_state), each with a leading region axis.
-    predict(params_r, x[..., in_dim]) -> y[..., out_dim] for one region's params.
-    sq_error(params_r, x, y) -> per-row mean squared error over the outputs.
-    train(params, opt_state, r, x_all, y_all, buffer_r[cap], count_r, key, epochs)
+    predict(params_r, x[..., in_dim], leak=None) -> y[..., out_dim] for one region's params.
+    sq_error(params_r, x, y, leak=None) -> per-row mean squared error over the outputs.
+    train(params, opt_state, r, x_all, y_all, buffer_r[cap], count_r, key, epochs, leak=None)
       -> (params, opt_state): `epochs` passes over buffer_r[:count_r] (rows of x_all, y_all) in
       shuffled minibatches of cfg.batch_size; the last minibatch of a pass may be partial
       (masked). Only region r changes.
+    leak: the hidden units' slope below zero (`LocalModel`), traced or not; None: that of
+    cfg.activation. The fused kernel compiles cfg.activation in and takes no other leak.
     """
-    module = LocalModel(cfg.hidden, out_dim, cfg.activation)
+    module = LocalModel(cfg.hidden, out_dim)
+    cfg_leak = LEAKS[cfg.activation]
     tx = make_optimizer(cfg)
     batch = cfg.batch_size
     per_iteration = cfg.minibatches_per_iteration
@@ -63,18 +70,18 @@ def make_local_models(cfg: ExplorationConfig, in_dim: int, out_dim: int):
         params = jax.vmap(lambda k: module.init(k, jnp.zeros((in_dim,))))(keys)
         return params, jax.vmap(tx.init)(params)
 
-    def predict(params_r, x):
-        return module.apply(params_r, x)
+    def predict(params_r, x, leak=None):
+        return module.apply(params_r, x, cfg_leak if leak is None else leak)
 
-    def sq_error(params_r, x, y):
-        return jnp.mean(jnp.square(predict(params_r, x) - y), axis=-1)
+    def sq_error(params_r, x, y, leak=None):
+        return jnp.mean(jnp.square(predict(params_r, x, leak) - y), axis=-1)
 
-    def loss(params_r, x, y, w):
-        return jnp.sum(w * sq_error(params_r, x, y)) / jnp.maximum(jnp.sum(w), 1.0)
+    def loss(params_r, x, y, w, leak):
+        return jnp.sum(w * sq_error(params_r, x, y, leak)) / jnp.maximum(jnp.sum(w), 1.0)
 
     grad = jax.grad(loss)
 
-    def train(params, opt_state, r, x_all, y_all, buffer_r, count_r, key, epochs):
+    def train(params, opt_state, r, x_all, y_all, buffer_r, count_r, key, epochs, leak=None):
         cap = buffer_r.shape[0]
         n_batches = (count_r + batch - 1) // batch
         if cfg.max_batches_per_epoch is not None:
@@ -91,7 +98,7 @@ def make_local_models(cfg: ExplorationConfig, in_dim: int, out_dim: int):
                 slots = jax.lax.dynamic_slice_in_dim(padded, b * batch, batch)
                 w = (slots < count_r).astype(x_all.dtype)
                 rows = buffer_r[jnp.minimum(slots, cap - 1)]
-                g = grad(p, x_all[rows], y_all[rows], w)
+                g = grad(p, x_all[rows], y_all[rows], w, leak)
                 updates, o = tx.update(g, o, p)
                 return optax.apply_updates(p, updates), o
 
@@ -114,5 +121,11 @@ def make_local_models(cfg: ExplorationConfig, in_dim: int, out_dim: int):
     if cfg.train_kernel == "fused":
         from im import fused_training  # imports Pallas: loaded only when asked for
 
-        train = fused_training.make_fused_train(cfg, in_dim, out_dim)
+        fused = fused_training.make_fused_train(cfg, in_dim, out_dim)
+
+        def train(params, opt_state, r, x_all, y_all, buffer_r, count_r, key, epochs,
+                  leak=None):
+            # cfg.activation is compiled into the kernel (pipeline.program_config keeps it
+            # apart), so a leak given here is always cfg's
+            return fused(params, opt_state, r, x_all, y_all, buffer_r, count_r, key, epochs)
     return init, predict, sq_error, train

@@ -121,6 +121,41 @@ def test_toy_problem_error_falls_and_bookkeeping(run, pool):
         assert np.all(np.asarray(region)[rows] == r)
 
 
+def test_relu_and_linear_runs_share_one_program_and_keep_their_results(run, pool):
+    """The activation is a run input (the hidden units' leak): a ReLU program given leak 1 runs
+    the linear models bit for bit, and the ReLU with leak 0 is nn.relu's value and gradient."""
+    from experiments.pipeline import program_config
+
+    linear = dataclasses.replace(CFG, activation="linear")
+    assert program_config(linear) == program_config(CFG)
+    fused = dataclasses.replace(CFG, train_kernel="fused")
+    assert program_config(dataclasses.replace(fused, activation="linear")) != program_config(fused)
+    key = jax.random.key(5)
+    _, shared, _ = run(key, *pool, None, None, None, None, jnp.float32(1.0))
+    _, own, _ = jax.jit(make_explorer(linear, IN, OUT).run)(key, *pool)
+    _, relu, _ = run(key, *pool)
+    for a, b in zip(jax.tree.leaves(shared), jax.tree.leaves(own), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(shared.mse, relu.mse)
+
+    module = local_models.LocalModel(8, OUT)
+    x = jax.random.normal(jax.random.key(1), (32, IN))
+    params = module.init(jax.random.key(2), x)
+
+    def by_relu(p):
+        d0, d1 = p["params"]["Dense_0"], p["params"]["Dense_1"]
+        return jax.nn.relu(x @ d0["kernel"] + d0["bias"]) @ d1["kernel"] + d1["bias"]
+
+    def by_leak(p):
+        return module.apply(p, x, 0.0)
+
+    np.testing.assert_array_equal(by_leak(params), by_relu(params))
+    for a, b in zip(jax.tree.leaves(jax.grad(lambda p: jnp.sum(by_leak(p) ** 2))(params)),
+                    jax.tree.leaves(jax.grad(lambda p: jnp.sum(by_relu(p) ** 2))(params)),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_same_key_same_run_other_key_other_run(run, pool):
     _, a, _ = run(jax.random.key(3), *pool)
     _, b, _ = run(jax.random.key(3), *pool)

@@ -127,7 +127,9 @@ def worker(n_devices: int, out: str):
         rows = jnp.asarray(exploration.evaluation_rows(t, regions=np.asarray(r),
                                                        n_regions=explorer.cfg.n_regions))
         th = jnp.full((8,), explorer.cfg.theta, jnp.int32)
-        raw = exploration._sharded_run(explorer.run, mesh)(k, x, y, r, t, eps, rows, th, None)
+        leak = jnp.zeros((8,))
+        raw = exploration._sharded_run(explorer.run, mesh)(k, x, y, r, t, eps, rows, th, None,
+                                                           leak)
         mse = raw[1].mse
         assert mse.sharding.spec == PartitionSpec("runs") and len(mse.sharding.device_set) == 4
         assert [s.data.shape[0] for s in mse.addressable_shards] == [2, 2, 2, 2]
