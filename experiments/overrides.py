@@ -24,6 +24,8 @@ import types
 import typing
 
 STAGE_ROOTS = ("scene", "action", "rollout", "camera")
+# a variant's own sub-configs (None where it has none), each set in every variant that has it
+SUB_CONFIG_ROOTS = ("live", "routing")
 
 
 class OverrideError(ValueError):
@@ -143,18 +145,17 @@ def apply(preset, assignments) -> object:
     from experiments.configs import LiveConfig, RoutingConfig
     from mjx_sim import dataset as ds
 
+    sub_configs = dict(zip(SUB_CONFIG_ROOTS, (LiveConfig, RoutingConfig), strict=True))
     base = preset
-    for_variants, for_live, for_routing = [], [], []
+    for_variants, for_sub = [], {root: [] for root in sub_configs}
     for assignment in assignments:
         path, text = split(assignment)
-        if path[0] in ("live", "routing"):
+        if path[0] in sub_configs:
             if len(path) < 2:
                 raise OverrideError(f"--set {assignment!r}: name a field, e.g. live.engine "
                                     f"or routing.levels")
-            cls, into = (LiveConfig, for_live) if path[0] == "live" else (RoutingConfig,
-                                                                            for_routing)
-            _set(cls(), path[1:], text, f"{path[0]}.")  # validated now
-            into.append((path[1:], text))
+            _set(sub_configs[path[0]](), path[1:], text, f"{path[0]}.")  # validated now
+            for_sub[path[0]].append((path[1:], text))
             continue
         if path[0] not in valid_roots(preset):
             raise OverrideError(f"unknown key {'.'.join(path)!r}; valid keys at the top level: "
@@ -178,22 +179,18 @@ def apply(preset, assignments) -> object:
                                                  for u in experiment.variants}) > 1
             if not swept and _get(v, path) == _get(base, path):
                 parts[path[0]] = _set(parts[path[0]], path[1:], text, f"{path[0]}.")
-        if v.live is not None:
-            live = v.live
-            for path, text in for_live:
-                live = _set(live, path, text, "live.")
-            parts["live"] = live
-        if v.routing is not None:
-            routing = v.routing
-            for path, text in for_routing:
-                routing = _set(routing, path, text, "routing.")
-            parts["routing"] = routing
+        for root, sets in for_sub.items():
+            sub = getattr(v, root)
+            if sub is not None:
+                for path, text in sets:
+                    sub = _set(sub, path, text, f"{root}.")
+                parts[root] = sub
         try:
             return dataclasses.replace(v, **parts)
         except ValueError as e:
             raise OverrideError(f"--set {', '.join(a for a, _, _ in for_variants)}: {e}") from None
 
-    if for_variants or for_live or for_routing:
+    if for_variants or any(for_sub.values()):
         preset = dataclasses.replace(preset, experiments=tuple(
             dataclasses.replace(e, variants=tuple(variant(v, e) for v in e.variants))
             for e in preset.experiments))
@@ -215,4 +212,4 @@ def valid_roots(preset) -> list[str]:
     """The first parts a key may start with: the preset's config fields and the stage roots."""
     fixed = ("name", "experiments", "overrides", "stage_overrides")
     return ([f.name for f in dataclasses.fields(preset) if f.name not in fixed]
-            + list(STAGE_ROOTS) + ["live", "routing"])
+            + list(STAGE_ROOTS) + list(SUB_CONFIG_ROOTS))
