@@ -53,13 +53,13 @@ class ExplorationState:
     lp: jax.Array  # [R] learning progress
     test_sse: jax.Array  # [R] summed squared error of each region's model on its test rows
     epsilon: jax.Array  # the run's exploration rate (an input, so one compile serves all rates)
+    # the local models' hidden slope below zero (0 ReLU, 1 linear), an input like epsilon
+    leak: jax.Array
     key: jax.Array
     theta: jax.Array  # int32: the LP window, an input like epsilon (it changes if it adapts)
     trend: jax.Array  # [theta_trend] the overall error of the latest steps, newest last
     trend_count: jax.Array  # steps recorded in trend (may exceed its length)
     regions: RegionState | None = None  # adaptive regions only
-    # the local models' hidden slope below zero (0 ReLU, 1 linear), an input like epsilon
-    leak: jax.Array | None = None
 
 
 @struct.dataclass
