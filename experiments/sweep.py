@@ -96,6 +96,7 @@ class Sweep:
         # (region counts, k-means) train each run's VAE once (latent.regions.form_regions_batch)
         self._embeddings: dict = {}
         self.live_checkpoint_s = 300.0  # seconds between saves of a live run's loop state
+        self.cae_checkpoint_s = 300.0  # seconds between saves of the CAE's training
         # the compiled live loop's steps per scan and rollouts per simulator call
         self.live_scan_steps, self.live_sim_chunk = 25, None
 
@@ -241,7 +242,11 @@ class Sweep:
         t0 = time.perf_counter()
         with self._timed("cae"):
             images = downsample(data.images, self.preset.cae_image_size)
-            state, history = cae.fit_cae(images, self.preset.cae, progress=self.progress)
+            # a killed sweep resumes the training from its last checkpoint (every few minutes)
+            training = self.dir.path("cae", "training")
+            state, history = cae.fit_cae(images, self.preset.cae, progress=self.progress,
+                                         checkpoint=training, checkpoint_s=self.cae_checkpoint_s,
+                                         tag=self.preset.matmul_precision, log=self.log)
             codes = np.asarray(cae.encode(state, images), np.float32)
             if not np.isfinite(codes).all():
                 raise SweepError("cae: the encoder produced NaN/inf codes (training diverged)")
@@ -254,7 +259,8 @@ class Sweep:
                  f"(floor {history['final']['bce_floor']:.4f}), object RMSE "
                  f"{history['final']['object_rmse_m'] * 1e3:.1f} mm")
         self.dir.finish("cae", key, ["cae/codes.npz"], time.perf_counter() - t0,
-                        reconstruction=history["final"])
+                        reconstruction=history["final"], resumed_at_epoch=history["resumed_at"])
+        shutil.rmtree(training, ignore_errors=True)  # the finished stage's files hold it all
         self._codes = codes
         return codes
 

@@ -220,6 +220,46 @@ def test_interaction_codes(state, images):
         cae.interaction_codes(state, images, np.array([48]))
 
 
+def test_interrupted_training_resumes_bit_identical(fitted, images, tmp_path):
+    """A training stopped after 20 of 60 epochs with its checkpoint resumes at epoch 20 and ends
+    with the uninterrupted run's parameters, losses and codes, bit for bit; a checkpoint of
+    another training or an unreadable one is replaced by a training from the start."""
+    path, lines = str(tmp_path / "training"), []
+    short = dataclasses.replace(CFG, epochs=20)
+    _, part = cae.fit_cae(images, short, progress=False, checkpoint=path, checkpoint_s=0.0)
+    assert part["resumed_at"] == 0 and os.path.isdir(path)
+    state, history = cae.fit_cae(images, CFG, progress=False, checkpoint=path,
+                                 checkpoint_s=1e9, log=lines.append)
+    assert history["resumed_at"] == 20
+    assert lines == ["CAE: resuming from the training checkpoint at epoch 20 of 60"]
+    full_state, full = fitted
+    np.testing.assert_array_equal(history["loss"], full["loss"])
+    np.testing.assert_array_equal(history["loss"][:20], part["loss"])
+    for a, b in zip(jax.tree.leaves(state.arrays()), jax.tree.leaves(full_state.arrays()),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(cae.encode(state, images), cae.encode(full_state, images))
+
+    # the 20-epoch checkpoint is not the training of another tag, nor of fewer epochs
+    lines.clear()
+    _, other = cae.fit_cae(images, short, progress=False, checkpoint=path, tag="highest",
+                           log=lines.append)
+    assert other["resumed_at"] == 0 and "of another training" in lines[0]
+    np.testing.assert_array_equal(other["loss"], part["loss"])
+    lines.clear()
+    _, fewer = cae.fit_cae(images, dataclasses.replace(CFG, epochs=10), progress=False,
+                           checkpoint=path, log=lines.append)
+    assert fewer["resumed_at"] == 0 and "of another training" in lines[0]
+    broken = str(tmp_path / "broken")
+    os.makedirs(broken)
+    with open(os.path.join(broken, "garbage"), "w") as f:
+        f.write("not a checkpoint")
+    lines.clear()
+    _, fresh = cae.fit_cae(images, short, progress=False, checkpoint=broken, log=lines.append)
+    assert fresh["resumed_at"] == 0 and "unreadable" in lines[0]
+    np.testing.assert_array_equal(fresh["loss"], part["loss"])
+
+
 def test_save_restore_gives_identical_codes(state, images, tmp_path):
     path = tmp_path / "cae"
     cae.save_cae(str(path), state, {"note": "test"})

@@ -949,6 +949,48 @@ def test_a_killed_live_run_resumes_from_its_checkpoint(tiny_sweep, tmp_path, mon
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+def test_a_sweep_killed_while_training_the_cae_resumes_its_training(tiny_sweep, tmp_path,
+                                                                    monkeypatch):
+    """The CAE stage saves its training after every epoch (cae_checkpoint_s = 0); a sweep that
+    dies in epoch 3 of 3 resumes after epoch 2, writes the uninterrupted sweep's codes bit for
+    bit and removes the training checkpoint."""
+    import shutil
+
+    from latent.cae import train as cae_train
+
+    out = tmp_path / "sweep"
+    shutil.copytree(tiny_sweep[0], out)
+    shutil.rmtree(out / "cae")
+    (out / "cae.stage.json").unlink()
+    make, epochs = cae_train.make_cae_trainer, []
+
+    def dies_in_epoch_3(cfg):
+        trainer = make(cfg)
+
+        def train_epoch(*args, **kw):
+            epochs.append(1)
+            if len(epochs) == 3:
+                raise RuntimeError("killed")
+            return trainer.train_epoch(*args, **kw)
+        return trainer._replace(train_epoch=train_epoch)
+
+    preset, lines = configs.get_preset("tiny"), []
+    sw = sweep_mod.Sweep(preset, str(out), progress=False, log=lines.append)
+    sw.cae_checkpoint_s = 0.0
+    monkeypatch.setattr(cae_train, "make_cae_trainer", dies_in_epoch_3)
+    with pytest.raises(RuntimeError, match="killed"):
+        sw.run(until="cae")
+    assert (out / "cae/training").is_dir() and not (out / "cae.stage.json").exists()
+    monkeypatch.setattr(cae_train, "make_cae_trainer", make)
+    sweep_mod.Sweep(preset, str(out), progress=False, log=lines.append).run(until="cae")
+    assert "CAE: resuming from the training checkpoint at epoch 2 of 3" in lines
+    assert not (out / "cae/training").exists()
+    assert json.loads((out / "cae.stage.json").read_text())["resumed_at_epoch"] == 2
+    a, b = read_npz(tiny_sweep[0] / "cae/codes.npz"), read_npz(out / "cae/codes.npz")
+    for k in ("codes", "loss"):
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
 def test_region_fits_are_recomputed_in_the_batches_the_regions_stage_used(tiny_sweep, tmp_path,
                                                                            monkeypatch):
     """A vmapped fit of another batch of runs may round differently, so the fits behind stored

@@ -34,6 +34,9 @@ Adadelta. Everything else here is a choice, documented where it is made:
   1.0, 0.95, 1e-7). Minibatches: a fresh permutation every epoch, the remainder (N mod batch)
   dropped so every step has the same shape and BatchNorm never sees a tiny batch; with
   N < batch_size the batch is all N.
+* Resume: with `checkpoint=DIR`, `fit_cae` saves the whole training state every few minutes and
+  a later call of the same training resumes from it, bit for bit as if uninterrupted (epoch e
+  shuffles with fold_in(key, e)).
 
 The training images are the *distinct* objects' depth images (the dataset stores each once);
 every interaction gets its object's code through `interaction_codes` (images[image_index]).
