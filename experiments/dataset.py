@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import shutil
 import sys
 import time
 
@@ -14,7 +15,9 @@ def main(argv=None) -> int:
     xla_flags.set_cpu_flags()  # MJX on a CPU: before jax's first computation
     parser = argparse.ArgumentParser(
         prog="python -m experiments.dataset",
-        description="Simulate the reach-and-enclose interaction grid and write one .npz file.")
+        description="Simulate the reach-and-enclose interaction grid and write one .npz file. "
+                    "The simulated rows are saved as they come in OUT.partial/ (removed at the "
+                    "end): after a crash the same command simulates only the rest.")
     parser.add_argument("--preset", choices=sorted(dataset.PRESETS), default="smoke",
                         help="grid size: " + " or ".join(
                             f"{name} ({len(dataset.grid(cfg)[0]):,} interactions)"
@@ -42,8 +45,13 @@ def main(argv=None) -> int:
         parser.error(str(e))
     compile_cache.from_args(args)
     t0 = time.perf_counter()
-    data = dataset.generate(dataset.StageConfigs.for_dataset(cfg), progress=not args.no_progress)
+    # the simulated rows are saved as they come beside the output, so that the same command
+    # after a crash simulates only the rest
+    partial = f"{args.out}.partial"
+    data = dataset.generate(dataset.StageConfigs.for_dataset(cfg), progress=not args.no_progress,
+                            checkpoint=partial)
     checksum = dataset.save(data, args.out)
+    shutil.rmtree(partial, ignore_errors=True)
     print(f"wrote {args.out} ({len(data)} interactions, sha256 {checksum[:12]}) "
           f"in {time.perf_counter() - t0:.1f} s")
     return 0

@@ -155,11 +155,15 @@ class Sweep:
         self._compute("the dataset")
         self.dir.forget("dataset")
         t0 = time.perf_counter()
+        # a killed sweep simulates only the rows it had not saved yet
+        partial = self.dir.path("dataset", "partial")
         with self._timed("dataset"):
-            data = ds.generate(stage, progress=self.progress, log=self.log)
+            data = ds.generate(stage, progress=self.progress, log=self.log, checkpoint=partial)
             ds.save(data, path)
         self.dir.finish("dataset", key, ["dataset/dataset.npz"], time.perf_counter() - t0,
-                        device=data.metadata["device"], timings_s=data.metadata["timings_s"])
+                        device=data.metadata["device"], timings_s=data.metadata["timings_s"],
+                        **{k: data.metadata[k] for k in ("resumed_rows",) if k in data.metadata})
+        shutil.rmtree(partial, ignore_errors=True)
         self._data = ds.load(path)  # what later stages see is what the file holds
         return self._data
 

@@ -11,6 +11,7 @@ import concurrent.futures
 import dataclasses
 import hashlib
 import json
+import os
 import platform
 import time
 import zipfile
@@ -271,9 +272,16 @@ SIM_FIELDS = ("object_qpos0", "object_qpos", "touched", "max_speed", "max_spin",
 
 
 def simulate_rows(configs: StageConfigs, engine_name: str, prepared: dict, rows: dict, noise,
-              timings: dict, bar=None, simulate_by_type: dict | None = None) -> dict:
+                  timings: dict, bar=None, simulate_by_type: dict | None = None,
+                  checkpoint: str | None = None) -> dict:
     """Simulate interactions given by grid coordinates `rows` (type, value, gripper, r_path,
-    phi_path arrays) and placement noise [n, 3]. Returns {field: [n, ...] array}."""
+    phi_path arrays) and placement noise [n, 3]. Returns {field: [n, ...] array}.
+
+    checkpoint: a folder where each simulated piece of rows is saved and from which a rerun
+    reads it back instead of simulating it (the caller keys the folder by what the results
+    depend on). The C engine's batches are saved in pieces of CHECKPOINT_ROWS (it simulates
+    each row on its own, so the pieces change no result); an MJX batch is one piece (one
+    compiled shape). `timings["resumed_rows"]` counts the rows read back."""
     cfg = configs.dataset
     t_type, t_val, t_grip = rows["type"], rows["value"], rows["gripper"]
     r_path, phi_path = rows["r_path"], rows["phi_path"]
@@ -299,21 +307,61 @@ def simulate_rows(configs: StageConfigs, engine_name: str, prepared: dict, rows:
             timings["compile"] += compile_s
             timings["plan"] += time.perf_counter() - t0 - compile_s
             run = engines[type_id, len(idx)] if engine_name == "mjx" else engine
-            t0 = time.perf_counter()
-            res = jax.tree.map(np.asarray, run(plan))
-            elapsed = time.perf_counter() - t0
-            timings["simulate"] += elapsed
-            if simulate_by_type is not None:
-                simulate_by_type[object_type] = simulate_by_type.get(object_type, 0.0) + elapsed
-            for k in SIM_FIELDS:
-                v = getattr(res, k)
-                if k not in out:
-                    out[k] = np.zeros((n, *v.shape[1:]), v.dtype)
-                out[k][idx] = v
+            whole = engine_name == "mjx" or not checkpoint
+            for piece in [slice(None)] if whole else _batches(np.arange(len(idx)),
+                                                              CHECKPOINT_ROWS):
+                saved = (os.path.join(checkpoint, f"{object_type}-{idx[piece][0]:06d}-"
+                                                  f"{len(idx[piece]):06d}.npz")
+                         if checkpoint else None)
+                res = _read_piece(saved)
+                if res is None:
+                    t0 = time.perf_counter()
+                    part = plan if whole else jax.tree.map(lambda a, p=piece: np.asarray(a)[p],
+                                                           plan)
+                    simulated = run(part)
+                    res = {k: np.asarray(getattr(simulated, k)) for k in SIM_FIELDS}
+                    elapsed = time.perf_counter() - t0
+                    timings["simulate"] += elapsed
+                    if simulate_by_type is not None:
+                        simulate_by_type[object_type] = (simulate_by_type.get(object_type, 0.0)
+                                                         + elapsed)
+                    if saved:
+                        files.atomic_write(saved, lambda f, r=res: np.savez(f, **r))
+                else:
+                    timings["resumed_rows"] = timings.get("resumed_rows", 0) + len(idx[piece])
+                for k in SIM_FIELDS:
+                    v = res[k]
+                    if k not in out:
+                        out[k] = np.zeros((n, *v.shape[1:]), v.dtype)
+                    out[k][idx[piece]] = v
+                if bar is not None:
+                    bar.update(len(idx[piece]))
             out["ik_error"][idx] = np.asarray(plan.ik_error)
-            if bar is not None:
-                bar.update(len(idx))
     return out
+
+
+CHECKPOINT_ROWS = 1024  # rows per saved piece of a C-engine batch: about 20 s on 2 cores
+
+
+def _read_piece(path: str | None) -> dict | None:
+    """The fields of a saved piece of simulated rows, or None (none saved, or unreadable: then
+    simulated again)."""
+    if not path or not os.path.exists(path):
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return {k: f[k] for k in SIM_FIELDS}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None
+
+
+def checkpoint_key(configs: StageConfigs, engine_name: str) -> str:
+    """What a dataset's simulated rows depend on, as a short hash: the configs, the engine, the
+    package versions and (for MJX) the device kind. `generate` keeps its pieces under it."""
+    what = {"configs": dataclasses.asdict(configs), "engine": engine_name,
+            "versions": _package_versions(),
+            "device": str(jax.devices()[0].device_kind) if engine_name == "mjx" else None}
+    return hashlib.sha256(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def _grid_rows(configs: StageConfigs) -> tuple[dict, np.ndarray]:
@@ -335,8 +383,13 @@ def _grid_rows(configs: StageConfigs) -> tuple[dict, np.ndarray]:
     return rows, noise
 
 
-def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset:
-    """Simulate the whole grid. Invalid interactions are kept, flagged, and reported."""
+def generate(configs: StageConfigs, progress: bool = True, log=print,
+             checkpoint: str | None = None) -> Dataset:
+    """Simulate the whole grid. Invalid interactions are kept, flagged, and reported.
+
+    checkpoint: a folder where the simulated rows are saved as they come (in a subfolder named
+    by `checkpoint_key`), so that a rerun after a crash simulates only what is missing and ends
+    with the same arrays; the caller deletes the folder once the dataset is saved."""
     from tqdm.auto import tqdm
 
     cfg = configs.dataset
@@ -363,7 +416,13 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
         timings["compile"] += compile_s
         timings["render"] += time.perf_counter() - t0 - compile_s
     bar = tqdm(total=n, desc=f"simulate ({engine_name})", disable=not progress, unit="int")
-    sim = simulate_rows(configs, engine_name, prepared, rows, noise, timings, bar, simulate_by_type)
+    pieces = (os.path.join(checkpoint, checkpoint_key(configs, engine_name))
+              if checkpoint else None)
+    sim = simulate_rows(configs, engine_name, prepared, rows, noise, timings, bar,
+                        simulate_by_type, checkpoint=pieces)
+    resumed = timings.pop("resumed_rows", 0)  # a count, not seconds
+    if resumed and log:
+        log(f"dataset: {resumed:,} of {n:,} interactions read back from {pieces}")
     bar.close()
 
     result = rollout.Result(**{k: sim[k] for k in SIM_FIELDS})
@@ -382,6 +441,7 @@ def generate(configs: StageConfigs, progress: bool = True, log=print) -> Dataset
         "versions": _package_versions(),
         "matmul_precision": str(jax.config.jax_default_matmul_precision),
         "timings_s": timings,
+        **({"resumed_rows": resumed} if resumed else {}),
         "simulate_s_by_type": simulate_by_type,
         "n_steps_per_interaction": configs.action.n_ticks
         * int(round(configs.action.control_dt / configs.scene.timestep)),

@@ -112,6 +112,48 @@ def test_tampered_truncated_and_foreign_files_fail(tiny, tmp_path):
     assert zipfile.is_zipfile(path)  # the original is untouched
 
 
+def test_a_crashed_generation_resumes_from_its_saved_rows(tiny, configs, tmp_path,
+                                                         monkeypatch):
+    """C-engine rows are saved in pieces (2 rows here) as they are simulated; a generation that
+    dies in its fifth piece, rerun, reads the four saved pieces back (one of them corrupted:
+    simulated again) and ends with the uninterrupted grid's arrays, bit for bit."""
+    from mjx_sim import rollout
+
+    monkeypatch.setattr(dataset, "CHECKPOINT_ROWS", 2)
+    make, calls = rollout.make_c_engine, []
+
+    def dies_in_piece_5(*args, **kw):
+        run = make(*args, **kw)
+
+        def counted(plan):
+            calls.append(len(plan.variant))
+            if len(calls) == 5:
+                raise RuntimeError("killed")
+            return run(plan)
+        return counted
+
+    stage = dataclasses.replace(configs, dataset=TINY)
+    folder = tmp_path / "partial"
+    monkeypatch.setattr(rollout, "make_c_engine", dies_in_piece_5)
+    with pytest.raises(RuntimeError, match="killed"):
+        dataset.generate(stage, progress=False, log=None, checkpoint=str(folder))
+    assert calls[:4] == [2, 2, 2, 2]
+    pieces = sorted((folder / dataset.checkpoint_key(stage, "c")).iterdir())
+    assert len(pieces) == 4
+    pieces[1].write_bytes(b"not an npz")
+    monkeypatch.setattr(rollout, "make_c_engine", make)
+    lines = []
+    data = dataset.generate(stage, progress=False, log=lines.append, checkpoint=str(folder))
+    assert data.metadata["resumed_rows"] == 6 and "resumed_rows" not in tiny.metadata
+    assert any("6 of 54 interactions read back" in line for line in lines)
+    for field in dataset.ARRAY_FIELDS:
+        np.testing.assert_array_equal(getattr(data, field), getattr(tiny, field),
+                                      err_msg=field)
+    # another grid keeps its pieces apart
+    other = dataclasses.replace(stage, dataset=dataclasses.replace(TINY, seed=4))
+    assert dataset.checkpoint_key(other, "c") != dataset.checkpoint_key(stage, "c")
+
+
 def test_summary_reports_lift_and_invalid(tiny):
     text = dataset.summary(tiny)
     assert "lifted fraction" in text and "invalid:" in text and "time per stage" in text

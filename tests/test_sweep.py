@@ -956,13 +956,13 @@ def test_a_sweep_killed_while_training_the_cae_resumes_its_training(tiny_sweep, 
     bit and removes the training checkpoint."""
     import shutil
 
-    from latent.cae import train as cae_train
+    from latent.cae import fit as cae_fit
 
     out = tmp_path / "sweep"
     shutil.copytree(tiny_sweep[0], out)
     shutil.rmtree(out / "cae")
     (out / "cae.stage.json").unlink()
-    make, epochs = cae_train.make_cae_trainer, []
+    make, epochs = cae_fit.make_cae_trainer, []
 
     def dies_in_epoch_3(cfg):
         trainer = make(cfg)
@@ -977,11 +977,11 @@ def test_a_sweep_killed_while_training_the_cae_resumes_its_training(tiny_sweep, 
     preset, lines = configs.get_preset("tiny"), []
     sw = sweep_mod.Sweep(preset, str(out), progress=False, log=lines.append)
     sw.cae_checkpoint_s = 0.0
-    monkeypatch.setattr(cae_train, "make_cae_trainer", dies_in_epoch_3)
+    monkeypatch.setattr(cae_fit, "make_cae_trainer", dies_in_epoch_3)
     with pytest.raises(RuntimeError, match="killed"):
         sw.run(until="cae")
     assert (out / "cae/training").is_dir() and not (out / "cae.stage.json").exists()
-    monkeypatch.setattr(cae_train, "make_cae_trainer", make)
+    monkeypatch.setattr(cae_fit, "make_cae_trainer", make)
     sweep_mod.Sweep(preset, str(out), progress=False, log=lines.append).run(until="cae")
     assert "CAE: resuming from the training checkpoint at epoch 2 of 3" in lines
     assert not (out / "cae/training").exists()

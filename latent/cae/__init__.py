@@ -43,6 +43,7 @@ every interaction gets its object's code through `interaction_codes` (images[ima
 """
 
 from latent.cae.checkpoint import load_cae, save_cae
+from latent.cae.fit import fit_cae
 from latent.cae.model import (
     CAE,
     DTYPES,
@@ -58,7 +59,6 @@ from latent.cae.train import (
     CAETrainer,
     TrainState,
     encode,
-    fit_cae,
     interaction_codes,
     make_cae_trainer,
     recalibrate_batch_stats,
