@@ -2,6 +2,7 @@
 
     python -m experiments.physics_study --preset paper --out DIR [--physics v3]
         [--variants v1,v2,v2_table_friction_1,v2_no_rolling,v3] [--variant-dataset v1=PATH ...]
+        [--until dataset|explore]
 
 DIR is the preset's sweep directory (its physics: --physics, default v3). Each other variant
 runs in DIR/physics/<variant>/ as a sweep of the same preset with that physics, restricted to
@@ -58,8 +59,9 @@ def run_variant(preset, physics: str, out: str, base_physics: str, dataset_path=
                 until: str = "report", progress: bool = True, log=print,
                 fidelity_sample: int | None = None, runs: int | None = None) -> dict | None:
     """One variant's sweep; returns its row of the table (None when stopped before the
-    statistics, e.g. `until="explore"` on a GPU machine). runs: the --runs the preset was
-    given (None: the preset's own), which decides the variant's directory."""
+    statistics: `until="dataset"` after the dataset and its fidelity report, e.g. on a CPU
+    before a GPU explores; `until="explore"` on a GPU machine). runs: the --runs the preset
+    was given (None: the preset's own), which decides the variant's directory."""
     from experiments import report
     from experiments.sweep import Sweep, set_precision
 
@@ -72,6 +74,8 @@ def run_variant(preset, physics: str, out: str, base_physics: str, dataset_path=
     sweep.dir.claim(sweep.preset.name, sweep.preset.seed)
     sweep.dataset()
     world = sweep.fidelity()
+    if until == "dataset":
+        return None
     sweep.cae()
     stats = {}
     for e in sweep.preset.experiments:
@@ -101,8 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="dataset .npz of the sweep's own physics (as experiments.sweep)")
     p.add_argument("--variant-dataset", action="append", default=[], metavar="VARIANT=PATH",
                    help="use this dataset .npz for a variant instead of simulating it")
-    p.add_argument("--until", default="report", choices=("explore", "report"),
-                   help="explore: stop after the exploration (e.g. on a GPU machine)")
+    p.add_argument("--until", default="report", choices=("dataset", "explore", "report"),
+                   help="dataset: stop after each variant's dataset and fidelity report (e.g. "
+                        "on a CPU, before a GPU explores); explore: stop after the exploration "
+                        "(e.g. on a GPU machine)")
     p.add_argument("--runs", type=int, default=None, help="runs per method (quick looks)")
     p.add_argument("--fidelity-sample", type=int, default=None,
                    help="rows re-simulated for each fidelity report's chaos index (default: "
@@ -163,9 +169,11 @@ def main(argv=None) -> int:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
         print(f"error: {msg}", file=sys.stderr)
         return 2
-    if args.until == "explore":
-        print(f"physics study: exploration done in {time.perf_counter() - t0:.1f} s; run again "
-              f"without --until to write the table")
+    if args.until != "report":
+        done = ("exploration" if args.until == "explore"
+                else "datasets and fidelity reports")
+        print(f"physics study: {done} done in {time.perf_counter() - t0:.1f} s; run again "
+              f"without --until to go on and write the table")
         return 0
     runs = next(v.n_runs for e in preset.experiments if e.name == "main" for v in e.variants)
     table = {"preset": preset.name, "seed": preset.seed, "base_physics": base,

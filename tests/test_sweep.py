@@ -708,6 +708,25 @@ def test_physics_study_with_runs_leaves_the_sweeps_results_alone(tiny_sweep, tmp
     assert physics_table.read_table(str(out))["folder"] == os.path.join("physics", "runs1")
 
 
+def test_physics_study_until_dataset_stops_after_each_variants_fidelity_report(tiny_sweep,
+                                                                             tmp_path):
+    """--until dataset: every variant's dataset and fidelity report, nothing after (no CAE,
+    regions or exploration), so a CPU can prepare what a GPU then explores."""
+    import shutil
+
+    from experiments import physics_study
+
+    out = tmp_path / "sweep"
+    shutil.copytree(tiny_sweep[0], out)
+    assert physics_study.main(["--preset", "tiny", "--out", str(out), "--variants", "v2",
+                               "--runs", "1", "--fidelity-sample", "0", "--no-progress",
+                               "--until", "dataset"]) == 0
+    variant = out / "physics" / "runs1" / "v2"
+    assert (variant / "dataset.stage.json").exists() and (variant / "fidelity.stage.json").exists()
+    assert not (variant / "cae.stage.json").exists() and not (variant / "experiments").exists()
+    assert not (out / "physics" / "runs1" / "physics_study.json").exists()
+
+
 def test_the_report_reads_the_full_physics_table_before_quicker_ones(tmp_path):
     from experiments import physics_table
     from experiments.store import write_json
