@@ -340,7 +340,7 @@ def simulate_rows(configs: StageConfigs, engine_name: str, prepared: dict, rows:
     return out
 
 
-CHECKPOINT_ROWS = 1024  # rows per saved piece of a C-engine batch: about 20 s on 2 cores
+CHECKPOINT_ROWS = 1024  # rows per saved piece of a C-engine batch: about 15 s on 2 cores (v3)
 
 
 def _read_piece(path: str | None) -> dict | None:
