@@ -310,8 +310,8 @@ def simulate_rows(configs: StageConfigs, engine_name: str, prepared: dict, rows:
             whole = engine_name == "mjx" or not checkpoint
             for piece in [slice(None)] if whole else _batches(np.arange(len(idx)),
                                                               CHECKPOINT_ROWS):
-                saved = (os.path.join(checkpoint, f"{object_type}-{idx[piece][0]:06d}-"
-                                                  f"{len(idx[piece]):06d}.npz")
+                at = idx[piece]  # the piece's rows
+                saved = (os.path.join(checkpoint, f"{object_type}-{at[0]:06d}-{len(at):06d}.npz")
                          if checkpoint else None)
                 res = _read_piece(saved)
                 if res is None:
@@ -328,14 +328,14 @@ def simulate_rows(configs: StageConfigs, engine_name: str, prepared: dict, rows:
                     if saved:
                         files.atomic_write(saved, lambda f, r=res: np.savez(f, **r))
                 else:
-                    timings["resumed_rows"] = timings.get("resumed_rows", 0) + len(idx[piece])
+                    timings["resumed_rows"] = timings.get("resumed_rows", 0) + len(at)
                 for k in SIM_FIELDS:
                     v = res[k]
                     if k not in out:
                         out[k] = np.zeros((n, *v.shape[1:]), v.dtype)
-                    out[k][idx[piece]] = v
+                    out[k][at] = v
                 if bar is not None:
-                    bar.update(len(idx[piece]))
+                    bar.update(len(at))
             out["ik_error"][idx] = np.asarray(plan.ik_error)
     return out
 
