@@ -18,6 +18,22 @@ from mjx_sim import dataset, rollout  # noqa: E402
 
 
 @pytest.fixture(scope="session")
+def dies_on_call():
+    """wrap(fn, n) -> fn that raises RuntimeError("killed") on its n-th call instead of
+    running (a crash mid-way, for the resume tests); wrapper.calls holds each call's positional
+    arguments."""
+    def wrap(fn, n):
+        def wrapper(*args, **kw):
+            wrapper.calls.append(args)
+            if len(wrapper.calls) == n:
+                raise RuntimeError("killed")
+            return fn(*args, **kw)
+        wrapper.calls = []
+        return wrapper
+    return wrap
+
+
+@pytest.fixture(scope="session")
 def toy_pool():
     """A learnable toy problem (im.synthetic): outcome = tanh(linear map of the inputs),
     TOY_REGIONS regions, 20% test."""

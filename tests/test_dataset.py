@@ -1,6 +1,7 @@
 """The dataset: grid, generation, depth images stored once, file format, integrity checks."""
 
 import dataclasses
+import functools
 import json
 import zipfile
 
@@ -113,31 +114,22 @@ def test_tampered_truncated_and_foreign_files_fail(tiny, tmp_path):
 
 
 def test_a_crashed_generation_resumes_from_its_saved_rows(tiny, configs, tmp_path,
-                                                         monkeypatch):
+                                                         monkeypatch, dies_on_call):
     """C-engine rows are saved in pieces (2 rows here) as they are simulated; a generation that
     dies in its fifth piece, rerun, reads the four saved pieces back (one of them corrupted:
     simulated again) and ends with the uninterrupted grid's arrays, bit for bit."""
     from mjx_sim import rollout
 
     monkeypatch.setattr(dataset, "CHECKPOINT_ROWS", 2)
-    make, calls = rollout.make_c_engine, []
-
-    def dies_in_piece_5(*args, **kw):
-        run = make(*args, **kw)
-
-        def counted(plan):
-            calls.append(len(plan.variant))
-            if len(calls) == 5:
-                raise RuntimeError("killed")
-            return run(plan)
-        return counted
-
+    make = rollout.make_c_engine
+    simulate = dies_on_call(lambda run, plan: run(plan), 5)  # one count over every type's engine
     stage = dataclasses.replace(configs, dataset=TINY)
     folder = tmp_path / "partial"
-    monkeypatch.setattr(rollout, "make_c_engine", dies_in_piece_5)
+    monkeypatch.setattr(rollout, "make_c_engine", lambda *a, **k: functools.partial(
+        simulate, make(*a, **k)))
     with pytest.raises(RuntimeError, match="killed"):
         dataset.generate(stage, progress=False, log=None, checkpoint=str(folder))
-    assert calls[:4] == [2, 2, 2, 2]
+    assert [len(plan.variant) for _, plan in simulate.calls[:4]] == [2, 2, 2, 2]
     pieces = sorted((folder / dataset.checkpoint_key(stage, "c")).iterdir())
     assert len(pieces) == 4
     pieces[1].write_bytes(b"not an npz")

@@ -66,7 +66,7 @@ def test_the_scan_loop_records_what_it_kept_and_simulated(scan_sweep):
 
 
 def test_the_scan_loop_is_deterministic_and_resumes_bit_identical(scan_sweep, tmp_path,
-                                                                 monkeypatch):
+                                                                 monkeypatch, dies_on_call):
     """The same seed gives the same runs; a loop killed in its second scan resumes from the
     checkpoint saved after the first and ends as the uninterrupted one."""
     sw, preset = scan_sweep
@@ -75,16 +75,9 @@ def test_the_scan_loop_is_deterministic_and_resumes_bit_identical(scan_sweep, tm
     for m in stored:
         for f in stored[m]:
             np.testing.assert_array_equal(again[m][f], stored[m][f], err_msg=f"{m}/{f}")
-    real, calls = live_scan.as_numpy, []
-
-    def dies_in_scan_2(records):
-        calls.append(1)
-        if len(calls) == 2:
-            raise RuntimeError("killed")
-        return real(records)
-
+    real = live_scan.as_numpy
     saved = str(tmp_path / "checkpoint")
-    monkeypatch.setattr(live_scan, "as_numpy", dies_in_scan_2)
+    monkeypatch.setattr(live_scan, "as_numpy", dies_on_call(real, 2))  # in scan 2
     with pytest.raises(RuntimeError, match="killed"):
         _run(sw, preset, checkpoint=saved, checkpoint_s=0.0)
     monkeypatch.setattr(live_scan, "as_numpy", real)

@@ -928,7 +928,8 @@ def test_live_progress_gives_the_pace_and_time_left():
     assert _pace(30.0, 12, 12) == ", 2.5 s a step"
 
 
-def test_a_killed_live_run_resumes_from_its_checkpoint(tiny_sweep, tmp_path, monkeypatch):
+def test_a_killed_live_run_resumes_from_its_checkpoint(tiny_sweep, tmp_path, monkeypatch,
+                                                       dies_on_call):
     """The live loop saves its state after every step (checkpoint_s = 0); a run that dies at
     step 3 of 4 resumes after step 2 and ends bit-identical to the uninterrupted run, and the
     checkpoint is removed once the variant's file is written."""
@@ -940,18 +941,11 @@ def test_a_killed_live_run_resumes_from_its_checkpoint(tiny_sweep, tmp_path, mon
     shutil.copytree(tiny_sweep[0], out)
     for f in ("live.npz", "live.stage.json"):
         (out / "experiments/live" / f).unlink()
-    simulate, calls = candidates.simulate, []
-
-    def dies_at_step_3(*args, **kw):
-        calls.append(1)
-        if len(calls) == 3:
-            raise RuntimeError("killed")
-        return simulate(*args, **kw)
-
+    simulate = candidates.simulate
     preset, lines = configs.get_preset("tiny"), []
     sw = sweep_mod.Sweep(preset, str(out), progress=False, log=lines.append)
     sw.live_checkpoint_s = 0.0
-    monkeypatch.setattr(candidates, "simulate", dies_at_step_3)
+    monkeypatch.setattr(candidates, "simulate", dies_on_call(simulate, 3))  # at step 3
     with pytest.raises(RuntimeError, match="killed"):
         sw.run(only="live")
     saved = [p for p in (out / "experiments/live").iterdir() if ".checkpoint-" in p.name]
@@ -969,7 +963,7 @@ def test_a_killed_live_run_resumes_from_its_checkpoint(tiny_sweep, tmp_path, mon
 
 
 def test_a_sweep_killed_while_training_the_cae_resumes_its_training(tiny_sweep, tmp_path,
-                                                                    monkeypatch):
+                                                                    monkeypatch, dies_on_call):
     """The CAE stage saves its training after every epoch (cae_checkpoint_s = 0); a sweep that
     dies in epoch 3 of 3 resumes after epoch 2, writes the uninterrupted sweep's codes bit for
     bit and removes the training checkpoint."""
@@ -981,22 +975,13 @@ def test_a_sweep_killed_while_training_the_cae_resumes_its_training(tiny_sweep, 
     shutil.copytree(tiny_sweep[0], out)
     shutil.rmtree(out / "cae")
     (out / "cae.stage.json").unlink()
-    make, epochs = cae_fit.make_cae_trainer, []
-
-    def dies_in_epoch_3(cfg):
-        trainer = make(cfg)
-
-        def train_epoch(*args, **kw):
-            epochs.append(1)
-            if len(epochs) == 3:
-                raise RuntimeError("killed")
-            return trainer.train_epoch(*args, **kw)
-        return trainer._replace(train_epoch=train_epoch)
-
+    make = cae_fit.make_cae_trainer
     preset, lines = configs.get_preset("tiny"), []
+    trainer = make(preset.cae)
+    dying = trainer._replace(train_epoch=dies_on_call(trainer.train_epoch, 3))  # in epoch 3
     sw = sweep_mod.Sweep(preset, str(out), progress=False, log=lines.append)
     sw.cae_checkpoint_s = 0.0
-    monkeypatch.setattr(cae_fit, "make_cae_trainer", dies_in_epoch_3)
+    monkeypatch.setattr(cae_fit, "make_cae_trainer", lambda cfg: dying)
     with pytest.raises(RuntimeError, match="killed"):
         sw.run(until="cae")
     assert (out / "cae/training").is_dir() and not (out / "cae.stage.json").exists()
