@@ -100,7 +100,9 @@ def _live(size, run_dir, ctx):
                 _script("live_throughput.py", "--types", "sphere", "--batch", 8, "--repeats", 1,
                         "--agreement", 8, "--c-interactions", 8, "--sweep-timings",
                         os.path.join(sweep, "timings.json"), "--out", _json(run_dir, "live"))]
-    steps = ["--set", f"explore.steps={LIVE_GPU_STEPS}"]
+    # the preset's adaptive-regions variant refits every 50 steps: it must refit within 25
+    steps = ["--set", f"explore.refit_period={max(LIVE_GPU_STEPS // 8, 2)}",
+             "--set", f"explore.steps={LIVE_GPU_STEPS}"]
     sweep_cmd = [PY, "-m", "experiments.sweep", "--preset", "paper", "--only", "live", *data,
                  *steps, "--until", "explore", "--no-progress", "--out", sweep]
     scan_timings = os.path.join(sweep, "timings_scan.json")
