@@ -223,7 +223,8 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
             configs=configs, live=cfg, explore=ex, methods=tuple(methods), n_runs=n_runs,
             regions=variant.regions, image_size=image_size, n_pool=n, in_dim=in_dim,
             out_dim=out_dim, seed=sweep.preset.seed,
-            sim_chunk=sim_chunk or live_scan.default_sim_chunk(batch * k), length=length)
+            sim_chunk=sim_chunk or live_scan.default_sim_chunk(batch * k), length=length,
+            encode_at_once=live_scan.candidates_at_once(sweep.preset.cae, cfg.proposals))
         consts = live_scan.ScanConsts(
             available=available, labels_pool=labels_pool, explorable=explorable, test=t_d,
             test_rows=test_rows, run_id=jnp.asarray(run_of, jnp.int32),

@@ -30,9 +30,23 @@ from mjx_sim import live_world
 
 # streams of the scan loop's draws (jax.random.fold_in tags)
 _PROPOSALS, _RANDOM_LABELS = 1, 7
-# candidates rendered, encoded and routed at once (whole runs' proposals): at 128 x 128 pixels
-# and three renderers a candidate, about 0.2 GB of images
+# candidates rendered, encoded and routed at once (whole runs' proposals), at most: at 128 x 128
+# pixels and three renderers a candidate, about 0.2 GB of images
 PROPOSALS_AT_ONCE = 1024
+# device memory for the CAE's largest activation over the candidates encoded at once
+ENCODE_BYTES = 2 << 30
+
+
+def candidates_at_once(cae_cfg, proposals: int) -> int:
+    """Candidates rendered, encoded and routed in one pass of the proposal round: whole runs'
+    proposals, at most PROPOSALS_AT_ONCE and at most what keeps the CAE's largest float32
+    activation (a convolution's output at its layer's resolution, before pooling) within
+    ENCODE_BYTES. At the paper's width the first layer's 128 x 128 x 512 output is 32 MiB a
+    candidate, so 64 (one run's proposals), where 1,024 asked XLA for over 100 GiB."""
+    per_candidate = max((cae_cfg.image_size >> i) ** 2 * c * 4
+                        for i, c in enumerate(cae_cfg.channels))
+    runs = max(1, min(PROPOSALS_AT_ONCE, ENCODE_BYTES // per_candidate) // proposals)
+    return runs * proposals
 
 
 def default_sim_chunk(n: int) -> int:
@@ -59,7 +73,8 @@ class ScanSpec(NamedTuple):
     ExplorationConfig; methods, n_runs: the batch's layout (method-major); regions: the
     variant's RegionConfigs; image_size: the CAE's input size; n_pool, in_dim, out_dim: the
     pool's rows and the models' widths; seed: the preset's; sim_chunk: rollouts per simulator
-    call of one object type; length: steps per scan."""
+    call of one object type; length: steps per scan; encode_at_once: candidates rendered,
+    encoded and routed at once (`candidates_at_once`)."""
 
     configs: Any
     live: Any
@@ -74,6 +89,7 @@ class ScanSpec(NamedTuple):
     seed: int
     sim_chunk: int
     length: int
+    encode_at_once: int = PROPOSALS_AT_ONCE
 
 
 class ScanConsts(NamedTuple):
@@ -110,7 +126,7 @@ def make_step(spec: ScanSpec):
     render = live_world.make_renderer(configs)
     simulate = live_world.make_simulator(configs, spec.sim_chunk)
     neighbours = min(cfg.neighbours, spec.n_pool)
-    runs_per_chunk = max(1, PROPOSALS_AT_ONCE // cfg.proposals)
+    runs_per_chunk = max(1, spec.encode_at_once // cfg.proposals)
     base = jax.random.key(spec.seed)
     labellers = {m: region_mod._batch_labeller(m, spec.regions.triplet,
                                                spec.regions.region.scale_features)

@@ -103,3 +103,19 @@ def test_scan_settings_that_cannot_run_are_one_line_errors():
     assert live_scan.default_sim_chunk(3200) == 1072 and live_scan.default_sim_chunk(20) == 8
     with pytest.raises(ValueError, match="scan_steps must be"):
         live_scan.scan_length(4, 0)
+
+
+def test_candidates_encoded_at_once_keep_the_cae_activation_within_its_budget():
+    from latent.cae import CAEConfig
+
+    paper, smoke = configs.get_preset("paper").cae, configs.get_preset("smoke").cae
+    # the paper CAE's first layer: 128 x 128 x 512 float32 = 32 MiB a candidate, so one run's 64
+    assert live_scan.candidates_at_once(paper, 64) == 64
+    n = live_scan.candidates_at_once(paper, 16)
+    assert n == 64 and n * 128 * 128 * 512 * 4 <= live_scan.ENCODE_BYTES
+    # narrow CAEs are bounded by PROPOSALS_AT_ONCE, in whole runs
+    assert live_scan.candidates_at_once(smoke, 64) == live_scan.PROPOSALS_AT_ONCE
+    assert live_scan.candidates_at_once(smoke, 100) == 1000
+    # a run's proposals are never split, even past the budget
+    wide = CAEConfig(channels=(4096, 8), image_size=256)
+    assert live_scan.candidates_at_once(wide, 64) == 64
