@@ -40,18 +40,26 @@ class LiveConfig:
     how a step runs: "host" (the host drives it, the simulator and the CAE between two jitted
     halves), "scan" (the whole step compiled, MJX inside: `experiments.live_scan`; its
     proposals are other draws of the same distribution) or "auto" (scan with the mjx engine,
-    else host)."""
+    else host); objects, distinct objects among a run's proposals of one round: 0, each
+    candidate its own; o in [1, proposals], candidate j takes the object of candidate j % o
+    (`mjx_sim.candidates.share_objects`), its action its own, so a round renders and encodes
+    o objects instead of `proposals` (the CAE sets the live loop's cost at the paper's width:
+    docs/performance.md)."""
 
     proposals: int = 64
     rounds: int = 4
     neighbours: int = 15
     engine: str = dataclasses.field(default="auto", metadata={"omit_when_default": True})
     loop: str = dataclasses.field(default="auto", metadata={"omit_when_default": True})
+    objects: int = dataclasses.field(default=0, metadata={"omit_when_default": True})
 
     def __post_init__(self):
         for name in ("proposals", "rounds", "neighbours"):
             if getattr(self, name) < 1:
                 raise ValueError(f"LiveConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.objects <= self.proposals:
+            raise ValueError(f"LiveConfig.objects must be in [0, proposals = {self.proposals}], "
+                             f"got {self.objects}")
         if self.engine not in ("auto", "c", "mjx"):
             raise ValueError(f"LiveConfig.engine must be 'auto', 'c' or 'mjx', got "
                              f"{self.engine!r}")

@@ -224,7 +224,8 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
             regions=variant.regions, image_size=image_size, n_pool=n, in_dim=in_dim,
             out_dim=out_dim, seed=sweep.preset.seed,
             sim_chunk=sim_chunk or live_scan.default_sim_chunk(batch * k), length=length,
-            encode_at_once=live_scan.candidates_at_once(sweep.preset.cae, cfg.proposals))
+            encode_at_once=live_scan.candidates_at_once(sweep.preset.cae,
+                                                          cfg.objects or cfg.proposals))
         consts = live_scan.ScanConsts(
             available=available, labels_pool=labels_pool, explorable=explorable, test=t_d,
             test_rows=test_rows, run_id=jnp.asarray(run_of, jnp.int32),
@@ -269,12 +270,18 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
                 # only the runs still short of kappa propose (each from its own seed), render and
                 # encode (in batches padded to a few lengths); routing runs for the whole batch
                 # (one shape), the other runs' rows unused
-                props = [cand_mod.propose(np.random.default_rng(
+                props = [cand_mod.share_objects(cand_mod.propose(np.random.default_rng(
                     [sweep.preset.seed, int(method_of[b]), int(run_of[b]), t, rnd]),
-                    cfg.proposals, configs) for b in short]
+                    cfg.proposals, configs), cfg.objects) for b in short]
                 flat = cand_mod.Candidates(*(np.concatenate(a) for a in zip(*props, strict=True)))
-                codes = np.asarray(encode(state_cae, downsample(cand_mod.render(configs, flat),
+                # a run's candidate j has candidate j % objects' object: those are encoded
+                objects = cfg.objects or cfg.proposals
+                firsts = cand_mod.Candidates(*(np.concatenate([a[:objects] for a in arrays])
+                                               for arrays in zip(*props, strict=True)))
+                codes = np.asarray(encode(state_cae, downsample(cand_mod.render(configs, firsts),
                                                                 image_size)), np.float32)
+                codes = codes.reshape(len(short), objects, -1)[
+                    :, np.arange(cfg.proposals) % objects].reshape(len(flat.r_path), -1)
                 acts = flat.action().astype(np.float32)
                 lap("propose_render_encode")
                 x = np.zeros((batch, cfg.proposals, in_dim), np.float32)

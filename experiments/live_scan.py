@@ -27,6 +27,7 @@ from latent.cae.train import downsample_traced, encode_traced
 from latent.routing import route_points
 from latent.triplet import apply_scaler
 from mjx_sim import live_world
+from mjx_sim.candidates import share_objects
 
 # streams of the scan loop's draws (jax.random.fold_in tags)
 _PROPOSALS, _RANDOM_LABELS = 1, 7
@@ -37,16 +38,17 @@ PROPOSALS_AT_ONCE = 1024
 ENCODE_BYTES = 2 << 30
 
 
-def candidates_at_once(cae_cfg, proposals: int) -> int:
-    """Candidates rendered, encoded and routed in one pass of the proposal round: whole runs'
-    proposals, at most PROPOSALS_AT_ONCE and at most what keeps the CAE's largest float32
-    activation (a convolution's output at its layer's resolution, before pooling) within
-    ENCODE_BYTES. At the paper's width the first layer's 128 x 128 x 512 output is 32 MiB a
-    candidate, so 64 (one run's proposals), where 1,024 asked XLA for over 100 GiB."""
-    per_candidate = max((cae_cfg.image_size >> i) ** 2 * c * 4
-                        for i, c in enumerate(cae_cfg.channels))
-    runs = max(1, min(PROPOSALS_AT_ONCE, ENCODE_BYTES // per_candidate) // proposals)
-    return runs * proposals
+def candidates_at_once(cae_cfg, per_run: int) -> int:
+    """Images rendered and encoded in one pass of the proposal round: whole runs' objects
+    (per_run a run's, `LiveConfig.objects` or else its proposals), at most PROPOSALS_AT_ONCE
+    and at most what keeps the CAE's largest float32 activation (a convolution's output at its
+    layer's resolution, before pooling) within ENCODE_BYTES. At the paper's width the first
+    layer's 128 x 128 x 512 output is 32 MiB an image, so 64 (one run's proposals), where
+    1,024 asked XLA for over 100 GiB."""
+    per_image = max((cae_cfg.image_size >> i) ** 2 * c * 4
+                    for i, c in enumerate(cae_cfg.channels))
+    runs = max(1, min(PROPOSALS_AT_ONCE, ENCODE_BYTES // per_image) // per_run)
+    return runs * per_run
 
 
 def default_sim_chunk(n: int) -> int:
@@ -126,7 +128,8 @@ def make_step(spec: ScanSpec):
     render = live_world.make_renderer(configs)
     simulate = live_world.make_simulator(configs, spec.sim_chunk)
     neighbours = min(cfg.neighbours, spec.n_pool)
-    runs_per_chunk = max(1, spec.encode_at_once // cfg.proposals)
+    objects = cfg.objects or cfg.proposals  # objects rendered and encoded per run and round
+    runs_per_chunk = max(1, spec.encode_at_once // objects)
     base = jax.random.key(spec.seed)
     labellers = {m: region_mod._batch_labeller(m, spec.regions.triplet,
                                                spec.regions.region.scale_features)
@@ -137,7 +140,12 @@ def make_step(spec: ScanSpec):
         scalers = consts.scalers
 
         def encode_inputs(c):
-            codes = encode_traced(consts.cae, downsample_traced(render(c), spec.image_size))
+            # candidate j's object is candidate j % objects' (share_objects): those encoded
+            n = c.r_path.shape[0]
+            first = jax.tree.map(lambda a: a[:objects], c)
+            codes = encode_traced(consts.cae, downsample_traced(render(first), spec.image_size))
+            if objects < n:
+                codes = codes[np.arange(n) % objects]
             acts = live_world.action(c)
             x = jnp.concatenate([apply_scaler(scalers[0], codes),
                                  apply_scaler(scalers[1], acts)], axis=1)
@@ -149,8 +157,8 @@ def make_step(spec: ScanSpec):
             fill its free slots, in proposal order."""
             rnd, count, rounds, kept, codes, acts = c
             short = count < k
-            cand = jax.vmap(lambda key: live_world.propose(jax.random.fold_in(key, rnd),
-                                                           cfg.proposals, configs))(keys)
+            cand = jax.vmap(lambda key: share_objects(live_world.propose(
+                jax.random.fold_in(key, rnd), cfg.proposals, configs), cfg.objects))(keys)
             # a bounded number of candidates at a time: images, CAE and distances in memory
             codes_p, acts_p, x = jax.lax.map(encode_inputs, cand, batch_size=runs_per_chunk)
             routed = jax.lax.map(lambda a: route_points(

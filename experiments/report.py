@@ -154,6 +154,24 @@ def _verdicts(stats: dict) -> list[str]:
     return lines
 
 
+def physics_section(root: str) -> tuple[dict | None, list[str]]:
+    """The physics study's table under the sweep directory `root` (`physics_table.read_table`)
+    and the report's section on it; (None, []) without one."""
+    from experiments import physics_table
+
+    study = physics_table.read_table(root)
+    if not study:
+        return None, []
+    own = ("this sweep's own row from here" if study["folder"] == "physics" else
+           f"{study.get('runs_per_method')} runs per method, fewer than this sweep's: every "
+           f"row, this sweep's physics too, from {study['folder']}/")
+    return study, (["", "## Does the conclusion depend on the simulator?", "",
+                    f"The main comparison ({', '.join(physics_table.EXPERIMENTS)}) under each "
+                    f"physics variant (`python -m experiments.physics_study`; per variant a "
+                    f"sweep in {study['folder']}/<variant>/; {own}):", ""]
+                   + physics_table.markdown(study))
+
+
 def report(sweep, stats: dict) -> dict:
     """summary.json (per experiment, variant and method: final MSE mean, std, n) and report.md."""
     data = sweep.dataset()
@@ -213,19 +231,10 @@ def report(sweep, stats: dict) -> dict:
                   f"{r['max_abs_m'] * 1e3:.0f} mm."]
         if os.path.exists(sweep.dir.path("figures", "cae_reconstruction.png")):
             lines += ["", "![CAE reconstructions](figures/cae_reconstruction.png)"]
-    from experiments import physics_table
-
-    study = physics_table.read_table(sweep.dir.root)
+    study, physics_lines = physics_section(sweep.dir.root)
     if study:
         summary["physics_study"] = study["rows"]
-        own = ("this sweep's own row from here" if study["folder"] == "physics" else
-               f"{study.get('runs_per_method')} runs per method, fewer than this sweep's: every "
-               f"row, this sweep's physics too, from {study['folder']}/")
-        lines += ["", "## Does the conclusion depend on the simulator?", "",
-                  f"The main comparison ({', '.join(physics_table.EXPERIMENTS)}) under each "
-                  f"physics variant (`python -m experiments.physics_study`; per variant a sweep "
-                  f"in {study['folder']}/<variant>/; {own}):", ""]
-        lines += physics_table.markdown(study)
+        lines += physics_lines
     declared = {e.name: e for e in sweep.preset.experiments}
     for name, s in stats.items():
         lines += ["", f"## {s['title']} ({s['paper']})", ""]

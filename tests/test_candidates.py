@@ -55,6 +55,28 @@ def test_proposals_stay_in_the_papers_ranges(configs):
         candidates.propose(np.random.default_rng(0), -1, configs)
 
 
+
+def test_shared_objects_repeat_the_first_ones_and_keep_every_action(configs):
+    import jax
+    import jax.numpy as jnp
+
+    c = candidates.propose(np.random.default_rng(1), 12, configs)
+    s = candidates.share_objects(c, 5)
+    for j in range(12):  # candidate j has candidate j % 5's object, its own action
+        for f in ("object_type", "value", "noise"):
+            np.testing.assert_array_equal(getattr(s, f)[j], getattr(c, f)[j % 5])
+    np.testing.assert_array_equal(s.action(), c.action())
+    assert len({(t, v) for t, v in zip(s.object_type, s.value, strict=True)}) == 5
+    for keep in (0, 12):  # every candidate its own object
+        assert all(x is y for x, y in zip(candidates.share_objects(c, keep), c, strict=True))
+    traced = jax.jit(lambda c: candidates.share_objects(c, 5))(
+        candidates.Candidates(*(jnp.asarray(a) for a in c)))
+    for x, y in zip(traced, s, strict=True):  # jax holds the float64 values as float32
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(jnp.asarray(y)))
+    with pytest.raises(ValueError, match="objects must be >= 0"):
+        candidates.share_objects(c, -1)
+
+
 @pytest.mark.slow  # about 15 s: a tiny grid, then its rows again as candidates
 def test_grid_values_render_and_simulate_as_the_dataset(tiny):
     cfgs, data = tiny

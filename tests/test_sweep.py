@@ -147,6 +147,32 @@ def test_live_exploration_records(tiny_sweep):
     assert (out / "figures/live_mse.png").stat().st_size > 0
 
 
+def test_live_runs_with_objects_shared_among_proposals(tiny_sweep, monkeypatch):
+    """LiveConfig.objects = 2: each proposal round renders (and encodes) two objects per run
+    still short of kappa, every step still simulates exactly what it kept."""
+    from experiments import live, overrides
+
+    out, _ = tiny_sweep
+    preset = overrides.apply(configs.get_preset("tiny"), ["live.objects=2"])
+    v = preset.experiment("live").variants[1]
+    assert v.live.objects == 2 and v.live.proposals > 2
+    rendered = []
+    real = live.cand_mod.render
+
+    def counting(cfgs, cands):
+        rendered.append(len(cands.r_path))
+        return real(cfgs, cands)
+
+    monkeypatch.setattr(live.cand_mod, "render", counting)
+    sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
+    res = live.run_live(sw, v, v.live, v.key_stream or "explore/live/live")
+    rounds = sum(int(r["rounds"].sum()) for r in res.values())
+    assert sum(rendered) == 2 * rounds  # two objects a run and round, not the proposals
+    for r in res.values():
+        np.testing.assert_array_equal(np.diff(r["simulated"], axis=1, prepend=0), r["kept"])
+        assert r["kept"].max() <= v.explore.k and np.isfinite(r["final_routed_mse"]).all()
+
+
 def test_bad_live_settings_are_one_line_errors(tiny_sweep, tmp_path):
     from experiments import live
 
@@ -154,6 +180,9 @@ def test_bad_live_settings_are_one_line_errors(tiny_sweep, tmp_path):
         configs.LiveConfig(rounds=0)
     with pytest.raises(ValueError, match="engine must be 'auto', 'c' or 'mjx'"):
         configs.LiveConfig(engine="warp")
+    for objects in (-1, 65):
+        with pytest.raises(ValueError, match=r"objects must be in \[0, proposals = 64\]"):
+            configs.LiveConfig(objects=objects)
     preset = configs.get_preset("tiny")
     v = preset.experiment("live").variants[1]
     for bad, message in ((dataclasses.replace(v, live=configs.LiveConfig(proposals=1)),
