@@ -67,6 +67,11 @@ class LiveConfig:
             raise ValueError(f"LiveConfig.loop must be 'auto', 'host' or 'scan', got "
                              f"{self.loop!r}")
 
+    @property
+    def objects_per_round(self) -> int:
+        """Objects a run renders and encodes per proposal round."""
+        return self.objects or self.proposals
+
 
 @dataclasses.dataclass(frozen=True)
 class Variant:

@@ -224,8 +224,7 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
             regions=variant.regions, image_size=image_size, n_pool=n, in_dim=in_dim,
             out_dim=out_dim, seed=sweep.preset.seed,
             sim_chunk=sim_chunk or live_scan.default_sim_chunk(batch * k), length=length,
-            encode_at_once=live_scan.candidates_at_once(sweep.preset.cae,
-                                                          cfg.objects or cfg.proposals))
+            encode_at_once=live_scan.candidates_at_once(sweep.preset.cae, cfg.objects_per_round))
         consts = live_scan.ScanConsts(
             available=available, labels_pool=labels_pool, explorable=explorable, test=t_d,
             test_rows=test_rows, run_id=jnp.asarray(run_of, jnp.int32),
@@ -274,14 +273,14 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
                     [sweep.preset.seed, int(method_of[b]), int(run_of[b]), t, rnd]),
                     cfg.proposals, configs), cfg.objects) for b in short]
                 flat = cand_mod.Candidates(*(np.concatenate(a) for a in zip(*props, strict=True)))
-                # a run's candidate j has candidate j % objects' object: those are encoded
-                objects = cfg.objects or cfg.proposals
+                # a run's first `objects` candidates hold its objects (share_objects): encoded
+                objects = cfg.objects_per_round
                 firsts = cand_mod.Candidates(*(np.concatenate([a[:objects] for a in arrays])
                                                for arrays in zip(*props, strict=True)))
                 codes = np.asarray(encode(state_cae, downsample(cand_mod.render(configs, firsts),
                                                                 image_size)), np.float32)
                 codes = codes.reshape(len(short), objects, -1)[
-                    :, np.arange(cfg.proposals) % objects].reshape(len(flat.r_path), -1)
+                    :, cand_mod.object_owner(cfg.proposals, objects)].reshape(len(flat.r_path), -1)
                 acts = flat.action().astype(np.float32)
                 lap("propose_render_encode")
                 x = np.zeros((batch, cfg.proposals, in_dim), np.float32)

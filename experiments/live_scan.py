@@ -27,7 +27,7 @@ from latent.cae.train import downsample_traced, encode_traced
 from latent.routing import route_points
 from latent.triplet import apply_scaler
 from mjx_sim import live_world
-from mjx_sim.candidates import share_objects
+from mjx_sim.candidates import object_owner, share_objects
 
 # streams of the scan loop's draws (jax.random.fold_in tags)
 _PROPOSALS, _RANDOM_LABELS = 1, 7
@@ -128,7 +128,7 @@ def make_step(spec: ScanSpec):
     render = live_world.make_renderer(configs)
     simulate = live_world.make_simulator(configs, spec.sim_chunk)
     neighbours = min(cfg.neighbours, spec.n_pool)
-    objects = cfg.objects or cfg.proposals  # objects rendered and encoded per run and round
+    objects = cfg.objects_per_round
     runs_per_chunk = max(1, spec.encode_at_once // objects)
     base = jax.random.key(spec.seed)
     labellers = {m: region_mod._batch_labeller(m, spec.regions.triplet,
@@ -140,12 +140,12 @@ def make_step(spec: ScanSpec):
         scalers = consts.scalers
 
         def encode_inputs(c):
-            # candidate j's object is candidate j % objects' (share_objects): those encoded
+            # the first `objects` candidates hold every object (share_objects): those encoded
             n = c.r_path.shape[0]
             first = jax.tree.map(lambda a: a[:objects], c)
             codes = encode_traced(consts.cae, downsample_traced(render(first), spec.image_size))
             if objects < n:
-                codes = codes[np.arange(n) % objects]
+                codes = codes[object_owner(n, objects)]
             acts = live_world.action(c)
             x = jnp.concatenate([apply_scaler(scalers[0], codes),
                                  apply_scaler(scalers[1], acts)], axis=1)

@@ -70,17 +70,23 @@ def propose(rng: np.random.Generator, n: int, configs: dataset_mod.StageConfigs)
                       gripper=rng.integers(0, len(actions.GRIPPER_STATES), n))
 
 
+def object_owner(n: int, objects: int) -> np.ndarray:
+    """[n] the candidate whose object candidate j has when n candidates share `objects`
+    objects (`share_objects`): j % objects, so the first `objects` hold them all."""
+    return np.arange(n) % objects
+
+
 def share_objects(cands: Candidates, objects: int) -> Candidates:
     """The candidates with candidate j's object (type, value, placement noise) replaced by that
-    of candidate j % objects, the actions unchanged: `objects` distinct objects among the n, so
-    only the first `objects` need rendering and encoding. 0 or n: every candidate keeps its own.
-    Works on numpy and (traced) jax arrays alike."""
+    of candidate `object_owner(n, objects)[j]`, the actions unchanged: `objects` distinct
+    objects among the n, so only the first `objects` need rendering and encoding. 0 or n: every
+    candidate keeps its own. Works on numpy and (traced) jax arrays alike."""
     n = len(cands.r_path)
     if objects < 0:
         raise ValueError(f"objects must be >= 0, got {objects}")
     if objects in (0, n) or n == 0:
         return cands
-    idx = np.arange(n) % objects
+    idx = object_owner(n, objects)
     return cands._replace(object_type=cands.object_type[idx], value=cands.value[idx],
                           noise=cands.noise[idx])
 
