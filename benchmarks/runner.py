@@ -129,6 +129,19 @@ def run(args) -> int:
 
     if cae_from and not SweepDir(cae_from).recorded("cae"):
         raise RunError(f"--cae-from {cae_from}: no finished CAE stage there (cae.stage.json)")
+    overrides = list(getattr(args, "set", None) or [])
+    if overrides:
+        from experiments import configs
+        from experiments import overrides as overrides_mod
+
+        try:  # checked on the paper preset, whose fields every preset shares
+            overrides_mod.apply(configs.get_preset("paper"), overrides)
+        except overrides_mod.OverrideError as e:
+            raise RunError(str(e)) from None
+        if not any(SUITES[n].takes_overrides for n in names):
+            raise RunError("--set reaches only the sweeps of the suites "
+                           + ", ".join(n for n, s in SUITES.items() if s.takes_overrides)
+                           + f"; none of {', '.join(names)} runs one")
     info = probe()
     size = args.size if args.size != "auto" else ("cpu" if info["platform"] == "cpu" else "gpu")
     run_dir = os.path.abspath(args.out)
@@ -160,7 +173,8 @@ def run(args) -> int:
             continue
         left = None if args.time_limit is None else args.time_limit - (time.perf_counter() - t0)
         entry = {"status": "running", "started": _now(), "commands": [], "seconds": 0.0,
-                 "labels": suite.labels(size)}
+                 "labels": suite.labels(size)
+                 | ({"overrides": overrides} if overrides and suite.takes_overrides else {})}
         if size == "gpu" and info["n_devices"] < suite.needs_devices:
             entry |= {"status": "skipped", "reason": f"needs {suite.needs_devices} devices, "
                       f"this machine has {info['n_devices']}"}
@@ -175,7 +189,8 @@ def run(args) -> int:
         open(log_path, "w").close()
         ctx = {"n_devices": info["n_devices"], "has_statistics": info["has_statistics"],
                "dataset": os.path.abspath(dataset) if dataset else None,
-               "cae_from": os.path.abspath(cae_from) if cae_from else None}
+               "cae_from": os.path.abspath(cae_from) if cae_from else None,
+               "overrides": overrides}
         record["suites"][name] = entry
         for cmd in suite.commands(size, run_dir, ctx):
             argv, extra = cmd if isinstance(cmd, tuple) else (cmd, {})
@@ -221,6 +236,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true", help="run suites already done again")
     r.add_argument("--dataset", default=None, metavar="NPZ",
                    help="the live suite's sweeps read this dataset instead of simulating one")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="passed to the sweeps of the live and paper suites (experiments.sweep "
+                        "--set), e.g. live.objects=8 (repeatable; recorded in the suite's labels)")
     r.add_argument("--cae-from", default=None, metavar="SWEEP_DIR",
                    help="the live suite's sweeps reuse this sweep's CAE of the same images "
                         "(experiments.sweep --cae-from) instead of training one")

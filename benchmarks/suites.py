@@ -30,6 +30,7 @@ class Suite:
     commands: Callable[[str, str, dict], list[list[str]]]
     experimental: bool = False
     needs_devices: int = 0
+    takes_overrides: bool = False
     labels: Callable[[str], dict] = lambda size: {}  # shown in the tables, e.g. the preset
 
 
@@ -39,6 +40,11 @@ def _script(name: str, *args) -> list[str]:
 
 def _json(run_dir: str, name: str) -> str:
     return os.path.join(run_dir, f"{name}.json")
+
+
+def _sets(ctx) -> list[str]:
+    """The runner's --set assignments as experiments.sweep arguments."""
+    return [a for assignment in ctx.get("overrides") or () for a in ("--set", assignment)]
 
 
 def _sim(size, run_dir, ctx):
@@ -96,13 +102,13 @@ def _live(size, run_dir, ctx):
         data += ["--cae-from", ctx["cae_from"]]
     if size != "gpu":
         return [[PY, "-m", "experiments.sweep", "--preset", "tiny", "--only", "live", *data,
-                 "--until", "explore", "--no-progress", "--out", sweep],
+                 *_sets(ctx), "--until", "explore", "--no-progress", "--out", sweep],
                 _script("live_throughput.py", "--types", "sphere", "--batch", 8, "--repeats", 1,
                         "--agreement", 8, "--c-interactions", 8, "--sweep-timings",
                         os.path.join(sweep, "timings.json"), "--out", _json(run_dir, "live"))]
     # the preset's adaptive-regions variant refits every 50 steps: it must refit within 25
     steps = ["--set", f"explore.refit_period={max(LIVE_GPU_STEPS // 8, 2)}",
-             "--set", f"explore.steps={LIVE_GPU_STEPS}"]
+             "--set", f"explore.steps={LIVE_GPU_STEPS}", *_sets(ctx)]
     sweep_cmd = [PY, "-m", "experiments.sweep", "--preset", "paper", "--only", "live", *data,
                  *steps, "--until", "explore", "--no-progress", "--out", sweep]
     scan_timings = os.path.join(sweep, "timings_scan.json")
@@ -138,7 +144,8 @@ def _paper(size, run_dir, ctx):
     clear = [PY, "-c", "import shutil, sys; [shutil.rmtree(d, ignore_errors=True) "
              "for d in sys.argv[1:]]", cache, *dirs]
     return [clear] + [[PY, "-m", "experiments.sweep", "--preset", preset, "--no-progress",
-                       "--out", d, "--compile-cache", cache, *until] for d in dirs]
+                       "--out", d, "--compile-cache", cache, *until, *_sets(ctx)]
+                      for d in dirs]
 
 
 def _determinism(size, run_dir, ctx, name="determinism"):
@@ -212,11 +219,13 @@ SUITES = {s.name: s for s in (
           "the whole CAE fit in each (time, BCE); the vmapped VAE fit", _encoders),
     Suite("live", "live exploration: candidates of any size on MJX against the dataset's "
           "engine, interactions/s inside the loop (paper preset; tiny on a CPU)", _live,
+          takes_overrides=True,
           labels=lambda size: {"preset": "paper" if size == "gpu" else "tiny"}),
     Suite("routing", "routing test rows by their inputs: the scikit-learn k-d tree against "
           "the JAX brute force on the device, the same labels", _routing),
     Suite("paper", "the paper preset (smoke on a CPU) from an empty directory, timed by stage "
-          "(at paper size every experiment but live, which the live suite times)", _paper),
+          "(at paper size every experiment but live, which the live suite times)", _paper,
+          takes_overrides=True),
     Suite("determinism", "the smoke preset (tiny on a CPU) twice, each in its own process, "
           "every array compared bit for bit", _determinism,
           labels=lambda size: {"preset": "smoke" if size == "gpu" else "tiny"}),

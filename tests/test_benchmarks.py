@@ -77,6 +77,9 @@ def test_suite_needing_devices_is_skipped_with_its_reason(fake_suites, tmp_path)
     (["run", "scan", "--out", "X", "--dataset", "nowhere.npz"], "--dataset nowhere.npz: no such"),
     (["run", "scan", "--out", "X", "--cae-from", "/no/sweep"], "--cae-from /no/sweep: no "
      "finished CAE stage"),
+    (["run", "scan", "--out", "X", "--set", "live.objects=-1"], "LiveConfig.objects must be"),
+    (["run", "scan", "--out", "X", "--set", "nothing.here=1"], "unknown key 'nothing.here'"),
+    (["run", "scan", "--out", "X", "--set", "live.objects=8"], "none of scan runs one"),
 ])
 def test_bad_arguments_give_one_line_and_write_nothing(fake_suites, tmp_path, capsys, args,
                                                        message):
@@ -211,6 +214,24 @@ def test_the_live_suite_times_both_loops_on_a_gpu_and_reads_a_given_dataset(tmp_
                                                 "cae_from": "/s/v3"})
     sweeps = [c for c in cmds if "experiments.sweep" in c]
     assert all(c[c.index("--cae-from") + 1] == "/s/v3" for c in sweeps)
+
+
+def test_the_runners_set_reaches_the_live_and_paper_sweeps_and_is_recorded(fake_suites,
+                                                                          tmp_path):
+    ctx = {"n_devices": 1, "overrides": ["live.objects=8", "cae.dtype=bfloat16"]}
+    for name in ("live", "paper"):
+        for size in ("gpu", "cpu"):
+            sweeps = [c for c in suites.SUITES[name].commands(size, str(tmp_path), ctx)
+                      if "experiments.sweep" in c]
+            assert sweeps and all("--set live.objects=8 --set cae.dtype=bfloat16"
+                                  in " ".join(c) for c in sweeps), (name, size)
+    fake_suites["live"] = _fake_suite("live", "pass", takes_overrides=True)
+    out = tmp_path / "run"
+    assert runner.main(["run", "scan", "live", "--out", str(out), "--set",
+                        "live.objects=8"]) == 0
+    rec = json.loads((out / "run.json").read_text())["suites"]
+    assert rec["live"]["labels"] == {"overrides": ["live.objects=8"]}
+    assert "overrides" not in rec["scan"]["labels"]
 
 
 def test_performance_doc_tables_are_generated_from_the_stored_runs():
