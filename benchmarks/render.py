@@ -264,6 +264,19 @@ def routing(entries) -> list[str]:
                    "quantised vs raw"], rows)
 
 
+def statistics(entries) -> list[str]:
+    rows = []
+    for run, data in entries:
+        rows.append(_where(run) + [
+            f"{data['methods']} x {data['runs']} x {data['steps']}",
+            f"{data['games_howell_steps']}", f"{data['vectorised_s']:.2f}",
+            f"{data['reference_s']:.1f}", f"**{data['speedup']:.0f}x**",
+            f"{data['max_abs_p_difference']:.1e}", "yes" if data["same_stars"] else "**no**"])
+    return _table(["device", "date", "methods x runs x steps", "Games-Howell steps",
+                   "vectorised s", "per-value s (scipy, pingouin)", "speed-up",
+                   "largest p difference", "same stars"], rows)
+
+
 def live(entries) -> list[str]:
     rows = []
     for run, data in entries:
@@ -289,7 +302,7 @@ def live(entries) -> list[str]:
 RENDERERS = {"sim": sim, "live": live, "dataset": dataset, "scan": scan, "encoders": encoders,
              "paper": paper, "determinism": determinism, "multi-device": multi_device,
              "scan-variants": scan, "update-cost": update_cost,
-             "determinism-det": determinism, "routing": routing}
+             "determinism-det": determinism, "routing": routing, "statistics": statistics}
 # suites whose tables also read another suite's JSON (a sim run with --dataset-out)
 _ALSO = {"dataset": ("sim",)}
 

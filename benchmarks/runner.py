@@ -18,7 +18,7 @@ from mjx_sim import files
 RUN_FILE = "run.json"
 # the device probe runs in its own process: importing jax here would take the GPU's memory
 _PROBE = """
-import json, os, platform, importlib.util
+import json, os, platform
 import jax
 d = jax.devices()
 model = platform.processor() or None
@@ -29,8 +29,7 @@ except OSError:
     pass
 print(json.dumps({"platform": d[0].platform, "device": d[0].device_kind, "n_devices": len(d),
                   "cpu_count": os.cpu_count(), "cpu_model": model, "host": platform.node(),
-                  "jax": jax.__version__, "python": platform.python_version(),
-                  "has_statistics": importlib.util.find_spec("pingouin") is not None}))
+                  "jax": jax.__version__, "python": platform.python_version()}))
 """
 
 
@@ -187,7 +186,7 @@ def run(args) -> int:
             continue
         log_path = os.path.join(run_dir, f"{name}.log")
         open(log_path, "w").close()
-        ctx = {"n_devices": info["n_devices"], "has_statistics": info["has_statistics"],
+        ctx = {"n_devices": info["n_devices"],
                "dataset": os.path.abspath(dataset) if dataset else None,
                "cae_from": os.path.abspath(cae_from) if cae_from else None,
                "overrides": overrides}

@@ -137,14 +137,13 @@ def _paper(size, run_dir, ctx):
     """Cold (empty output directory, empty compilation cache), then warm (a new output
     directory, the cache the cold run filled)."""
     preset = "paper" if size == "gpu" else "smoke"
-    until = [] if ctx.get("has_statistics") else ["--until", "explore"]
-    until += ["--only", ",".join(paper_suite_experiments(size))]
+    only = ["--only", ",".join(paper_suite_experiments(size))]
     cache = os.path.join(run_dir, "paper_compile_cache")
     dirs = [os.path.join(run_dir, d) for d in PAPER_SWEEPS]
     clear = [PY, "-c", "import shutil, sys; [shutil.rmtree(d, ignore_errors=True) "
              "for d in sys.argv[1:]]", cache, *dirs]
     return [clear] + [[PY, "-m", "experiments.sweep", "--preset", preset, "--no-progress",
-                       "--out", d, "--compile-cache", cache, *until, *_sets(ctx)]
+                       "--out", d, "--compile-cache", cache, *only, *_sets(ctx)]
                       for d in dirs]
 
 
@@ -202,6 +201,12 @@ def _routing(size, run_dir, ctx):
                     "--out", _json(run_dir, "routing"))]
 
 
+def _statistics(size, run_dir, ctx):
+    """The per-step tests at the paper's size (5 methods x 40 runs x 400 steps) at both sizes:
+    they run on the host's CPU either way."""
+    return [_script("statistics_speed.py", "--out", _json(run_dir, "statistics"))]
+
+
 def _update_cost(size, run_dir, ctx):
     runs = [200, 1, 25] if size == "gpu" else [4, 1]
     return [_script(os.path.join("experimental", "update_cost.py"), "--runs", *runs,
@@ -223,6 +228,8 @@ SUITES = {s.name: s for s in (
           labels=lambda size: {"preset": "paper" if size == "gpu" else "tiny"}),
     Suite("routing", "routing test rows by their inputs: the scikit-learn k-d tree against "
           "the JAX brute force on the device, the same labels", _routing),
+    Suite("statistics", "the per-step tests of a paper-sized comparison: vectorised "
+          "studentized-range p-values against scipy's and pingouin's per value", _statistics),
     Suite("paper", "the paper preset (smoke on a CPU) from an empty directory, timed by stage "
           "(at paper size every experiment but live, which the live suite times)", _paper,
           takes_overrides=True),

@@ -12,8 +12,10 @@
 
 Every result is made of plain dicts, lists, str, int, float and None, so `json.dumps` takes it as
 is. Floats are finite except F = inf in the documented `"zero_within_variance"` case (which
-`json.dumps` writes as `Infinity`). pingouin (which pulls pandas) is imported only when a
-Games-Howell test runs, so importing this module costs numpy + scipy only.
+`json.dumps` writes as `Infinity`). Both post-hoc tests take their p-values from the studentized
+range distribution (`experiments.studentized_range`, vectorised: scipy's adaptive integral per
+value dominated the per-step tests); the tests check them against scipy.stats.tukey_hsd and
+pingouin.pairwise_gameshowell.
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 from scipy import stats as sps
+
+from experiments import studentized_range
 
 # Significance thresholds for `stars`, strictest first: p < 0.001 -> "***", and so on.
 STAR_LEVELS: tuple[tuple[float, str], ...] = ((0.001, "***"), (0.01, "**"), (0.05, "*"))
@@ -135,32 +139,30 @@ def _exact_pair_p(diff: float) -> float:
 
 def _tukey_pvalues(q: np.ndarray, k: int, df: int) -> np.ndarray:
     """Tukey HSD p-values of studentized-range statistics q (any shape), as scipy.stats.tukey_hsd
-    computes them, but one vectorised studentized_range.sf call for all steps and pairs (the
-    distribution's numerical integral dominates; tukey_hsd also evaluates both triangles)."""
+    computes them (sf of the studentized range with k groups and the pooled df), in one call
+    for all steps and pairs."""
     if q.size == 0:
         return q
-    return np.clip(sps.studentized_range.sf(q, k, df), 0.0, 1.0)
+    return studentized_range.sf(q, k, df)
 
 
-def _games_howell_pvalues(names, columns) -> list[float]:
-    """Games-Howell p-values of every pair (i < j, input order) via pingouin, one step."""
-    import pandas as pd
-    import pingouin
-
-    data = pd.DataFrame({
-        "y": np.concatenate(columns),
-        "g": pd.Categorical(np.repeat(names, [len(c) for c in columns]), categories=names),
-    })
-    with warnings.catch_warnings(), np.errstate(all="ignore"):
-        warnings.simplefilter("ignore")
-        table = pingouin.pairwise_gameshowell(data=data, dv="y", between="g")
-    by_pair = {(str(a), str(b)): float(p)
-               for a, b, p in zip(table["A"], table["B"], table["pval"], strict=True)}
-    out = []
-    for i, j in _pairs(len(names)):
-        key = (names[i], names[j])
-        out.append(by_pair[key] if key in by_pair else by_pair[key[::-1]])
-    return out
+def _games_howell_pvalues(arrays: list[np.ndarray], pairs) -> np.ndarray:
+    """Games-Howell p-values [n_pairs, S] of every column of the [R_i, S] arrays, as
+    pingouin.pairwise_gameshowell computes them: q = sqrt(2) |mean_i - mean_j| / Welch SE,
+    studentized range with k groups and Welch-Satterthwaite df. NaN where the Welch SE is 0
+    (two constant groups: the caller gives those pairs their exact p)."""
+    ns = np.array([a.shape[0] for a in arrays], float)
+    v = np.stack([a.var(axis=0, ddof=1) for a in arrays]) / ns[:, None]  # [k, S]
+    means = np.stack([a.mean(axis=0) for a in arrays])
+    i, j = np.array(pairs).T
+    se2 = v[i] + v[j]  # [n_pairs, S]
+    zero = se2 == 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = np.sqrt(2.0) * np.abs(means[i] - means[j]) / np.sqrt(se2)
+        df = se2 ** 2 / (v[i] ** 2 / (ns[i, None] - 1) + v[j] ** 2 / (ns[j, None] - 1))
+    p = np.full(q.shape, np.nan)
+    p[~zero] = studentized_range.sf(q[~zero], len(arrays), df[~zero])
+    return p
 
 
 def _compare_columns(names: list[str], arrays: list[np.ndarray], cfg: StatsConfig) -> list[dict]:
@@ -215,15 +217,19 @@ def _compare_columns(names: list[str], arrays: list[np.ndarray], cfg: StatsConfi
         q = np.abs(diffs[:, cols]) / np.sqrt(norm * mse[None, :] / 2.0)
         tukey_p = _tukey_pvalues(q, k, df_within)  # [n_pairs, len(cols)]
 
+    gh_cols = [s for s, r in enumerate(results) if r["post_hoc"] == GAMES_HOWELL]
+    if gh_cols:
+        gh_p = _games_howell_pvalues([a[:, gh_cols] for a in arrays], pairs)
+
     for s, res in enumerate(results):
         if res["post_hoc"] == NO_POST_HOC:
             ps = [_exact_pair_p(float(diffs[m, s])) for m in range(len(pairs))]
         elif res["post_hoc"] == TUKEY:
             ps = [float(v) for v in tukey_p[:, tukey_cols.index(s)]]
         else:
-            ps = _games_howell_pvalues(names, [a[:, s] for a in arrays])
+            ps = [float(v) for v in gh_p[:, gh_cols.index(s)]]
             for m, (i, j) in enumerate(pairs):
-                if constant[i, s] and constant[j, s]:  # Welch SE = 0: pingouin gives NaN
+                if constant[i, s] and constant[j, s]:  # Welch SE = 0: no p from the test
                     ps[m] = _exact_pair_p(float(diffs[m, s]))
                     res["degenerate"] = CONSTANT_PAIRS
         res["pairwise"] = [
@@ -246,7 +252,8 @@ def compare_groups(groups: Mapping[str, np.ndarray], cfg: StatsConfig | None = N
         F, p, stars, df_between (k - 1), df_within (N - k): scipy.stats.f_oneway;
         levene_p: scipy.stats.levene (center = cfg.levene_center);
         post_hoc: "tukey" (levene_p >= cfg.alpha; p-values identical to scipy.stats.tukey_hsd)
-            or "games-howell" (pingouin.pairwise_gameshowell), or "none" (see degenerate);
+            or "games-howell" (p-values as pingouin.pairwise_gameshowell's), or "none" (see
+            degenerate);
         pairwise: [{a, b, mean_diff = mean(a) - mean(b), p, stars}] for every pair with a before
             b in the input order;
         degenerate: None, or
@@ -276,10 +283,9 @@ def per_step_tests(curves: Mapping[str, np.ndarray], cfg: StatsConfig | None = N
     workers: processes to spread the steps over (spawned, so safe from a process running JAX;
         as with any spawned pool, a calling script needs an `if __name__ == "__main__":`
         guard); 1 runs in this process. Only worth it on a machine with idle cores.
-    Cost: the post-hoc test's studentized-range integral, about 7 ms per pair and step (3
-    methods x 40 runs x 400 steps: about 8-11 s with Tukey, 15-17 s with Games-Howell, on a
-    busy 2-core CPU). ANOVA and Levene are vectorised over the steps, Tukey's p-values are one
-    vectorised scipy call, pingouin runs only on Games-Howell steps.
+    Cost: ANOVA, Levene and both post-hoc tests are vectorised over the steps (one
+    studentized-range call for all Tukey steps, one for all Games-Howell steps): 5 methods x 40
+    runs x 400 steps take about 1 s on a 2-core CPU (benchmarks suite `statistics`).
     Returns {"groups": names, "steps": [t, ...], "results": [compare_groups result per step]}.
     """
     cfg = cfg or StatsConfig()

@@ -559,7 +559,7 @@ class Sweep:
             self.cae()
         if last < STAGES.index("explore"):
             return None
-        if last == STAGES.index("explore"):  # e.g. on a GPU machine without pingouin
+        if last == STAGES.index("explore"):  # e.g. a GPU's part, the CPU's to follow
             for e in experiments:
                 self.explore(e)
             self._write_timings()

@@ -35,7 +35,7 @@ def fake_suites(monkeypatch):
     monkeypatch.setattr(runner, "MAIN", ("scan",))
     monkeypatch.setattr(runner, "probe", lambda: {
         "platform": "cpu", "device": "cpu", "n_devices": 1, "cpu_count": 2, "host": "h",
-        "jax": "0", "python": "3", "has_statistics": False})
+        "jax": "0", "python": "3"})
     return table
 
 
@@ -160,7 +160,7 @@ def test_the_device_probe_names_the_cpu():
 
 
 def test_every_suite_builds_its_commands_at_both_sizes(tmp_path):
-    ctx = {"n_devices": 2, "has_statistics": False}
+    ctx = {"n_devices": 2}
     for suite in suites.SUITES.values():
         for size in ("cpu", "gpu"):
             commands = suite.commands(size, str(tmp_path), ctx)
