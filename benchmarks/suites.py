@@ -93,11 +93,13 @@ def _live(size, run_dir, ctx):
     paper preset's live experiment at its own 40 runs per method (the step's batch: 5 x 40 runs
     x 16 candidates) for LIVE_GPU_STEPS steps, on the compiled loop and then on the host loop
     in the same sweep directory (dataset, CAE and regions made once); on a CPU the tiny
-    preset's, host loop. The runner's --dataset, when given, is read instead of simulating, and
-    its --cae-from sweep's CAE is reused instead of training one (the live experiment's time
-    does not include the CAE)."""
+    preset's, host loop. The runner's --dataset (else the dataset suite's grid when it ran
+    first at this size) is read instead of simulating, and its --cae-from sweep's CAE is reused
+    instead of training one (the live experiment's time does not include the CAE)."""
     sweep = os.path.join(run_dir, "live_sweep")
-    data = ["--dataset", ctx["dataset"]] if ctx.get("dataset") else []
+    grid = os.path.join(run_dir, "dataset.npz")
+    dataset = ctx.get("dataset") or (grid if size == "gpu" and os.path.isfile(grid) else None)
+    data = ["--dataset", dataset] if dataset else []
     if ctx.get("cae_from"):
         data += ["--cae-from", ctx["cae_from"]]
     if size != "gpu":

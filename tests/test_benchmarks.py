@@ -210,6 +210,13 @@ def test_the_live_suite_times_both_loops_on_a_gpu_and_reads_a_given_dataset(tmp_
     assert timings[0].endswith("timings_scan.json") and timings[1].endswith("timings.json")
     cpu = live.commands("cpu", str(tmp_path), {"n_devices": 1})
     assert "--dataset" not in cpu[0] and "tiny" in cpu[0] and "--cae-from" not in cpu[0]
+    # without --dataset: the dataset suite's grid of the same run directory, where it ran
+    assert not any("--dataset" in c for c in live.commands("gpu", str(tmp_path),
+                                                             {"n_devices": 1}))
+    (tmp_path / "dataset.npz").write_bytes(b"")
+    cmds = live.commands("gpu", str(tmp_path), {"n_devices": 1})
+    assert all(c[c.index("--dataset") + 1] == str(tmp_path / "dataset.npz")
+               for c in cmds if "experiments.sweep" in c)
     cmds = live.commands("gpu", str(tmp_path), {"n_devices": 1, "dataset": "/d/grid.npz",
                                                 "cae_from": "/s/v3"})
     sweeps = [c for c in cmds if "experiments.sweep" in c]
