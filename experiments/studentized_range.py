@@ -23,8 +23,8 @@ where s = sqrt(chi2_df / df) has density g_df and R_k(w) = P(range of k standard
 Accuracy (tests/test_studentized_range.py): for k = 2, where sf is a two-sided t-test's p,
 1e-9 relative down to p = 1e-10 and 1e-18 absolute below, for df from 2 to 1e7; against
 scipy's integral within 1e-12 absolute or 1e-9 relative for df up to 1e3 (beyond, scipy's own
-absolute error, near its epsabs, is the larger). Three times the nodes change the values by
-less than 1e-11 relative for df >= 2.
+absolute error, near its epsabs, is the larger). A rule of five times the s-nodes changes the
+values by at most 2e-11 relative for df >= 2 (k <= 20).
 """
 
 from __future__ import annotations
