@@ -111,8 +111,10 @@ def _live(size, run_dir, ctx):
     # the preset's adaptive-regions variant refits every 50 steps: it must refit within 25
     steps = ["--set", f"explore.refit_period={max(LIVE_GPU_STEPS // 8, 2)}",
              "--set", f"explore.steps={LIVE_GPU_STEPS}", *_sets(ctx)]
+    # the fidelity report's chaos index re-simulates rows in C MuJoCo: not the live loop's cost
     sweep_cmd = [PY, "-m", "experiments.sweep", "--preset", "paper", "--only", "live", *data,
-                 *steps, "--until", "explore", "--no-progress", "--out", sweep]
+                 *steps, "--fidelity-sample", "0", "--until", "explore", "--no-progress",
+                 "--out", sweep]
     scan_timings = os.path.join(sweep, "timings_scan.json")
     keep = [PY, "-c", "import shutil, sys; shutil.copy(sys.argv[1], sys.argv[2])",
             os.path.join(sweep, "timings.json"), scan_timings]
