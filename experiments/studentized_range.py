@@ -21,7 +21,8 @@ where s = sqrt(chi2_df / df) has density g_df and R_k(w) = P(range of k standard
   the density (1 to about 1e-15), so no normalising constant (a difference of terms of order
   df log df) enters.
 Accuracy (tests/test_studentized_range.py): for k = 2, where sf is a two-sided t-test's p,
-1e-9 relative down to p = 1e-10 and 1e-18 absolute below, for df from 2 to 1e7; against
+1e-9 relative down to p = 1e-10 and 1e-18 absolute below, for df from 1 to 1e7 (Welch's df
+of two groups of at least 2 values is at least 1); against
 scipy's integral within 1e-12 absolute or 1e-9 relative for df up to 1e3 (beyond, scipy's own
 absolute error, near its epsabs, is the larger). A rule of five times the s-nodes changes the
 values by at most 2e-11 relative for df >= 2 (k <= 20).
@@ -40,6 +41,8 @@ CHEB_DEGREE = 120
 Z_RANGE = (-9.0, 9.0 + W_MAX / 2)  # phi(z) Phi(z - w) peaks at z = w / 2, width 1/sqrt(2)
 Z_PANELS, Z_NODES = 26, 12
 T_PANELS, T_NODES = 32, 10
+# below df = 2 the density's left tail, e^(df t), spans tens of units of t: four times the panels
+SMALL_DF, SMALL_DF_PANELS = 2.0, 128
 T_DEPTH = 40.0  # log-density drop where the s-integral is cut
 
 
@@ -132,12 +135,14 @@ def sf(q, k, df, chunk: int = 4096) -> np.ndarray:
         sel = exact_s & (k == kk)
         out[sel] = range_sf(q[sel], int(kk))
     todo &= ~exact_s
-    for kk in np.unique(k[todo]):
-        idx = np.flatnonzero(todo & (k == kk))
+    groups = [(kk, small) for kk in np.unique(k[todo]) for small in (False, True)]
+    for kk, small in groups:
+        idx = np.flatnonzero(todo & (k == kk) & ((df < SMALL_DF) == small))
+        panels = SMALL_DF_PANELS if small else T_PANELS
         for start in range(0, len(idx), chunk):
             part = idx[start:start + chunk]
             nu = df[part]
-            t, wt = _composite_gauss_legendre(*_t_interval(nu), T_PANELS, T_NODES)
+            t, wt = _composite_gauss_legendre(*_t_interval(nu), panels, T_NODES)
             density = wt * np.exp(nu[:, None] * (t - np.expm1(2 * t) / 2))
             r = range_sf(q[part, None] * np.exp(t), int(kk))
             out[part] = (density * r).sum(axis=-1) / density.sum(axis=-1)

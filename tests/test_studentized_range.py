@@ -26,7 +26,7 @@ def test_two_groups_are_a_two_sided_t_test():
     Welch-like non-integer df: relative accuracy 1e-9 down to p = 1e-10, below it 1e-18
     absolute."""
     q = np.r_[0.05, 0.5, 1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 15.0, 20.0]
-    for df in (2.0, 3.7, 12.0, 39.4, 195.0, 5e4, 1e7):
+    for df in (1.0, 1.3, 2.0, 3.7, 12.0, 39.4, 195.0, 5e4, 1e7):
         exact = 2 * sps.t.sf(q / np.sqrt(2), df)
         got = sr.sf(q, 2, df)
         big = exact > 1e-10
