@@ -251,9 +251,9 @@ def compare_groups(groups: Mapping[str, np.ndarray], cfg: StatsConfig | None = N
         groups, n, means: the group names, sizes and means;
         F, p, stars, df_between (k - 1), df_within (N - k): scipy.stats.f_oneway;
         levene_p: scipy.stats.levene (center = cfg.levene_center);
-        post_hoc: "tukey" (levene_p >= cfg.alpha; p-values identical to scipy.stats.tukey_hsd)
-            or "games-howell" (p-values as pingouin.pairwise_gameshowell's), or "none" (see
-            degenerate);
+        post_hoc: "tukey" (levene_p >= cfg.alpha; p-values those of scipy.stats.tukey_hsd)
+            or "games-howell" (those of pingouin.pairwise_gameshowell), or "none" (see
+            degenerate); both to 1e-12 absolute or 1e-9 relative (tests/test_statistics.py);
         pairwise: [{a, b, mean_diff = mean(a) - mean(b), p, stars}] for every pair with a before
             b in the input order;
         degenerate: None, or
