@@ -270,3 +270,19 @@ def test_the_paper_suite_times_every_experiment_but_live_at_paper_size(tmp_path)
     commands = suites.SUITES["paper"].commands("gpu", str(tmp_path), {})
     sweeps = [c for c in commands if "experiments.sweep" in c]
     assert len(sweeps) == 2 and all(c[c.index("--only") + 1] == ",".join(gpu) for c in sweeps)
+
+
+def test_the_statistics_suite_compares_both_post_hoc_tests_and_renders(tmp_path, monkeypatch):
+    """The statistics script on a small comparison: both post-hoc tests occur, the p-values
+    equal the per-value references, and its row renders."""
+    monkeypatch.syspath_prepend(os.path.join(ROOT, "benchmarks"))  # the scripts' own imports
+    import statistics_speed
+
+    out = tmp_path / "statistics.json"
+    assert statistics_speed.main(["--runs", "12", "--steps", "30", "--reference-steps", "30",
+                                  "--repeats", "1", "--out", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert 0 < data["games_howell_steps"] < 30  # Tukey and Games-Howell steps both compared
+    assert data["max_abs_p_difference"] < 1e-11 and data["same_stars"]
+    text = "\n".join(render.statistics([({"device": "d", "date": "2026-12-22"}, data)]))
+    assert "| 5 x 12 x 30 |" in text and "| yes |" in text
