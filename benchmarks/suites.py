@@ -42,6 +42,18 @@ def _json(run_dir: str, name: str) -> str:
     return os.path.join(run_dir, f"{name}.json")
 
 
+def _suite_grid(run_dir: str) -> str:
+    """Where the dataset suite writes its grid."""
+    return os.path.join(run_dir, "dataset.npz")
+
+
+def _grid(run_dir: str, ctx, suite_grid: bool = True) -> str | None:
+    """The runner's --dataset, else (suite_grid) the dataset suite's grid when it ran first in
+    this run directory, else None."""
+    grid = _suite_grid(run_dir)
+    return ctx.get("dataset") or (grid if suite_grid and os.path.isfile(grid) else None)
+
+
 def _sets(ctx) -> list[str]:
     """The runner's --set assignments as experiments.sweep arguments."""
     return [a for assignment in ctx.get("overrides") or () for a in ("--set", assignment)]
@@ -61,7 +73,7 @@ def _dataset(size, run_dir, ctx):
     preset = "paper" if size == "gpu" else "smoke"
     return [_script("sim_throughput.py", "--out", _json(run_dir, "dataset"), "--physics", "v3",
                     "--c-interactions", 256 if size == "gpu" else 8, "--dataset-preset", preset,
-                    "--dataset-out", os.path.join(run_dir, "dataset.npz"))]
+                    "--dataset-out", _suite_grid(run_dir))]
 
 
 def _scan(size, run_dir, ctx):
@@ -77,8 +89,7 @@ def _encoders(size, run_dir, ctx):
     paper preset's CAE on a GPU, the smoke preset's on a CPU."""
     args = (["--cae-steps", 20] if size == "gpu"
             else ["--skip-paper-cae", "--cae-steps", 3, "--vae-runs", 8, "--vae-epochs", 20])
-    grid = os.path.join(run_dir, "dataset.npz")
-    data = ctx.get("dataset") or (grid if os.path.isfile(grid) else None)
+    data = _grid(run_dir, ctx)
     if data:
         args += ["--fit", data, "--fit-preset", "paper" if size == "gpu" else "smoke"]
     return [_script("encoder_training.py", *args, "--out", _json(run_dir, "encoders"))]
@@ -97,8 +108,8 @@ def _live(size, run_dir, ctx):
     first at this size) is read instead of simulating, and its --cae-from sweep's CAE is reused
     instead of training one (the live experiment's time does not include the CAE)."""
     sweep = os.path.join(run_dir, "live_sweep")
-    grid = os.path.join(run_dir, "dataset.npz")
-    dataset = ctx.get("dataset") or (grid if size == "gpu" and os.path.isfile(grid) else None)
+    # on a CPU the suite runs the tiny preset, whose grid the dataset suite's (smoke) is not
+    dataset = _grid(run_dir, ctx, suite_grid=size == "gpu")
     data = ["--dataset", dataset] if dataset else []
     if ctx.get("cae_from"):
         data += ["--cae-from", ctx["cae_from"]]
