@@ -47,7 +47,7 @@ def markdown(table: dict) -> list[str]:
     def num(x, f):
         return "n/a" if x is None else format(x, f)
 
-    head = ("| physics | engine | held | floor | chaos | "
+    head = ("| physics | engine | grid | held | floor | chaos | "
             + " | ".join(f"{METHOD_NAMES[m]} own / routed" for m in methods)
             + " | LatentIM purity | LP order (LatentIM) | "
             + " | ".join(f"claim {i + 1}" for i in range(len(claims))) + " |")
@@ -57,13 +57,15 @@ def markdown(table: dict) -> list[str]:
                          for m in methods)
         order = ", ".join(r["lp_order"]) if r["lp_order"] else "no test"
         lines.append(
-            f"| {r['physics']} | {r['engine']} | {num(r['held'], '.0%')} | "
+            f"| {r['physics']} | {r['engine']} | `{(r.get('dataset_checksum') or 'n/a')[:12]}` | "
+            f"{num(r['held'], '.0%')} | "
             f"{num(r['floor'], '.4f')} | {num(r['chaos'], '.4f')} | {mse} | "
             f"{num(r['latent_purity'], '.3f')} | {order} | "
             + " | ".join({True: "holds", False: "no", None: "n/a"}[r["claims"].get(k)]
                          for k in claims) + " |")
     lines += [""] + [f"Claim {i + 1}: {paper.CLAIMS[k]}." for i, k in enumerate(claims)] + [
-        "", "held: lifted cups and cylinders within 15 degrees of tilt and |delta yaw|; floor: "
+        "", "grid: the dataset's content checksum (sha256, first 12 digits); held: lifted "
+        "cups and cylinders within 15 degrees of tilt and |delta yaw|; floor: "
         "the learnability floor (cross-validated gradient boosting from the forward models' "
         "inputs to the outcome); chaos: half the mean squared outcome change when the object "
         "is displaced by 1 mm (both in the models' scaling; mjx_sim.fidelity). own / routed: "

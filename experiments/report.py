@@ -154,17 +154,25 @@ def _verdicts(stats: dict) -> list[str]:
     return lines
 
 
-def physics_section(root: str) -> tuple[dict | None, list[str]]:
+def physics_section(root: str, checksum: str | None = None) -> tuple[dict | None, list[str]]:
     """The physics study's table under the sweep directory `root` (`physics_table.read_table`)
-    and the report's section on it; (None, []) without one."""
+    and the report's section on it; (None, []) without one. checksum: the sweep's own dataset
+    checksum, which says whether the study's row of the sweep's physics is this sweep's."""
     from experiments import physics_table
 
     study = physics_table.read_table(root)
     if not study:
         return None, []
-    own = ("this sweep's own row from here" if study["folder"] == "physics" else
-           f"{study.get('runs_per_method')} runs per method, fewer than this sweep's: every "
-           f"row, this sweep's physics too, from {study['folder']}/")
+    base = next((r for r in study["rows"] if r["physics"] == study.get("base_physics")), None)
+    if study["folder"] != "physics":
+        own = (f"{study.get('runs_per_method')} runs per method, fewer than this sweep's: "
+               f"every row, this sweep's physics too, from {study['folder']}/")
+    elif base is not None and checksum and base.get("dataset_checksum") != checksum:
+        own = (f"its {base['physics']} row is a sweep of its own on grid "
+               f"`{(base.get('dataset_checksum') or 'n/a')[:12]}`, not this sweep's "
+               f"`{checksum[:12]}`")
+    else:
+        own = "this sweep's own row from here"
     return study, (["", "## Does the conclusion depend on the simulator?", "",
                     f"The main comparison ({', '.join(physics_table.EXPERIMENTS)}) under each "
                     f"physics variant (`python -m experiments.physics_study`; per variant a "
@@ -231,7 +239,7 @@ def report(sweep, stats: dict) -> dict:
                   f"{r['max_abs_m'] * 1e3:.0f} mm."]
         if os.path.exists(sweep.dir.path("figures", "cae_reconstruction.png")):
             lines += ["", "![CAE reconstructions](figures/cae_reconstruction.png)"]
-    study, physics_lines = physics_section(sweep.dir.root)
+    study, physics_lines = physics_section(sweep.dir.root, data.metadata["checksum"])
     if study:
         summary["physics_study"] = study["rows"]
         lines += physics_lines

@@ -771,6 +771,28 @@ def test_the_report_reads_the_full_physics_table_before_quicker_ones(tmp_path):
     assert table["runs_per_method"] == 40 and table["folder"] == "physics"
 
 
+def test_the_physics_section_says_whose_row_the_sweeps_physics_is(tmp_path):
+    from experiments import report
+    from experiments.store import write_json
+
+    def row(physics, checksum):
+        return {"physics": physics, "engine": "c", "dataset_checksum": checksum, "held": 0.9,
+                "floor": 0.008, "chaos": 0.004, "own": {}, "routed": {}, "latent_purity": 0.8,
+                "lp_order": None, "lp_kruskal_p": None, "claims": {}}
+
+    write_json(tmp_path / "physics" / "physics_study.json",
+               {"runs_per_method": 40, "base_physics": "v3",
+                "rows": [row("v3", "a" * 64), row("v1", "b" * 64)]})
+    _, lines = report.physics_section(str(tmp_path), "a" * 64)
+    text = "\n".join(lines)
+    assert "this sweep's own row from here" in text
+    assert f"| v3 | c | `{'a' * 12}` | 90% |" in text and f"| v1 | c | `{'b' * 12}` |" in text
+    _, lines = report.physics_section(str(tmp_path), "c" * 64)
+    text = "\n".join(lines)
+    assert "own row" not in text
+    assert f"its v3 row is a sweep of its own on grid `{'a' * 12}`, not this sweep's" in text
+
+
 @pytest.mark.parametrize("args, message", [
     (["--variants", "v1,v9"], "unknown physics 'v9'"),
     (["--variants", "v1,v1"], "repeats"),
