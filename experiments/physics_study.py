@@ -9,8 +9,10 @@ runs in DIR/physics/<variant>/ as a sweep of the same preset with that physics, 
 the experiments `main` and `routed` (5 methods x 40 runs in the paper preset): dataset (or the
 file given by --variant-dataset), fidelity report, CAE (copied from DIR: the depth images do
 not depend on the physics), regions, exploration and statistics. The sweep's own variant is
-read from (or computed in) DIR itself. The table goes to DIR/physics/physics_study.json and
-.md; the sweep's report.md shows it once the report is rebuilt.
+read from (or computed in) DIR itself. Statistics a sweep directory already holds for the same
+configs are read, not explored again: DIR needs only its statistics of main and routed (and its
+CAE) for its row. The table goes to DIR/physics/physics_study.json and .md; the sweep's
+report.md shows it once the report is rebuilt.
 
 With --runs N (a quicker look) every variant, the sweep's own included, runs in
 DIR/physics/runs<N>/<variant>/ and the table goes to DIR/physics/runs<N>/: the sweep's own
@@ -79,6 +81,12 @@ def run_variant(preset, physics: str, out: str, base_physics: str, dataset_path=
     sweep.cae()
     stats = {}
     for e in sweep.preset.experiments:
+        # statistics already here (e.g. the sweep's own, whose explorations' files were not
+        # kept) are what the table needs: the variant is not explored again for them
+        done = sweep.done_statistics(e)
+        if done is not None:
+            stats[e.name] = done
+            continue
         results = sweep.explore(e)
         if until == "explore":
             continue

@@ -521,15 +521,29 @@ class Sweep:
             + f" ({took:.1f} s)")
         return res
 
+    def _statistics_key(self, experiment: cfg_mod.Experiment) -> str:
+        from experiments import analysis
+
+        return cfg_mod.config_hash([self.variant_key(v) for v in experiment.variants],
+                                   analysis.ANALYSIS_VERSION)
+
+    def done_statistics(self, experiment: cfg_mod.Experiment) -> dict | None:
+        """An experiment's statistics where this directory holds them for the same variants'
+        configs (what its explorations would compute again), else None."""
+        name = f"statistics/{experiment.name}"
+        if not self.dir.done(name, self._statistics_key(experiment)):
+            return None
+        with self._timed("statistics", reused=True):
+            return read_json(self.dir.path(f"{name}.json"))
+
     def statistics(self, experiment: cfg_mod.Experiment, results: dict) -> dict:
         from experiments import analysis
 
-        key = cfg_mod.config_hash([self.variant_key(v) for v in experiment.variants],
-                                  analysis.ANALYSIS_VERSION)
+        key = self._statistics_key(experiment)
         name = f"statistics/{experiment.name}"
-        if self.dir.done(name, key):
-            with self._timed("statistics", reused=True):
-                return read_json(self.dir.path(f"{name}.json"))
+        done = self.done_statistics(experiment)
+        if done is not None:
+            return done
         t0 = time.perf_counter()
         with self._timed("statistics"):
             stats = analysis.analyse(experiment, results, self)

@@ -756,6 +756,29 @@ def test_physics_study_until_dataset_stops_after_each_variants_fidelity_report(t
     assert not (out / "physics" / "runs1" / "physics_study.json").exists()
 
 
+def test_physics_study_reads_the_sweeps_statistics_without_its_explorations(tiny_sweep,
+                                                                            tmp_path):
+    """A sweep directory that kept its statistics but not its explorations' files (as
+    results/ does) gives the study its row from those statistics: nothing is explored."""
+    import shutil
+
+    from experiments import physics_study
+    from experiments.store import read_json
+
+    out = tmp_path / "sweep"
+    shutil.copytree(tiny_sweep[0], out)
+    shutil.rmtree(out / "experiments")
+    for f in (out / "regions").glob("*"):
+        f.unlink()
+    assert physics_study.main(["--preset", "tiny", "--out", str(out), "--variants", "v3",
+                               "--fidelity-sample", "0", "--no-progress"]) == 0
+    assert not (out / "experiments").exists() and not any((out / "regions").iterdir())
+    (row,) = read_json(out / "physics" / "physics_study.json")["rows"]
+    for name, scoring in (("main", "own"), ("routed", "routed")):
+        table = read_json(out / "statistics" / f"{name}.json")["variants"]["main"]["table"]
+        assert row[scoring] == {r["method"]: r["mean"] for r in table}
+
+
 def test_the_report_reads_the_full_physics_table_before_quicker_ones(tmp_path):
     from experiments import physics_table
     from experiments.store import write_json
