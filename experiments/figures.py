@@ -302,3 +302,29 @@ def cae_reconstructions(state, images, path: str, columns: int = 6,
     fig.tight_layout()
     path = os.fspath(path)
     return save_figure(fig, path.removesuffix(".png"), formats=("png",), dpi=100)[0]
+
+
+def physics_worlds(table: dict, path):
+    """The physics study's table (`experiments.physics_table`): per physics variant the five
+    methods' final MSE scored in their own regions (left) and routed (right), each variant's
+    learnability floor as a dashed line across its group."""
+    rows = table["rows"]
+    methods = [m for m in NAMES if any(m in r["own"] for r in rows)]
+    fig, axes = _figure(11.0, 4.2, ncols=2, sharey=True)
+    width = 0.8 / max(len(methods), 1)
+    x = np.arange(len(rows))
+    for ax, scoring, title in ((axes[0], "own", "scored in its own region"),
+                               (axes[1], "routed", "routed by its inputs")):
+        for i, m in enumerate(methods):
+            ax.bar(x - 0.4 + (i + 0.5) * width,
+                   [r[scoring].get(m, np.nan) for r in rows], width,
+                   color=COLOURS.get(m), label=NAMES.get(m, m))
+        for j, r in enumerate(rows):
+            if r.get("floor") is not None:
+                ax.hlines(r["floor"], j - 0.42, j + 0.42, colors="black", linestyles="dashed",
+                          linewidth=1, label="learnability floor" if j == 0 else None)
+        ax.set_xticks(x, [r["physics"] for r in rows], fontsize=8, rotation=15)
+        ax.set_title(f"Final weighted MSE, {title}", fontsize=10)
+    axes[0].set_ylabel(f"final weighted MSE (mean of {table.get('runs_per_method', '?')} runs)")
+    axes[1].legend(fontsize=7)
+    return save_figure(fig, _stem(path))

@@ -188,6 +188,9 @@ def main(argv=None) -> int:
              "runs_per_method": runs, "rows": rows}
     folder = study_dir(args.out, args.runs)
     write_json(os.path.join(folder, os.path.basename(TABLE)), table)
+    from experiments import figures
+
+    figures.physics_worlds(table, os.path.join(folder, "physics_study"))
     md = os.path.join(folder, "physics_study.md")
     write_text(md, "\n".join(["# The main comparison under each physics variant", ""]
                              + markdown(table)) + "\n")

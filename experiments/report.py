@@ -173,11 +173,14 @@ def physics_section(root: str, checksum: str | None = None) -> tuple[dict | None
                f"`{checksum[:12]}`")
     else:
         own = "this sweep's own row from here"
+    png = os.path.join(study["folder"], "physics_study.png")
+    figure = (["", f"![Final MSE per physics variant]({png})"]
+              if os.path.exists(os.path.join(root, png)) else [])
     return study, (["", "## Does the conclusion depend on the simulator?", "",
                     f"The main comparison ({', '.join(physics_table.EXPERIMENTS)}) under each "
                     f"physics variant (`python -m experiments.physics_study`; per variant a "
                     f"sweep in {study['folder']}/<variant>/; {own}):", ""]
-                   + physics_table.markdown(study))
+                   + physics_table.markdown(study) + figure)
 
 
 def report(sweep, stats: dict) -> dict:

@@ -704,6 +704,7 @@ def test_physics_study_table_and_report(tiny_sweep, tmp_path):
     assert set(v1["claims"]) >= {"main_order"} and isinstance(v1["claims"]["main_order"], bool)
     md = (out / "physics" / "physics_study.md").read_text()
     assert "| v1 | c |" in md and "| v3 | c |" in md
+    assert (out / "physics" / "physics_study.png").stat().st_size > 0
     summary = sweep_mod.Sweep(configs.get_preset("tiny"), str(out), progress=False,
                               log=None).run()
     report = (out / "report.md").read_text()
@@ -814,6 +815,20 @@ def test_the_physics_section_says_whose_row_the_sweeps_physics_is(tmp_path):
     text = "\n".join(lines)
     assert "own row" not in text
     assert f"its v3 row is a sweep of its own on grid `{'a' * 12}`, not this sweep's" in text
+    assert "physics_study.png" not in text  # no figure drawn: none linked
+    from experiments import figures
+    from experiments.store import read_json
+
+    table = read_json(tmp_path / "physics" / "physics_study.json")
+    table["rows"][1]["floor"] = None  # a variant without a fidelity report
+    for r, scale in zip(table["rows"], (1.0, 2.0), strict=True):
+        r["own"] = {"latent": 0.011 * scale, "outcome": 0.004 * scale}
+        r["routed"] = {"latent": 0.012 * scale}
+    made = figures.physics_worlds(table, str(tmp_path / "physics" / "physics_study"))
+    assert [os.path.basename(f) for f in made] == ["physics_study.png", "physics_study.pdf"]
+    assert all(os.path.getsize(f) > 0 for f in made)
+    _, lines = report.physics_section(str(tmp_path), "a" * 64)
+    assert "![Final MSE per physics variant](physics/physics_study.png)" in lines
 
 
 @pytest.mark.parametrize("args, message", [
