@@ -10,9 +10,10 @@ the experiments `main` and `routed` (5 methods x 40 runs in the paper preset): d
 file given by --variant-dataset), fidelity report, CAE (copied from DIR: the depth images do
 not depend on the physics), regions, exploration and statistics. The sweep's own variant is
 read from (or computed in) DIR itself. Statistics a sweep directory already holds for the same
-configs are read, not explored again: DIR needs only its statistics of main and routed (and its
-CAE) for its row. The table goes to DIR/physics/physics_study.json and .md; the sweep's
-report.md shows it once the report is rebuilt.
+configs are read, not explored again: for its row DIR needs only its dataset (or --dataset),
+its CAE and its statistics of main and routed. The table goes to
+DIR/physics/physics_study.json and .md, with a figure of the final MSEs per world
+(physics_study.png); the sweep's report.md shows both once the report is rebuilt.
 
 With --runs N (a quicker look) every variant, the sweep's own included, runs in
 DIR/physics/runs<N>/<variant>/ and the table goes to DIR/physics/runs<N>/: the sweep's own
