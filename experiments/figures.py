@@ -307,7 +307,8 @@ def cae_reconstructions(state, images, path: str, columns: int = 6,
 def physics_worlds(table: dict, path):
     """The physics study's table (`experiments.physics_table`): per physics variant the five
     methods' final MSE scored in their own regions (left) and routed (right), each variant's
-    learnability floor as a dashed line across its group."""
+    learnability floor as a dashed line across its group; error bars: the std over runs where
+    the rows carry it (own_std, routed_std)."""
     rows = table["rows"]
     methods = [m for m in NAMES if any(m in r["own"] for r in rows)]
     fig, axes = _figure(11.0, 4.2, ncols=2, sharey=True)
@@ -316,9 +317,12 @@ def physics_worlds(table: dict, path):
     for ax, scoring, title in ((axes[0], "own", "scored in its own region"),
                                (axes[1], "routed", "routed by its inputs")):
         for i, m in enumerate(methods):
+            # None where a variant has no spread (one run)
+            std = np.array([(r.get(f"{scoring}_std") or {}).get(m) for r in rows], dtype=float)
             ax.bar(x - 0.4 + (i + 0.5) * width,
                    [r[scoring].get(m, np.nan) for r in rows], width,
-                   color=COLOURS.get(m), label=NAMES.get(m, m))
+                   yerr=None if np.isnan(std).all() else std, capsize=1.5,
+                   error_kw={"linewidth": 0.6}, color=COLOURS.get(m), label=NAMES.get(m, m))
         for j, r in enumerate(rows):
             if r.get("floor") is not None:
                 ax.hlines(r["floor"], j - 0.42, j + 0.42, colors="black", linestyles="dashed",

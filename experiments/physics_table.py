@@ -15,8 +15,10 @@ def table_row(physics: str, dataset_meta: dict, world: dict, stats: dict,
               verdicts: list[dict]) -> dict:
     """What the table shows of one variant, from its fidelity report and statistics."""
     main = stats["main"]
-    own = {r["method"]: r["mean"] for r in main["variants"]["main"]["table"]}
-    routed = {r["method"]: r["mean"] for r in stats["routed"]["variants"]["main"]["table"]}
+    own_table = main["variants"]["main"]["table"]
+    routed_table = stats["routed"]["variants"]["main"]["table"]
+    own = {r["method"]: r["mean"] for r in own_table}
+    routed = {r["method"]: r["mean"] for r in routed_table}
     latent = (main.get("regions") or {}).get("latent") or {}
     order = main.get("order")
     return {
@@ -27,6 +29,9 @@ def table_row(physics: str, dataset_meta: dict, world: dict, stats: dict,
         "floor": (world.get("learnability_floor") or {}).get("mse"),
         "chaos": (world.get("chaos") or {}).get("chaos_index"),
         "own": own, "routed": routed,
+        # the spread over runs of each final MSE (the figure's error bars)
+        "own_std": {r["method"]: r["std"] for r in own_table},
+        "routed_std": {r["method"]: r["std"] for r in routed_table},
         "latent_purity": (latent.get("purity") or {}).get("mean"),
         "lp_order": [r["region"] for r in order["ranking"]] if order else None,
         "lp_kruskal_p": order["kruskal"]["p"] if order else None,

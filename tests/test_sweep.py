@@ -695,6 +695,8 @@ def test_physics_study_table_and_report(tiny_sweep, tmp_path):
     v1_stats = read_json(out / "physics" / "v1" / "statistics" / "routed.json")
     assert v1["routed"] == {r["method"]: r["mean"]
                             for r in v1_stats["variants"]["main"]["table"]}
+    assert v1["routed_std"] == {r["method"]: r["std"]
+                                for r in v1_stats["variants"]["main"]["table"]}
     v1_world = read_json(out / "physics" / "v1" / "dataset" / "fidelity.json")
     assert v1_world["physics"] == "v1" and v1["floor"] == v1_world["learnability_floor"]["mse"]
     record = read_json(out / "physics" / "v1" / "cae.stage.json")
@@ -824,6 +826,7 @@ def test_the_physics_section_says_whose_row_the_sweeps_physics_is(tmp_path):
     for r, scale in zip(table["rows"], (1.0, 2.0), strict=True):
         r["own"] = {"latent": 0.011 * scale, "outcome": 0.004 * scale}
         r["routed"] = {"latent": 0.012 * scale}
+    table["rows"][0]["own_std"] = {"latent": 0.0004, "outcome": None}  # one run: no spread
     made = figures.physics_worlds(table, str(tmp_path / "physics" / "physics_study"))
     assert [os.path.basename(f) for f in made] == ["physics_study.png", "physics_study.pdf"]
     assert all(os.path.getsize(f) > 0 for f in made)
