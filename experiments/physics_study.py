@@ -29,7 +29,7 @@ import sys
 import time
 
 from experiments import configs as cfg_mod
-from experiments.physics_table import EXPERIMENTS, TABLE, markdown, table_row
+from experiments.physics_table import EXPERIMENTS, FIGURE, TABLE, markdown, table_row
 from experiments.store import SweepError, write_json, write_text
 from mjx_sim import compile_cache, xla_flags
 from mjx_sim import physics as physics_mod
@@ -191,7 +191,7 @@ def main(argv=None) -> int:
     write_json(os.path.join(folder, os.path.basename(TABLE)), table)
     from experiments import figures
 
-    figures.physics_worlds(table, os.path.join(folder, "physics_study"))
+    figures.physics_worlds(table, os.path.join(folder, FIGURE))
     md = os.path.join(folder, "physics_study.md")
     write_text(md, "\n".join(["# The main comparison under each physics variant", ""]
                              + markdown(table)) + "\n")

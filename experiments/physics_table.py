@@ -9,6 +9,12 @@ from experiments.store import read_json
 
 EXPERIMENTS = ("main", "routed")  # the experiments each physics variant runs
 TABLE = os.path.join("physics", "physics_study.json")  # under the sweep directory
+FIGURE = "physics_study.png"  # beside the table
+
+
+def grid(row: dict) -> str:
+    """A row's dataset checksum as the table shows it (the first 12 digits)."""
+    return (row.get("dataset_checksum") or "n/a")[:12]
 
 
 def table_row(physics: str, dataset_meta: dict, world: dict, stats: dict,
@@ -62,7 +68,7 @@ def markdown(table: dict) -> list[str]:
                          for m in methods)
         order = ", ".join(r["lp_order"]) if r["lp_order"] else "no test"
         lines.append(
-            f"| {r['physics']} | {r['engine']} | `{(r.get('dataset_checksum') or 'n/a')[:12]}` | "
+            f"| {r['physics']} | {r['engine']} | `{grid(r)}` | "
             f"{num(r['held'], '.0%')} | "
             f"{num(r['floor'], '.4f')} | {num(r['chaos'], '.4f')} | {mse} | "
             f"{num(r['latent_purity'], '.3f')} | {order} | "

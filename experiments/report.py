@@ -169,11 +169,11 @@ def physics_section(root: str, checksum: str | None = None) -> tuple[dict | None
                f"every row, this sweep's physics too, from {study['folder']}/")
     elif base is not None and checksum and base.get("dataset_checksum") != checksum:
         own = (f"its {base['physics']} row is a sweep of its own on grid "
-               f"`{(base.get('dataset_checksum') or 'n/a')[:12]}`, not this sweep's "
+               f"`{physics_table.grid(base)}`, not this sweep's "
                f"`{checksum[:12]}`")
     else:
         own = "this sweep's own row from here"
-    png = os.path.join(study["folder"], "physics_study.png")
+    png = os.path.join(study["folder"], physics_table.FIGURE)
     figure = (["", f"![Final MSE per physics variant]({png})"]
               if os.path.exists(os.path.join(root, png)) else [])
     return study, (["", "## Does the conclusion depend on the simulator?", "",

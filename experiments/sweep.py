@@ -539,11 +539,11 @@ class Sweep:
     def statistics(self, experiment: cfg_mod.Experiment, results: dict) -> dict:
         from experiments import analysis
 
-        key = self._statistics_key(experiment)
-        name = f"statistics/{experiment.name}"
         done = self.done_statistics(experiment)
         if done is not None:
             return done
+        key = self._statistics_key(experiment)
+        name = f"statistics/{experiment.name}"
         t0 = time.perf_counter()
         with self._timed("statistics"):
             stats = analysis.analyse(experiment, results, self)
