@@ -235,6 +235,10 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
         carry = (state, x_d, y_d, reg_d, jnp.asarray(simulated, jnp.int32))
         scan, clock["scan_compile"] = live_scan.compiled_scan(spec, carry, jnp.int32(first),
                                                               consts)
+        memory = live_scan.memory_bytes(scan)
+        if log and memory:
+            log(f"live: the compiled scan reserves {memory['temp'] / 2**30:.2f} GiB of "
+                f"temporaries ({memory['argument'] / 2**30:.2f} GiB of arguments)")
         start = time.perf_counter()
         for t in range(first, steps, length):
             carry, records = scan(carry, jnp.int32(t), consts)
@@ -362,6 +366,10 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
             timings[phase] = timings.get(phase, 0.0) + seconds
         timings["simulated"] = timings.get("simulated", 0) + int(simulated.sum())
         timings["engine"], timings["loop"] = engine, loop
+        if loop == "scan" and memory:  # the largest scan of the sweep's live variants
+            timings["scan_memory_bytes"] = {
+                f: max(v, (timings.get("scan_memory_bytes") or {}).get(f, 0))
+                for f, v in memory.items()}
     routed_mse = _routed_mse(programs, state, inputs_pool, targets_pool, region[:, :n],
                              test[:, :n], cfg)
     res = {}

@@ -260,6 +260,20 @@ def compiled_scan(spec: ScanSpec, carry, first, consts):
     return _COMPILED[key], time.perf_counter() - t0
 
 
+def memory_bytes(compiled) -> dict | None:
+    """What XLA reserves for a compiled program, in bytes: {"temp", "argument", "output"}
+    (temp: the buffers live inside it, the part a larger batch or a wider CAE grows); None
+    where the backend does not say."""
+    try:
+        stats = compiled.memory_analysis()
+    except (NotImplementedError, AttributeError, RuntimeError):
+        return None
+    if stats is None:
+        return None
+    return {"temp": int(stats.temp_size_in_bytes), "argument": int(stats.argument_size_in_bytes),
+            "output": int(stats.output_size_in_bytes)}
+
+
 def as_numpy(records) -> dict:
     """The scan's records [L, B] as numpy [B, L]."""
     return {f: np.asarray(v).T for f, v in records.items()}

@@ -8,6 +8,7 @@
     test_fraction=0.25
     live.engine=mjx              every live variant's LiveConfig (experiments.configs)
     routing.levels=0             every routed variant's RoutingConfig (latent.routing)
+    runs.live=8                  runs per method of every variant of one experiment
 
 A variant that sets a field itself (a component row's encoder: its value differs from the
 preset's) or is a row of a sweep over it (the epsilon sweep's epsilon, the region-count sweep's
@@ -26,6 +27,7 @@ import typing
 STAGE_ROOTS = ("scene", "action", "rollout", "camera")
 # a variant's own sub-configs (None where it has none), each set in every variant that has it
 SUB_CONFIG_ROOTS = ("live", "routing")
+RUNS_ROOT = "runs"  # runs.<experiment>=N: each of its variants' n_runs
 
 
 class OverrideError(ValueError):
@@ -148,8 +150,19 @@ def apply(preset, assignments) -> object:
     sub_configs = dict(zip(SUB_CONFIG_ROOTS, (LiveConfig, RoutingConfig), strict=True))
     base = preset
     for_variants, for_sub = [], {root: [] for root in sub_configs}
+    runs = {}
     for assignment in assignments:
         path, text = split(assignment)
+        if path[0] == RUNS_ROOT:
+            names = [e.name for e in preset.experiments]
+            if len(path) != 2 or path[1] not in names:
+                raise OverrideError(f"--set {assignment!r}: expected runs.<experiment>=N, "
+                                    f"experiments: {', '.join(names)}")
+            n = _parse(text, int, ".".join(path))
+            if n < 1:
+                raise OverrideError(f"--set {assignment!r}: runs must be >= 1")
+            runs[path[1]] = n
+            continue
         if path[0] in sub_configs:
             if len(path) < 2:
                 raise OverrideError(f"--set {assignment!r}: name a field, e.g. live.engine "
@@ -194,6 +207,11 @@ def apply(preset, assignments) -> object:
         preset = dataclasses.replace(preset, experiments=tuple(
             dataclasses.replace(e, variants=tuple(variant(v, e) for v in e.variants))
             for e in preset.experiments))
+    if runs:
+        preset = dataclasses.replace(preset, experiments=tuple(
+            dataclasses.replace(e, variants=tuple(dataclasses.replace(v, n_runs=runs[e.name])
+                                                  for v in e.variants))
+            if e.name in runs else e for e in preset.experiments))
     return dataclasses.replace(preset, overrides=preset.overrides + tuple(assignments))
 
 
@@ -212,4 +230,4 @@ def valid_roots(preset) -> list[str]:
     """The first parts a key may start with: the preset's config fields and the stage roots."""
     fixed = ("name", "experiments", "overrides", "stage_overrides")
     return ([f.name for f in dataclasses.fields(preset) if f.name not in fixed]
-            + list(STAGE_ROOTS) + list(SUB_CONFIG_ROOTS))
+            + list(STAGE_ROOTS) + list(SUB_CONFIG_ROOTS) + [RUNS_ROOT])

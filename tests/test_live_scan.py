@@ -63,6 +63,10 @@ def test_the_scan_loop_records_what_it_kept_and_simulated(scan_sweep):
         np.testing.assert_array_equal(r["initial_mse"], pool[m]["initial_mse"])
         assert np.isfinite(r["mse"]).all() and np.isfinite(r["final_routed_mse"]).all()
     assert sum(r["kept"].sum() for r in res.values()) > 0
+    # what XLA reserves for the compiled scan is recorded beside its seconds
+    memory = sw.live_timings["scan_memory_bytes"]
+    assert set(memory) == {"temp", "argument", "output"} and memory["argument"] > 0
+    assert sw.live_timings["scan_compile"] > 0 and sw.live_timings["loop"] == "scan"
 
 
 def test_the_scan_loop_is_deterministic_and_resumes_bit_identical(scan_sweep, tmp_path,

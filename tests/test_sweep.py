@@ -866,6 +866,24 @@ def test_set_live_reaches_every_live_variant_and_only_those():
         assert "\n" not in str(e.value)
 
 
+def test_set_runs_sets_every_variant_of_one_experiment_and_only_those():
+    from experiments import overrides
+
+    paper = configs.get_preset("paper")
+    p = overrides.apply(paper, ["runs.live=8", "runs.epsilon=3"])
+    assert [v.n_runs for v in p.experiment("live").variants] == [8, 8]
+    assert {v.n_runs for v in p.experiment("epsilon").variants} == {3}
+    assert p.experiment("main").variants == paper.experiment("main").variants
+    assert p.overrides == ("runs.live=8", "runs.epsilon=3")
+    for bad, message in ((["runs.nope=2"], "expected runs.<experiment>=N, experiments: main"),
+                         (["runs=2"], "expected runs.<experiment>=N"),
+                         (["runs.live=0"], "runs must be >= 1"),
+                         (["runs.live=two"], "expected int")):
+        with pytest.raises(overrides.OverrideError, match=message) as e:
+            overrides.apply(paper, bad)
+        assert "\n" not in str(e.value)
+
+
 def test_set_routing_reaches_every_routed_variant_and_only_those():
     from experiments import overrides
 
