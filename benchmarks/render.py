@@ -82,7 +82,8 @@ def sim(entries) -> list[str]:
                 r.get("physics", run.get("physics", "?")), r["object"],
                 # a row without the field: MJX's own colliders (repeated contacts)
                 (f"MJX ({r.get('contacts', 'repeats')})" if mjx
-                 else f"C, {r.get('threads', '?')} threads"), f"{r['batch']:,}",
+                 else f"C, {r.get('threads', '?')} {r.get('workers', 'threads')}"),
+                f"{r['batch']:,}",
                 f"{r['interactions_per_s']:,.0f}", f"{r['env_steps_per_s'] / 1e6:.3f}",
                 _num(r.get("compile_s"), ".1f"), _num(r.get("speedup_vs_c"), ".1f")])
     return _table(["device", "date", "physics", "object", "engine", "batch", "interactions/s",

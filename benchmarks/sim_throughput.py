@@ -31,6 +31,7 @@ import numpy as np  # noqa: E402
 from bench_report import add_precision_arg, apply_precision, write_json  # noqa: E402
 
 from experiments import overrides  # noqa: E402
+from mjx_sim import c_engine as c_engine_mod  # noqa: E402
 from mjx_sim import camera, dataset, physics, rollout, scene, xla_flags  # noqa: E402
 
 mjx = rollout.mjx  # imported there with its optional-backend notice silenced
@@ -141,19 +142,27 @@ def measure(args, configs, name, rows):
     report = {"rows": rows}  # rows shared across variants
     for object_type in args.types:
         models_c, plan_c = make_plans(configs, object_type, args.c_interactions)
-        c_engine = rollout.make_c_engine(models_c, configs.scene, configs.action,
-                                         rollout_cfg=configs.rollout)
-        t0 = time.perf_counter()
-        c_engine(plan_c)
-        c_s = time.perf_counter() - t0
-        c_rate = args.c_interactions / c_s
-        row = {"physics": name, "object": object_type, "engine": "c",
-               "threads": os.cpu_count(),
-               "batch": args.c_interactions, "run_s": c_s, "interactions_per_s": c_rate,
-               "env_steps_per_s": c_rate * steps}
-        report["rows"].append(row)
-        print(f"  {object_type:8s} C x{os.cpu_count():3d} threads  batch {args.c_interactions:6d}:"
-              f" {c_rate:10.0f} int/s {c_rate * steps / 1e6:7.3f} M steps/s")
+        # threads and worker processes side by side (the GIL caps the threads); the process
+        # pool is started before the clock
+        for workers in ("threads", "processes"):
+            c_engine = rollout.make_c_engine(models_c, configs.scene, configs.action,
+                                             rollout_cfg=configs.rollout,
+                                             processes=workers == "processes")
+            if workers == "processes":
+                c_engine(jax.tree.map(lambda a: a[:c_engine_mod.PROCESS_MIN_ROWS], plan_c))
+            t0 = time.perf_counter()
+            c_engine(plan_c)
+            c_s = time.perf_counter() - t0
+            c_engine.close()
+            c_rate = args.c_interactions / c_s
+            row = {"physics": name, "object": object_type, "engine": "c",
+                   "threads": os.cpu_count(), "workers": workers,
+                   "batch": args.c_interactions, "run_s": c_s, "interactions_per_s": c_rate,
+                   "env_steps_per_s": c_rate * steps}
+            report["rows"].append(row)
+            print(f"  {object_type:8s} C x{os.cpu_count():3d} {workers:9s} batch "
+                  f"{args.c_interactions:6d}: {c_rate:10.0f} int/s "
+                  f"{c_rate * steps / 1e6:7.3f} M steps/s")
         for batch in args.batches:
             models, plan = make_plans(configs, object_type, batch)
             for contacts in CONTACTS[args.contacts]:
@@ -173,8 +182,10 @@ def measure(args, configs, name, rows):
                       f"int/s {rate * steps / 1e6:7.3f} M steps/s  compile "
                       f"{first - best:5.1f} s  x{rate / c_rate:.2f} vs C")
 
-    c_rates = {r["object"]: r["interactions_per_s"] for r in rows
-               if r["engine"] == "c" and r["physics"] == name}
+    c_rates = {}  # the faster of threads and processes
+    for r in rows:
+        if r["engine"] == "c" and r["physics"] == name:
+            c_rates[r["object"]] = max(c_rates.get(r["object"], 0.0), r["interactions_per_s"])
     if args.dataset_out:
         grid = dataclasses.replace(dataset.PRESETS[args.dataset_preset], engine="mjx",
                                    physics=configs.dataset.physics)

@@ -66,7 +66,7 @@ def _sim(size, run_dir, ctx):
                         "--batches", 4096, 16384, "--c-interactions", 1024,
                         "--contacts", "both")]
     return [_script("sim_throughput.py", "--out", out, "--physics", "v1", "v3", "--types",
-                    "sphere", "--batches", 8, "--c-interactions", 16)]
+                    "sphere", "--batches", 8, "--c-interactions", 64)]
 
 
 def _dataset(size, run_dir, ctx):

@@ -266,6 +266,12 @@ def _make_engines(configs: StageConfigs, engine_name: str, type_ids, timings: di
     return prepared
 
 
+def _close_engines(prepared: dict):
+    """Stop the C engines' worker processes (MJX engines hold none)."""
+    for _, _, engine in prepared.values():
+        getattr(engine, "close", lambda: None)()
+
+
 # per-interaction results of `simulate_rows`, in Result's names plus the plan's IK residual
 SIM_FIELDS = ("object_qpos0", "object_qpos", "touched", "max_speed", "max_spin", "final_qpos",
                "object_qvel", "contact_speed", "settle_s")
@@ -418,8 +424,11 @@ def generate(configs: StageConfigs, progress: bool = True, log=print,
     bar = tqdm(total=n, desc=f"simulate ({engine_name})", disable=not progress, unit="int")
     pieces = (os.path.join(checkpoint, checkpoint_key(configs, engine_name))
               if checkpoint else None)
-    sim = simulate_rows(configs, engine_name, prepared, rows, noise, timings, bar,
-                        simulate_by_type, checkpoint=pieces)
+    try:
+        sim = simulate_rows(configs, engine_name, prepared, rows, noise, timings, bar,
+                            simulate_by_type, checkpoint=pieces)
+    finally:
+        _close_engines(prepared)
     resumed = timings.pop("resumed_rows", 0)  # a count, not seconds
     if resumed and log:
         log(f"dataset: {resumed:,} of {n:,} interactions read back from {pieces}")
@@ -545,7 +554,10 @@ def resimulate(data: Dataset, rows: np.ndarray, noise: np.ndarray, engine: str |
     prepared = _make_engines(configs, engine_name, sorted(set(sub["type"].tolist())), timings)
     bar = tqdm(total=len(rows), desc=f"resimulate ({engine_name})", disable=not progress,
                unit="int")
-    sim = simulate_rows(configs, engine_name, prepared, sub, noise, timings, bar)
+    try:
+        sim = simulate_rows(configs, engine_name, prepared, sub, noise, timings, bar)
+    finally:
+        _close_engines(prepared)
     bar.close()
     return rollout.outcomes(rollout.Result(**{k: sim[k][:n] for k in SIM_FIELDS}),
                             configs.rollout)

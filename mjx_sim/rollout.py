@@ -15,12 +15,10 @@ latches the read-out; the C engine stops there.
 
 from __future__ import annotations
 
-import concurrent.futures
 import contextlib
 import dataclasses
 import functools
 import io
-import os
 import threading
 import time
 
@@ -35,8 +33,9 @@ from flax import struct
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
-from mjx_sim import actions, kinematics, mjx_contacts, scene
+from mjx_sim import actions, c_engine, kinematics, mjx_contacts, scene
 from mjx_sim import devices as devices_mod
+from mjx_sim.c_engine import contact_pair_mask  # noqa: F401 (rollout's API)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -240,14 +239,6 @@ def plan_inputs(objects: scene.ObjectConfig, object_type: str, values, value_ind
             np.asarray(phi_path, np.float32), np.asarray(gripper, np.int32))
 
 
-def contact_pair_mask(mj_model: mujoco.MjModel, geom_pairs: np.ndarray) -> np.ndarray:
-    """True where a (geom1, geom2) pair is gripper-vs-object (gripper geoms live in group 2)."""
-    obj = mj_model.body("object").id
-    is_hand = mj_model.geom_group[geom_pairs] == 2
-    is_obj = mj_model.geom_bodyid[geom_pairs] == obj
-    return (is_hand[:, 0] & is_obj[:, 1]) | (is_hand[:, 1] & is_obj[:, 0])
-
-
 def _stack_varying(models: list[mjx.Model]):
     """Stack the leaves that differ between size variants; share the rest."""
     leaves = [jax.tree.leaves(m) for m in models]
@@ -403,57 +394,27 @@ def make_mjx_rollout(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfi
 
 def make_c_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
                   action_cfg: actions.ActionConfig, threads: int | None = None,
-                  rollout_cfg: RolloutConfig = RolloutConfig()):
-    """The same control law in C MuJoCo, one interaction per task on a thread pool.
-
-    mj_step releases the GIL, so threads scale over cores. Returns run(plan) -> Result (numpy).
+                  rollout_cfg: RolloutConfig = RolloutConfig(), processes: bool = True):
+    """The same control law in C MuJoCo, one interaction per task over `threads` cores (None:
+    all): on worker processes for batches of `c_engine.PROCESS_MIN_ROWS` or more (with
+    processes=True), else on threads; the results are the same either way (`c_engine`).
+    Returns run(plan) -> Result (numpy); run.close() stops its worker processes (they also
+    stop when the process exits).
     """
-    substeps = int(round(action_cfg.control_dt / scene_cfg.timestep))
-    close = scene_cfg.gripper.close_target
-    step_close = _finger_step(scene_cfg.gripper, action_cfg)
-    qadr, vadr = _object_dofs(variants[0])
-    tcp = variants[0].site("tcp").id
     ro = _ReadOut(action_cfg, rollout_cfg)
-    threads = threads or os.cpu_count() or 1
-
-    def run_one(m: mujoco.MjModel, qpos0, targets, finger_open):
-        d = mujoco.MjData(m)
-        d.qpos[:] = qpos0
-        d.ctrl[:] = np.concatenate([qpos0[:6], [finger_open] * 2])
-        mujoco.mj_forward(m, d)
-        touched, vmax, contact_speed, still = False, np.zeros(2), np.nan, 0
-        finger = finger_open
-        for i, target in enumerate(targets):
-            if touched:
-                finger = max(close, finger - step_close)
-            d.ctrl[:6] = target
-            d.ctrl[6:8] = finger
-            tcp_before = d.site_xpos[tcp].copy()
-            mujoco.mj_step(m, d, nstep=substeps)
-            if not touched and d.ncon:
-                geom = d.contact.geom[: d.ncon]
-                hit = contact_pair_mask(m, geom) & (d.contact.dist[: d.ncon] < 0)
-                touched = bool(hit.any())
-                if touched:
-                    contact_speed = np.linalg.norm(d.site_xpos[tcp] - tcp_before) / ro.dt
-            v = d.qvel[vadr:vadr + 6]
-            speeds = [np.linalg.norm(v[:3]), np.linalg.norm(v[3:])]
-            vmax = np.maximum(vmax, speeds)
-            if ro.check:
-                still = still + 1 if speeds[0] < ro.rest_speed and speeds[1] < ro.rest_spin else 0
-                if i + 1 >= ro.n_move and still >= ro.hold_ticks:
-                    break
-        return d.qpos.copy(), touched, vmax, d.qvel[vadr:vadr + 6].copy(), contact_speed, \
-            ro.settle_s(i)
+    qadr, vadr = _object_dofs(variants[0])
+    ctl = c_engine.Control(
+        substeps=int(round(action_cfg.control_dt / scene_cfg.timestep)),
+        close=float(scene_cfg.gripper.close_target),
+        step_close=float(_finger_step(scene_cfg.gripper, action_cfg)), qadr=qadr, vadr=vadr,
+        tcp=variants[0].site("tcp").id, dt=ro.dt, n_move=ro.n_move, check=ro.check,
+        rest_speed=float(ro.rest_speed), rest_spin=float(ro.rest_spin),
+        hold_ticks=ro.hold_ticks)
+    runner = c_engine.Runner(variants, ctl, threads, processes)
 
     def run(p: Plan) -> Result:
         p = jax.tree.map(np.asarray, p)
-        n = len(p.variant)
-        with concurrent.futures.ThreadPoolExecutor(threads) as pool:
-            out = list(pool.map(
-                lambda i: run_one(variants[int(p.variant[i])], p.qpos0[i].astype(np.float64),
-                                  p.arm_targets[i].astype(np.float64), float(p.finger_open[i])),
-                range(n)))
+        out = runner(p.variant, p.qpos0, p.arm_targets, p.finger_open)
         return Result(object_qpos0=p.qpos0[:, qadr:qadr + 7],
                       object_qpos=np.stack([o[0][qadr:qadr + 7] for o in out]),
                       touched=np.array([o[1] for o in out]),
@@ -464,6 +425,7 @@ def make_c_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
                       contact_speed=np.array([o[4] for o in out]),
                       settle_s=np.array([o[5] for o in out]))
 
+    run.close = runner.close
     return run
 
 

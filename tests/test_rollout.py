@@ -80,6 +80,35 @@ def test_large_cylinder_defeats_half_open_gripper(c_engines, make_plan, configs)
     assert lifted.mean() <= 0.25
 
 
+def test_c_engine_on_worker_processes_equals_threads_bit_for_bit(configs, cylinder_models,
+                                                                 make_plan):
+    """A batch of PROCESS_MIN_ROWS or more runs on spawned worker processes (the GIL caps
+    threads); each interaction is the same computation there, so every field is identical."""
+    import multiprocessing
+
+    from mjx_sim import c_engine
+
+    n = c_engine.PROCESS_MIN_ROWS
+    radii = (SMALL_CYLINDER, 0.06)
+    plan = make_plan([("cylinder", i % 2, radii[i % 2], 0.26 + 0.0125 * (i % 5), PHIS[i % 8],
+                       i % 3) for i in range(n)])
+    on_processes = rollout.make_c_engine(cylinder_models, configs.scene, configs.action,
+                                         threads=2)
+    on_threads = rollout.make_c_engine(cylinder_models, configs.scene, configs.action,
+                                       threads=2, processes=False)
+    try:
+        a = on_processes(plan)
+        assert len(multiprocessing.active_children()) == 2  # the pool, kept for later batches
+    finally:
+        on_processes.close()
+    assert not multiprocessing.active_children()
+    b = on_threads(plan)
+    for field in a.__dataclass_fields__:
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field), field)
+    _, lifted, valid = rollout.outcomes(a, configs.rollout)
+    assert valid.all() and lifted.any() and not lifted.all()  # grasps and pushes alike
+
+
 def test_object_under_the_table_is_invalid(c_engines, make_plan, configs):
     """A real broken start (object placed through the table) is detected, not kept as valid."""
     _, engine = c_engines["sphere"]

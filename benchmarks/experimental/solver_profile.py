@@ -1,0 +1,175 @@
+"""Where an MJX physics step's time goes, on states of real interactions: MJX's Newton solver
+iterations (float32) against C MuJoCo's (float64) on the same states, and the step's time with
+its full solver, with fewer iterations, with a line search that stops with the batch, and of
+kinematics + collision alone.
+
+  python benchmarks/experimental/solver_profile.py --out results/bench/solver_profile.json
+      [--type cup] [--interactions 24] [--every 3]
+
+The states come from C MuJoCo running `--interactions` random interactions of the object type
+under the default physics (every `--every`-th physics step of the first 180 control ticks:
+reach, grasp or push, lift). MJX then takes one step from each state, all of them as one
+vmapped batch, which runs its solver loop until the batch's slowest state has converged, as
+the dataset's engine does every step. MJX keeps no iteration count, so the solver is traced
+with one that records it (the same computation otherwise).
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import os
+import sys
+import time
+
+_BENCH = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path[:0] = [os.path.dirname(_BENCH), _BENCH]  # the repository and bench_report
+
+from mjx_sim import xla_flags  # noqa: E402
+
+xla_flags.set_cpu_flags()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from bench_report import write_json  # noqa: E402
+
+from mjx_sim import dataset, physics, rollout, scene  # noqa: E402
+
+mjx = rollout.mjx
+TICKS = 180  # control ticks recorded per interaction: the move up to and through the lift
+
+
+def counting_solver():
+    """Make MJX's solver store its iteration count in Data (`_impl.solver_niter`)."""
+    from mujoco.mjx._src import solver
+
+    src = inspect.getsource(solver.solve).replace(
+        "'_impl.efc_force': ctx.efc_force,",
+        "'_impl.efc_force': ctx.efc_force, '_impl.solver_niter': ctx.solver_niter,")
+    namespace = dict(solver.__dict__)
+    exec(src, namespace)  # noqa: S102 (MJX's own function, one line added)
+    solver.solve = namespace["solve"]
+
+
+def c_states(m, cfg, object_type, n, every, rng):
+    """(qpos, qvel, ctrl, act, qacc_warmstart) of C MuJoCo states, their tick, C's niter."""
+    values = np.zeros(1) if object_type == "cup" else np.array([0.05])
+    planner = rollout.row_planner(cfg.scene, cfg.action)
+    plan = rollout.plan_batch(planner, cfg.scene.objects, object_type, values, np.zeros(n, int),
+                              np.zeros((n, 3)), rng.uniform(0.26, 0.31, n),
+                              rng.uniform(0, 2 * np.pi, n), rng.integers(0, 3, n))
+    substeps = int(round(cfg.action.control_dt / cfg.scene.timestep))
+    close = cfg.scene.gripper.close_target
+    step_close = cfg.scene.gripper.close_speed * cfg.action.control_dt
+    states, ticks, c_niter, k = [], [], [], 0
+    for j in range(n):
+        d = mujoco.MjData(m)
+        d.qpos[:] = plan.qpos0[j]
+        d.ctrl[:] = np.concatenate([plan.qpos0[j][:6], [plan.finger_open[j]] * 2])
+        mujoco.mj_forward(m, d)
+        touched, finger = False, float(plan.finger_open[j])
+        for i, target in enumerate(plan.arm_targets[j][:TICKS]):
+            if touched:
+                finger = max(close, finger - step_close)
+            d.ctrl[:6], d.ctrl[6:8] = target, finger
+            for _ in range(substeps):
+                if k % every == 0:
+                    states.append((d.qpos.copy(), d.qvel.copy(), d.ctrl.copy(), d.act.copy(),
+                                   d.qacc_warmstart.copy()))
+                    ticks.append(j * TICKS + i)
+                mujoco.mj_step(m, d)
+                if k % every == 0:
+                    c_niter.append(int(d.solver_niter[0]))
+                k += 1
+            if not touched and d.ncon:
+                geom = d.contact.geom[:d.ncon]
+                touched = bool((rollout.contact_pair_mask(m, geom)
+                                & (d.contact.dist[:d.ncon] < 0)).any())
+    arrays = tuple(jnp.asarray(np.stack([s[f] for s in states])) for f in range(5))
+    return arrays, np.asarray(ticks) % TICKS, np.asarray(c_niter)
+
+
+def best_of(f, *args, repeats=3):
+    jax.block_until_ready(f(*args))
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="results/bench/solver_profile.json")
+    parser.add_argument("--type", default="cup", choices=scene.OBJECT_TYPES)
+    parser.add_argument("--interactions", type=int, default=24)
+    parser.add_argument("--every", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    if args.interactions < 1 or args.every < 1:
+        parser.error("--interactions and --every must be >= 1")
+    counting_solver()
+    cfg = dataset.StageConfigs()
+    radius = None if args.type == "cup" else 0.05
+    xml = (scene.scene_xml(cfg.scene, "cup") if radius is None
+           else scene.scene_xml(cfg.scene, args.type, radius))
+    m = mujoco.MjModel.from_xml_string(xml)
+    (qpos, qvel, ctrl, act, warm), ticks, c_niter = c_states(
+        m, cfg, args.type, args.interactions, args.every, np.random.default_rng(args.seed))
+    mx = mjx.put_model(m)
+
+    def fresh(mx, qpos, qvel, ctrl, act, warm):
+        return mjx.make_data(mx).replace(qpos=qpos, qvel=qvel, ctrl=ctrl, act=act,
+                                         qacc_warmstart=warm)
+
+    def step(mx, *s):
+        d = mjx.step(mx, fresh(mx, *s))
+        return d._impl.solver_niter, d.qacc
+
+    def collide(mx, *s):
+        d = mjx.kinematics(mx, fresh(mx, *s))
+        return mjx.collision(mx, mjx.com_pos(mx, d))._impl.contact.dist
+
+    batched = lambda f: jax.jit(jax.vmap(f, in_axes=(None, 0, 0, 0, 0, 0)))  # noqa: E731
+    states = (qpos, qvel, ctrl, act, warm)
+    niter = np.asarray(batched(step)(mx, *states)[0])
+    lockstep = [int(niter[ticks == t].max()) for t in np.unique(ticks)]
+    report = {"device": jax.devices()[0].device_kind, "platform": jax.devices()[0].platform,
+              "physics": physics.DEFAULT, "type": args.type, "states": int(len(niter)),
+              "interactions": args.interactions, "iterations_allowed": int(m.opt.iterations),
+              "ls_iterations": int(m.opt.ls_iterations),
+              "c_niter": {"mean": float(c_niter.mean()), "max": int(c_niter.max())},
+              "mjx_niter": {"mean": float(niter.mean()), "p50": float(np.median(niter)),
+                            "p90": float(np.quantile(niter, 0.9)), "max": int(niter.max())},
+              "lockstep_batch_max_mean": float(np.mean(lockstep)), "step_s": {}}
+    for iterations in (int(m.opt.iterations), 6):
+        mi = mx.replace(opt=mx.opt.replace(iterations=iterations))
+        report["step_s"][f"iterations_{iterations}"] = best_of(batched(step), mi, *states)
+    report["step_s"]["kinematics_collision"] = best_of(batched(collide), mx, *states)
+    # the line search as a while loop that ends with the batch's slowest state (MJX runs a
+    # fixed-length scan of no-ops after convergence: under vmap every row pays all of it)
+    from mujoco.mjx._src import solver
+
+    def while_loop(cond_fun, body_fun, init_val, max_iter):
+        def cond(c):
+            return cond_fun(c[0]) & (c[1] < max_iter)
+        return jax.lax.while_loop(cond, lambda c: (body_fun(c[0]), c[1] + 1), (init_val, 0))[0]
+
+    solver._while_loop_scan = while_loop
+    report["step_s"]["line_search_while_loop"] = best_of(batched(step), mx, *states)
+    print(f"{args.type}: {len(niter)} states from {args.interactions} interactions on "
+          f"{report['device']}")
+    print(f"  solver iterations: C (float64) mean {c_niter.mean():.2f} max {c_niter.max()}; "
+          f"MJX (float32) mean {niter.mean():.2f} p90 {np.quantile(niter, 0.9):.0f} max "
+          f"{niter.max()}; slowest of the {args.interactions} interactions in lockstep, "
+          f"mean over steps {np.mean(lockstep):.2f}")
+    for k, v in report["step_s"].items():
+        print(f"  one step of the batch, {k}: {v * 1e3:.0f} ms")
+    write_json(report, args.out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,141 @@
+"""The C MuJoCo engine's control loop, one interaction at a time, on threads or processes.
+
+The loop steps MuJoCo in C (`mj_step` releases the GIL) but runs its control law in Python
+every control tick: about 60 us a tick, some 15 ms of an interaction's 25-40 ms on one core
+(v3), all of it under the GIL. Threads therefore stop scaling at two or three cores; worker
+processes scale with the cores. This module imports only numpy and mujoco, so that a spawned
+worker starts in a fraction of a second. `rollout.make_c_engine` builds an engine from it.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import multiprocessing
+import os
+
+import mujoco
+import numpy as np
+
+# batches smaller than this run on threads: a process pool's start (about a second) and the
+# models' transfer would cost more than the GIL does
+PROCESS_MIN_ROWS = 64
+
+
+def contact_pair_mask(mj_model: mujoco.MjModel, geom_pairs: np.ndarray) -> np.ndarray:
+    """True where a (geom1, geom2) pair is gripper-vs-object (gripper geoms live in group 2)."""
+    obj = mj_model.body("object").id
+    is_hand = mj_model.geom_group[geom_pairs] == 2
+    is_obj = mj_model.geom_bodyid[geom_pairs] == obj
+    return (is_hand[:, 0] & is_obj[:, 1]) | (is_hand[:, 1] & is_obj[:, 0])
+
+
+@dataclasses.dataclass(frozen=True)
+class Control:
+    """The control law's constants (plain numbers, so that a worker process receives them).
+
+    substeps: physics steps per control tick; close: the fingers' closed target; step_close:
+    how far the finger target moves a tick once the reflex fired (inf: all at once); qadr, vadr:
+    the object joint's qpos and qvel addresses; tcp: the hand's site id; dt: the control tick
+    (s); n_move: ticks of the move; check: whether the read-out waits for rest; rest_speed,
+    rest_spin, hold_ticks: the rest check."""
+
+    substeps: int
+    close: float
+    step_close: float
+    qadr: int
+    vadr: int
+    tcp: int
+    dt: float
+    n_move: int
+    check: bool
+    rest_speed: float
+    rest_spin: float
+    hold_ticks: int
+
+    def settle_s(self, tick: int) -> float:
+        """Read-out time after the move for a read-out at the end of tick `tick` (0-based)."""
+        return (tick + 1 - self.n_move) * self.dt
+
+
+def interaction(m: mujoco.MjModel, ctl: Control, qpos0, targets, finger_open):
+    """One interaction: (final qpos, touched, [max speed, max spin], object qvel at the
+    read-out, hand speed at first contact, settle seconds)."""
+    d = mujoco.MjData(m)
+    d.qpos[:] = qpos0
+    d.ctrl[:] = np.concatenate([qpos0[:6], [finger_open] * 2])
+    mujoco.mj_forward(m, d)
+    touched, vmax, contact_speed, still = False, np.zeros(2), np.nan, 0
+    finger = finger_open
+    vadr = ctl.vadr
+    for i, target in enumerate(targets):
+        if touched:
+            finger = max(ctl.close, finger - ctl.step_close)
+        d.ctrl[:6] = target
+        d.ctrl[6:8] = finger
+        tcp_before = d.site_xpos[ctl.tcp].copy()
+        mujoco.mj_step(m, d, nstep=ctl.substeps)
+        if not touched and d.ncon:
+            geom = d.contact.geom[: d.ncon]
+            hit = contact_pair_mask(m, geom) & (d.contact.dist[: d.ncon] < 0)
+            touched = bool(hit.any())
+            if touched:
+                contact_speed = np.linalg.norm(d.site_xpos[ctl.tcp] - tcp_before) / ctl.dt
+        v = d.qvel[vadr:vadr + 6]
+        speeds = [np.linalg.norm(v[:3]), np.linalg.norm(v[3:])]
+        vmax = np.maximum(vmax, speeds)
+        if ctl.check:
+            still = still + 1 if speeds[0] < ctl.rest_speed and speeds[1] < ctl.rest_spin else 0
+            if i + 1 >= ctl.n_move and still >= ctl.hold_ticks:
+                break
+    return (d.qpos.copy(), touched, vmax, d.qvel[vadr:vadr + 6].copy(), contact_speed,
+            ctl.settle_s(i))
+
+
+# a worker process's models, set once by its initializer
+_worker_models: list[mujoco.MjModel] | None = None
+
+
+def _init_worker(models):
+    global _worker_models
+    _worker_models = models
+
+
+def _worker_interaction(args):
+    ctl, variant, qpos0, targets, finger_open = args
+    return interaction(_worker_models[variant], ctl, qpos0, targets, finger_open)
+
+
+class Runner:
+    """Runs interactions over `workers` cores: threads for batches under PROCESS_MIN_ROWS (or
+    with processes=False), else a pool of spawned worker processes, started on first use and
+    kept for later batches. Either way each interaction is the same computation, so results
+    are identical bit for bit."""
+
+    def __init__(self, variants: list[mujoco.MjModel], ctl: Control, workers: int | None = None,
+                 processes: bool = True):
+        self.variants, self.ctl = variants, ctl
+        self.workers = workers or os.cpu_count() or 1
+        self.processes = processes and self.workers > 1
+        self._pool = None
+
+    def __call__(self, variant, qpos0, targets, finger_open) -> list:
+        n = len(variant)
+        args = [(self.ctl, int(variant[i]), qpos0[i].astype(np.float64),
+                 targets[i].astype(np.float64), float(finger_open[i])) for i in range(n)]
+        if self.processes and n >= PROCESS_MIN_ROWS:
+            if self._pool is None:
+                # spawn, not fork: the parent runs JAX's threads, which a fork would copy
+                self._pool = concurrent.futures.ProcessPoolExecutor(
+                    self.workers, mp_context=multiprocessing.get_context("spawn"),
+                    initializer=_init_worker, initargs=(self.variants,))
+            chunk = max(1, n // (4 * self.workers))
+            return list(self._pool.map(_worker_interaction, args, chunksize=chunk))
+        with concurrent.futures.ThreadPoolExecutor(self.workers) as pool:
+            return list(pool.map(lambda a: interaction(self.variants[a[1]], a[0], *a[2:]),
+                                 args))
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
