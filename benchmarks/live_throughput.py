@@ -103,6 +103,7 @@ def measure_type(args, configs, object_type, rng) -> dict:
                                              rollout_cfg=configs.rollout)
             sub = jax.tree.map(lambda a: np.asarray(a)[:k], plan)
             o_c, l_c, v_c = rollout.outcomes(c_engine(sub), configs.rollout)
+            c_engine.close()
             ok = v_c & v_g[:k]
             row["agreement"]["c_vs_grid_same_lifted"] = float(np.mean(l_c[ok] == l_g[:k][ok]))
             row["agreement"]["c_interactions"] = k

@@ -10,9 +10,12 @@ worker starts in a fraction of a second. `rollout.make_c_engine` builds an engin
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import dataclasses
 import multiprocessing
 import os
+import sys
+import types
 
 import mujoco
 import numpy as np
@@ -101,6 +104,23 @@ def _init_worker(models):
     _worker_models = models
 
 
+def _worker_ready(_):
+    return os.getpid()
+
+
+@contextlib.contextmanager
+def _bare_main():
+    """While worker processes start: a __main__ with neither a name nor a file, so that spawn
+    does not run the parent's main module again in each worker (a sweep's imports JAX, seconds
+    a worker); the workers need this module alone."""
+    main = sys.modules["__main__"]
+    sys.modules["__main__"] = types.ModuleType("__main__")
+    try:
+        yield
+    finally:
+        sys.modules["__main__"] = main
+
+
 def _worker_interaction(args):
     ctl, variant, qpos0, targets, finger_open = args
     return interaction(_worker_models[variant], ctl, qpos0, targets, finger_open)
@@ -125,15 +145,22 @@ class Runner:
                  targets[i].astype(np.float64), float(finger_open[i])) for i in range(n)]
         if self.processes and n >= PROCESS_MIN_ROWS:
             if self._pool is None:
-                # spawn, not fork: the parent runs JAX's threads, which a fork would copy
-                self._pool = concurrent.futures.ProcessPoolExecutor(
-                    self.workers, mp_context=multiprocessing.get_context("spawn"),
-                    initializer=_init_worker, initargs=(self.variants,))
+                self._start()
             chunk = max(1, n // (4 * self.workers))
             return list(self._pool.map(_worker_interaction, args, chunksize=chunk))
         with concurrent.futures.ThreadPoolExecutor(self.workers) as pool:
             return list(pool.map(lambda a: interaction(self.variants[a[1]], a[0], *a[2:]),
                                  args))
+
+    def _start(self):
+        # spawn, not fork: the parent runs JAX's threads, which a fork would copy. The pool
+        # starts a worker per task submitted while none is idle: one no-op task per worker
+        # starts them all here, within _bare_main
+        with _bare_main():
+            self._pool = concurrent.futures.ProcessPoolExecutor(
+                self.workers, mp_context=multiprocessing.get_context("spawn"),
+                initializer=_init_worker, initargs=(self.variants,))
+            list(self._pool.map(_worker_ready, range(self.workers)))
 
     def close(self):
         if self._pool is not None:

@@ -290,7 +290,10 @@ def simulate(configs: dataset_mod.StageConfigs, cands: Candidates, engine: str =
             run = rollout.make_c_engine(dataset_mod.object_models(configs, name, values),
                                         configs.scene, configs.action,
                                         rollout_cfg=configs.rollout)
-            res = run(plan)
+            try:
+                res = run(plan)
+            finally:
+                run.close()  # models compiled for these sizes alone: no later batch
         else:
             size = devices.bucket(len(idx), MJX_BUCKET_STEPS)
             padded = jax.tree.map(lambda a, size=size: devices.pad_rows(a, size), plan)
