@@ -287,13 +287,12 @@ def simulate(configs: dataset_mod.StageConfigs, cands: Candidates, engine: str =
         start = stop
         if engine == "c":
             values = np.asarray(cands.value, np.float64)[idx]
+            # models compiled for these sizes alone, used once: a worker pool would start
+            # (and stop) for every step
             run = rollout.make_c_engine(dataset_mod.object_models(configs, name, values),
                                         configs.scene, configs.action,
-                                        rollout_cfg=configs.rollout)
-            try:
-                res = run(plan)
-            finally:
-                run.close()  # models compiled for these sizes alone: no later batch
+                                        rollout_cfg=configs.rollout, processes=False)
+            res = run(plan)
         else:
             size = devices.bucket(len(idx), MJX_BUCKET_STEPS)
             padded = jax.tree.map(lambda a, size=size: devices.pad_rows(a, size), plan)
