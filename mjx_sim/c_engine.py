@@ -35,7 +35,8 @@ def contact_pair_mask(mj_model: mujoco.MjModel, geom_pairs: np.ndarray) -> np.nd
 
 @dataclasses.dataclass(frozen=True)
 class Control:
-    """The control law's constants (plain numbers, so that a worker process receives them).
+    """The control law's constants, the same for both engines (`rollout.control` makes them;
+    plain numbers, so that a worker process receives them).
 
     substeps: physics steps per control tick; close: the fingers' closed target; step_close:
     how far the finger target moves a tick once the reflex fired (inf: all at once); qadr, vadr:

@@ -252,33 +252,24 @@ def _stack_varying(models: list[mjx.Model]):
     return treedef, stacked, varying
 
 
-def _object_dofs(mj_model: mujoco.MjModel):
-    jnt = mj_model.joint("object")
-    return int(jnt.qposadr[0]), int(jnt.dofadr[0])
-
-
-class _ReadOut:
-    """The read-out schedule shared by both engines: tick counts of the move and the rest hold."""
-
-    def __init__(self, action_cfg: actions.ActionConfig, rollout_cfg: RolloutConfig):
-        self.dt = action_cfg.control_dt
-        self.n_move = int(round((action_cfg.duration - action_cfg.settle_time) / self.dt))
-        self.check = rollout_cfg.rest_speed is not None
-        self.rest_speed = rollout_cfg.rest_speed or 0.0
-        self.rest_spin = rollout_cfg.rest_spin
-        self.hold_ticks = int(round(rollout_cfg.rest_hold / self.dt))
-
-    def settle_s(self, tick):
-        """Read-out time after the move for a read-out at the end of tick `tick` (0-based)."""
-        return (tick + 1 - self.n_move) * self.dt
-
-
-def _finger_step(gripper: scene.GripperConfig, action_cfg: actions.ActionConfig) -> float:
-    """How far the fingers' target moves towards the close target in one control tick, once
-    the reflex has fired (inf: all the way at once)."""
-    if gripper.close_speed is None:
-        return float("inf")
-    return gripper.close_speed * action_cfg.control_dt
+def control(model: mujoco.MjModel, scene_cfg: scene.SceneConfig,
+            action_cfg: actions.ActionConfig,
+            rollout_cfg: RolloutConfig = RolloutConfig()) -> c_engine.Control:
+    """The control law's constants and the read-out schedule of `model`'s scene, shared by both
+    engines: substeps a tick, the fingers' close target and how far their target moves a tick
+    once the reflex has fired (inf: all the way at once), the object's and the hand's
+    addresses, the move's length in ticks and the rest check."""
+    dt = action_cfg.control_dt
+    jnt = model.joint("object")
+    close_speed = scene_cfg.gripper.close_speed
+    return c_engine.Control(
+        substeps=int(round(dt / scene_cfg.timestep)), close=float(scene_cfg.gripper.close_target),
+        step_close=float("inf") if close_speed is None else close_speed * dt,
+        qadr=int(jnt.qposadr[0]), vadr=int(jnt.dofadr[0]), tcp=model.site("tcp").id, dt=dt,
+        n_move=int(round((action_cfg.duration - action_cfg.settle_time) / dt)),
+        check=rollout_cfg.rest_speed is not None,
+        rest_speed=float(rollout_cfg.rest_speed or 0.0), rest_spin=float(rollout_cfg.rest_spin),
+        hold_ticks=int(round(rollout_cfg.rest_hold / dt)))
 
 
 def make_mjx_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
@@ -318,12 +309,9 @@ def make_mjx_rollout(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfi
         raise ValueError("an engine with a sizer takes one model, the sizer's reference")
     mx = [mjx.put_model(m) for m in variants]
     treedef, stacked, varying = _stack_varying(mx)
-    substeps = int(round(action_cfg.control_dt / scene_cfg.timestep))
-    close = scene_cfg.gripper.close_target
-    step_close = _finger_step(scene_cfg.gripper, action_cfg)
-    qadr, vadr = _object_dofs(variants[0])
-    tcp = variants[0].site("tcp").id
-    ro = _ReadOut(action_cfg, rollout_cfg)
+    ro = control(variants[0], scene_cfg, action_cfg, rollout_cfg)
+    substeps, close, step_close, tcp = ro.substeps, ro.close, ro.step_close, ro.tcp
+    qadr, vadr = ro.qadr, ro.vadr
     # the static contact list (geom pairs, in MJX's order) is filled in by the collision
     # pass; compiling mjx.collision alone costs a fraction of mjx.forward's compile
     d_probe = jax.jit(mjx.collision)(mx[0], mjx.make_data(mx[0]))
@@ -401,15 +389,8 @@ def make_c_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
     Returns run(plan) -> Result (numpy); run.close() stops its worker processes (they also
     stop when the process exits).
     """
-    ro = _ReadOut(action_cfg, rollout_cfg)
-    qadr, vadr = _object_dofs(variants[0])
-    ctl = c_engine.Control(
-        substeps=int(round(action_cfg.control_dt / scene_cfg.timestep)),
-        close=float(scene_cfg.gripper.close_target),
-        step_close=float(_finger_step(scene_cfg.gripper, action_cfg)), qadr=qadr, vadr=vadr,
-        tcp=variants[0].site("tcp").id, dt=ro.dt, n_move=ro.n_move, check=ro.check,
-        rest_speed=float(ro.rest_speed), rest_spin=float(ro.rest_spin),
-        hold_ticks=ro.hold_ticks)
+    ctl = control(variants[0], scene_cfg, action_cfg, rollout_cfg)
+    qadr = ctl.qadr
     runner = c_engine.Runner(variants, ctl, threads, processes)
 
     def run(p: Plan) -> Result:

@@ -54,15 +54,15 @@ def counting_solver():
 
 
 def c_states(m, cfg, object_type, n, every, rng):
-    """(qpos, qvel, ctrl, act, qacc_warmstart) of C MuJoCo states, their tick, C's niter."""
+    """(qpos, qvel, ctrl, act, qacc_warmstart) of C MuJoCo states, their tick, C's niter: the
+    C engine's control law (`c_engine.interaction`), stepped one physics step at a time so
+    that every state can be recorded."""
     values = np.zeros(1) if object_type == "cup" else np.array([0.05])
     planner = rollout.row_planner(cfg.scene, cfg.action)
     plan = rollout.plan_batch(planner, cfg.scene.objects, object_type, values, np.zeros(n, int),
                               np.zeros((n, 3)), rng.uniform(0.26, 0.31, n),
                               rng.uniform(0, 2 * np.pi, n), rng.integers(0, 3, n))
-    substeps = int(round(cfg.action.control_dt / cfg.scene.timestep))
-    close = cfg.scene.gripper.close_target
-    step_close = cfg.scene.gripper.close_speed * cfg.action.control_dt
+    ctl = rollout.control(m, cfg.scene, cfg.action, cfg.rollout)
     states, ticks, c_niter, k = [], [], [], 0
     for j in range(n):
         d = mujoco.MjData(m)
@@ -72,9 +72,9 @@ def c_states(m, cfg, object_type, n, every, rng):
         touched, finger = False, float(plan.finger_open[j])
         for i, target in enumerate(plan.arm_targets[j][:TICKS]):
             if touched:
-                finger = max(close, finger - step_close)
+                finger = max(ctl.close, finger - ctl.step_close)
             d.ctrl[:6], d.ctrl[6:8] = target, finger
-            for _ in range(substeps):
+            for _ in range(ctl.substeps):
                 if k % every == 0:
                     states.append((d.qpos.copy(), d.qvel.copy(), d.ctrl.copy(), d.act.copy(),
                                    d.qacc_warmstart.copy()))
