@@ -174,7 +174,9 @@ def paper(entries) -> list[str]:
             rows.append(_where(run) + [(run.get("commit") or "?")[:7],
                                        data.get("preset") or "?", kind]
                         + [_num(s.get(k), ".1f", "-") for k in stages]
-                        + [f"**{data[f'{kind}_s']:.0f}**"])
+                        + [f"**{data[f'{kind}_s']:.0f}**" + (
+                            f" ({n} invocations)" if (n := data.get(f"{kind}_invocations", 1))
+                            > 1 else "")])
     return _table(["device", "date", "commit", "preset", "compilation cache",
                    *(f"{k} s" for k in stages), "wall s"], rows)
 

@@ -91,9 +91,17 @@ def _run_command(argv, env_extra, log_path, timeout) -> tuple[int | None, float]
     return rc, time.perf_counter() - t0
 
 
+def _invocation_stages(timings: dict) -> list[dict]:
+    """A timings.json's invocations, oldest first: a sweep the time limit killed and ran again
+    has one record per invocation (the killed one's stages up to its last finished stage)."""
+    return [*timings.get("earlier", []), timings]
+
+
 def _collect_paper(run_dir: str, entry: dict) -> None:
-    """paper.json: the cold and the warm sweep's wall times (their commands' seconds) and stage
-    times (their timings.json)."""
+    """paper.json: the cold and the warm sweep's wall times (their commands' seconds, summed
+    over the invocations of a sweep the time limit stopped and the runner resumed) and stage
+    times (their timings.json, each stage's seconds summed over the invocations that computed
+    it)."""
     report = {}
     sweeps = [c for c in entry["commands"] if "experiments.sweep" in c["argv"]]
     for name, cmd in zip(PAPER_SWEEPS, sweeps, strict=False):
@@ -105,12 +113,15 @@ def _collect_paper(run_dir: str, entry: dict) -> None:
         with open(os.path.join(run_dir, name, "sweep.json")) as f:
             report["preset"] = json.load(f).get("preset")
         kind = name.removeprefix("paper_")
+        seconds, compile_s = {}, {}
+        for record in _invocation_stages(timings):
+            for k, v in record.get("stages", {}).items():
+                if not v.get("reused"):
+                    seconds[k] = seconds.get(k, 0.0) + v["seconds"]
+                    compile_s[k] = compile_s.get(k, 0.0) + (v.get("compile_seconds") or 0.0)
         report |= {"device": timings.get("device"), f"{kind}_s": cmd["seconds"],
-                   f"{kind}_stages_s": {k: v["seconds"] for k, v in timings["stages"].items()
-                                        if not v.get("reused")},
-                   f"{kind}_compile_s": {k: v.get("compile_seconds")
-                                         for k, v in timings["stages"].items()
-                                         if not v.get("reused")},
+                   f"{kind}_stages_s": seconds, f"{kind}_compile_s": compile_s,
+                   f"{kind}_invocations": len(cmd.get("invocations_s", [cmd["seconds"]])),
                    f"{kind}_dataset_stage_timings_s": timings.get("dataset_stage_timings_s")}
     if report:
         files.write_json(os.path.join(run_dir, "paper.json"), report)
@@ -185,21 +196,40 @@ def run(args) -> int:
             print(f"[{name}] skipped: {entry['reason']}")
             continue
         log_path = os.path.join(run_dir, f"{name}.log")
-        open(log_path, "w").close()
+        if not (suite.resumable and prev.get("status") == "timeout" and not args.force):
+            open(log_path, "w").close()
         ctx = {"n_devices": info["n_devices"],
                "dataset": os.path.abspath(dataset) if dataset else None,
                "cae_from": os.path.abspath(cae_from) if cae_from else None,
                "overrides": overrides}
         record["suites"][name] = entry
-        for cmd in suite.commands(size, run_dir, ctx):
+        # a resumable suite the time limit stopped goes on: its finished commands are kept,
+        # the one killed runs again (resuming its own work) and its seconds add to the earlier
+        earlier = (prev.get("commands", []) if suite.resumable and not args.force
+                   and prev.get("status") == "timeout" else [])
+        if earlier:
+            entry["resumed"] = prev.get("resumed", 0) + 1
+            print(f"[{name}] resuming the run the time limit stopped")
+        for i, cmd in enumerate(suite.commands(size, run_dir, ctx)):
             argv, extra = cmd if isinstance(cmd, tuple) else (cmd, {})
+            shown = [os.path.relpath(a, ROOT) if os.path.isabs(a) and a.startswith(ROOT)
+                     else a for a in argv]
+            before = earlier[i] if i < len(earlier) and earlier[i]["argv"] == shown else None
+            if before is not None and before["rc"] == 0:
+                entry["commands"].append(before)
+                entry["seconds"] += before["seconds"]
+                continue
+            earlier = []  # past the first command to run again, nothing earlier matches
             left = (None if args.time_limit is None
                     else args.time_limit - (time.perf_counter() - t0))
             rc, seconds = _run_command(argv, extra, log_path, 1e9 if left is None else left)
-            entry["commands"].append({"argv": [os.path.relpath(a, ROOT) if os.path.isabs(a)
-                                               and a.startswith(ROOT) else a for a in argv],
-                                      "env": extra, "rc": rc, "seconds": seconds})
-            entry["seconds"] += seconds
+            done = {"argv": shown, "env": extra, "rc": rc, "seconds": seconds}
+            if before is not None:  # killed earlier: its invocations' seconds, oldest first
+                done["invocations_s"] = before.get("invocations_s", [before["seconds"]]) \
+                    + [seconds]
+                done["seconds"] = sum(done["invocations_s"])
+            entry["commands"].append(done)
+            entry["seconds"] += done["seconds"]
             if rc != 0:
                 entry["status"] = "timeout" if rc is None else "failed"
                 break

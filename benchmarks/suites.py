@@ -23,7 +23,9 @@ class Suite:
     """name: the CLI name and the JSON's stem; what: one line for `list` and the docs;
     commands(size, run_dir, ctx): the commands to run in turn, each an argv list or (argv, extra
     environment); experimental: left out of `all`; needs_devices: the fewest accelerators it
-    needs at the gpu size (skipped with a line otherwise; the cpu size uses host devices)."""
+    needs at the gpu size (skipped with a line otherwise; the cpu size uses host devices);
+    resumable: its commands pick up where a killed run of theirs stopped (sweeps do), so a run
+    stopped by the time limit continues on the next invocation instead of starting over."""
 
     name: str
     what: str
@@ -31,6 +33,7 @@ class Suite:
     experimental: bool = False
     needs_devices: int = 0
     takes_overrides: bool = False
+    resumable: bool = False
     labels: Callable[[str], dict] = lambda size: {}  # shown in the tables, e.g. the preset
 
 
@@ -239,7 +242,7 @@ SUITES = {s.name: s for s in (
           "the whole CAE fit in each (time, BCE); the vmapped VAE fit", _encoders),
     Suite("live", "live exploration: candidates of any size on MJX against the dataset's "
           "engine, interactions/s inside the loop (paper preset; tiny on a CPU)", _live,
-          takes_overrides=True,
+          takes_overrides=True, resumable=True,
           labels=lambda size: {"preset": "paper" if size == "gpu" else "tiny"}),
     Suite("routing", "routing test rows by their inputs: the scikit-learn k-d tree against "
           "the JAX brute force on the device, the same labels", _routing),
@@ -247,7 +250,7 @@ SUITES = {s.name: s for s in (
           "studentized-range p-values against scipy's and pingouin's per value", _statistics),
     Suite("paper", "the paper preset (smoke on a CPU) from an empty directory, timed by stage "
           "(at paper size every experiment but live, which the live suite times)", _paper,
-          takes_overrides=True),
+          takes_overrides=True, resumable=True),
     Suite("determinism", "the smoke preset (tiny on a CPU) twice, each in its own process, "
           "every array compared bit for bit", _determinism,
           labels=lambda size: {"preset": "smoke" if size == "gpu" else "tiny"}),

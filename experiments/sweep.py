@@ -88,6 +88,8 @@ class Sweep:
         self.log = log or (lambda *args, **kwargs: None)
         self.dataset_path = dataset_path
         self.timings: dict = {}
+        self._timings_earlier: list | None = None  # timings.json's earlier invocations
+        self._running = False  # inside run(): timings.json is written after each stage
         self.live_timings: dict = {}  # experiments.live's phases, summed over live variants
         self._data = self._codes = self._pool = None
         self._routed: dict = {}
@@ -114,6 +116,8 @@ class Sweep:
         peak = peak_device_bytes()
         if peak is not None:  # the process's peak so far (JAX cannot reset it per stage)
             entry["peak_device_bytes"] = peak
+        if self._running:  # a killed sweep's timings.json still holds its finished stages
+            self._write_timings(complete=False)
 
     def _compute(self, what: str) -> None:
         """Called before a stage is computed: refused under reuse_only."""
@@ -555,8 +559,12 @@ class Sweep:
         """Every stage up to `until`, for every experiment or those named in `only` (comma
         separated, in the preset's order); returns the summary (None when stopped before the
         report)."""
-        with files.figure_formats(self.preset.figure_formats):
-            return self._run(only, until)
+        self._running = True
+        try:
+            with files.figure_formats(self.preset.figure_formats):
+                return self._run(only, until)
+        finally:
+            self._running = False
 
     def _run(self, only: str | None, until: str) -> dict | None:
         from experiments import analysis
@@ -591,18 +599,21 @@ class Sweep:
         self._write_timings()
         return summary
 
-    def _write_timings(self) -> None:
-        """timings.json: this invocation's record on top, earlier invocations' (say a GPU
-        explore before this CPU statistics run) kept under "earlier", oldest first."""
+    def _write_timings(self, complete: bool = True) -> None:
+        """timings.json: this invocation's record on top (rewritten after each stage,
+        `complete` once it ends), earlier invocations' (say a GPU explore before this CPU
+        statistics run, or a killed one) kept under "earlier", oldest first."""
         path = self.dir.path("timings.json")
-        earlier = []
-        if os.path.exists(path):
-            try:
-                old = read_json(path)
-                earlier = old.pop("earlier", []) + [old]
-            except (ValueError, OSError, AttributeError, TypeError):  # torn or foreign: anew
-                earlier = []
-        write_json(path, {**self.timing_record(), "earlier": earlier})
+        if self._timings_earlier is None:  # this invocation's first write
+            self._timings_earlier = []
+            if os.path.exists(path):
+                try:
+                    old = read_json(path)
+                    self._timings_earlier = old.pop("earlier", []) + [old]
+                except (ValueError, OSError, AttributeError, TypeError):  # torn or foreign
+                    self._timings_earlier = []
+        write_json(path, {**self.timing_record(), "complete": complete,
+                          "earlier": self._timings_earlier})
 
     def timing_record(self) -> dict:
         import jax

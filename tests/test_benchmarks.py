@@ -64,6 +64,66 @@ def test_time_limit_kills_a_command_and_skips_the_rest(fake_suites, tmp_path):
     assert rec["suites"]["scan"]["status"] == "skipped"
 
 
+# the second command of the resumable suite: killed on its first invocation (sleeping past the
+# time limit after saving its state), finishing on the next (as a sweep resumes its stages)
+STEP = ("import os, sys, time; d = sys.argv[1]; s = os.path.join(d, 'state');\n"
+        "if os.path.exists(s): sys.exit(0)\n"
+        "open(s, 'w').close(); time.sleep(60)")
+COUNT = ("import os, sys; p = os.path.join(sys.argv[1], 'count');"
+         "n = int(open(p).read()) if os.path.exists(p) else 0; open(p, 'w').write(str(n + 1))")
+
+
+@pytest.mark.parametrize("resumable", [True, False])
+def test_a_resumable_suite_stopped_by_the_time_limit_goes_on_where_it_stopped(
+        fake_suites, tmp_path, resumable):
+    fake_suites["two"] = suites.Suite(
+        "two", "counts, then is killed once", lambda size, run_dir, ctx: [
+            [sys.executable, "-c", COUNT, run_dir], [sys.executable, "-c", STEP, run_dir]],
+        resumable=resumable)
+    out = tmp_path / "run"
+    assert runner.main(["run", "two", "--out", str(out), "--time-limit", "3"]) == 1
+    first = json.loads((out / "run.json").read_text())["suites"]["two"]
+    assert first["status"] == "timeout" and [c["rc"] for c in first["commands"]] == [0, None]
+    assert runner.main(["run", "two", "--out", str(out)]) == 0
+    entry = json.loads((out / "run.json").read_text())["suites"]["two"]
+    assert entry["status"] == "done"
+    if not resumable:  # run again from its first command
+        assert (out / "count").read_text() == "2" and "resumed" not in entry
+        assert (out / "two.log").read_text().count("time.sleep(60)") == 1  # a new log
+        return
+    assert (out / "count").read_text() == "1"  # the finished command was kept, not rerun
+    assert entry["resumed"] == 1 and entry["commands"][0] == first["commands"][0]
+    killed = entry["commands"][1]
+    assert killed["invocations_s"][0] == first["commands"][1]["seconds"] >= 2.5
+    assert killed["seconds"] == pytest.approx(sum(killed["invocations_s"]))
+    assert entry["seconds"] == pytest.approx(first["commands"][0]["seconds"] + killed["seconds"])
+    assert (out / "two.log").read_text().count("time.sleep(60)") == 2  # both invocations
+
+
+def test_the_paper_suites_stage_times_add_up_over_a_resumed_sweeps_invocations(tmp_path):
+    """A cold sweep killed after its dataset stage and resumed: paper.json's cold stages hold
+    the killed invocation's dataset and the second's CAE, the wall time both commands'."""
+    cold = tmp_path / "paper_cold"
+    cold.mkdir()
+    (cold / "sweep.json").write_text(json.dumps({"preset": "paper"}))
+    killed = {"device": "gpu", "complete": False, "stages": {
+        "dataset": {"seconds": 150.0, "compile_seconds": 70.0, "reused": False}}}
+    (cold / "timings.json").write_text(json.dumps({
+        "device": "gpu", "complete": True, "earlier": [killed], "stages": {
+            "dataset": {"seconds": 0.1, "compile_seconds": 0.0, "reused": True},
+            "cae": {"seconds": 60.0, "compile_seconds": 20.0, "reused": False}}}))
+    entry = {"commands": [{"argv": ["rm"], "rc": 0, "seconds": 0.1},
+                          {"argv": ["python", "-m", "experiments.sweep"], "rc": 0,
+                           "seconds": 230.0, "invocations_s": [160.0, 70.0]}]}
+    runner._collect_paper(str(tmp_path), entry)
+    paper = json.loads((tmp_path / "paper.json").read_text())
+    assert paper["cold_s"] == 230.0 and paper["cold_invocations"] == 2
+    assert paper["cold_stages_s"] == {"dataset": 150.0, "cae": 60.0}
+    assert paper["cold_compile_s"] == {"dataset": 70.0, "cae": 20.0}
+    row = render.paper([({"date": "2026-12-23", "device": "gpu"}, paper)])[2]
+    assert "**230** (2 invocations)" in row
+
+
 def test_suite_needing_devices_is_skipped_with_its_reason(fake_suites, tmp_path):
     out = tmp_path / "run"
     assert runner.main(["run", "pair", "--out", str(out), "--size", "gpu"]) == 0

@@ -87,6 +87,31 @@ def test_rerun_reuses_every_stage(tiny_sweep):
     assert timings["stages"]["dataset"]["reused"]
     assert len(timings["earlier"]) >= 1 and not timings["earlier"][0]["stages"]["dataset"]["reused"]
     assert "earlier" not in timings["earlier"][0]
+    assert timings["complete"] and timings["earlier"][0]["complete"]
+
+
+def test_timings_are_written_after_each_stage_so_a_killed_sweep_keeps_them(tmp_path):
+    """Inside run() each timed stage rewrites this invocation's record (complete: false);
+    the next invocation keeps it under "earlier". Outside run() nothing is written."""
+    preset = configs.get_preset("tiny")
+    sw = sweep_mod.Sweep(preset, str(tmp_path), progress=False, log=None)
+    with sw._timed("cae"):
+        pass
+    assert not (tmp_path / "timings.json").exists()
+    sw._running = True
+    for stage in ("dataset", "cae"):
+        with sw._timed(stage):
+            pass
+        timings = json.loads((tmp_path / "timings.json").read_text())
+        assert timings["complete"] is False and stage in timings["stages"]
+        assert timings["earlier"] == []  # rewritten in place, not stacked
+    again = sweep_mod.Sweep(preset, str(tmp_path), progress=False, log=None)
+    again._running = True
+    with again._timed("explore"):
+        pass
+    timings = json.loads((tmp_path / "timings.json").read_text())
+    assert list(timings["stages"]) == ["explore"]
+    assert [list(e["stages"]) for e in timings["earlier"]] == [["cae", "dataset"]]
 
 
 @pytest.mark.slow  # about 60 s: two CLI processes; chunk resume stays in the fast tier
@@ -106,6 +131,8 @@ def test_kill_and_resume_equals_uninterrupted(tiny_sweep, tmp_path):
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not (out / "experiments/epsilon/eps_1.stage.json").exists()
+    killed = json.loads((out / "timings.json").read_text())  # its stages up to the kill
+    assert killed["complete"] is False and not killed["stages"]["dataset"]["reused"]
     for f in out.rglob("*.npz"):  # every file in place is whole (temporaries have other names)
         read_npz(f)
     r = cli("--preset", "tiny", "--out", str(out), "--no-progress")
@@ -116,6 +143,8 @@ def test_kill_and_resume_equals_uninterrupted(tiny_sweep, tmp_path):
         assert a.keys() == b.keys(), f
         for k in a:
             np.testing.assert_array_equal(a[k], b[k], err_msg=f"{f}:{k}")
+    timings = json.loads((out / "timings.json").read_text())
+    assert timings["complete"] and timings["earlier"][-1]["stages"] == killed["stages"]
     s_ref = json.loads((ref / "summary.json").read_text())["experiments"]
     assert json.loads((out / "summary.json").read_text())["experiments"] == s_ref
 
