@@ -196,20 +196,22 @@ def run(args) -> int:
             print(f"[{name}] skipped: {entry['reason']}")
             continue
         log_path = os.path.join(run_dir, f"{name}.log")
-        if not (suite.resumable and prev.get("status") == "timeout" and not args.force):
+        resume = (suite.resumable and not args.force
+                  and prev.get("status") in ("timeout", "failed"))
+        if not resume:
             open(log_path, "w").close()
         ctx = {"n_devices": info["n_devices"],
                "dataset": os.path.abspath(dataset) if dataset else None,
                "cae_from": os.path.abspath(cae_from) if cae_from else None,
                "overrides": overrides}
         record["suites"][name] = entry
-        # a resumable suite the time limit stopped goes on: its finished commands are kept,
-        # the one killed runs again (resuming its own work) and its seconds add to the earlier
-        earlier = (prev.get("commands", []) if suite.resumable and not args.force
-                   and prev.get("status") == "timeout" else [])
+        # a resumable suite the time limit or a failure stopped goes on: its finished commands
+        # are kept, the one stopped runs again (resuming its own work) and its seconds add to
+        # the earlier invocations'
+        earlier = prev.get("commands", []) if resume else []
         if earlier:
             entry["resumed"] = prev.get("resumed", 0) + 1
-            print(f"[{name}] resuming the run the time limit stopped")
+            print(f"[{name}] resuming the earlier run, stopped ({prev['status']})")
         for i, cmd in enumerate(suite.commands(size, run_dir, ctx)):
             argv, extra = cmd if isinstance(cmd, tuple) else (cmd, {})
             shown = [os.path.relpath(a, ROOT) if os.path.isabs(a) and a.startswith(ROOT)
@@ -224,7 +226,7 @@ def run(args) -> int:
                     else args.time_limit - (time.perf_counter() - t0))
             rc, seconds = _run_command(argv, extra, log_path, 1e9 if left is None else left)
             done = {"argv": shown, "env": extra, "rc": rc, "seconds": seconds}
-            if before is not None:  # killed earlier: its invocations' seconds, oldest first
+            if before is not None:  # stopped earlier: its invocations' seconds, oldest first
                 done["invocations_s"] = before.get("invocations_s", [before["seconds"]]) \
                     + [seconds]
                 done["seconds"] = sum(done["invocations_s"])

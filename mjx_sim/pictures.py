@@ -46,11 +46,10 @@ def _use_egl_if_asked() -> None:
     """Make `mujoco.Renderer` use EGL when MUJOCO_GL says egl but mujoco was imported before it."""
     if os.environ.get("MUJOCO_GL", "").lower().strip() != "egl":
         return
-    from mujoco.rendering.classic import gl_context
-
-    try:
+    try:  # both need PyOpenGL: without it leave MuJoCo's choice (only rendering needs GL)
         from mujoco.egl import GLContext
-    except ImportError:  # e.g. PYOPENGL_PLATFORM set to something else: leave MuJoCo's choice
+        from mujoco.rendering.classic import gl_context
+    except ImportError:  # no PyOpenGL, or PYOPENGL_PLATFORM set to something else
         return
     if getattr(gl_context, "GLContext", None) is not GLContext:
         gl_context.GLContext = GLContext

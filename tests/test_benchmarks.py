@@ -1,5 +1,6 @@
 """The benchmark runner's bookkeeping and the docs' generated tables (no benchmark is timed)."""
 
+import dataclasses
 import json
 import os
 import sys
@@ -98,6 +99,20 @@ def test_a_resumable_suite_stopped_by_the_time_limit_goes_on_where_it_stopped(
     assert killed["seconds"] == pytest.approx(sum(killed["invocations_s"]))
     assert entry["seconds"] == pytest.approx(first["commands"][0]["seconds"] + killed["seconds"])
     assert (out / "two.log").read_text().count("time.sleep(60)") == 2  # both invocations
+    # a failure resumes the same way: what finished is kept, the failed command runs again
+    (out / "state").unlink()
+    fake_suites["two"] = dataclasses.replace(fake_suites["two"], commands=lambda *a: [
+        [sys.executable, "-c", COUNT, str(out)],
+        [sys.executable, "-c", "import sys; sys.exit(4)"]])
+    assert runner.main(["run", "two", "--out", str(out), "--force"]) == 1
+    assert (out / "count").read_text() == "2"
+    fake_suites["two"] = dataclasses.replace(fake_suites["two"], commands=lambda *a: [
+        [sys.executable, "-c", COUNT, str(out)], [sys.executable, "-c", "pass"]])
+    assert runner.main(["run", "two", "--out", str(out)]) == 0
+    entry = json.loads((out / "run.json").read_text())["suites"]["two"]
+    assert (out / "count").read_text() == "2" and entry["resumed"] == 1
+    assert entry["commands"][1]["argv"][-1] == "pass" and "invocations_s" not in entry[
+        "commands"][1]  # another command than the one that failed: run afresh
 
 
 def test_the_paper_suites_stage_times_add_up_over_a_resumed_sweeps_invocations(tmp_path):

@@ -87,3 +87,19 @@ def test_loaded_metadata_passes_scene_check(data, tmp_path):
     path = tmp_path / "d.npz"
     dataset.save(data, str(path))
     pictures.check_scene_config(dataset.load(str(path)))
+
+
+def test_without_pyopengl_the_module_still_serves_what_needs_no_gl(monkeypatch, data, tmp_path):
+    """Under MUJOCO_GL=egl on a machine without PyOpenGL (MuJoCo's EGL bindings import it),
+    switching the renderer to EGL is skipped: the depth images, which need no GL, still draw."""
+    import sys
+
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    import mujoco.rendering.classic  # noqa: F401  (so that sys.modules holds the parent)
+
+    for name in ("mujoco.egl", "mujoco.rendering.classic.gl_context"):
+        monkeypatch.setitem(sys.modules, name, None)  # any import of them raises ImportError
+        parent, child = name.rsplit(".", 1)
+        monkeypatch.delattr(sys.modules[parent], child, raising=False)
+    pictures._use_egl_if_asked()
+    assert pictures.depth_contact_sheet(data, str(tmp_path / "sheet.png"))
