@@ -171,7 +171,8 @@ def paper(entries) -> list[str]:
             if f"{kind}_s" not in data:
                 continue
             s = data.get(f"{kind}_stages_s", {})
-            rows.append(_where(run) + [(run.get("commit") or "?")[:7],
+            commit = (run.get("commit") or "?")[:7] + ("+" if run.get("commit_dirty") else "")
+            rows.append(_where(run) + [commit,
                                        data.get("preset") or "?", kind]
                         + [_num(s.get(k), ".1f", "-") for k in stages]
                         + [f"**{data[f'{kind}_s']:.0f}**" + (

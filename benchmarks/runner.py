@@ -49,6 +49,16 @@ def _commit() -> str | None:
         return None
 
 
+def _dirty() -> bool | None:
+    """Whether tracked files differ from the commit (the code that ran is then not HEAD's)."""
+    try:
+        return bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                                   cwd=ROOT, capture_output=True, text=True,
+                                   check=True).stdout.strip())
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
 def probe() -> dict:
     r = subprocess.run([sys.executable, "-c", _PROBE], cwd=ROOT, capture_output=True, text=True)
     if r.returncode != 0:
@@ -169,7 +179,8 @@ def run(args) -> int:
                "n_devices": info["n_devices"], "cpu_count": info["cpu_count"],
                "cpu_model": info.get("cpu_model"),
                "host": info["host"], "python": info["python"], "jax": info["jax"],
-               "size": size, "commit": _commit(), "updated": _now()}
+               "size": size, "commit": _commit(), "commit_dirty": _dirty(),
+               "updated": _now()}
     record.setdefault("started", _now())
     _write(run_dir, record)
     t0 = time.perf_counter()

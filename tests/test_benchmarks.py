@@ -45,6 +45,7 @@ def test_run_records_each_suite_and_resumes(fake_suites, tmp_path, capsys):
     assert runner.main(["run", "all", "broken", "--out", str(out)]) == 1
     rec = json.loads((out / "run.json").read_text())
     assert rec["device"] == "cpu" and rec["size"] == "cpu"
+    assert rec["commit_dirty"] in (True, False)  # a git checkout here
     assert rec["suites"]["scan"]["status"] == "done"
     assert rec["suites"]["scan"]["json"] == ["scan.json"]
     assert rec["suites"]["broken"]["status"] == "failed"
@@ -135,8 +136,9 @@ def test_the_paper_suites_stage_times_add_up_over_a_resumed_sweeps_invocations(t
     assert paper["cold_s"] == 230.0 and paper["cold_invocations"] == 2
     assert paper["cold_stages_s"] == {"dataset": 150.0, "cae": 60.0}
     assert paper["cold_compile_s"] == {"dataset": 70.0, "cae": 20.0}
-    row = render.paper([({"date": "2026-12-23", "device": "gpu"}, paper)])[2]
-    assert "**230** (2 invocations)" in row
+    row = render.paper([({"date": "2026-12-23", "device": "gpu", "commit": "abcdef123",
+                          "commit_dirty": True}, paper)])[2]
+    assert "**230** (2 invocations)" in row and "| abcdef1+ |" in row  # tree != commit
 
 
 def test_suite_needing_devices_is_skipped_with_its_reason(fake_suites, tmp_path):
