@@ -51,25 +51,38 @@ COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
 
 class CompileClock:
     """Seconds JAX has spent compiling in this process, summed over threads (programs compiled
-    concurrently count each their own time), from jax.monitoring's duration events."""
+    concurrently count each their own time), from jax.monitoring's duration events, which
+    arrive in the compiling thread; `thread_seconds` counts the calling thread's alone."""
 
     _seconds = 0.0
+    _by_thread: dict = {}
     _listening = False
     _lock = threading.Lock()
 
     @classmethod
-    def seconds(cls) -> float:
+    def _listen(cls) -> None:
         if not cls._listening:
             import jax
 
             def listen(event: str, duration: float, **kwargs) -> None:
                 if event in COMPILE_EVENTS:
+                    me = threading.get_ident()
                     with cls._lock:
                         cls._seconds += duration
+                        cls._by_thread[me] = cls._by_thread.get(me, 0.0) + duration
 
             jax.monitoring.register_event_duration_secs_listener(listen)
             cls._listening = True
+
+    @classmethod
+    def seconds(cls) -> float:
+        cls._listen()
         return cls._seconds
+
+    @classmethod
+    def thread_seconds(cls) -> float:
+        cls._listen()
+        return cls._by_thread.get(threading.get_ident(), 0.0)
 
 
 class Sweep:
@@ -90,6 +103,8 @@ class Sweep:
         self.timings: dict = {}
         self._timings_earlier: list | None = None  # timings.json's earlier invocations
         self._running = False  # inside run(): timings.json is written after each stage
+        self._timings_lock = threading.Lock()
+        self._side_by_side = False  # the fidelity report runs beside the CAE (accelerators)
         self.live_timings: dict = {}  # experiments.live's phases, summed over live variants
         self._data = self._codes = self._pool = None
         self._routed: dict = {}
@@ -106,18 +121,23 @@ class Sweep:
 
     @contextlib.contextmanager
     def _timed(self, stage: str, reused: bool = False):
-        t0, c0 = time.perf_counter(), CompileClock.seconds()
+        # while two stages run side by side each counts its own thread's compiles
+        clock = CompileClock.thread_seconds if self._side_by_side else CompileClock.seconds
+        t0, c0 = time.perf_counter(), clock()
         yield
-        entry = self.timings.setdefault(stage, {"seconds": 0.0, "compile_seconds": 0.0,
-                                                "reused": True})
-        entry["seconds"] += time.perf_counter() - t0
-        entry["compile_seconds"] += CompileClock.seconds() - c0
-        entry["reused"] = entry["reused"] and reused
-        peak = peak_device_bytes()
-        if peak is not None:  # the process's peak so far (JAX cannot reset it per stage)
-            entry["peak_device_bytes"] = peak
-        if self._running:  # a killed sweep's timings.json still holds its finished stages
-            self._write_timings(complete=False)
+        with self._timings_lock:
+            entry = self.timings.setdefault(stage, {"seconds": 0.0, "compile_seconds": 0.0,
+                                                    "reused": True})
+            entry["seconds"] += time.perf_counter() - t0
+            entry["compile_seconds"] += clock() - c0
+            entry["reused"] = entry["reused"] and reused
+            if self._side_by_side:
+                entry["side_by_side"] = True
+            peak = peak_device_bytes()
+            if peak is not None:  # the process's peak so far (JAX cannot reset it per stage)
+                entry["peak_device_bytes"] = peak
+            if self._running:  # a killed sweep's timings.json still holds its finished stages
+                self._write_timings(complete=False)
 
     def _compute(self, what: str) -> None:
         """Called before a stage is computed: refused under reuse_only."""
@@ -181,16 +201,18 @@ class Sweep:
         name, path = "fidelity", self.dir.path("dataset", "fidelity.json")
         if self.dir.done(name, key) or self.reuse_only:
             return read_json(path) if os.path.exists(path) else {}
-        t0 = time.perf_counter()
+        t0, parts = time.perf_counter(), {}
         with self._timed("fidelity"):
             report = fidelity.report(self.dataset(), sample=self.fidelity_sample, engine="c",
-                                     progress=self.progress)
+                                     progress=self.progress, timings=parts)
             write_json(path, report)
             os.makedirs(self.dir.path("figures"), exist_ok=True)
+            t1 = time.perf_counter()
             figures = fidelity.plot(self.dataset(), self.dir.path("figures", "world"))
+            parts["figures"] = time.perf_counter() - t1
         self.dir.finish(name, key, ["dataset/fidelity.json"]
                         + [os.path.relpath(f, self.dir.root) for f in figures],
-                        time.perf_counter() - t0)
+                        time.perf_counter() - t0, timings_s=parts)
         self.log("\n".join(fidelity.markdown(report)[:1]))
         return report
 
@@ -576,9 +598,10 @@ class Sweep:
         self.dir.note(overrides=list(self.preset.overrides))
         experiments = selected_experiments(self.preset, only)
         self.dataset()
-        self.fidelity()
         if last >= STAGES.index("cae"):
-            self.cae()
+            self._fidelity_and_cae()
+        else:
+            self.fidelity()
         if last < STAGES.index("explore"):
             return None
         if last == STAGES.index("explore"):  # e.g. a GPU's part, the CPU's to follow
@@ -598,6 +621,27 @@ class Sweep:
             summary = report_mod.report(self, stats)
         self._write_timings()
         return summary
+
+    def _fidelity_and_cae(self) -> None:
+        """The fidelity report (C MuJoCo and scikit-learn on the host's cores) and the CAE.
+        On an accelerator they run side by side, the report in a second thread, since the
+        CAE trains on the device; on a CPU one after the other, as they share its cores."""
+        import jax
+
+        if jax.default_backend() == "cpu":
+            self.fidelity()
+            self.cae()
+            return
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._side_by_side = True
+        try:
+            with ThreadPoolExecutor(1, thread_name_prefix="fidelity") as pool:
+                report = pool.submit(self.fidelity)
+                self.cae()
+                report.result()  # its error, if any, once the CAE is done
+        finally:
+            self._side_by_side = False
 
     def _write_timings(self, complete: bool = True) -> None:
         """timings.json: this invocation's record on top (rewritten after each stage,

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 
 import numpy as np
 
@@ -205,9 +206,11 @@ def learnability_floor(data: dataset_mod.Dataset, folds: int = 5, seed: int = 0)
 
 
 def chaos_index(data: dataset_mod.Dataset, sample: int = 512, displacement: float = 0.001,
-                seed: int = 0, engine: str | None = None, progress: bool = False) -> dict:
+                seed: int = 0, engine: str | None = None, progress: bool = False,
+                timings: dict | None = None) -> dict:
     """Half the mean squared outcome difference (models' scaling) between a sample of valid
-    rows simulated as stored and with the object moved `displacement` metres horizontally."""
+    rows simulated as stored and with the object moved `displacement` metres horizontally.
+    timings: gets the re-simulation's phase seconds (`dataset.resimulate`)."""
     rng = np.random.default_rng(seed)
     valid_rows = np.flatnonzero(data.valid)
     rows = np.sort(rng.choice(valid_rows, min(sample, len(valid_rows)), replace=False))
@@ -217,7 +220,8 @@ def chaos_index(data: dataset_mod.Dataset, sample: int = 512, displacement: floa
     moved[:, 1] += displacement * np.sin(angle)
     both = np.concatenate([data.noise[rows], moved])
     outcome, _, valid = dataset_mod.resimulate(data, np.concatenate([rows, rows]), both,
-                                               engine=engine, progress=progress)
+                                               engine=engine, progress=progress,
+                                               timings=timings)
     ref = data.outcome[data.valid]
     base, displaced = np.split(outcome, 2)
     a, b = minmax_scale(base, None, ref), minmax_scale(displaced, None, ref)
@@ -240,13 +244,24 @@ def _by_category(data, rows, diff) -> dict:
 
 
 def report(data: dataset_mod.Dataset, sample: int = 512, chaos: bool = True,
-           floor: bool = True, engine: str | None = None, progress: bool = False) -> dict:
-    """The whole fidelity report as a JSON-ready dict."""
+           floor: bool = True, engine: str | None = None, progress: bool = False,
+           timings: dict | None = None) -> dict:
+    """The whole fidelity report as a JSON-ready dict. timings: a dict given here gets each
+    part's seconds (kinematics, floor, chaos) and the chaos re-simulation's phases (chaos_*)."""
+    timings = {} if timings is None else timings
+    t0 = time.perf_counter()
     out = kinematic_report(data)
+    timings["kinematics"] = time.perf_counter() - t0
     if floor:
+        t0 = time.perf_counter()
         out["learnability_floor"] = learnability_floor(data)
+        timings["floor"] = time.perf_counter() - t0
     if chaos and sample > 0:
-        out["chaos"] = chaos_index(data, sample=sample, engine=engine, progress=progress)
+        t0, phases = time.perf_counter(), {}
+        out["chaos"] = chaos_index(data, sample=sample, engine=engine, progress=progress,
+                                   timings=phases)
+        timings["chaos"] = time.perf_counter() - t0
+        timings |= {f"chaos_{k}": v for k, v in phases.items()}
     return out
 
 

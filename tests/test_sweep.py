@@ -90,6 +90,31 @@ def test_rerun_reuses_every_stage(tiny_sweep):
     assert timings["complete"] and timings["earlier"][0]["complete"]
 
 
+def test_on_an_accelerator_the_fidelity_report_runs_beside_the_cae_to_the_same_files(
+        tiny_sweep, tmp_path, monkeypatch):
+    """Where JAX's backend is not the CPU the fidelity report (host work) runs in a second
+    thread while the CAE trains: the same report and codes as one after the other (the CPU
+    computes both here, deterministically), each stage timed with its own thread's compiles."""
+    import jax
+
+    ref, _ = tiny_sweep
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    sw = sweep_mod.Sweep(configs.get_preset("tiny"), str(tmp_path / "side"), progress=False,
+                         log=None, dataset_path=str(ref / "dataset/dataset.npz"))
+    sw.run(until="cae")
+    assert sw.timings["fidelity"]["side_by_side"] and sw.timings["cae"]["side_by_side"]
+    assert not sw.timings["fidelity"]["reused"] and not sw.timings["cae"]["reused"]
+    assert sw._side_by_side is False  # one stage at a time again after the pair
+    a, b = (json.loads((d / "dataset/fidelity.json").read_text()) for d in (ref, tmp_path / "side"))
+    assert a == b
+    np.testing.assert_array_equal(read_npz(ref / "cae/codes.npz")["codes"],
+                                  read_npz(tmp_path / "side/cae/codes.npz")["codes"])
+    assert (tmp_path / "side/figures/world_orientation.png").exists()
+    parts = json.loads((tmp_path / "side/fidelity.stage.json").read_text())["timings_s"]
+    assert {"kinematics", "floor", "chaos", "chaos_plan", "chaos_simulate", "figures"} <= set(
+        parts) and parts["chaos"] >= parts["chaos_simulate"] > 0
+
+
 def test_timings_are_written_after_each_stage_so_a_killed_sweep_keeps_them(tmp_path):
     """Inside run() each timed stage rewrites this invocation's record (complete: false);
     the next invocation keeps it under "earlier". Outside run() nothing is written."""
