@@ -332,7 +332,10 @@ def make_mjx_rollout(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfi
         m = model_of(p)
         d = mjx.make_data(m).replace(qpos=p.qpos0)
         d = d.replace(ctrl=jnp.concatenate([p.qpos0[:6], jnp.stack([p.finger_open] * 2)]))
-        d = mjx.forward(m, d)
+        # the first tick reads the hand's site before stepping: kinematics is all it needs.
+        # mjx.step runs the whole forward pass itself from qpos, qvel and ctrl, so a forward
+        # here would only double the program that is traced and compiled
+        d = mjx.kinematics(m, d)
 
         def tick(carry, xs):
             d, touched, vmax, contact_speed, still, read, finger = carry
