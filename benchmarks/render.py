@@ -172,12 +172,12 @@ def paper(entries) -> list[str]:
                 continue
             s = data.get(f"{kind}_stages_s", {})
             commit = (run.get("commit") or "?")[:7] + ("+" if run.get("commit_dirty") else "")
-            rows.append(_where(run) + [commit,
-                                       data.get("preset") or "?", kind]
-                        + [_num(s.get(k), ".1f", "-") for k in stages]
-                        + [f"**{data[f'{kind}_s']:.0f}**" + (
-                            f" ({n} invocations)" if (n := data.get(f"{kind}_invocations", 1))
-                            > 1 else "")])
+            wall = f"**{data[f'{kind}_s']:.0f}**"
+            invocations = data.get(f"{kind}_invocations", 1)
+            if invocations > 1:
+                wall += f" ({invocations} invocations)"
+            rows.append(_where(run) + [commit, data.get("preset") or "?", kind]
+                        + [_num(s.get(k), ".1f", "-") for k in stages] + [wall])
     return _table(["device", "date", "commit", "preset", "compilation cache",
                    *(f"{k} s" for k in stages), "wall s"], rows)
 

@@ -41,22 +41,23 @@ def _now() -> str:
     return datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
-def _commit() -> str | None:
+def _git(*args: str) -> str | None:
+    """git's output in this checkout, stripped; None where git or the checkout is missing."""
     try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True,
-                              text=True, check=True).stdout.strip() or None
+        return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True,
+                              check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return None
+
+
+def _commit() -> str | None:
+    return _git("rev-parse", "HEAD") or None
 
 
 def _dirty() -> bool | None:
     """Whether tracked files differ from the commit (the code that ran is then not HEAD's)."""
-    try:
-        return bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                                   cwd=ROOT, capture_output=True, text=True,
-                                   check=True).stdout.strip())
-    except (OSError, subprocess.CalledProcessError):
-        return None
+    status = _git("status", "--porcelain", "--untracked-files=no")
+    return None if status is None else bool(status)
 
 
 def probe() -> dict:
@@ -102,14 +103,15 @@ def _run_command(argv, env_extra, log_path, timeout) -> tuple[int | None, float]
 
 
 def _invocation_stages(timings: dict) -> list[dict]:
-    """A timings.json's invocations, oldest first: a sweep the time limit killed and ran again
-    has one record per invocation (the killed one's stages up to its last finished stage)."""
+    """A timings.json's invocations, oldest first: a sweep stopped (time limit, failure) and
+    run again has one record per invocation (the stopped one's stages up to its last finished
+    stage)."""
     return [*timings.get("earlier", []), timings]
 
 
 def _collect_paper(run_dir: str, entry: dict) -> None:
     """paper.json: the cold and the warm sweep's wall times (their commands' seconds, summed
-    over the invocations of a sweep the time limit stopped and the runner resumed) and stage
+    over the invocations of a sweep that was stopped and the runner resumed) and stage
     times (their timings.json, each stage's seconds summed over the invocations that computed
     it)."""
     report = {}

@@ -25,7 +25,8 @@ class Suite:
     environment); experimental: left out of `all`; needs_devices: the fewest accelerators it
     needs at the gpu size (skipped with a line otherwise; the cpu size uses host devices);
     resumable: its commands pick up where a killed run of theirs stopped (sweeps do), so a run
-    stopped by the time limit continues on the next invocation instead of starting over."""
+    stopped by the time limit or a failure continues on the next invocation instead of
+    starting over."""
 
     name: str
     what: str

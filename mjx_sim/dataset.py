@@ -552,18 +552,17 @@ def resimulate(data: Dataset, rows: np.ndarray, noise: np.ndarray, engine: str |
            "value": data.object_index[rows].astype(np.int64), "gripper": gripper,
            "r_path": data.action[rows, 0].astype(np.float64),
            "phi_path": data.action[rows, 1].astype(np.float64)}
-    timings_s = {"models": 0.0, "plan": 0.0, "compile": 0.0, "simulate": 0.0}
-    prepared = _make_engines(configs, engine_name, sorted(set(sub["type"].tolist())), timings_s)
+    timings = {} if timings is None else timings
+    for phase in ("models", "plan", "compile", "simulate"):
+        timings.setdefault(phase, 0.0)
+    prepared = _make_engines(configs, engine_name, sorted(set(sub["type"].tolist())), timings)
     bar = tqdm(total=len(rows), desc=f"resimulate ({engine_name})", disable=not progress,
                unit="int")
     try:
-        sim = simulate_rows(configs, engine_name, prepared, sub, noise, timings_s, bar)
+        sim = simulate_rows(configs, engine_name, prepared, sub, noise, timings, bar)
     finally:
         _close_engines(prepared)
     bar.close()
-    if timings is not None:
-        for k, v in timings_s.items():
-            timings[k] = timings.get(k, 0.0) + v
     return rollout.outcomes(rollout.Result(**{k: sim[k][:n] for k in SIM_FIELDS}),
                             configs.rollout)
 
