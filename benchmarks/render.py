@@ -30,10 +30,15 @@ class RenderError(ValueError):
     """A run directory or doc that cannot be read: one line."""
 
 
+# suites whose commands write one JSON per variant, named PREFIX + variant
+_VARIANT_PREFIXES = {"scan_variants_": "scan-variants", "sim_graphs_": "sim-graphs"}
+
+
 def suite_of(filename: str) -> str | None:
     stem = os.path.splitext(os.path.basename(filename))[0]
-    if stem.startswith("scan_variants_"):
-        return "scan-variants"
+    for prefix, suite in _VARIANT_PREFIXES.items():
+        if stem.startswith(prefix):
+            return suite
     return {"multi_device": "multi-device", "update_cost": "update-cost",
             "determinism_det": "determinism-det"}.get(stem, stem)
 
@@ -75,14 +80,16 @@ def sim(entries) -> list[str]:
     rows = []
     for run, data in entries:
         for r in data.get("rows", []):
-            if r.get("dataset"):
-                continue
             mjx = r["engine"] == "mjx"
+            # a variant's C rows (its yardstick) are the same engine in every variant
+            if r.get("dataset") or (run.get("variant") and not mjx):
+                continue
             rows.append(_where(run) + [
                 r.get("physics", run.get("physics", "?")), r["object"],
                 # a row without the field: MJX's own colliders (repeated contacts)
                 (f"MJX ({r.get('contacts', 'repeats')})" if mjx
-                 else f"C, {r.get('threads', '?')} {r.get('workers', 'threads')}"),
+                 else f"C, {r.get('threads', '?')} {r.get('workers', 'threads')}")
+                + (f", graphs {run['variant']}" if run.get("variant") else ""),
                 f"{r['batch']:,}",
                 f"{r['interactions_per_s']:,.0f}", f"{r['env_steps_per_s'] / 1e6:.3f}",
                 _num(r.get("compile_s"), ".1f"), _num(r.get("speedup_vs_c"), ".1f")])
@@ -305,7 +312,7 @@ def live(entries) -> list[str]:
 
 RENDERERS = {"sim": sim, "live": live, "dataset": dataset, "scan": scan, "encoders": encoders,
              "paper": paper, "determinism": determinism, "multi-device": multi_device,
-             "scan-variants": scan, "update-cost": update_cost,
+             "scan-variants": scan, "sim-graphs": sim, "update-cost": update_cost,
              "determinism-det": determinism, "routing": routing, "statistics": statistics}
 # suites whose tables also read another suite's JSON (a sim run with --dataset-out)
 _ALSO = {"dataset": ("sim",)}
@@ -333,7 +340,9 @@ def load_runs(run_dirs: list[str]) -> list[dict]:
                         data = json.load(f)
                 except (OSError, ValueError) as e:
                     raise RenderError(f"{os.path.join(d, fn)}: {e}") from None
-                variant = suite_of(fn) == "scan-variants" and fn[len("scan_variants_"):-5]
+                stem = os.path.splitext(fn)[0]
+                variant = next((stem[len(p):] for p in _VARIANT_PREFIXES
+                                if stem.startswith(p)), None)
                 run["data"].setdefault(name, []).append(
                     (dict(run, **entry.get("labels", {}), variant=variant or None), data))
         runs.append(run)

@@ -182,7 +182,8 @@ def run(args) -> int:
                "cpu_model": info.get("cpu_model"),
                "host": info["host"], "python": info["python"], "jax": info["jax"],
                "size": size, "commit": _commit(), "commit_dirty": _dirty(),
-               "updated": _now()}
+               # every command inherits them (a suite's own variants add theirs per command)
+               "xla_flags": os.environ.get("XLA_FLAGS") or None, "updated": _now()}
     record.setdefault("started", _now())
     _write(run_dir, record)
     t0 = time.perf_counter()

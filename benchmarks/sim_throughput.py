@@ -10,6 +10,7 @@ Prints a table and writes JSON. Compile time is reported apart from steady-state
       [--contacts both]      MJX with each contact point once (unique, the engine's default),
                              with MJX's own repeated contacts (repeats), or both side by side
       [--chain-depth]        MJX kinematics time for hinge chains of depth 1-8
+      [--no-depth-rate]      skip the depth-image throughput at the end
 The C engine runs on every core of the same machine (threads), same scene, same steps.
 """
 
@@ -95,6 +96,7 @@ def main(argv=None):
     parser.add_argument("--types", nargs="+", default=list(scene.OBJECT_TYPES))
     parser.add_argument("--c-interactions", type=int, default=512)
     parser.add_argument("--chain-depth", action="store_true")
+    parser.add_argument("--no-depth-rate", dest="depth_rate", action="store_false")
     parser.add_argument("--contacts", choices=sorted(CONTACTS), default="unique",
                         help="MJX with each contact point once (the engine's default), with "
                              "MJX's own repeated contacts, or both side by side")
@@ -118,6 +120,7 @@ def main(argv=None):
     report = {"device": device.device_kind, "matmul_precision": precision,
               "platform": device.platform, "cpu_count": os.cpu_count(),
               "host": platform.node(), "overrides": args.assignments, "rows": [],
+              "xla_flags": os.environ.get("XLA_FLAGS", ""),
               "steps_per_interaction": {}}
     print(f"device {device.device_kind}, {os.cpu_count()} CPU cores")
     if args.chain_depth:
@@ -129,7 +132,8 @@ def main(argv=None):
         if ds is not None:
             report.setdefault("dataset", {})[name] = ds
         write_json(report, args.out)  # after each variant: a later one may not finish
-    report["depth_images_per_s"] = depth_rate(next(iter(variants.values())))
+    if args.depth_rate:
+        report["depth_images_per_s"] = depth_rate(next(iter(variants.values())))
     write_json(report, args.out)
 
 

@@ -73,6 +73,25 @@ def _sim(size, run_dir, ctx):
                     "sphere", "--batches", 8, "--c-interactions", 64)]
 
 
+# XLA's command buffers (CUDA graphs) with while loops and conditionals in them: a rollout's
+# steps and MJX's solver iterations then run as graph nodes instead of one launch per kernel
+GRAPHS_WHILE = ("--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,"
+                "CONDITIONAL")
+# the live loop's simulator calls: a chunk at 8 and at 40 runs per method (default_sim_chunk)
+SIM_GRAPHS_BATCHES = (216, 1072)
+
+
+def _sim_graphs(size, run_dir, ctx):
+    """MJX at the live loop's small batches, each variant in its own process: XLA's default
+    command buffers, and with while loops and conditionals in them (GRAPHS_WHILE)."""
+    sizes = (["--types", "cup", "sphere", "--batches", *SIM_GRAPHS_BATCHES,
+              "--c-interactions", 32] if size == "gpu"
+             else ["--types", "sphere", "--batches", 8, "--c-interactions", 8])
+    return [(_script("sim_throughput.py", "--physics", "v3", *sizes, "--no-depth-rate",
+                     "--out", _json(run_dir, f"sim_graphs_{name}")), env)
+            for name, env in (("default", {}), ("while", {"XLA_FLAGS": GRAPHS_WHILE}))]
+
+
 def _dataset(size, run_dir, ctx):
     preset = "paper" if size == "gpu" else "smoke"
     return [_script("sim_throughput.py", "--out", _json(run_dir, "dataset"), "--physics", "v3",
@@ -193,8 +212,6 @@ def _multi_device(size, run_dir, ctx):
 def _scan_variants(size, run_dir, ctx):
     """The scan with the fused training kernel and the XLA loop's levers, each beside its own
     sequential reference (one run), so each ratio is of one process."""
-    graphs = "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE," \
-             "CONDITIONAL"
     variants = {
         "fused_tf32": ["--train-kernel", "fused", "--matmul-precision", "default"],
         "highest": [],
@@ -208,7 +225,7 @@ def _scan_variants(size, run_dir, ctx):
                                                                     "--pool", 2048]
     return [(_script("exploration_scan.py", *sizes, "--reference-runs", 1, *args, "--out",
                      _json(run_dir, f"scan_variants_{name}")),
-             {"XLA_FLAGS": graphs} if name == "graphs_while" else {})
+             {"XLA_FLAGS": GRAPHS_WHILE} if name == "graphs_while" else {})
             for name, args in variants.items() if size == "gpu" or "fused" not in name]
 
 
@@ -235,6 +252,9 @@ def _update_cost(size, run_dir, ctx):
 SUITES = {s.name: s for s in (
     Suite("sim", "MJX rollouts (jit + vmap) against C MuJoCo on every core, physics v1 and v3",
           _sim),
+    Suite("sim-graphs", "MJX at the live loop's small batches with XLA's default command "
+          "buffers and with while loops in them (CUDA graphs; GPU tuning)", _sim_graphs,
+          experimental=True),
     Suite("dataset", "the paper grid (smoke grid on a CPU) simulated with MJX under v3: stage "
           "times, compile apart", _dataset),
     Suite("scan", "the IM loop as one vmapped scan against a sequential per-step reference",

@@ -363,3 +363,26 @@ def test_the_statistics_suite_compares_both_post_hoc_tests_and_renders(tmp_path,
     assert data["max_abs_p_difference"] < 1e-11 and data["same_stars"]
     text = "\n".join(render.statistics([({"device": "d", "date": "2026-12-22"}, data)]))
     assert "| 5 x 12 x 30 |" in text and "| yes |" in text
+
+
+def test_the_sim_graphs_suite_runs_each_variant_in_its_own_process_and_renders_them(tmp_path):
+    commands = suites.SUITES["sim-graphs"].commands("gpu", str(tmp_path), {})
+    envs = {cmd[0][cmd[0].index("--out") + 1]: cmd[1] for cmd in commands}
+    assert envs == {str(tmp_path / "sim_graphs_default.json"): {},
+                    str(tmp_path / "sim_graphs_while.json"): {"XLA_FLAGS": suites.GRAPHS_WHILE}}
+    assert "WHILE" in suites.GRAPHS_WHILE and "CONDITIONAL" in suites.GRAPHS_WHILE
+    row = {"physics": "v3", "object": "cup", "engine": "mjx", "contacts": "unique",
+           "batch": 1072, "interactions_per_s": 100.0, "env_steps_per_s": 1.07e5,
+           "compile_s": 20.0, "speedup_vs_c": 3.0}
+    for variant, rate in (("default", 100.0), ("while", 250.0)):
+        (tmp_path / f"sim_graphs_{variant}.json").write_text(
+            json.dumps({"rows": [dict(row, interactions_per_s=rate)]}))
+    (tmp_path / "run.json").write_text(json.dumps({
+        "device": "gpu0", "started": "2026-12-23T00:00:00Z", "suites": {"sim-graphs": {
+            "json": ["sim_graphs_default.json", "sim_graphs_while.json"]}}}))
+    table = render.tables(render.load_runs([str(tmp_path)]))
+    assert "sim" not in table
+    rows = [line for line in table["sim-graphs"] if line.startswith("| gpu0 |")]
+    assert len(rows) == 2
+    assert "MJX (unique), graphs default" in rows[0] and "| 100 |" in rows[0]
+    assert "MJX (unique), graphs while" in rows[1] and "| 250 |" in rows[1]
