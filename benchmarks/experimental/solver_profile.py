@@ -5,6 +5,10 @@ kinematics + collision alone.
 
   python benchmarks/experimental/solver_profile.py --out results/bench/solver_profile.json
       [--type cup] [--interactions 24] [--every 3]
+      [--batches 216 1072 4096]  instead of the solver variants, one step at each batch size
+                                 (states drawn from the recorded ones), kinematics + collision
+                                 apart
+      [--trace DIR]  with --batches: a profiler trace of each batch's step (perfetto JSON)
 
 The states come from C MuJoCo running `--interactions` random interactions of the object type
 under the default physics (every `--every`-th physics step of the first 180 control ticks:
@@ -101,6 +105,31 @@ def best_of(f, *args, repeats=3):
     return best
 
 
+def batch_sweep(batched, step, collide, mx, states, batches, seed, trace=None) -> list[dict]:
+    """One vmapped step and kinematics + collision at each batch size, on states drawn with
+    replacement from the recorded ones: how a step's time grows with its batch (a GPU's
+    fixed cost per step against its cost per row). The iteration count is the batch's
+    slowest state's, which every row of the batch pays."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    step_fn, collide_fn = batched(step), batched(collide)  # one jit each: shapes cached
+    for n in batches:
+        pick = rng.choice(len(states[0]), n, replace=n > len(states[0]))
+        sub = tuple(a[pick] for a in states)
+        niter = int(np.asarray(step_fn(mx, *sub)[0]).max())
+        step_s = best_of(step_fn, mx, *sub)
+        collide_s = best_of(collide_fn, mx, *sub)
+        if trace:  # compiled above: the trace holds the step's run alone
+            with jax.profiler.trace(os.path.join(trace, f"batch_{n}"),
+                                    create_perfetto_trace=True):
+                jax.block_until_ready(step_fn(mx, *sub))
+        rows.append({"batch": n, "step_s": step_s, "kinematics_collision_s": collide_s,
+                     "batch_niter": niter, "us_per_row": step_s / n * 1e6})
+        print(f"  batch {n:6d}: step {step_s * 1e3:8.2f} ms ({step_s / n * 1e6:7.2f} us a row,"
+              f" {niter} iterations), kinematics + collision {collide_s * 1e3:8.2f} ms")
+    return rows
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results/bench/solver_profile.json")
@@ -108,9 +137,11 @@ def main(argv=None):
     parser.add_argument("--interactions", type=int, default=24)
     parser.add_argument("--every", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--batches", type=int, nargs="*", default=[])
+    parser.add_argument("--trace", default=None, metavar="DIR")
     args = parser.parse_args(argv)
-    if args.interactions < 1 or args.every < 1:
-        parser.error("--interactions and --every must be >= 1")
+    if args.interactions < 1 or args.every < 1 or any(b < 1 for b in args.batches):
+        parser.error("--interactions, --every and --batches must be >= 1")
     counting_solver()
     cfg = dataset.StageConfigs()
     radius = None if args.type == "cup" else 0.05
@@ -145,6 +176,11 @@ def main(argv=None):
               "mjx_niter": {"mean": float(niter.mean()), "p50": float(np.median(niter)),
                             "p90": float(np.quantile(niter, 0.9)), "max": int(niter.max())},
               "lockstep_batch_max_mean": float(np.mean(lockstep)), "step_s": {}}
+    if args.batches:
+        report["batches"] = batch_sweep(batched, step, collide, mx, states, args.batches,
+                                        args.seed, args.trace)
+        write_json(report, args.out)
+        return
     for iterations in (int(m.opt.iterations), 6):
         mi = mx.replace(opt=mx.opt.replace(iterations=iterations))
         report["step_s"][f"iterations_{iterations}"] = best_of(batched(step), mi, *states)
