@@ -127,7 +127,8 @@ def main(argv=None):
         report["chain_depth"] = chain_depth_sweep()
     for name, configs in variants.items():
         print(f"physics {name}")
-        steps, ds = measure(args, configs, name, report["rows"])
+        steps, ds = measure(args, configs, name, report["rows"],
+                            save=lambda: write_json(report, args.out))
         report["steps_per_interaction"][name] = steps
         if ds is not None:
             report.setdefault("dataset", {})[name] = ds
@@ -137,10 +138,11 @@ def main(argv=None):
     write_json(report, args.out)
 
 
-def measure(args, configs, name, rows):
-    """Append the rows of one physics variant's measurements to `rows`; returns its number of
-    physics steps per interaction (without the rest-checked early stop) and its dataset's
-    stage times (None without --dataset-out)."""
+def measure(args, configs, name, rows, save=lambda: None):
+    """Append the rows of one physics variant's measurements to `rows` (calling save() after
+    each MJX row: a killed run keeps what it measured); returns its number of physics steps
+    per interaction (without the rest-checked early stop) and its dataset's stage times (None
+    without --dataset-out)."""
     steps = configs.action.n_ticks * int(round(configs.action.control_dt
                                                / configs.scene.timestep))
     report = {"rows": rows}  # rows shared across variants
@@ -182,6 +184,7 @@ def measure(args, configs, name, rows):
                        "compile_s": first - best, "run_s": best, "interactions_per_s": rate,
                        "env_steps_per_s": rate * steps, "speedup_vs_c": rate / c_rate}
                 report["rows"].append(row)
+                save()
                 print(f"  {object_type:8s} MJX {contacts:7s}     batch {batch:6d}: {rate:10.0f} "
                       f"int/s {rate * steps / 1e6:7.3f} M steps/s  compile "
                       f"{first - best:5.1f} s  x{rate / c_rate:.2f} vs C")

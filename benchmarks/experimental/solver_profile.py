@@ -105,6 +105,35 @@ def best_of(f, *args, repeats=3):
     return best
 
 
+def top_ops(trace_dir: str, n: int = 20) -> list[dict]:
+    """The n ops with the most time in a perfetto trace under trace_dir: the device's kernels
+    where the trace has a device (a GPU), else the host's XLA ops; each {name, ms, count}."""
+    import collections
+    import glob
+    import gzip
+    import json
+
+    path = glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True)
+    if not path:
+        return []
+    with gzip.open(path[0]) as f:
+        events = json.load(f)
+    events = events["traceEvents"] if isinstance(events, dict) else events
+    names = {(e["pid"], e.get("tid")): e["args"]["name"] for e in events
+             if e.get("ph") == "M" and e.get("name") in ("process_name", "thread_name")}
+    process = {e["pid"]: e["args"]["name"] for e in events
+               if e.get("ph") == "M" and e.get("name") == "process_name"}
+    on_device = [e for e in events if e.get("ph") == "X"
+                 and "/device:" in process.get(e["pid"], "")]
+    chosen = on_device or [e for e in events if e.get("ph") == "X" and "XLA" in names.get(
+        (e["pid"], e.get("tid")), "") and not e["name"].startswith("$")]
+    total, count = collections.Counter(), collections.Counter()
+    for e in chosen:
+        total[e["name"]] += e.get("dur", 0.0)
+        count[e["name"]] += 1
+    return [{"name": k, "ms": v / 1e3, "count": count[k]} for k, v in total.most_common(n)]
+
+
 def batch_sweep(batched, step, collide, mx, states, batches, seed, trace=None) -> list[dict]:
     """One vmapped step and kinematics + collision at each batch size, on states drawn with
     replacement from the recorded ones: how a step's time grows with its batch (a GPU's
@@ -119,14 +148,18 @@ def batch_sweep(batched, step, collide, mx, states, batches, seed, trace=None) -
         niter = int(np.asarray(step_fn(mx, *sub)[0]).max())
         step_s = best_of(step_fn, mx, *sub)
         collide_s = best_of(collide_fn, mx, *sub)
-        if trace:  # compiled above: the trace holds the step's run alone
-            with jax.profiler.trace(os.path.join(trace, f"batch_{n}"),
-                                    create_perfetto_trace=True):
-                jax.block_until_ready(step_fn(mx, *sub))
-        rows.append({"batch": n, "step_s": step_s, "kinematics_collision_s": collide_s,
-                     "batch_niter": niter, "us_per_row": step_s / n * 1e6})
+        row = {"batch": n, "step_s": step_s, "kinematics_collision_s": collide_s,
+               "batch_niter": niter, "us_per_row": step_s / n * 1e6}
         print(f"  batch {n:6d}: step {step_s * 1e3:8.2f} ms ({step_s / n * 1e6:7.2f} us a row,"
               f" {niter} iterations), kinematics + collision {collide_s * 1e3:8.2f} ms")
+        if trace:  # compiled above: the trace holds the step's run alone
+            where = os.path.join(trace, f"batch_{n}")
+            with jax.profiler.trace(where, create_perfetto_trace=True):
+                jax.block_until_ready(step_fn(mx, *sub))
+            row["top_ops"] = top_ops(where)
+            for op in row["top_ops"][:8]:
+                print(f"    {op['ms']:9.3f} ms {op['count']:6d}x  {op['name'][:90]}")
+        rows.append(row)
     return rows
 
 
