@@ -72,9 +72,42 @@ def _shares(values, n_values, mask):
 
 def _purity(labels, values, n_regions, n_values):
     """Sum over regions of their majority count / N: the standard cluster purity."""
-    table = np.zeros((n_regions, n_values), np.int64)
-    np.add.at(table, (labels, values), 1)
+    table = np.bincount(np.asarray(labels, np.int64) * n_values + values,
+                        minlength=n_regions * n_values).reshape(n_regions, n_values)
     return float(table.max(axis=1).sum() / max(table.sum(), 1)), table
+
+
+def pairwise_ari(labels) -> list[float]:
+    """The adjusted Rand index of every pair of rows of labels [R, N] (any integer labels), in
+    `itertools.combinations` order: scikit-learn's `adjusted_rand_score` of each pair, from
+    the same pair-confusion counts in Python integers (so the same floats), with all pairs'
+    contingency tables from one matrix product of the rows' one-hot codes instead of one
+    sparse table a pair."""
+    labels = np.asarray(labels)
+    if labels.ndim != 2:
+        raise ValueError(f"labels must be [R, N], got shape {labels.shape}")
+    r, n = labels.shape
+    codes = np.unique(labels, return_inverse=True)[1].reshape(r, n)
+    k = int(codes.max()) + 1 if codes.size else 1
+    # counts up to N, whose partial sums are exact in float32 below 2**24
+    onehot = np.zeros((r * k, n), np.float32 if n < 2**24 else np.float64)
+    onehot[(np.arange(r)[:, None] * k + codes).ravel(), np.tile(np.arange(n), r)] = 1.0
+    table = np.rint(onehot @ onehot.T).astype(np.int64).reshape(r, k, r, k)
+    sizes = table[np.arange(r), :, np.arange(r), :].diagonal(axis1=1, axis2=2)  # [R, K]
+    out = []
+    for a, b in itertools.combinations(range(r), 2):
+        cont = table[a, :, b, :]
+        squares = int((cont * cont).sum())
+        na, nb = sizes[a], sizes[b]
+        tp = squares - n
+        fp = int(cont @ nb @ np.ones(k, np.int64)) - squares
+        fn = int(cont.T @ na @ np.ones(k, np.int64)) - squares
+        tn = n * n - fp - fn - squares
+        if fn == 0 and fp == 0:
+            out.append(1.0)
+            continue
+        out.append(2.0 * (tp * tn - fn * fp) / ((tp + fn) * (fn + tn) + (tp + fp) * (fp + tn)))
+    return out
 
 
 def _annotations(data) -> Annotations:
@@ -174,14 +207,12 @@ def stability(labels, data: Annotations, n_regions: int | None = None, method: s
     std of the category purity; category_runs: per category, in how many runs it is some
     region's majority; reports: each run's region_report.
     """
-    from sklearn.metrics import adjusted_rand_score
-
     data = _annotations(data)
     labels = np.asarray(labels)
     if labels.ndim != 2:
         raise ValueError(f"labels must be [R, N], got shape {labels.shape}")
     reports = [region_report(lab, data, n_regions, method) for lab in labels]
-    aris = [adjusted_rand_score(a, b) for a, b in itertools.combinations(labels, 2)]
+    aris = pairwise_ari(labels)
     pur = np.array([r["purity"]["category"] for r in reports])
     return {
         "method": method, "runs": len(labels),

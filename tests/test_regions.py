@@ -512,3 +512,22 @@ def test_routing_engines_agree_where_distances_tie():
     quantised(np.zeros((2, 13)), 1137)
     with pytest.raises(ValueError, match="levels must be 0"):
         RoutingConfig(levels=1)
+
+
+def test_pairwise_ari_gives_scikit_learns_adjusted_rand_index_for_every_pair():
+    import itertools
+
+    pairwise_ari = report.pairwise_ari
+    rng = np.random.default_rng(3)
+    similar = rng.integers(0, 5, (5, 2000))
+    similar[1:] = np.where(rng.random((4, 2000)) < 0.6, similar[0], similar[1:])
+    cases = [similar, rng.integers(-3, 9, (4, 301)),  # any integer labels
+             np.zeros((3, 40), int),  # one cluster each: full agreement
+             np.tile(np.arange(40), (3, 1)),  # every point its own cluster
+             np.stack([np.arange(30) % 3, (np.arange(30) % 3) * 7 + 2, np.arange(30) % 5])]
+    for labels in cases:
+        assert pairwise_ari(labels) == [adjusted_rand_score(a, b) for a, b in
+                                        itertools.combinations(labels, 2)]
+    assert pairwise_ari(similar[:1]) == []
+    with pytest.raises(ValueError, match="R, N"):
+        pairwise_ari(similar[0])
