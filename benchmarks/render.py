@@ -31,7 +31,8 @@ class RenderError(ValueError):
 
 
 # suites whose commands write one JSON per variant, named PREFIX + variant
-_VARIANT_PREFIXES = {"scan_variants_": "scan-variants", "sim_graphs_": "sim-graphs"}
+_VARIANT_PREFIXES = {"scan_variants_": "scan-variants", "sim_graphs_": "sim-graphs",
+                     "solver_profile_": "solver-profile"}
 
 
 def suite_of(filename: str) -> str | None:
@@ -288,6 +289,20 @@ def statistics(entries) -> list[str]:
                    "largest p difference", "same stars"], rows)
 
 
+def solver_profile(entries) -> list[str]:
+    rows = []
+    for run, data in entries:
+        for b in data.get("batches", []):
+            top = (b.get("top_ops") or [{}])[0]
+            rows.append(_where(run) + [
+                data["type"], f"{b['batch']:,}", f"{b['step_s'] * 1e3:.2f}",
+                f"{b['us_per_row']:.2f}", str(b["batch_niter"]),
+                f"{b['kinematics_collision_s'] * 1e3:.2f}",
+                f"{top['name'][:60]} ({top['ms']:.2f} ms)" if top else ""])
+    return _table(["device", "date", "object", "batch", "step ms", "us a row",
+                   "batch iterations", "kinematics + collision ms", "top op"], rows)
+
+
 def live(entries) -> list[str]:
     rows = []
     for run, data in entries:
@@ -312,7 +327,8 @@ def live(entries) -> list[str]:
 
 RENDERERS = {"sim": sim, "live": live, "dataset": dataset, "scan": scan, "encoders": encoders,
              "paper": paper, "determinism": determinism, "multi-device": multi_device,
-             "scan-variants": scan, "sim-graphs": sim, "update-cost": update_cost,
+             "scan-variants": scan, "sim-graphs": sim,
+             "solver-profile": solver_profile, "update-cost": update_cost,
              "determinism-det": determinism, "routing": routing, "statistics": statistics}
 # suites whose tables also read another suite's JSON (a sim run with --dataset-out)
 _ALSO = {"dataset": ("sim",)}

@@ -92,6 +92,21 @@ def _sim_graphs(size, run_dir, ctx):
             for name, env in (("default", {}), ("while", {"XLA_FLAGS": GRAPHS_WHILE}))]
 
 
+def _solver_profile(size, run_dir, ctx):
+    """One vmapped MJX step on recorded states at several batch sizes (cups, then spheres),
+    each with a profiler trace and its top ops: why a small batch of cups costs more a row."""
+    if size == "gpu":
+        runs = [("cup", 24, [216, 1072, 4096, 15552]), ("sphere", 12, [216, 1072, 15552])]
+    else:
+        runs = [("sphere", 2, [8, 16])]
+    script = os.path.join("experimental", "solver_profile.py")
+    return [_script(script, "--type", kind, "--interactions", n, "--every", 3 if size == "gpu"
+                    else 20, "--batches", *batches, "--trace",
+                    os.path.join(run_dir, "traces", kind),
+                    "--out", _json(run_dir, f"solver_profile_{kind}"))
+            for kind, n, batches in runs]
+
+
 def _dataset(size, run_dir, ctx):
     preset = "paper" if size == "gpu" else "smoke"
     return [_script("sim_throughput.py", "--out", _json(run_dir, "dataset"), "--physics", "v3",
@@ -254,6 +269,9 @@ SUITES = {s.name: s for s in (
           _sim),
     Suite("sim-graphs", "MJX at the live loop's small batches with XLA's default command "
           "buffers and with while loops in them (CUDA graphs; GPU tuning)", _sim_graphs,
+          experimental=True),
+    Suite("solver-profile", "one MJX step at several batch sizes on recorded cup and sphere "
+          "states, with a profiler trace's top ops each (GPU tuning)", _solver_profile,
           experimental=True),
     Suite("dataset", "the paper grid (smoke grid on a CPU) simulated with MJX under v3: stage "
           "times, compile apart", _dataset),

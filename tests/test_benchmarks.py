@@ -386,3 +386,21 @@ def test_the_sim_graphs_suite_runs_each_variant_in_its_own_process_and_renders_t
     assert len(rows) == 2
     assert "MJX (unique), graphs default" in rows[0] and "| 100 |" in rows[0]
     assert "MJX (unique), graphs while" in rows[1] and "| 250 |" in rows[1]
+
+
+def test_the_solver_profile_suite_renders_each_batch_with_its_top_op(tmp_path):
+    commands = suites.SUITES["solver-profile"].commands("gpu", str(tmp_path), {})
+    outs = [cmd[cmd.index("--out") + 1] for cmd in commands]
+    assert outs == [str(tmp_path / "solver_profile_cup.json"),
+                    str(tmp_path / "solver_profile_sphere.json")]
+    assert all("--trace" in cmd and "--batches" in cmd for cmd in commands)
+    (tmp_path / "solver_profile_cup.json").write_text(json.dumps({"type": "cup", "batches": [
+        {"batch": 1072, "step_s": 0.0419, "us_per_row": 39.1, "batch_niter": 9,
+         "kinematics_collision_s": 0.002, "top_ops": [{"name": "fusion_7", "ms": 30.5,
+                                                        "count": 3}]}]}))
+    (tmp_path / "run.json").write_text(json.dumps({
+        "device": "gpu0", "started": "2026-12-23T00:00:00Z", "suites": {"solver-profile": {
+            "json": ["solver_profile_cup.json"]}}}))
+    rows = render.tables(render.load_runs([str(tmp_path)]))["solver-profile"]
+    assert rows[2] == ("| gpu0 | 2026-12-23 | cup | 1,072 | 41.90 | 39.10 | 9 | 2.00 | "
+                       "fusion_7 (30.50 ms) |")

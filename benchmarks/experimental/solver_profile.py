@@ -125,8 +125,9 @@ def top_ops(trace_dir: str, n: int = 20) -> list[dict]:
                if e.get("ph") == "M" and e.get("name") == "process_name"}
     on_device = [e for e in events if e.get("ph") == "X"
                  and "/device:" in process.get(e["pid"], "")]
+    # on a CPU: the XLA ops of the host's threads, without the executor's wrappers of them
     chosen = on_device or [e for e in events if e.get("ph") == "X" and "XLA" in names.get(
-        (e["pid"], e.get("tid")), "") and not e["name"].startswith("$")]
+        (e["pid"], e.get("tid")), "") and not e["name"].startswith(("$", "ThunkExecutor"))]
     total, count = collections.Counter(), collections.Counter()
     for e in chosen:
         total[e["name"]] += e.get("dur", 0.0)
