@@ -21,7 +21,7 @@ import jax
 import mujoco
 import numpy as np
 
-from mjx_sim import actions, camera, files, physics, rollout, scene
+from mjx_sim import actions, camera, exported, files, physics, rollout, scene
 
 FORMAT_VERSION = 2
 ARRAY_FIELDS = ("object_type", "object_index", "object_param", "image_index", "action", "outcome",
@@ -230,7 +230,9 @@ def _compile_engines(configs: StageConfigs, prepared: dict, t_type, t_val, noise
                      phi_path, t_grip, planner) -> dict:
     """Every object type's MJX engine, compiled for each of its batch lengths, concurrently:
     XLA compiles outside the GIL, so the types' compiles overlap (lowering, in Python, does
-    not). Returns {(type id, batch length): executable}."""
+    not). With the compilation cache on, each engine's lowered program is kept too
+    (`exported`): a later process skips tracing and lowering it. Returns {(type id, batch
+    length): executable}."""
     jobs = {}
     for type_id, (values, _, engine) in prepared.items():
         object_type = scene.OBJECT_TYPES[type_id]
@@ -238,10 +240,13 @@ def _compile_engines(configs: StageConfigs, prepared: dict, t_type, t_val, noise
             if (type_id, len(idx)) not in jobs:
                 args = rollout.plan_inputs(configs.scene.objects, object_type, values, t_val[idx],
                                            noise[idx], r_path[idx], phi_path[idx], t_grip[idx])
-                jobs[type_id, len(idx)] = engine, jax.eval_shape(planner, *args)
+                # what the traced engine depends on beyond the code: its models and control
+                parts = ("mjx dataset engine", object_type, values.tolist(), configs.scene,
+                         configs.action, configs.rollout)
+                jobs[type_id, len(idx)] = engine, jax.eval_shape(planner, *args), parts
     with concurrent.futures.ThreadPoolExecutor(max_workers=len(jobs)) as pool:
-        futures = {key: pool.submit(lambda e, plan: e.lower(plan).compile(), *job)
-                   for key, job in jobs.items()}
+        futures = {key: pool.submit(lambda e, plan, parts: exported.compile(e, plan, *parts),
+                                    *job) for key, job in jobs.items()}
         return {key: f.result() for key, f in futures.items()}
 
 
