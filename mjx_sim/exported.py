@@ -24,6 +24,7 @@ import functools
 import hashlib
 import os
 import sys
+import threading
 
 import jax
 
@@ -35,16 +36,24 @@ _PACKAGE = os.path.dirname(os.path.abspath(__file__))
 _warned: set = set()
 
 
-@functools.cache
+_registered: list = []
+_register_lock = threading.Lock()
+
+
 def _register() -> None:
     """The engines' pytrees (flax struct dataclasses without static fields) as jax.export can
-    serialise them."""
+    serialise them; once per process (the dataset compiles its engines from several threads,
+    and jax refuses a second registration)."""
     from mjx_sim import rollout
 
-    for cls in (rollout.Plan, rollout.Result):
-        jax.export.register_pytree_node_serialization(
-            cls, serialized_name=f"{cls.__module__}.{cls.__name__}",
-            serialize_auxdata=_no_auxdata, deserialize_auxdata=lambda _: ())
+    with _register_lock:
+        if _registered:
+            return
+        for cls in (rollout.Plan, rollout.Result):
+            jax.export.register_pytree_node_serialization(
+                cls, serialized_name=f"{cls.__module__}.{cls.__name__}",
+                serialize_auxdata=_no_auxdata, deserialize_auxdata=lambda _: ())
+        _registered.append(True)
 
 
 def _no_auxdata(aux) -> bytes:

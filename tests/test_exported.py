@@ -37,6 +37,18 @@ def _same(a, b) -> bool:
                for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
 
 
+def test_engines_compiled_from_several_threads_register_the_pytrees_once(tmp_path):
+    # first in the file: in a fresh test process the threads are the first to register
+    import concurrent.futures
+
+    plans = [_plan(n) for n in (2, 3, 6)]
+    with concurrent.futures.ThreadPoolExecutor(3) as pool:
+        runs = list(pool.map(lambda p: exported.compile(_engine, p, "threads",
+                                                        folder=str(tmp_path)), plans))
+    assert all(_same(run(p), _engine(p)) for run, p in zip(runs, plans, strict=True))
+    assert len(os.listdir(tmp_path)) == 3
+
+
 def test_a_program_is_exported_once_and_read_back_with_the_same_results(tmp_path, monkeypatch):
     plan = _plan()
     first = exported.compile(_engine, plan, "stand-in", 1, folder=str(tmp_path))
@@ -100,3 +112,4 @@ def test_the_mjx_engine_through_its_exported_program_gives_bit_identical_results
     direct = engine.lower(plan).compile()(plan)
     through = exported.compile(engine, plan, "sphere test", folder=str(tmp_path))(plan)
     assert _same(direct, through)
+
