@@ -96,12 +96,18 @@ def test_c_engine_on_worker_processes_equals_threads_bit_for_bit(configs, cylind
                                          threads=2)
     on_threads = rollout.make_c_engine(cylinder_models, configs.scene, configs.action,
                                        threads=2, processes=False)
+    # processes of other tests in this worker (joblib's loky pool of the region fits) stay
+    others = set(multiprocessing.active_children())
+
+    def own():
+        return [p for p in multiprocessing.active_children() if p not in others]
+
     try:
         a = on_processes(plan)
-        assert len(multiprocessing.active_children()) == 2  # the pool, kept for later batches
+        assert len(own()) == 2  # the pool, kept for later batches
     finally:
         on_processes.close()
-    assert not multiprocessing.active_children()
+    assert not own()
     b = on_threads(plan)
     for field in a.__dataclass_fields__:
         np.testing.assert_array_equal(getattr(a, field), getattr(b, field), field)
