@@ -35,11 +35,14 @@ _VARIANT_PREFIXES = {"scan_variants_": "scan-variants", "sim_graphs_": "sim-grap
                      "solver_profile_": "solver-profile"}
 
 
+def _variant_prefix(stem: str) -> str | None:
+    return next((p for p in _VARIANT_PREFIXES if stem.startswith(p)), None)
+
+
 def suite_of(filename: str) -> str | None:
     stem = os.path.splitext(os.path.basename(filename))[0]
-    for prefix, suite in _VARIANT_PREFIXES.items():
-        if stem.startswith(prefix):
-            return suite
+    if prefix := _variant_prefix(stem):
+        return _VARIANT_PREFIXES[prefix]
     return {"multi_device": "multi-device", "update_cost": "update-cost",
             "determinism_det": "determinism-det"}.get(stem, stem)
 
@@ -357,8 +360,8 @@ def load_runs(run_dirs: list[str]) -> list[dict]:
                 except (OSError, ValueError) as e:
                     raise RenderError(f"{os.path.join(d, fn)}: {e}") from None
                 stem = os.path.splitext(fn)[0]
-                variant = next((stem[len(p):] for p in _VARIANT_PREFIXES
-                                if stem.startswith(p)), None)
+                prefix = _variant_prefix(stem)
+                variant = stem[len(prefix):] if prefix else None
                 run["data"].setdefault(name, []).append(
                     (dict(run, **entry.get("labels", {}), variant=variant or None), data))
         runs.append(run)

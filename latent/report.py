@@ -100,8 +100,8 @@ def pairwise_ari(labels) -> list[float]:
         squares = int((cont * cont).sum())
         na, nb = sizes[a], sizes[b]
         tp = squares - n
-        fp = int(cont @ nb @ np.ones(k, np.int64)) - squares
-        fn = int(cont.T @ na @ np.ones(k, np.int64)) - squares
+        fp = int((cont @ nb).sum()) - squares
+        fn = int((cont.T @ na).sum()) - squares
         tn = n * n - fp - fn - squares
         if fn == 0 and fp == 0:
             out.append(1.0)

@@ -105,10 +105,11 @@ def key(args, *parts) -> str:
     return hashlib.sha256(repr(what).encode()).hexdigest()[:32]
 
 
-def _warn_once(what: str, path: str, why, then: str) -> None:
+def _warn_once(what: str, message: str) -> None:
+    """One warning line per kind of trouble (`what`) in a process."""
     if what not in _warned:
         _warned.add(what)
-        print(f"warning: {what} {path} ({why}); {then}", file=sys.stderr)
+        print(f"warning: {message}", file=sys.stderr)
 
 
 def _load(path: str):
@@ -118,17 +119,18 @@ def _load(path: str):
     except FileNotFoundError:
         return None
     except OSError as e:
-        _warn_once("cannot read the exported program", path, e.strerror or e,
+        _warn_once("read", f"cannot read the exported program {path} ({e.strerror or e}); "
                    "exporting it again")
         return None
     try:
         return jax.export.deserialize(bytearray(blob))
     except Exception as e:  # a truncated or foreign file: any parse error
-        _warn_once("unreadable exported program", path, type(e).__name__, "exporting it again")
+        _warn_once("parse", f"unreadable exported program {path} ({type(e).__name__}); "
+                   "exporting it again")
         return None
 
 
-def compile(fn, args, *parts, folder: str | None = None):  # noqa: A001 (jax's own verb)
+def compile(fn, args, *parts, folder: str | None = None):
     """fn (a jax.jit function of one pytree) compiled for args' shapes (a pytree of arrays or
     ShapeDtypeStructs): through its exported program under `folder` (default
     `default_folder()`) where there is one, else `fn.lower(args).compile()`. parts: what
@@ -136,8 +138,8 @@ def compile(fn, args, *parts, folder: str | None = None):  # noqa: A001 (jax's o
     a pytree like args."""
     folder = default_folder() if folder is None else folder
     if folder is not None and not _can_serialise():
-        _warn_once("jax.export cannot serialise without the flatbuffers package:", "programs",
-                   "not kept", "each run traces them again")
+        _warn_once("flatbuffers", "jax.export cannot serialise programs without the "
+                   "flatbuffers package; each run traces and lowers them again")
         folder = None
     if folder is None:
         return fn.lower(args).compile()
@@ -149,6 +151,6 @@ def compile(fn, args, *parts, folder: str | None = None):  # noqa: A001 (jax's o
         try:
             files.atomic_write(path, lambda f: f.write(exp.serialize()))
         except OSError as e:
-            _warn_once("cannot write the exported program", path, e.strerror or e,
-                       "a later run traces it again")
+            _warn_once("write", f"cannot write the exported program {path} "
+                       f"({e.strerror or e}); a later run traces it again")
     return jax.jit(exp.call).lower(args).compile()

@@ -119,14 +119,14 @@ def top_ops(trace_dir: str, n: int = 20) -> list[dict]:
     with gzip.open(path[0]) as f:
         events = json.load(f)
     events = events["traceEvents"] if isinstance(events, dict) else events
-    names = {(e["pid"], e.get("tid")): e["args"]["name"] for e in events
-             if e.get("ph") == "M" and e.get("name") in ("process_name", "thread_name")}
+    thread = {(e["pid"], e.get("tid")): e["args"]["name"] for e in events
+              if e.get("ph") == "M" and e.get("name") == "thread_name"}
     process = {e["pid"]: e["args"]["name"] for e in events
                if e.get("ph") == "M" and e.get("name") == "process_name"}
     on_device = [e for e in events if e.get("ph") == "X"
                  and "/device:" in process.get(e["pid"], "")]
     # on a CPU: the XLA ops of the host's threads, without the executor's wrappers of them
-    chosen = on_device or [e for e in events if e.get("ph") == "X" and "XLA" in names.get(
+    chosen = on_device or [e for e in events if e.get("ph") == "X" and "XLA" in thread.get(
         (e["pid"], e.get("tid")), "") and not e["name"].startswith(("$", "ThunkExecutor"))]
     total, count = collections.Counter(), collections.Counter()
     for e in chosen:
