@@ -90,8 +90,10 @@ def sim(entries) -> list[str]:
                 continue
             rows.append(_where(run) + [
                 r.get("physics", run.get("physics", "?")), r["object"],
-                # a row without the field: MJX's own colliders (repeated contacts)
-                (f"MJX ({r.get('contacts', 'repeats')})" if mjx
+                # a row without the fields: MJX's own colliders (repeated contacts) and
+                # its own dense Hessian
+                (f"MJX ({r.get('contacts', 'repeats')}, {r.get('hessian', 'mjx')} Hessian)"
+                 if mjx
                  else f"C, {r.get('threads', '?')} {r.get('workers', 'threads')}")
                 + (f", graphs {run['variant']}" if run.get("variant") else ""),
                 f"{r['batch']:,}",
@@ -298,11 +300,12 @@ def solver_profile(entries) -> list[str]:
         for b in data.get("batches", []):
             top = (b.get("top_ops") or [{}])[0]
             rows.append(_where(run) + [
-                data["type"], f"{b['batch']:,}", f"{b['step_s'] * 1e3:.2f}",
+                data["type"], f"{b['batch']:,}", b.get("hessian", "mjx"),
+                f"{b['step_s'] * 1e3:.2f}",
                 f"{b['us_per_row']:.2f}", str(b["batch_niter"]),
                 f"{b['kinematics_collision_s'] * 1e3:.2f}",
                 f"{top['name'][:60]} ({top['ms']:.2f} ms)" if top else ""])
-    return _table(["device", "date", "object", "batch", "step ms", "us a row",
+    return _table(["device", "date", "object", "batch", "Hessian", "step ms", "us a row",
                    "batch iterations", "kinematics + collision ms", "top op"], rows)
 
 
@@ -330,7 +333,7 @@ def live(entries) -> list[str]:
 
 RENDERERS = {"sim": sim, "live": live, "dataset": dataset, "scan": scan, "encoders": encoders,
              "paper": paper, "determinism": determinism, "multi-device": multi_device,
-             "scan-variants": scan, "sim-graphs": sim,
+             "scan-variants": scan, "sim-graphs": sim, "sim-hessian": sim,
              "solver-profile": solver_profile, "update-cost": update_cost,
              "determinism-det": determinism, "routing": routing, "statistics": statistics}
 # suites whose tables also read another suite's JSON (a sim run with --dataset-out)

@@ -9,6 +9,9 @@ Prints a table and writes JSON. Compile time is reported apart from steady-state
       [--batches 4096 16384] MJX rollouts of random interactions at these batch sizes
       [--contacts both]      MJX with each contact point once (unique, the engine's default),
                              with MJX's own repeated contacts (repeats), or both side by side
+      [--hessian both]       MJX with the elliptic cones' Newton Hessian by blocks (blocks,
+                             the engine's default, mjx_sim.mjx_solver), MJX's dense assembly
+                             (mjx), or both side by side
       [--chain-depth]        MJX kinematics time for hinge chains of depth 1-8
       [--no-depth-rate]      skip the depth-image throughput at the end
 The C engine runs on every core of the same machine (threads), same scene, same steps.
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import os
 import platform
 import sys
@@ -38,6 +42,8 @@ from mjx_sim import camera, dataset, physics, rollout, scene, xla_flags  # noqa:
 mjx = rollout.mjx  # imported there with its optional-backend notice silenced
 # --contacts: the MJX engine's contact handling (mjx_sim.mjx_contacts) measured
 CONTACTS = {"unique": ("unique",), "repeats": ("repeats",), "both": ("unique", "repeats")}
+# --hessian: the elliptic cones' Newton Hessian (mjx_sim.mjx_solver) measured
+HESSIANS = {"blocks": ("blocks",), "mjx": ("mjx",), "both": ("mjx", "blocks")}
 
 
 def timed(fn, *args, repeats=2):
@@ -100,6 +106,9 @@ def main(argv=None):
     parser.add_argument("--contacts", choices=sorted(CONTACTS), default="unique",
                         help="MJX with each contact point once (the engine's default), with "
                              "MJX's own repeated contacts, or both side by side")
+    parser.add_argument("--hessian", choices=sorted(HESSIANS), default="blocks",
+                        help="MJX's elliptic-cone Newton Hessian: by blocks (the engine's "
+                             "default), MJX's dense assembly, or both side by side")
     parser.add_argument("--physics", nargs="+", default=[physics.DEFAULT],
                         choices=list(physics.VARIANTS))
     parser.add_argument("--set", dest="assignments", action="append", default=[],
@@ -171,22 +180,25 @@ def measure(args, configs, name, rows, save=lambda: None):
                   f"{c_rate * steps / 1e6:7.3f} M steps/s")
         for batch in args.batches:
             models, plan = make_plans(configs, object_type, batch)
-            for contacts in CONTACTS[args.contacts]:
+            for contacts, hessian in itertools.product(CONTACTS[args.contacts],
+                                                       HESSIANS[args.hessian]):
                 t0 = time.perf_counter()
                 engine = rollout.make_mjx_engine(models, configs.scene, configs.action,
                                                  rollout_cfg=configs.rollout,
-                                                 unique_contacts=contacts == "unique")
+                                                 unique_contacts=contacts == "unique",
+                                                 block_hessian=hessian == "blocks")
                 build = time.perf_counter() - t0
                 first, best, _ = timed(engine, plan, repeats=1)
                 rate = batch / best
                 row = {"physics": name, "object": object_type, "engine": "mjx",
-                       "contacts": contacts, "batch": batch, "build_s": build,
-                       "compile_s": first - best, "run_s": best, "interactions_per_s": rate,
-                       "env_steps_per_s": rate * steps, "speedup_vs_c": rate / c_rate}
+                       "contacts": contacts, "hessian": hessian, "batch": batch,
+                       "build_s": build, "compile_s": first - best, "run_s": best,
+                       "interactions_per_s": rate, "env_steps_per_s": rate * steps,
+                       "speedup_vs_c": rate / c_rate}
                 report["rows"].append(row)
                 save()
-                print(f"  {object_type:8s} MJX {contacts:7s}     batch {batch:6d}: {rate:10.0f} "
-                      f"int/s {rate * steps / 1e6:7.3f} M steps/s  compile "
+                print(f"  {object_type:8s} MJX {contacts:7s} {hessian:6s} batch {batch:6d}: "
+                      f"{rate:10.0f} int/s {rate * steps / 1e6:7.3f} M steps/s  compile "
                       f"{first - best:5.1f} s  x{rate / c_rate:.2f} vs C")
 
     c_rates = {}  # the faster of threads and processes

@@ -92,6 +92,17 @@ def _sim_graphs(size, run_dir, ctx):
             for name, env in (("default", {}), ("while", {"XLA_FLAGS": GRAPHS_WHILE}))]
 
 
+def _sim_hessian(size, run_dir, ctx):
+    """MJX cups and spheres with the elliptic cones' Newton Hessian by blocks and MJX's dense
+    assembly side by side, at the live loop's batches and the dataset's (cups)."""
+    runs = ([("cup", [*SIM_GRAPHS_BATCHES, 15552]), ("sphere", list(SIM_GRAPHS_BATCHES))]
+            if size == "gpu" else [("cup", [8])])
+    return [_script("sim_throughput.py", "--physics", "v3", "--types", kind, "--batches",
+                    *batches, "--c-interactions", 32 if size == "gpu" else 4, "--hessian",
+                    "both", "--no-depth-rate", "--out", _json(run_dir, f"sim_hessian_{kind}"))
+            for kind, batches in runs]
+
+
 def _solver_profile(size, run_dir, ctx):
     """One vmapped MJX step on recorded states at several batch sizes (cups, then spheres),
     each with a profiler trace and its top ops: why a small batch of cups costs more a row."""
@@ -270,6 +281,9 @@ SUITES = {s.name: s for s in (
     Suite("sim-graphs", "MJX at the live loop's small batches with XLA's default command "
           "buffers and with while loops in them (CUDA graphs; GPU tuning)", _sim_graphs,
           experimental=True),
+    Suite("sim-hessian", "MJX cups and spheres with the elliptic cones' Newton Hessian by "
+          "blocks against MJX's dense assembly, at the live loop's and the dataset's batches "
+          "(GPU tuning)", _sim_hessian, experimental=True),
     Suite("solver-profile", "one MJX step at several batch sizes on recorded cup and sphere "
           "states, with a profiler trace's top ops each (GPU tuning)", _solver_profile,
           experimental=True),

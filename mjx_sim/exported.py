@@ -11,7 +11,8 @@ the compilation cache with the executable a warm run looks up). KEY hashes the c
 (what the traced program depends on that is not in the code: configs, model values), the
 shapes, every source file of `mjx_sim`, the jax, jaxlib and mujoco versions, the backend, the
 devices and the matmul precision; a change to any of them is another key, never a stale
-program. With the cache off, in a multi-process run, or without the `flatbuffers` package
+program. With the cache off, in a multi-process run, on a GPU unless `MJX_SIM_EXPORTED=1`
+(`enabled`), or without the `flatbuffers` package
 (jax.export's serialisation; one warning line), `fn` is lowered and compiled as usual; an entry
 that cannot be read gives one warning line and is exported again. The exported program computes
 what `fn` does: the same StableHLO, compiled by the same XLA (the MJX engine's results are
@@ -82,11 +83,28 @@ def _can_serialise() -> bool:
     return True
 
 
+ENV = "MJX_SIM_EXPORTED"  # "1": on, "0": off; unset: on where the backend is a CPU
+
+
+def enabled() -> bool:
+    """Whether programs are kept: `MJX_SIM_EXPORTED` if set ("1" or "0"), else on a CPU only.
+    On a GPU they are off by default: with them on, the paper grid's dataset stage stalled on
+    an H200 compiling the arm planner after its engines (2026-12-24, not yet isolated), and
+    what they save there is not yet measured."""
+    value = os.environ.get(ENV)
+    if value is None:
+        return jax.default_backend() == "cpu"
+    if value not in ("0", "1"):
+        raise ValueError(f"{ENV} must be 0 or 1, not {value!r}")
+    return value == "1"
+
+
 def default_folder() -> str | None:
-    """DIR/exported under the compilation cache DIR; None where the cache is off or JAX runs
-    over several processes (their programs span every process's devices)."""
+    """DIR/exported under the compilation cache DIR; None where the cache is off, JAX runs
+    over several processes (their programs span every process's devices), or `enabled()` is
+    false."""
     cache = jax.config.jax_compilation_cache_dir
-    if not cache or jax.process_count() > 1:
+    if not cache or jax.process_count() > 1 or not enabled():
         return None
     return os.path.join(cache, FOLDER)
 

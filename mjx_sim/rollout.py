@@ -33,7 +33,7 @@ from flax import struct
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
-from mjx_sim import actions, c_engine, kinematics, mjx_contacts, scene
+from mjx_sim import actions, c_engine, kinematics, mjx_contacts, mjx_solver, scene
 from mjx_sim import devices as devices_mod
 from mjx_sim.c_engine import contact_pair_mask  # noqa: F401 (rollout's API)
 
@@ -275,15 +275,16 @@ def control(model: mujoco.MjModel, scene_cfg: scene.SceneConfig,
 def make_mjx_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
                     action_cfg: actions.ActionConfig, devices=None,
                     rollout_cfg: RolloutConfig = RolloutConfig(), sized=None,
-                    unique_contacts: bool = True):
+                    unique_contacts: bool = True, block_hessian: bool = True):
     """Returns run(plan: Plan batch) -> Result batch, jitted, vmapped over interactions: the
-    rollout of `make_mjx_rollout` (which see for variants, sized and unique_contacts).
+    rollout of `make_mjx_rollout` (which see for variants, sized, unique_contacts and
+    block_hessian).
 
     The interaction batch is split over `devices` (None: all of `jax.devices()`), padded inside
     the jitted function to a multiple of their count; any batch size works, one compile each.
     """
     run_one = make_mjx_rollout(variants, scene_cfg, action_cfg, rollout_cfg, sized,
-                               unique_contacts)
+                               unique_contacts, block_hessian)
     # Data parallel over devices: inside jit the batch is padded (repeating its first plan) to
     # a multiple of the device count, each device runs vmap(run_one) on its slice (shard_map),
     # the padding is dropped. Plans in and results out are replicated, so callers keep the
@@ -294,7 +295,7 @@ def make_mjx_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig
 def make_mjx_rollout(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,
                      action_cfg: actions.ActionConfig,
                      rollout_cfg: RolloutConfig = RolloutConfig(), sized=None,
-                     unique_contacts: bool = True):
+                     unique_contacts: bool = True, block_hessian: bool = True):
     """Returns run_one(plan: Plan) -> Result: one interaction in MJX, pure JAX (vmap it).
 
     `variants` are the compiled models of one object type (one per size); they must share their
@@ -304,6 +305,8 @@ def make_mjx_rollout(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfi
     model alone); each interaction's model is then that of its `Plan.radius`, any radius.
     unique_contacts: each contact point of a geom pair once, as C MuJoCo reports it
     (`mjx_contacts`); False: MJX's own colliders, which repeat contact points.
+    block_hessian: the elliptic cones' Newton Hessian assembled from its blocks
+    (`mjx_solver`: the same matrix, without MJX's dense nefc x nefc one); False: MJX's own.
     """
     if sized is not None and len(variants) != 1:
         raise ValueError("an engine with a sizer takes one model, the sizer's reference")
@@ -324,8 +327,9 @@ def make_mjx_rollout(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfi
             treedef, [x[p.variant] if v else x for x, v in zip(stacked, varying, strict=True)])
 
     def run_one(p: Plan) -> Result:
-        # MJX picks its colliders while this traces
-        with mjx_contacts.unique_contacts(unique_contacts):
+        # MJX picks its colliders and solver functions while this traces
+        with (mjx_contacts.unique_contacts(unique_contacts),
+              mjx_solver.block_cone_hessian(block_hessian)):
             return _run_one(p)
 
     def _run_one(p: Plan) -> Result:

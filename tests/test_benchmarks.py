@@ -384,8 +384,8 @@ def test_the_sim_graphs_suite_runs_each_variant_in_its_own_process_and_renders_t
     assert "sim" not in table
     rows = [line for line in table["sim-graphs"] if line.startswith("| gpu0 |")]
     assert len(rows) == 2
-    assert "MJX (unique), graphs default" in rows[0] and "| 100 |" in rows[0]
-    assert "MJX (unique), graphs while" in rows[1] and "| 250 |" in rows[1]
+    assert "MJX (unique, mjx Hessian), graphs default" in rows[0] and "| 100 |" in rows[0]
+    assert "MJX (unique, mjx Hessian), graphs while" in rows[1] and "| 250 |" in rows[1]
 
 
 def test_the_solver_profile_suite_renders_each_batch_with_its_top_op(tmp_path):
@@ -397,10 +397,14 @@ def test_the_solver_profile_suite_renders_each_batch_with_its_top_op(tmp_path):
     (tmp_path / "solver_profile_cup.json").write_text(json.dumps({"type": "cup", "batches": [
         {"batch": 1072, "step_s": 0.0419, "us_per_row": 39.1, "batch_niter": 9,
          "kinematics_collision_s": 0.002, "top_ops": [{"name": "fusion_7", "ms": 30.5,
-                                                        "count": 3}]}]}))
+                                                        "count": 3}]},
+        {"batch": 1072, "hessian": "blocks", "step_s": 0.0102, "us_per_row": 9.5,
+         "batch_niter": 9, "kinematics_collision_s": 0.002, "top_ops": []}]}))
     (tmp_path / "run.json").write_text(json.dumps({
         "device": "gpu0", "started": "2026-12-23T00:00:00Z", "suites": {"solver-profile": {
             "json": ["solver_profile_cup.json"]}}}))
     rows = render.tables(render.load_runs([str(tmp_path)]))["solver-profile"]
-    assert rows[2] == ("| gpu0 | 2026-12-23 | cup | 1,072 | 41.90 | 39.10 | 9 | 2.00 | "
+    # a row without a "hessian" key predates the choice: MJX's own assembly
+    assert rows[2] == ("| gpu0 | 2026-12-23 | cup | 1,072 | mjx | 41.90 | 39.10 | 9 | 2.00 | "
                        "fusion_7 (30.50 ms) |")
+    assert rows[3] == "| gpu0 | 2026-12-23 | cup | 1,072 | blocks | 10.20 | 9.50 | 9 | 2.00 |  |"

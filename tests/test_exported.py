@@ -83,6 +83,32 @@ def test_an_unreadable_entry_warns_once_and_is_exported_again(tmp_path, capsys):
     assert path.read_bytes() != b"not a program"  # replaced by the program
 
 
+def test_kept_by_default_on_a_cpu_and_as_the_environment_says(monkeypatch, tmp_path):
+    before = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+    try:
+        _check_enabled(monkeypatch, tmp_path)
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+
+
+def _check_enabled(monkeypatch, tmp_path):
+    monkeypatch.delenv(exported.ENV, raising=False)
+    assert jax.default_backend() == "cpu" and exported.enabled()
+    assert exported.default_folder() == os.path.join(str(tmp_path), exported.FOLDER)
+    monkeypatch.setenv(exported.ENV, "0")
+    assert not exported.enabled() and exported.default_folder() is None
+    monkeypatch.setenv(exported.ENV, "1")
+    assert exported.enabled()
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert exported.enabled()  # on where asked for
+    monkeypatch.delenv(exported.ENV)
+    assert not exported.enabled() and exported.default_folder() is None  # a GPU: off
+    monkeypatch.setenv(exported.ENV, "yes")
+    with pytest.raises(ValueError, match="MJX_SIM_EXPORTED must be 0 or 1"):
+        exported.enabled()
+
+
 def test_without_the_compilation_cache_nothing_is_kept():
     before = jax.config.jax_compilation_cache_dir
     jax.config.update("jax_compilation_cache_dir", None)

@@ -9,6 +9,9 @@ kinematics + collision alone.
                                  (states drawn from the recorded ones), kinematics + collision
                                  apart
       [--trace DIR]  with --batches: a profiler trace of each batch's step (perfetto JSON)
+      [--hessian both|mjx|blocks]  with --batches: the step with MJX's dense assembly of the
+                                 elliptic cones' Newton Hessian and with the blocks of
+                                 `mjx_sim.mjx_solver`, side by side on the same states
 
 The states come from C MuJoCo running `--interactions` random interactions of the object type
 under the default physics (every `--every`-th physics step of the first 180 control ticks:
@@ -34,15 +37,18 @@ from mjx_sim import xla_flags  # noqa: E402
 xla_flags.set_cpu_flags()
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from bench_report import write_json  # noqa: E402
 
-from mjx_sim import dataset, physics, rollout, scene  # noqa: E402
+from mjx_sim import dataset, mjx_solver, physics, rollout, scene  # noqa: E402
+from mjx_sim.recorded_states import c_states  # noqa: E402
 
 mjx = rollout.mjx
-TICKS = 180  # control ticks recorded per interaction: the move up to and through the lift
+
+
+# the Hessian assemblies a run times (mjx_sim.mjx_solver)
+HESSIANS = {"mjx": ("mjx",), "blocks": ("blocks",), "both": ("mjx", "blocks")}
 
 
 def counting_solver():
@@ -52,47 +58,9 @@ def counting_solver():
     src = inspect.getsource(solver.solve).replace(
         "'_impl.efc_force': ctx.efc_force,",
         "'_impl.efc_force': ctx.efc_force, '_impl.solver_niter': ctx.solver_niter,")
-    namespace = dict(solver.__dict__)
-    exec(src, namespace)  # noqa: S102 (MJX's own function, one line added)
-    solver.solve = namespace["solve"]
-
-
-def c_states(m, cfg, object_type, n, every, rng):
-    """(qpos, qvel, ctrl, act, qacc_warmstart) of C MuJoCo states, their tick, C's niter: the
-    C engine's control law (`c_engine.interaction`), stepped one physics step at a time so
-    that every state can be recorded."""
-    values = np.zeros(1) if object_type == "cup" else np.array([0.05])
-    planner = rollout.row_planner(cfg.scene, cfg.action)
-    plan = rollout.plan_batch(planner, cfg.scene.objects, object_type, values, np.zeros(n, int),
-                              np.zeros((n, 3)), rng.uniform(0.26, 0.31, n),
-                              rng.uniform(0, 2 * np.pi, n), rng.integers(0, 3, n))
-    ctl = rollout.control(m, cfg.scene, cfg.action, cfg.rollout)
-    states, ticks, c_niter, k = [], [], [], 0
-    for j in range(n):
-        d = mujoco.MjData(m)
-        d.qpos[:] = plan.qpos0[j]
-        d.ctrl[:] = np.concatenate([plan.qpos0[j][:6], [plan.finger_open[j]] * 2])
-        mujoco.mj_forward(m, d)
-        touched, finger = False, float(plan.finger_open[j])
-        for i, target in enumerate(plan.arm_targets[j][:TICKS]):
-            if touched:
-                finger = max(ctl.close, finger - ctl.step_close)
-            d.ctrl[:6], d.ctrl[6:8] = target, finger
-            for _ in range(ctl.substeps):
-                if k % every == 0:
-                    states.append((d.qpos.copy(), d.qvel.copy(), d.ctrl.copy(), d.act.copy(),
-                                   d.qacc_warmstart.copy()))
-                    ticks.append(j * TICKS + i)
-                mujoco.mj_step(m, d)
-                if k % every == 0:
-                    c_niter.append(int(d.solver_niter[0]))
-                k += 1
-            if not touched and d.ncon:
-                geom = d.contact.geom[:d.ncon]
-                touched = bool((rollout.contact_pair_mask(m, geom)
-                                & (d.contact.dist[:d.ncon] < 0)).any())
-    arrays = tuple(jnp.asarray(np.stack([s[f] for s in states])) for f in range(5))
-    return arrays, np.asarray(ticks) % TICKS, np.asarray(c_niter)
+    # defined in the module's own namespace, so that what it calls is looked up there
+    # (mjx_solver.block_cone_hessian swaps one of those functions while tracing)
+    exec(src, solver.__dict__)  # noqa: S102 (MJX's own function, one line added)
 
 
 def best_of(f, *args, repeats=3):
@@ -135,32 +103,37 @@ def top_ops(trace_dir: str, n: int = 20) -> list[dict]:
     return [{"name": k, "ms": v / 1e3, "count": count[k]} for k, v in total.most_common(n)]
 
 
-def batch_sweep(batched, step, collide, mx, states, batches, seed, trace=None) -> list[dict]:
+def batch_sweep(batched, steps: dict, collide, mx, states, batches, seed,
+                trace=None) -> list[dict]:
     """One vmapped step and kinematics + collision at each batch size, on states drawn with
     replacement from the recorded ones: how a step's time grows with its batch (a GPU's
     fixed cost per step against its cost per row). The iteration count is the batch's
     slowest state's, which every row of the batch pays."""
     rng = np.random.default_rng(seed)
     rows = []
-    step_fn, collide_fn = batched(step), batched(collide)  # one jit each: shapes cached
+    step_fns = {k: batched(f) for k, f in steps.items()}  # one jit each: shapes cached
+    collide_fn = batched(collide)
     for n in batches:
         pick = rng.choice(len(states[0]), n, replace=n > len(states[0]))
         sub = tuple(a[pick] for a in states)
-        niter = int(np.asarray(step_fn(mx, *sub)[0]).max())
-        step_s = best_of(step_fn, mx, *sub)
         collide_s = best_of(collide_fn, mx, *sub)
-        row = {"batch": n, "step_s": step_s, "kinematics_collision_s": collide_s,
-               "batch_niter": niter, "us_per_row": step_s / n * 1e6}
-        print(f"  batch {n:6d}: step {step_s * 1e3:8.2f} ms ({step_s / n * 1e6:7.2f} us a row,"
-              f" {niter} iterations), kinematics + collision {collide_s * 1e3:8.2f} ms")
-        if trace:  # compiled above: the trace holds the step's run alone
-            where = os.path.join(trace, f"batch_{n}")
-            with jax.profiler.trace(where, create_perfetto_trace=True):
-                jax.block_until_ready(step_fn(mx, *sub))
-            row["top_ops"] = top_ops(where)
-            for op in row["top_ops"][:8]:
-                print(f"    {op['ms']:9.3f} ms {op['count']:6d}x  {op['name'][:90]}")
-        rows.append(row)
+        for hessian, step_fn in step_fns.items():  # side by side on the same states
+            niter = int(np.asarray(step_fn(mx, *sub)[0]).max())
+            step_s = best_of(step_fn, mx, *sub)
+            row = {"batch": n, "hessian": hessian, "step_s": step_s,
+                   "kinematics_collision_s": collide_s, "batch_niter": niter,
+                   "us_per_row": step_s / n * 1e6}
+            print(f"  batch {n:6d}, {hessian:6s} Hessian: step {step_s * 1e3:8.2f} ms "
+                  f"({step_s / n * 1e6:7.2f} us a row, {niter} iterations), kinematics + "
+                  f"collision {collide_s * 1e3:8.2f} ms")
+            if trace:  # compiled above: the trace holds the step's run alone
+                where = os.path.join(trace, f"batch_{n}_{hessian}")
+                with jax.profiler.trace(where, create_perfetto_trace=True):
+                    jax.block_until_ready(step_fn(mx, *sub))
+                row["top_ops"] = top_ops(where)
+                for op in row["top_ops"][:8]:
+                    print(f"    {op['ms']:9.3f} ms {op['count']:6d}x  {op['name'][:90]}")
+            rows.append(row)
     return rows
 
 
@@ -173,6 +146,10 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--batches", type=int, nargs="*", default=[])
     parser.add_argument("--trace", default=None, metavar="DIR")
+    parser.add_argument("--hessian", choices=sorted(HESSIANS), default="both",
+                        help="the elliptic cones' Newton Hessian: MJX's dense assembly, the "
+                             "project's by blocks (mjx_sim.mjx_solver, the engines' default), "
+                             "or both side by side (with --batches; else the blocks)")
     args = parser.parse_args(argv)
     if args.interactions < 1 or args.every < 1 or any(b < 1 for b in args.batches):
         parser.error("--interactions, --every and --batches must be >= 1")
@@ -190,9 +167,15 @@ def main(argv=None):
         return mjx.make_data(mx).replace(qpos=qpos, qvel=qvel, ctrl=ctrl, act=act,
                                          qacc_warmstart=warm)
 
-    def step(mx, *s):
-        d = mjx.step(mx, fresh(mx, *s))
-        return d._impl.solver_niter, d.qacc
+    def stepper(blocks: bool):
+        def step(mx, *s):
+            with mjx_solver.block_cone_hessian(blocks):
+                d = mjx.step(mx, fresh(mx, *s))
+            return d._impl.solver_niter, d.qacc
+        return step
+
+    steps = {k: stepper(k == "blocks") for k in HESSIANS[args.hessian]}
+    step = steps[HESSIANS[args.hessian][-1]]
 
     def collide(mx, *s):
         d = mjx.kinematics(mx, fresh(mx, *s))
@@ -211,7 +194,7 @@ def main(argv=None):
                             "p90": float(np.quantile(niter, 0.9)), "max": int(niter.max())},
               "lockstep_batch_max_mean": float(np.mean(lockstep)), "step_s": {}}
     if args.batches:
-        report["batches"] = batch_sweep(batched, step, collide, mx, states, args.batches,
+        report["batches"] = batch_sweep(batched, steps, collide, mx, states, args.batches,
                                         args.seed, args.trace)
         write_json(report, args.out)
         return
