@@ -94,8 +94,9 @@ def _sim_graphs(size, run_dir, ctx):
 
 def _sim_hessian(size, run_dir, ctx):
     """MJX cups and spheres with the elliptic cones' Newton Hessian by blocks and MJX's dense
-    assembly side by side, at the live loop's batches and the dataset's (cups)."""
-    runs = ([("cup", [*SIM_GRAPHS_BATCHES, 15552]), ("sphere", list(SIM_GRAPHS_BATCHES))]
+    assembly side by side, at the live loop's chunk at 40 runs per method and (cups) the
+    dataset's batch."""
+    runs = ([("cup", [SIM_GRAPHS_BATCHES[-1], 15552]), ("sphere", [SIM_GRAPHS_BATCHES[-1]])]
             if size == "gpu" else [("cup", [8])])
     return [_script("sim_throughput.py", "--physics", "v3", "--types", kind, "--batches",
                     *batches, "--c-interactions", 32 if size == "gpu" else 4, "--hessian",
