@@ -10,7 +10,7 @@ import pytest
 from mjx_sim import dataset, mjx_contacts, mjx_solver, physics, recorded_states, rollout, scene
 
 mjx = rollout.mjx
-BATCH = 96  # states checked at once (a step of 256 cups deadlocked in jaxlib 0.10's batched
+BATCH = 96  # states checked at once (larger cup batches stalled in jaxlib 0.10's batched
 # CPU Cholesky on 2 cores; docs/usage.md)
 
 
