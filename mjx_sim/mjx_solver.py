@@ -43,9 +43,9 @@ def _block_update_gradient(original):
         efc_j = d._impl.efc_J
         grad = ctx.Ma - d.qfrc_smooth - ctx.qfrc_constraint
         h = (efc_j.T * (d._impl.efc_D * ctx.active)) @ efc_j
-        cone = np.asarray(d._impl.contact.dim) > 1  # static: the model's contact slots
-        dims = np.asarray(d._impl.contact.dim)[cone]
-        addrs = np.asarray(d._impl.contact.efc_address)[cone]
+        dim = np.asarray(d._impl.contact.dim)  # static: the model's contact slots
+        cone = dim > 1
+        dims, addrs = dim[cone], np.asarray(d._impl.contact.efc_address)[cone]
         for condim in np.unique(dims):
             which = np.flatnonzero(dims == condim)  # rows of ctx.h (cone contacts in order)
             rows = addrs[which, None] + np.arange(condim)  # [n, condim] constraint rows
@@ -73,14 +73,14 @@ def block_cone_hessian(enabled: bool = True):
         return
     from mujoco.mjx._src import solver
 
-    original = getattr(solver, "_update_gradient", None)
-    if original is None:
-        raise RuntimeError("mjx_solver.block_cone_hessian needs MJX's "
-                           "mujoco.mjx._src.solver._update_gradient (as in mujoco-mjx 3.17), "
-                           "which this MJX does not have: pin mujoco-mjx or build the engine "
-                           "with block_hessian=False")
-    with _lock:
-        if getattr(original, "blocks", False):  # already inside the context
+    with _lock:  # read under the lock: another thread's context may have swapped it
+        original = getattr(solver, "_update_gradient", None)
+        if original is None:
+            raise RuntimeError("mjx_solver.block_cone_hessian needs MJX's "
+                               "mujoco.mjx._src.solver._update_gradient (as in mujoco-mjx "
+                               "3.17), which this MJX does not have: pin mujoco-mjx or build "
+                               "the engine with block_hessian=False")
+        if getattr(original, "blocks", False):  # already inside the context (this thread)
             yield
             return
         solver._update_gradient = _block_update_gradient(original)
