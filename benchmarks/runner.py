@@ -125,14 +125,17 @@ def _collect_paper(run_dir: str, entry: dict) -> None:
         with open(os.path.join(run_dir, name, "sweep.json")) as f:
             report["preset"] = json.load(f).get("preset")
         kind = name.removeprefix("paper_")
-        seconds, compile_s = {}, {}
+        seconds, compile_s, programs = {}, {}, {}
         for record in _invocation_stages(timings):
             for k, v in record.get("stages", {}).items():
                 if not v.get("reused"):
                     seconds[k] = seconds.get(k, 0.0) + v["seconds"]
                     compile_s[k] = compile_s.get(k, 0.0) + (v.get("compile_seconds") or 0.0)
+                    if "programs" in v:  # timings from before the count lack it
+                        programs[k] = programs.get(k, 0) + v["programs"]
         report |= {"device": timings.get("device"), f"{kind}_s": cmd["seconds"],
                    f"{kind}_stages_s": seconds, f"{kind}_compile_s": compile_s,
+                   f"{kind}_programs": programs,
                    f"{kind}_invocations": len(cmd.get("invocations_s", [cmd["seconds"]])),
                    f"{kind}_dataset_stage_timings_s": timings.get("dataset_stage_timings_s")}
     if report:

@@ -150,7 +150,7 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
         log(f"live: up to {len(variant.methods) * variant.n_runs * ex.steps * ex.k:,} "
             f"interactions to simulate with the {engine} engine, {resolve_loop(cfg)} loop")
     # numpy scalers: new rows of any count scale without a compile per shape
-    scalers = [jax.tree.map(np.asarray, fit_scaler(x))
+    scalers = [jax.tree.map(np.asarray, jax.jit(fit_scaler)(x))
                for x in (pool.codes, pool.actions, pool.outcomes)]
     state_cae = cae_state(sweep)
     image_size = sweep.preset.cae_image_size
@@ -172,16 +172,17 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
     test = np.zeros((batch, n_ext), bool)
     test[:, :n] = np.tile(tests, (len(methods), 1))
     keys = jnp.concatenate([run_keys.keys(f"{stream}/{m}", np.arange(n_runs)) for m in methods])
-    test_rows = jnp.asarray(evaluation_rows(test[:, :n], regions=region[:, :n],
-                                            n_regions=ex.n_regions))
-    available = jnp.asarray(np.stack([np.bincount(r[:n], minlength=ex.n_regions) > 0
-                                      for r in region]))
+    # host arrays are put on the device, never through jnp.asarray: that compiles per shape
+    test_rows = jax.device_put(evaluation_rows(test[:, :n], regions=region[:, :n],
+                                               n_regions=ex.n_regions))
+    available = jax.device_put(np.stack([np.bincount(r[:n], minlength=ex.n_regions) > 0
+                                         for r in region]))
     programs = host_programs(ex, in_dim, out_dim, min(cfg.neighbours, n))
-    x_d, y_d, reg_d, t_d = map(jnp.asarray, (inputs, targets, region, test))
+    x_d, y_d, reg_d, t_d = jax.device_put((inputs, targets, region, test))
     state = programs.init(keys, x_d, y_d, reg_d, t_d, test_rows)
     initial = np.asarray(programs.initial_mse(state, reg_d, t_d))
-    explorable = jnp.asarray(~test[:, :n])
-    labels_pool = jnp.asarray(region[:, :n])
+    explorable = jax.device_put(~test[:, :n])
+    labels_pool = jax.device_put(region[:, :n])
     method_of = np.repeat(np.arange(len(methods)), n_runs)
     run_of = np.tile(np.arange(n_runs), len(methods))
     out = {f: np.zeros((batch, steps), np.float32 if f == "mse" else np.int32)
@@ -227,12 +228,13 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
             encode_at_once=live_scan.candidates_at_once(sweep.preset.cae, cfg.objects_per_round))
         consts = live_scan.ScanConsts(
             available=available, labels_pool=labels_pool, explorable=explorable, test=t_d,
-            test_rows=test_rows, run_id=jnp.asarray(run_of, jnp.int32),
-            method_id=jnp.asarray(method_of, jnp.int32), inputs_pool=jnp.asarray(inputs_pool),
-            scalers=jax.tree.map(jnp.asarray, tuple(scalers)), cae=state_cae,
+            test_rows=test_rows, run_id=jax.device_put(run_of.astype(np.int32)),
+            method_id=jax.device_put(method_of.astype(np.int32)),
+            inputs_pool=jax.device_put(inputs_pool), scalers=jax.device_put(tuple(scalers)),
+            cae=state_cae,
             fits={m: (fits[m].embedding, fits[m].clusters) for m in methods
                   if region_mod.METHODS[m].features is not None})
-        carry = (state, x_d, y_d, reg_d, jnp.asarray(simulated, jnp.int32))
+        carry = (state, x_d, y_d, reg_d, jax.device_put(simulated.astype(np.int32)))
         scan, clock["scan_compile"] = live_scan.compiled_scan(spec, carry, jnp.int32(first),
                                                               consts)
         memory = live_scan.memory_bytes(scan)
@@ -257,7 +259,7 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
         clock["scan_run"] = time.perf_counter() - start
     else:
         choose, learn, route = programs.choose, programs.learn, programs.route
-        pool_d = jnp.asarray(inputs_pool)
+        pool_d = jax.device_put(inputs_pool)
         start = time.perf_counter()
         for t in range(first, steps):
             tick[0] = time.perf_counter()
@@ -291,7 +293,7 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
                 x[short] = np.concatenate([apply_scaler(scalers[0], codes),
                                            apply_scaler(scalers[1], acts)],
                                           axis=1).reshape(len(short), cfg.proposals, in_dim)
-                routed = np.asarray(route(pool_d, labels_pool, explorable, jnp.asarray(x)))
+                routed = np.asarray(route(pool_d, labels_pool, explorable, jax.device_put(x)))
                 lap("route")
                 for q, b in enumerate(short):
                     rounds[b] = rnd + 1
@@ -341,11 +343,10 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
             take = lambda a: np.take_along_axis(a, order if a.ndim == 2 else order[..., None],  # noqa
                                                 axis=1)
             x_new, y_new, filed, valid = take(x_new), take(y_new), take(filed), take(valid)
-            rows = jnp.asarray(n + t * k + np.arange(k, dtype=np.int32)[None].repeat(batch, 0))
-            state, rec, x_d, y_d, reg_d = learn(state, jnp.asarray(r, jnp.int32), kk, rows,
-                                                jnp.asarray(valid), x_d, y_d, reg_d, t_d, test_rows,
-                                                jnp.asarray(x_new), jnp.asarray(y_new),
-                                                jnp.asarray(filed))
+            rows = n + t * k + np.arange(k, dtype=np.int32)[None].repeat(batch, 0)
+            state, rec, x_d, y_d, reg_d = learn(
+                state, jnp.asarray(r, jnp.int32), kk, *jax.device_put((rows, valid)), x_d, y_d,
+                reg_d, t_d, test_rows, *jax.device_put((x_new, y_new, filed)))
             out["mse"][:, t] = np.asarray(rec.mse)
             lap("learn")
             out["region"][:, t] = r
@@ -443,5 +444,5 @@ def _routed_mse(programs: HostPrograms, state, inputs, targets, labels, tests, c
 
     routed = route_tests_jax(labels, tests, inputs,
                              RoutingConfig(cfg.neighbours, levels=0, engine="jax"))
-    return np.asarray(programs.routed_mse(state.params, jnp.asarray(routed), jnp.asarray(tests),
-                                          jnp.asarray(inputs), jnp.asarray(targets)))
+    return np.asarray(programs.routed_mse(state.params,
+                                          *jax.device_put((routed, tests, inputs, targets))))

@@ -47,8 +47,18 @@ class Pool(NamedTuple):
 
 def make_pool(data, image_codes) -> Pool:
     rows, codes, actions, outcomes = region_mod.dataset_inputs(data, image_codes)
-    scaled = tuple(np.asarray(apply_scaler(fit_scaler(x), x)) for x in (codes, actions, outcomes))
+    scaled = tuple(np.asarray(_min_max_scaled(x)) for x in (codes, actions, outcomes))
     return Pool(rows, codes, actions, outcomes, scaled)
+
+
+@jax.jit  # one program per shape (op by op, each operation compiles its own)
+def _min_max_scaled(x):
+    return apply_scaler(fit_scaler(x), x)
+
+
+@jax.jit
+def _fold_in_each(base, run_ids):
+    return jax.vmap(lambda r: jax.random.fold_in(base, r))(run_ids)
 
 
 class RunKeys:
@@ -60,13 +70,17 @@ class RunKeys:
 
     def keys(self, stream: str, run_ids) -> jax.Array:
         base = jax.random.fold_in(self.root, zlib.crc32(stream.encode()))
-        return jax.vmap(lambda r: jax.random.fold_in(base, r))(jnp.asarray(run_ids, jnp.uint32))
+        return _fold_in_each(base, np.asarray(run_ids, np.uint32))
 
 
 def test_masks(keys: RunKeys, run_ids, n: int, fraction: float) -> np.ndarray:
     """[R, n] bool: each run's held-out test split (never sampled by the exploration)."""
-    return np.asarray(jax.vmap(lambda k: jax.random.uniform(k, (n,)) < fraction)(
-        keys.keys("split", run_ids)))
+    return np.asarray(_split_masks(keys.keys("split", run_ids), n, fraction))
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _split_masks(keys, n: int, fraction: float):
+    return jax.vmap(lambda k: jax.random.uniform(k, (n,)) < fraction)(keys)
 
 
 def region_labels(keys: RunKeys, run_ids, method: str, pool: Pool,
@@ -229,7 +243,7 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
             thetas.append(np.full(n_runs, part.cfg.theta, np.int32))
             leaks.append(np.full(n_runs, LEAKS[part.cfg.activation], np.float32))
         spans.append((list(part.labels), n_runs, part.cfg.region_slots))
-    run_keys = jnp.concatenate(run_keys)
+    run_keys = np.asarray(jax.random.key_data(jnp.concatenate(run_keys)))  # gathered on the host
     all_labels = np.concatenate(all_labels).astype(np.int32)
     all_tests, epsilons = np.concatenate(all_tests), np.concatenate(epsilons)
     thetas, leaks = np.concatenate(thetas), np.concatenate(leaks)
@@ -240,7 +254,7 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
     # device runs the program one device would, so results do not depend on the device count
     n_devices = len(jax.devices())
     per_call = total if chunk is None else max(1, chunk) * n_devices
-    inputs, targets = jnp.asarray(inputs), jnp.asarray(targets)
+    inputs, targets = jax.device_put((inputs, targets))
     chunks, start = [], 0
     while start < total:
         found = _find_chunk(checkpoint, start)
@@ -250,15 +264,16 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
         else:
             stop = min(start + per_call, total)
             rows = np.arange(start, start + per_call) % total  # the last is padded: one shape
+            # the runs' rows taken on the host: on the device each run count compiles a gather
+            key_data, labels, tests, eps, theta, leak = jax.device_put(
+                (run_keys[rows], all_labels[rows], all_tests[rows], epsilons[rows], thetas[rows],
+                 leaks[rows]))
             try:
-                _, rec, initial = run_many(explorer, run_keys[rows], inputs, targets,
-                                           jnp.asarray(all_labels[rows]),
-                                           jnp.asarray(all_tests[rows]),
-                                           epsilons=jnp.asarray(epsilons[rows]),
-                                           thetas=jnp.asarray(thetas[rows]),
-                                           leaks=jnp.asarray(leaks[rows]),
-                                           region_models=None if models is None else
-                                           jax.tree.map(lambda a, rows=rows: a[rows], models))
+                _, rec, initial = run_many(
+                    explorer, jax.random.wrap_key_data(key_data), inputs, targets, labels, tests,
+                    epsilons=eps, thetas=theta, leaks=leak,
+                    region_models=None if models is None else jax.device_put(
+                        jax.tree.map(lambda a, rows=rows: np.asarray(a)[rows], models)))
             except Exception as e:  # noqa: BLE001  (XLA raises its own runtime error type)
                 per_device = -(-per_call // n_devices)
                 if not _out_of_memory(e) or per_device == 1:

@@ -278,14 +278,15 @@ def report(sweep, stats: dict) -> dict:
     write_json(sweep.dir.path("summary.json"), summary)
     lines += ["", "Total per stage: " + ", ".join(f"{k} {v:.1f} s" for k, v in by_stage.items())
               + ".", "", f"This invocation ({timing['device']}), by stage (compile: JAX's "
-              "tracing, lowering and XLA compile, summed over threads; peak: the process's "
-              "device memory so far):", "",
-              "| stage | seconds | of them compiling | peak device memory |",
-              "|---|---:|---:|---:|"]
+              "tracing, lowering and XLA compile, summed over threads; programs: XLA compiles, "
+              "compilation-cache hits included; peak: the process's device memory so far):",
+              "",
+              "| stage | seconds | of them compiling | programs compiled | peak device memory |",
+              "|---|---:|---:|---:|---:|"]
     for k, t in timing["stages"].items():
         peak = t.get("peak_device_bytes")
         lines.append(f"| {k}{' (reused)' if t['reused'] else ''} | {t['seconds']:.1f} | "
-                     f"{t.get('compile_seconds', 0.0):.1f} | "
+                     f"{t.get('compile_seconds', 0.0):.1f} | {t.get('programs', '-')} | "
                      f"{'-' if peak is None else f'{peak / 2**30:.2f} GiB'} |")
     ds_t = timing.get("dataset_stage_timings_s")
     if ds_t:

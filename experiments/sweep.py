@@ -44,18 +44,24 @@ from mjx_sim import physics as physics_mod
 
 STAGES = ("dataset", "cae", "regions", "explore", "statistics", "figures", "report")
 # JAX's compile phases (tracing, lowering, XLA's compile), as jax.monitoring reports them
+BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
-                  "/jax/core/compile/jaxpr_to_mlir_module_duration",
-                  "/jax/core/compile/backend_compile_duration")
+                  "/jax/core/compile/jaxpr_to_mlir_module_duration", BACKEND_COMPILE_EVENT)
 
 
 class CompileClock:
     """Seconds JAX has spent compiling in this process, summed over threads (programs compiled
     concurrently count each their own time), from jax.monitoring's duration events, which
-    arrive in the compiling thread; `thread_seconds` counts the calling thread's alone."""
+    arrive in the compiling thread; `thread_seconds` counts the calling thread's alone.
+    `programs` (and `thread_programs`) count XLA compiles, a compilation-cache hit included:
+    every jitted function at a new shape, and every eager operation (`jnp.asarray` of a host
+    array is one) at a new shape, which the cache does not keep (it skips programs that
+    compile in under a second) and which cost more on a GPU than on a CPU."""
 
     _seconds = 0.0
     _by_thread: dict = {}
+    _programs = 0
+    _programs_by_thread: dict = {}
     _listening = False
     _lock = threading.Lock()
 
@@ -70,6 +76,9 @@ class CompileClock:
                     with cls._lock:
                         cls._seconds += duration
                         cls._by_thread[me] = cls._by_thread.get(me, 0.0) + duration
+                        if event == BACKEND_COMPILE_EVENT:
+                            cls._programs += 1
+                            cls._programs_by_thread[me] = cls._programs_by_thread.get(me, 0) + 1
 
             jax.monitoring.register_event_duration_secs_listener(listen)
             cls._listening = True
@@ -83,6 +92,16 @@ class CompileClock:
     def thread_seconds(cls) -> float:
         cls._listen()
         return cls._by_thread.get(threading.get_ident(), 0.0)
+
+    @classmethod
+    def programs(cls) -> int:
+        cls._listen()
+        return cls._programs
+
+    @classmethod
+    def thread_programs(cls) -> int:
+        cls._listen()
+        return cls._programs_by_thread.get(threading.get_ident(), 0)
 
 
 class Sweep:
@@ -122,14 +141,16 @@ class Sweep:
     @contextlib.contextmanager
     def _timed(self, stage: str, reused: bool = False):
         # while two stages run side by side each counts its own thread's compiles
-        clock = CompileClock.thread_seconds if self._side_by_side else CompileClock.seconds
-        t0, c0 = time.perf_counter(), clock()
+        clock, count = ((CompileClock.thread_seconds, CompileClock.thread_programs)
+                        if self._side_by_side else (CompileClock.seconds, CompileClock.programs))
+        t0, c0, n0 = time.perf_counter(), clock(), count()
         yield
         with self._timings_lock:
             entry = self.timings.setdefault(stage, {"seconds": 0.0, "compile_seconds": 0.0,
-                                                    "reused": True})
+                                                    "programs": 0, "reused": True})
             entry["seconds"] += time.perf_counter() - t0
             entry["compile_seconds"] += clock() - c0
+            entry["programs"] = entry.get("programs", 0) + count() - n0
             entry["reused"] = entry["reused"] and reused
             if self._side_by_side:
                 entry["side_by_side"] = True
@@ -709,10 +730,11 @@ def unflatten(arrays: dict) -> dict:
 
 
 def jax_take(tree, n: int):
-    """The first n entries of every leaf's leading axis."""
+    """The first n entries of every leaf's leading axis, as device arrays (sliced on the host:
+    on the device each leaf's shape compiles a program)."""
     import jax
 
-    return jax.tree.map(lambda a: a[:n], tree)
+    return jax.device_put(jax.tree.map(lambda a: np.asarray(a)[:n], tree))
 
 
 def check_finite(res: dict, experiment: str, variant: str, seed: int, log) -> list:

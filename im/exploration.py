@@ -520,14 +520,14 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
             raise ValueError(f"region_models must have a leading run axis of {n}, got "
                              f"{region_models.adapt.shape}")
         # jax arrays: a multi-process jit refuses numpy inputs with a sharding of several hosts
-        region_models = jax.tree.map(jnp.asarray, region_models)
+        region_models = jax.device_put(region_models)
         # regions change: each run's test rows as one set, [runs, M]
-        test_rows = jnp.asarray(evaluation_rows(tests))
+        test_rows = jax.device_put(evaluation_rows(tests))
     else:
         region_models = None
         # evaluate each step on the updated region's test rows only: [runs, n_regions, M_r]
-        test_rows = jnp.asarray(evaluation_rows(tests, regions=np.asarray(regions),
-                                                n_regions=explorer.cfg.region_slots))
+        test_rows = jax.device_put(evaluation_rows(tests, regions=np.asarray(regions),
+                                                   n_regions=explorer.cfg.region_slots))
     chunk = n if chunk is None else max(1, min(chunk, n))
     chunk = devices_mod.padded_size(chunk, mesh.size)  # every device gets chunk / size runs
     fn = _sharded_run(explorer.run, mesh)

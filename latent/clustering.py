@@ -106,6 +106,9 @@ def assign(params: ClusterParams, x):
     return jnp.argmax(score, axis=-1).astype(jnp.int32)
 
 
+_assign = jax.jit(assign)  # one program per shape (op by op, each operation compiles its own)
+
+
 def check_points(x, n_regions: int, what: str = "points") -> np.ndarray:
     """x as float64 [n, d], or a ValueError saying what is wrong with it."""
     x = np.asarray(x)
@@ -136,7 +139,7 @@ def _fit_options(cfg: ClusterConfig) -> dict:
 def _finish(raw: tuple, x: np.ndarray, cfg: ClusterConfig) -> ClusterParams:
     params = ClusterParams(*(np.asarray(a, np.float32) for a in raw))
     if cfg.canonical_order:
-        counts = np.bincount(np.asarray(assign(params, x.astype(np.float32))),
+        counts = np.bincount(np.asarray(_assign(params, x.astype(np.float32))),
                              minlength=cfg.n_regions)
         order = np.argsort(-counts, kind="stable")
         params = jax.tree.map(lambda a: a[order], params)

@@ -292,7 +292,7 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
         return devices.pad_rows(a, size)
 
     def real(tree):  # sliced on the host: slicing on the device compiles per shape
-        return jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[:runs]), tree)
+        return jax.device_put(jax.tree.map(lambda a: np.asarray(a)[:runs], tree))
 
     padded_keys = jax.random.wrap_key_data(padded(jax.random.key_data(keys)))
     boot, k_embed, k_cluster, seeds = _draw(padded_keys, n, cfgs.region.bootstrap_size)
@@ -302,7 +302,7 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
     refits = np.zeros(runs, np.int32)
     if m.features is None:
         labels = np.asarray(_random_labels(k_cluster, n, cfgs.n_regions))[:runs]
-        fit = RegionFit(bootstrap=jnp.asarray(boot_np), embedding=None, clusters=None,
+        fit = RegionFit(bootstrap=jax.device_put(boot_np), embedding=None, clusters=None,
                         cluster_key=cluster_key, refits=refits, method=key)
         return labels, fit
 
@@ -316,7 +316,7 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
     for attempt in range(cfgs.region.max_refits + 1):
         run_keys = [k.tobytes() for k in raw_keys]
         if store is not None and all(k in store for k in run_keys):
-            emb, z = jax.tree.map(lambda *a: jnp.asarray(np.stack(a)),
+            emb, z = jax.tree.map(lambda *a: jax.device_put(np.stack(a)),
                                   *[store[k] for k in run_keys])
         else:
             emb, z = real(fit_embed(jax.random.wrap_key_data(padded(raw_keys)), boot, codes,
@@ -346,8 +346,8 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
                                           cfgs.cluster, np.asarray(seeds)[:runs])
     params = jax.tree.map(lambda *a: np.stack(a), *params)
     labels = np.asarray(_assign_batch(jax.tree.map(padded, params), padded(z_np)))[:runs]
-    fit = RegionFit(bootstrap=jnp.asarray(boot_np), embedding=emb,
-                    clusters=jax.tree.map(jnp.asarray, params), cluster_key=cluster_key,
+    fit = RegionFit(bootstrap=jax.device_put(boot_np), embedding=emb,
+                    clusters=jax.device_put(params), cluster_key=cluster_key,
                     refits=refits, method=key)
     return labels, fit
 
@@ -379,7 +379,7 @@ def form_regions(key, method: str, object_codes, actions, outcomes,
 def unstack(fit: RegionFit, r: int) -> RegionFit:
     """Run r of a batched RegionFit (sliced on the host: slicing on the device compiles a
     program per leaf shape)."""
-    return jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[r]), fit)
+    return jax.device_put(jax.tree.map(lambda a: np.asarray(a)[r], fit))
 
 
 def embed_points(fit: RegionFit, object_codes, actions, outcomes,

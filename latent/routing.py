@@ -160,8 +160,8 @@ def route_tests_jax(labels, tests, inputs, cfg: RoutingConfig = RoutingConfig(),
         queries[r, :n_test[r]] = np.flatnonzero(t)
     # k as scikit-learn's: at most the run's explorable rows (padding votes are left out)
     k = min(cfg.neighbours, len(x))
-    votes = np.asarray(_knn_votes(jnp.asarray(x), jnp.asarray(labels, jnp.int32),
-                                  jnp.asarray(~tests), jnp.asarray(queries), k=k,
+    votes = np.asarray(_knn_votes(*jax.device_put((np.asarray(x), np.asarray(labels, np.int32),
+                                                   ~np.asarray(tests), queries)), k=k,
                                   n_labels=int(labels.max()) + 1, block=block))
     for r in range(len(labels)):
         out[r, queries[r, :n_test[r]]] = votes[r, :n_test[r]]

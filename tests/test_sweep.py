@@ -73,6 +73,29 @@ def test_sweep_writes_every_output(tiny_sweep):
     assert set(stats["region_mean"]) == set(main) and "What the regions alone explain" in report
 
 
+def test_compile_clock_counts_programs_and_host_arrays_put_on_the_device_compile_none(
+        tiny_sweep):
+    """Each stage records the programs XLA compiled; a host array through jax.device_put
+    compiles none, through jnp.asarray one per shape (why the pipeline puts its arrays)."""
+    import jax
+    import jax.numpy as jnp
+
+    timings = json.loads((tiny_sweep[0] / "timings.json").read_text())
+    computed = [t for t in timings["stages"].values() if not t["reused"]]
+    assert computed and all(isinstance(t["programs"], int) for t in computed)
+    clock = sweep_mod.CompileClock
+    x = np.arange(5 * 3 * 11, dtype=np.float32).reshape(5, 3, 11)  # a shape no other test uses
+    n0, mine0 = clock.programs(), clock.thread_programs()
+    f = jax.jit(lambda a: a * 3.0 + 1.0)
+    f(x)
+    assert clock.programs() == n0 + 1 and clock.thread_programs() == mine0 + 1
+    f(x)
+    jax.device_put(x)
+    assert clock.programs() == n0 + 1
+    jnp.asarray(x)
+    assert clock.programs() == n0 + 2
+
+
 def test_rerun_reuses_every_stage(tiny_sweep):
     out, summary = tiny_sweep
     before = {p: p.stat().st_mtime_ns for p in out.rglob("*.npz")}

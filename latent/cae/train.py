@@ -78,12 +78,15 @@ def make_cae_trainer(cfg: CAEConfig) -> CAETrainer:
     def prep(images):
         return scale_depth(images, cfg)[..., None]
 
-    def init(key, sample_images):
-        x = prep(jnp.asarray(check_images(sample_images, cfg)[:1]))
-        variables = model.init(key, x, train=False)
+    @jax.jit  # one program: eagerly, each layer's initialisation compiles its own
+    def _init(key, x):
+        variables = model.init(key, prep(x), train=False)
         params = variables["params"]
         return TrainState(params=params, batch_stats=variables["batch_stats"],
                           opt_state=tx.init(params), step=jnp.zeros((), jnp.int32), cfg=cfg)
+
+    def init(key, sample_images):
+        return _init(key, check_images(sample_images, cfg)[:1])
 
     def loss_fn(params, batch_stats, x):
         (logits, _), updates = model.apply({"params": params, "batch_stats": batch_stats}, x,
@@ -145,7 +148,8 @@ def make_cae_trainer(cfg: CAEConfig) -> CAETrainer:
         if pad:
             images = np.concatenate([images, np.repeat(images[-1:], pad, axis=0)])
         outs = [fn(state, images[i:i + chunk]) for i in range(0, len(images), chunk)]
-        return jax.tree.map(lambda *xs: jnp.concatenate(xs)[:n], *outs)
+        # joined on the host: on the device each count of chunks compiles its own program
+        return jax.tree.map(lambda *xs: jax.device_put(np.concatenate(xs)[:n]), *outs)
 
     def train_step(state, images, validate=True):
         images = check_images(images, cfg) if validate else images
