@@ -3,10 +3,13 @@ a second run of a preset (another output directory, the same shapes) skips most 
 
 The directory, first found: an entry point's `--compile-cache DIR`; the environment variable
 LATENT_IM_COMPILE_CACHE; $XDG_CACHE_HOME/latent_im/jax (default ~/.cache/latent_im/jax).
-`--no-compile-cache`, or the variable set to "off", runs without it. JAX stores a program only
-when its compile took at least `jax_persistent_cache_min_compile_time_secs` (1 s by default), so
-the many small programs stay out. The cache is keyed by JAX on the program, the jax/jaxlib
-versions, the device and the XLA flags: a cache shared by machines or versions only misses.
+`--no-compile-cache`, or the variable set to "off", runs without it. Every program is stored,
+the small ones too: JAX's default keeps only programs that took at least a second to compile
+(`jax_persistent_cache_min_compile_time_secs`), which left a warm run compiling each small
+program again (a sweep has about a hundred; the smoke sweep's cache holds 105 entries, 4.4 MB).
+The environment variable JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS, where set, is JAX's and
+is left to rule. The cache is keyed by JAX on the program, the jax/jaxlib versions, the device
+and the XLA flags: a cache shared by machines or versions only misses.
 
 A directory that cannot be written gives one warning line and the run goes on without the
 cache; unreadable (corrupt) entries give one warning line and are compiled again.
@@ -19,6 +22,7 @@ import sys
 import warnings
 
 ENV = "LATENT_IM_COMPILE_CACHE"
+MIN_COMPILE_S_ENV = "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"  # JAX's own
 OFF = ("off", "none", "0", "false")
 _CORRUPT = "Error reading persistent compilation cache entry"
 
@@ -83,6 +87,8 @@ def enable(path: str | None = None, enabled: bool = True) -> str | None:
     import jax
 
     jax.config.update("jax_compilation_cache_dir", folder)
+    if MIN_COMPILE_S_ENV not in os.environ:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     _warn_once_on_corrupt_entries(folder)
     return folder
 

@@ -17,15 +17,15 @@ hits = []
 monitoring.register_event_listener(
     lambda name, **kw: hits.append(name) if name.endswith("cache_hits") else None)
 print("cache:", compile_cache.enable(sys.argv[1]))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # store small programs
 jax.jit(lambda x: jnp.sin(x) @ x.T + jnp.cos(x).sum())(jnp.ones((32, 32))).block_until_ready()
 print("hits:", len(hits))
 """
 
 
-def _run(cache):
+def _run(cache, **env):
+    env = {k: v for k, v in os.environ.items() if k != compile_cache.MIN_COMPILE_S_ENV} | env
     r = subprocess.run([sys.executable, "-c", PROGRAM, str(cache)], cwd=ROOT, text=True,
-                       capture_output=True, env=dict(os.environ, PYTHONPATH=ROOT))
+                       capture_output=True, env=dict(env, PYTHONPATH=ROOT))
     assert r.returncode == 0, r.stderr
     out = dict(line.split(": ", 1) for line in r.stdout.splitlines() if ": " in line)
     return out, [line for line in r.stderr.splitlines() if line.strip()]
@@ -44,6 +44,15 @@ def test_a_second_process_reuses_the_cache_and_corrupt_entries_warn_once(tmp_pat
     third, err = _run(cache)
     assert third["hits"] == "0"
     assert len(err) == 1 and "unreadable entries" in err[0], err
+
+
+def test_small_programs_are_stored_unless_jaxs_threshold_is_set(tmp_path):
+    """The test's program compiles in well under a second: stored by default (JAX's own
+    default would skip it), not under JAX's variable set to 5 s."""
+    _run(tmp_path / "default")
+    assert [p for p in (tmp_path / "default").iterdir() if not p.name.startswith(".")]
+    _run(tmp_path / "threshold", **{compile_cache.MIN_COMPILE_S_ENV: "5"})
+    assert not [p for p in (tmp_path / "threshold").iterdir() if not p.name.startswith(".")]
 
 
 def test_unwritable_directory_warns_once_and_runs_without(tmp_path, capsys):
