@@ -125,7 +125,7 @@ def _collect_paper(run_dir: str, entry: dict) -> None:
         with open(os.path.join(run_dir, name, "sweep.json")) as f:
             report["preset"] = json.load(f).get("preset")
         kind = name.removeprefix("paper_")
-        seconds, compile_s, programs = {}, {}, {}
+        seconds, compile_s, programs, slowest = {}, {}, {}, {}
         for record in _invocation_stages(timings):
             for k, v in record.get("stages", {}).items():
                 if not v.get("reused"):
@@ -133,9 +133,14 @@ def _collect_paper(run_dir: str, entry: dict) -> None:
                     compile_s[k] = compile_s.get(k, 0.0) + (v.get("compile_seconds") or 0.0)
                     if "programs" in v:  # timings from before the count lack it
                         programs[k] = programs.get(k, 0) + v["programs"]
+                    for name, s in v.get("slowest_programs", []):
+                        slowest.setdefault(k, {})[name] = slowest.get(k, {}).get(name, 0.0) + s
         report |= {"device": timings.get("device"), f"{kind}_s": cmd["seconds"],
                    f"{kind}_stages_s": seconds, f"{kind}_compile_s": compile_s,
                    f"{kind}_programs": programs,
+                   f"{kind}_slowest_programs": {  # each invocation's slowest, summed by name
+                       k: sorted(v.items(), key=lambda kv: -kv[1])[:5]
+                       for k, v in slowest.items()},
                    f"{kind}_invocations": len(cmd.get("invocations_s", [cmd["seconds"]])),
                    f"{kind}_dataset_stage_timings_s": timings.get("dataset_stage_timings_s")}
     if report:

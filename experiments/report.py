@@ -281,13 +281,14 @@ def report(sweep, stats: dict) -> dict:
               "tracing, lowering and XLA compile, summed over threads; programs: XLA compiles, "
               "compilation-cache hits included; peak: the process's device memory so far):",
               "",
-              "| stage | seconds | of them compiling | programs compiled | peak device memory |",
-              "|---|---:|---:|---:|---:|"]
+              "| stage | seconds | of them compiling | programs compiled | slowest to compile "
+              "(s) | peak device memory |", "|---|---:|---:|---:|---|---:|"]
     for k, t in timing["stages"].items():
         peak = t.get("peak_device_bytes")
+        slowest = ", ".join(f"{name} {s:.1f}" for name, s in t.get("slowest_programs", [])[:3])
         lines.append(f"| {k}{' (reused)' if t['reused'] else ''} | {t['seconds']:.1f} | "
                      f"{t.get('compile_seconds', 0.0):.1f} | {t.get('programs', '-')} | "
-                     f"{'-' if peak is None else f'{peak / 2**30:.2f} GiB'} |")
+                     f"{slowest or '-'} | {'-' if peak is None else f'{peak / 2**30:.2f} GiB'} |")
     ds_t = timing.get("dataset_stage_timings_s")
     if ds_t:
         lines += ["", "Dataset generation (when simulated): " + ", ".join(

@@ -50,58 +50,72 @@ COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
 
 
 class CompileClock:
-    """Seconds JAX has spent compiling in this process, summed over threads (programs compiled
-    concurrently count each their own time), from jax.monitoring's duration events, which
-    arrive in the compiling thread; `thread_seconds` counts the calling thread's alone.
-    `programs` (and `thread_programs`) count XLA compiles, a compilation-cache hit included:
-    every jitted function at a new shape, and every eager operation (`jnp.asarray` of a host
-    array is one) at a new shape, which the cache does not keep (it skips programs that
-    compile in under a second) and which cost more on a GPU than on a CPU."""
+    """What JAX has spent compiling in this process, from jax.monitoring's duration events
+    (tracing, lowering, XLA's compile), which arrive in the compiling thread: `since(mark)`
+    tallies the events after a `mark()`, of every thread (programs compiled concurrently count
+    each their own time) or of the calling thread alone. Programs count XLA compiles, a
+    compilation-cache hit included: every jitted function at a new shape, and every eager
+    operation at a new shape (`jnp.asarray` of a host array is one)."""
 
-    _seconds = 0.0
-    _by_thread: dict = {}
-    _programs = 0
-    _programs_by_thread: dict = {}
+    _log: list = []  # (thread id, program name, seconds, whether XLA's compile)
     _listening = False
     _lock = threading.Lock()
 
     @classmethod
     def _listen(cls) -> None:
-        if not cls._listening:
+        with cls._lock:
+            if cls._listening:
+                return
             import jax
 
             def listen(event: str, duration: float, **kwargs) -> None:
                 if event in COMPILE_EVENTS:
-                    me = threading.get_ident()
+                    entry = (threading.get_ident(), program_name(kwargs.get("fun_name")),
+                             duration, event == BACKEND_COMPILE_EVENT)
                     with cls._lock:
-                        cls._seconds += duration
-                        cls._by_thread[me] = cls._by_thread.get(me, 0.0) + duration
-                        if event == BACKEND_COMPILE_EVENT:
-                            cls._programs += 1
-                            cls._programs_by_thread[me] = cls._programs_by_thread.get(me, 0) + 1
+                        cls._log.append(entry)
 
             jax.monitoring.register_event_duration_secs_listener(listen)
             cls._listening = True
 
     @classmethod
-    def seconds(cls) -> float:
+    def mark(cls) -> int:
         cls._listen()
-        return cls._seconds
+        with cls._lock:
+            return len(cls._log)
 
     @classmethod
-    def thread_seconds(cls) -> float:
+    def since(cls, mark: int = 0, this_thread: bool = False) -> CompileTally:
         cls._listen()
-        return cls._by_thread.get(threading.get_ident(), 0.0)
+        me = threading.get_ident()
+        with cls._lock:
+            events = [e for e in cls._log[mark:] if not this_thread or e[0] == me]
+        by_name: dict = {}
+        for _, name, seconds, _ in events:
+            by_name[name] = by_name.get(name, 0.0) + seconds
+        return CompileTally(seconds=sum(e[2] for e in events),
+                            programs=sum(1 for e in events if e[3]), by_name=by_name)
 
-    @classmethod
-    def programs(cls) -> int:
-        cls._listen()
-        return cls._programs
 
-    @classmethod
-    def thread_programs(cls) -> int:
-        cls._listen()
-        return cls._programs_by_thread.get(threading.get_ident(), 0)
+@dataclasses.dataclass(frozen=True)
+class CompileTally:
+    """seconds: tracing, lowering and XLA compile summed; programs: XLA compiles; by_name:
+    seconds per program name."""
+
+    seconds: float
+    programs: int
+    by_name: dict
+
+
+def program_name(fun_name) -> str:
+    """One name for a program across JAX's events ("jit(run)", "jit_run" and "run")."""
+    name = str(fun_name or "?")
+    if name.startswith("jit(") and name.endswith(")"):
+        return name[4:-1]
+    return name.removeprefix("jit_")
+
+
+SLOWEST = 5  # programs named in a stage's timings, by compile seconds
 
 
 class Sweep:
@@ -123,6 +137,7 @@ class Sweep:
         self._timings_earlier: list | None = None  # timings.json's earlier invocations
         self._running = False  # inside run(): timings.json is written after each stage
         self._timings_lock = threading.Lock()
+        self._compile_names: dict = {}  # stage -> {program name: compile seconds}
         self._side_by_side = False  # the fidelity report runs beside the CAE (accelerators)
         self.live_timings: dict = {}  # experiments.live's phases, summed over live variants
         self._data = self._codes = self._pool = None
@@ -141,16 +156,21 @@ class Sweep:
     @contextlib.contextmanager
     def _timed(self, stage: str, reused: bool = False):
         # while two stages run side by side each counts its own thread's compiles
-        clock, count = ((CompileClock.thread_seconds, CompileClock.thread_programs)
-                        if self._side_by_side else (CompileClock.seconds, CompileClock.programs))
-        t0, c0, n0 = time.perf_counter(), clock(), count()
+        side_by_side = self._side_by_side
+        t0, mark = time.perf_counter(), CompileClock.mark()
         yield
+        compiled = CompileClock.since(mark, this_thread=side_by_side)
         with self._timings_lock:
             entry = self.timings.setdefault(stage, {"seconds": 0.0, "compile_seconds": 0.0,
                                                     "programs": 0, "reused": True})
             entry["seconds"] += time.perf_counter() - t0
-            entry["compile_seconds"] += clock() - c0
-            entry["programs"] = entry.get("programs", 0) + count() - n0
+            entry["compile_seconds"] += compiled.seconds
+            entry["programs"] += compiled.programs
+            names = self._compile_names.setdefault(stage, {})
+            for name, seconds in compiled.by_name.items():
+                names[name] = names.get(name, 0.0) + seconds
+            entry["slowest_programs"] = [[name, round(seconds, 2)] for name, seconds in sorted(
+                names.items(), key=lambda kv: -kv[1])[:SLOWEST]]
             entry["reused"] = entry["reused"] and reused
             if self._side_by_side:
                 entry["side_by_side"] = True

@@ -128,7 +128,7 @@ def test_the_paper_suites_stage_times_add_up_over_a_resumed_sweeps_invocations(t
         "device": "gpu", "complete": True, "earlier": [killed], "stages": {
             "dataset": {"seconds": 0.1, "compile_seconds": 0.0, "reused": True},
             "cae": {"seconds": 60.0, "compile_seconds": 20.0, "programs": 12,
-                    "reused": False}}}))
+                    "slowest_programs": [["train", 15.0], ["init", 2.0]], "reused": False}}}))
     entry = {"commands": [{"argv": ["rm"], "rc": 0, "seconds": 0.1},
                           {"argv": ["python", "-m", "experiments.sweep"], "rc": 0,
                            "seconds": 230.0, "invocations_s": [160.0, 70.0]}]}
@@ -138,6 +138,7 @@ def test_the_paper_suites_stage_times_add_up_over_a_resumed_sweeps_invocations(t
     assert paper["cold_stages_s"] == {"dataset": 150.0, "cae": 60.0}
     assert paper["cold_compile_s"] == {"dataset": 70.0, "cae": 20.0}
     assert paper["cold_programs"] == {"cae": 12}  # the killed invocation's record predates it
+    assert paper["cold_slowest_programs"] == {"cae": [["train", 15.0], ["init", 2.0]]}
     row = render.paper([({"date": "2026-12-23", "device": "gpu", "commit": "abcdef123",
                           "commit_dirty": True}, paper)])[2]
     assert "**230** (2 invocations)" in row and "| abcdef1+ |" in row  # tree != commit

@@ -75,25 +75,41 @@ def test_sweep_writes_every_output(tiny_sweep):
 
 def test_compile_clock_counts_programs_and_host_arrays_put_on_the_device_compile_none(
         tiny_sweep):
-    """Each stage records the programs XLA compiled; a host array through jax.device_put
-    compiles none, through jnp.asarray one per shape (why the pipeline puts its arrays)."""
+    """Each stage records the programs XLA compiled and the slowest by name; a host array
+    through jax.device_put compiles none, through jnp.asarray one per shape (why the pipeline
+    puts its arrays)."""
+    import threading
+
     import jax
     import jax.numpy as jnp
 
     timings = json.loads((tiny_sweep[0] / "timings.json").read_text())
-    computed = [t for t in timings["stages"].values() if not t["reused"]]
-    assert computed and all(isinstance(t["programs"], int) for t in computed)
+    computed = [t for t in timings["stages"].values() if not t["reused"] and t["programs"]]
+    assert computed and all(isinstance(t["programs"], int) for t in timings["stages"].values())
+    assert any(name == "run" for t in computed for name, _ in t["slowest_programs"])
     clock = sweep_mod.CompileClock
     x = np.arange(5 * 3 * 11, dtype=np.float32).reshape(5, 3, 11)  # a shape no other test uses
-    n0, mine0 = clock.programs(), clock.thread_programs()
-    f = jax.jit(lambda a: a * 3.0 + 1.0)
+
+    def triple_plus_one(a):
+        return a * 3.0 + 1.0
+
+    mark = clock.mark()
+    f = jax.jit(triple_plus_one)
     f(x)
-    assert clock.programs() == n0 + 1 and clock.thread_programs() == mine0 + 1
+    first = clock.since(mark)
+    assert first.programs == 1 and set(first.by_name) == {"triple_plus_one"}
+    assert first.seconds == pytest.approx(first.by_name["triple_plus_one"]) and first.seconds > 0
     f(x)
     jax.device_put(x)
-    assert clock.programs() == n0 + 1
+    assert clock.since(mark).programs == 1
     jnp.asarray(x)
-    assert clock.programs() == n0 + 2
+    assert clock.since(mark).programs == 2
+    # another thread's compile counts for everyone, not for this thread alone
+    mark = clock.mark()
+    worker = threading.Thread(target=lambda: jax.jit(triple_plus_one)(x[:2]))
+    worker.start()
+    worker.join()
+    assert clock.since(mark).programs == 1 and clock.since(mark, this_thread=True).programs == 0
 
 
 def test_rerun_reuses_every_stage(tiny_sweep):
