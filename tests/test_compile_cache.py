@@ -36,7 +36,7 @@ def test_a_second_process_reuses_the_cache_and_corrupt_entries_warn_once(tmp_pat
     first, _ = _run(cache)
     assert first["cache"] == str(cache) and first["hits"] == "0"
     entries = [p for p in cache.iterdir() if not p.name.startswith(".")]
-    assert entries
+    assert entries  # a program compiled in milliseconds is kept
     second, _ = _run(cache)
     assert int(second["hits"]) >= 1
     for p in entries:
@@ -47,10 +47,8 @@ def test_a_second_process_reuses_the_cache_and_corrupt_entries_warn_once(tmp_pat
 
 
 def test_small_programs_are_stored_unless_jaxs_threshold_is_set(tmp_path):
-    """The test's program compiles in well under a second: stored by default (JAX's own
-    default would skip it), not under JAX's variable set to 5 s."""
-    _run(tmp_path / "default")
-    assert [p for p in (tmp_path / "default").iterdir() if not p.name.startswith(".")]
+    """The test's program compiles in well under a second: stored by default (the test above:
+    JAX's own default would skip it), not under JAX's variable set to 5 s."""
     _run(tmp_path / "threshold", **{compile_cache.MIN_COMPILE_S_ENV: "5"})
     assert not [p for p in (tmp_path / "threshold").iterdir() if not p.name.startswith(".")]
 
