@@ -269,8 +269,14 @@ def test_save_restore_gives_identical_codes(state, images, tmp_path):
     for u, v in zip(jax.tree.leaves(state), jax.tree.leaves(restored), strict=True):
         assert u.dtype == v.dtype
         np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
-    np.testing.assert_array_equal(np.asarray(cae.encode(state, images)),
-                                  np.asarray(cae.encode(restored, images)))
+    codes = np.asarray(cae.encode(state, images))
+    # the restored arrays are uncommitted, as the trained ones: the compiled encoder serves
+    # both (committed arguments, as orbax restores them, would compile it again)
+    from experiments.sweep import CompileClock
+
+    mark = CompileClock.mark()
+    np.testing.assert_array_equal(codes, np.asarray(cae.encode(restored, images)))
+    assert CompileClock.since(mark).programs == 0
     with pytest.raises(FileExistsError):
         cae.save_cae(str(path), state)
 

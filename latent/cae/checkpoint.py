@@ -45,6 +45,9 @@ def load_cae(path: str) -> tuple[TrainState, dict]:
     if not meta.get("optimizer", True):
         del abstract["opt_state"]
     arrays, _ = checkpoint.restore(path, abstract)
+    # uncommitted, as a trained state's arrays are: orbax commits them to a device, and jit
+    # compiles its programs again for committed arguments (the CAE's forward and encoder)
+    arrays = jax.device_put(jax.tree.map(np.asarray, arrays))
     if "opt_state" not in arrays:
-        arrays["opt_state"] = optimizer(cfg).init(arrays["params"])
+        arrays["opt_state"] = jax.jit(optimizer(cfg).init)(arrays["params"])
     return TrainState(cfg=cfg, **arrays), meta.get("user", {})
