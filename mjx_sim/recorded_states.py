@@ -4,7 +4,7 @@ one physics step at a time: the inputs on which MJX's step is profiled
 
 from __future__ import annotations
 
-import jax.numpy as jnp
+import jax
 import mujoco
 import numpy as np
 
@@ -51,5 +51,5 @@ def c_states(m: mujoco.MjModel, cfg, object_type: str, n: int, every: int,
                 geom = d.contact.geom[:d.ncon]
                 touched = bool((rollout.contact_pair_mask(m, geom)
                                 & (d.contact.dist[:d.ncon] < 0)).any())
-    arrays = tuple(jnp.asarray(np.stack([s[f] for s in states])) for f in range(5))
+    arrays = jax.device_put(tuple(np.stack([s[f] for s in states]) for f in range(5)))
     return arrays, np.asarray(tick_of) % ticks, np.asarray(c_niter)
