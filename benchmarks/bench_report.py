@@ -1,22 +1,18 @@
 """Shared by the benchmark scripts (run as scripts, so imported by name): the precision flag, the
 quoted device peaks, the local models' training inputs, and writing a report as JSON."""
 
+from mjx_sim import precision
 
 
 def add_precision_arg(parser) -> None:
     """--matmul-precision, default "highest" like the sweep's preset (full float32 matmuls; a
     GPU's "default" allows TF32), so that benchmarks time what the sweep runs."""
-    parser.add_argument("--matmul-precision", choices=("highest", "high", "default"),
-                        default="highest", help="jax_default_matmul_precision (default: highest,"
-                        " as the sweep)")
+    precision.add_argument(parser, help_default="highest, as the sweep")
 
 
 def apply_precision(args) -> str:
     """Sets jax_default_matmul_precision from the parsed args; returns it for the report."""
-    import jax
-
-    jax.config.update("jax_default_matmul_precision", args.matmul_precision)
-    return args.matmul_precision
+    return precision.apply(args.matmul_precision)
 
 
 # Dense peaks from NVIDIA's SXM datasheets (TFLOP/s): full float32 on the CUDA cores for

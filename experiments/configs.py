@@ -19,14 +19,14 @@ from latent.clustering import ClusterConfig
 from latent.regions import METHODS, RegionConfig, RegionConfigs
 from latent.routing import RoutingConfig
 from latent.triplet import TripletConfig
-from mjx_sim import files
+from mjx_sim import files, precision
 from mjx_sim.dataset import DatasetConfig
 
 ALL_METHODS = tuple(METHODS)  # the registry's order: latent, object, action, outcome, random
 THREE_METHODS = ("latent", "outcome", "random")  # the paper's Appendix sweeps
 # jax_default_matmul_precision values a preset may set (highest: full float32; a GPU's default
 # allows TF32)
-MATMUL_PRECISIONS = ("highest", "high", "default")
+MATMUL_PRECISIONS = precision.PRECISIONS
 
 
 @dataclasses.dataclass(frozen=True)

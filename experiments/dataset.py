@@ -8,7 +8,7 @@ import shutil
 import sys
 import time
 
-from mjx_sim import compile_cache, dataset, physics, xla_flags
+from mjx_sim import compile_cache, dataset, physics, precision, xla_flags
 
 
 def main(argv=None) -> int:
@@ -32,6 +32,8 @@ def main(argv=None) -> int:
     parser.add_argument("--sample", type=int, default=None,
                         help="simulate only this many randomly drawn rows of the grid")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    precision.add_argument(parser, help_default="highest, as the sweep's presets; a GPU's "
+                           "'default' allows TF32, and the IK planner then misses by millimetres")
     compile_cache.add_arguments(parser)
     args = parser.parse_args(argv)
 
@@ -44,6 +46,7 @@ def main(argv=None) -> int:
     except ValueError as e:
         parser.error(str(e))
     compile_cache.from_args(args)
+    precision.apply(args.matmul_precision)
     t0 = time.perf_counter()
     # the simulated rows are saved as they come beside the output, so that the same command
     # after a crash simulates only the rest

@@ -719,12 +719,12 @@ def peak_device_bytes() -> int | None:
     return stats.get("peak_bytes_in_use")
 
 
-def set_precision(precision: str) -> None:
+def set_precision(name: str) -> None:
     """Matmul precision for every stage: "highest" (full float32; on GPUs no TF32) or "default"
     (TF32 allowed on Ampere/Hopper: faster, not bit-comparable with CPU results)."""
-    import jax
+    from mjx_sim import precision
 
-    jax.config.update("jax_default_matmul_precision", precision)
+    precision.apply(name)
 
 
 def downsample(images, size: int | None) -> np.ndarray:

@@ -32,7 +32,7 @@ import time
 import numpy as np
 
 from mjx_sim import dataset as dataset_mod
-from mjx_sim import files, rollout, xla_flags
+from mjx_sim import files, precision, rollout, xla_flags
 
 FIDELITY_VERSION = 1  # bump when a check changes, so that sweeps recompute their reports
 OUTCOME_NAMES = ("dx", "dy", "dz", "sin_dyaw", "cos_dyaw")
@@ -375,6 +375,7 @@ def main(argv=None) -> int:
     parser.add_argument("--figures", default=None,
                         help="also draw the two figures as FIGURES_orientation.png, "
                              "FIGURES_contact.png")
+    precision.add_argument(parser, help_default="highest, as the dataset's own stage in a sweep")
     args = parser.parse_args(argv)
     if args.sample < 0:
         parser.error(f"--sample must be >= 0, got {args.sample}")
@@ -388,6 +389,7 @@ def main(argv=None) -> int:
         print(f"note: {args.dataset} was written before {', '.join(missing)} were recorded: "
               "read-out and contact speeds are not reported; the other checks run",
               file=sys.stderr)
+    precision.apply(args.matmul_precision)
     r = report(data, sample=args.sample, floor=not args.no_floor, engine=args.engine)
     print("\n".join(markdown(r)))
     if args.out:

@@ -153,12 +153,22 @@ def test_summary_reports_lift_and_invalid(tiny):
         assert name in text
 
 
-def test_cli_writes_a_loadable_file(tmp_path, capsys):
+def test_cli_writes_a_loadable_file_at_full_precision(tmp_path, capsys):
+    import jax
+
     out = tmp_path / "smoke.npz"
-    assert dataset_cli.main(["--preset", "smoke", "--out", str(out), "--no-progress",
-                             "--engine", "c"]) == 0
+    before = jax.config.jax_default_matmul_precision
+    # a GPU's default precision allows TF32 (the IK planner then misses by millimetres): the
+    # CLI runs at "highest" unless told otherwise, whatever the process had set
+    jax.config.update("jax_default_matmul_precision", "default")
+    try:
+        assert dataset_cli.main(["--preset", "smoke", "--out", str(out), "--no-progress",
+                                 "--engine", "c"]) == 0
+    finally:
+        jax.config.update("jax_default_matmul_precision", before)
     data = dataset.load(str(out))
     assert len(data) == dataset.PRESETS["smoke"].n_interactions
+    assert data.metadata["matmul_precision"] == "highest"
     assert "wrote" in capsys.readouterr().out
 
 
@@ -168,6 +178,9 @@ def test_cli_rejects_bad_arguments(tmp_path):
     with pytest.raises(SystemExit):
         dataset_cli.main(["--preset", "smoke", "--out", str(tmp_path / "x.npz"),
                           "--batch-size", "0"])
+    with pytest.raises(SystemExit):
+        dataset_cli.main(["--preset", "smoke", "--out", str(tmp_path / "x.npz"),
+                          "--matmul-precision", "tf32"])
 
 
 def test_parity_of_a_dataset_with_itself_and_with_a_changed_copy(tiny):
