@@ -5,6 +5,12 @@ every control tick: about 60 us a tick, some 15 ms of an interaction's 25-40 ms 
 (v3), all of it under the GIL. Threads therefore stop scaling at two or three cores; worker
 processes scale with the cores. This module imports only numpy and mujoco, so that a spawned
 worker starts in a fraction of a second. `rollout.make_c_engine` builds an engine from it.
+
+Workers run on every CPU the process may use (`process_cpus`), not only on those of the thread
+that starts them: a thread that loads an OpenMP runtime under OMP_PROC_BIND, OMP_PLACES or
+GOMP_CPU_AFFINITY is pinned to one core, and the threads and processes it starts inherit the
+pin. The sweep's fidelity report loads scikit-learn's OpenMP in its own thread and then starts
+this engine's workers from it: pinned, 16 workers would share one core.
 """
 
 from __future__ import annotations
@@ -19,6 +25,30 @@ import types
 
 import mujoco
 import numpy as np
+
+
+def _thread_cpus() -> set[int] | None:
+    return os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+
+
+# the CPUs of the importing thread, before any OpenMP runtime could pin it (this module is
+# imported with mjx_sim.rollout, ahead of scikit-learn)
+_IMPORT_CPUS = _thread_cpus()
+
+
+def process_cpus() -> set[int] | None:
+    """The CPUs this process may run on: its main thread's and those of the thread that imported
+    this module (None where the OS does not say)."""
+    if _IMPORT_CPUS is None:
+        return None
+    return _IMPORT_CPUS | os.sched_getaffinity(os.getpid())  # the pid names the main thread
+
+
+def _use_cpus(cpus: set[int] | None) -> None:
+    """Lets the calling thread (a worker process's main thread: the process) run on `cpus`."""
+    if cpus and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, cpus)
+
 
 # batches smaller than this run on threads: a process pool's start (about a second) and the
 # models' transfer would cost more than the GIL does
@@ -100,13 +130,15 @@ def interaction(m: mujoco.MjModel, ctl: Control, qpos0, targets, finger_open):
 _worker_models: list[mujoco.MjModel] | None = None
 
 
-def _init_worker(models):
+def _init_worker(models, cpus):
     global _worker_models
     _worker_models = models
+    _use_cpus(cpus)
 
 
-def _worker_ready(_):
-    return os.getpid()
+def _worker_cpus(_):
+    """A worker's pid and the CPUs it may run on."""
+    return os.getpid(), _thread_cpus()
 
 
 @contextlib.contextmanager
@@ -136,9 +168,11 @@ class Runner:
     def __init__(self, variants: list[mujoco.MjModel], ctl: Control, workers: int | None = None,
                  processes: bool = True):
         self.variants, self.ctl = variants, ctl
-        self.workers = workers or os.cpu_count() or 1
+        self.cpus = process_cpus()
+        self.workers = workers or (len(self.cpus) if self.cpus else os.cpu_count()) or 1
         self.processes = processes and self.workers > 1
         self._pool = None
+        self.worker_cpus: dict[int, set[int] | None] = {}  # pid -> CPUs, once the pool started
 
     def __call__(self, variant, qpos0, targets, finger_open) -> list:
         n = len(variant)
@@ -146,22 +180,24 @@ class Runner:
                  targets[i].astype(np.float64), float(finger_open[i])) for i in range(n)]
         if self.processes and n >= PROCESS_MIN_ROWS:
             if self._pool is None:
-                self._start()
+                self.start()
             chunk = max(1, n // (4 * self.workers))
             return list(self._pool.map(_worker_interaction, args, chunksize=chunk))
-        with concurrent.futures.ThreadPoolExecutor(self.workers) as pool:
+        with concurrent.futures.ThreadPoolExecutor(self.workers, initializer=_use_cpus,
+                                                   initargs=(self.cpus,)) as pool:
             return list(pool.map(lambda a: interaction(self.variants[a[1]], a[0], *a[2:]),
                                  args))
 
-    def _start(self):
+    def start(self) -> None:
+        """Starts the worker processes now (else on the first batch that needs them)."""
         # spawn, not fork: the parent runs JAX's threads, which a fork would copy. The pool
         # starts a worker per task submitted while none is idle: one no-op task per worker
         # starts them all here, within _bare_main
         with _bare_main():
             self._pool = concurrent.futures.ProcessPoolExecutor(
                 self.workers, mp_context=multiprocessing.get_context("spawn"),
-                initializer=_init_worker, initargs=(self.variants,))
-            list(self._pool.map(_worker_ready, range(self.workers)))
+                initializer=_init_worker, initargs=(self.variants, self.cpus))
+            self.worker_cpus = dict(self._pool.map(_worker_cpus, range(self.workers)))
 
     def close(self):
         if self._pool is not None:

@@ -1,6 +1,8 @@
 """Rollouts: the physics behaves (closed grippers push, open grippers lift), the two engines
 agree within measured tolerances, and broken interactions are flagged."""
 
+import os
+
 import jax
 import mujoco
 import numpy as np
@@ -113,6 +115,39 @@ def test_c_engine_on_worker_processes_equals_threads_bit_for_bit(configs, cylind
         np.testing.assert_array_equal(getattr(a, field), getattr(b, field), field)
     _, lifted, valid = rollout.outcomes(a, configs.rollout)
     assert valid.all() and lifted.any() and not lifted.all()  # grasps and pushes alike
+
+
+def test_c_engine_workers_run_on_every_cpu_when_started_from_a_pinned_thread(
+        configs, cylinder_models, monkeypatch):
+    """A thread that loads OpenMP under OMP_PROC_BIND is pinned to one core, and what it starts
+    inherits the pin (the sweep starts the fidelity report's workers from such a thread): the
+    engine's threads and worker processes run on all of the process's CPUs all the same."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from mjx_sim import c_engine
+
+    cpus = c_engine.process_cpus()
+    if not cpus or len(cpus) < 2 or not hasattr(os, "sched_setaffinity"):
+        pytest.skip("needs two CPUs and a settable CPU affinity")
+    ctl = rollout.control(cylinder_models[0], configs.scene, configs.action)
+    monkeypatch.setattr(c_engine, "interaction", lambda *a: os.sched_getaffinity(0))
+
+    def from_a_pinned_thread():
+        os.sched_setaffinity(0, {min(cpus)})
+        runner = c_engine.Runner(cylinder_models, ctl, workers=2)
+        try:
+            runner.start()
+            threads = runner(np.zeros(4, np.int64), np.zeros((4, 8)), np.zeros((4, 2, 6)),
+                             np.zeros(4))  # fewer than PROCESS_MIN_ROWS: on threads
+            return os.sched_getaffinity(0), runner.worker_cpus, threads
+        finally:
+            runner.close()
+
+    with ThreadPoolExecutor(1) as pool:
+        pinned, workers, threads = pool.submit(from_a_pinned_thread).result()
+    assert pinned == {min(cpus)}  # the calling thread keeps its own pin
+    assert workers and all(w == cpus for w in workers.values())
+    assert all(t == cpus for t in threads)
 
 
 def test_object_under_the_table_is_invalid(c_engines, make_plan, configs):
