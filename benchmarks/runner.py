@@ -27,8 +27,13 @@ try:
         model = next((l.split(":", 1)[1].strip() for l in f if l.startswith("model name")), model)
 except OSError:
     pass
+usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+# OpenMP's thread-binding variables: a runtime loaded under them pins its loading thread
+omp = {k: v for k, v in sorted(os.environ.items())
+       if k.startswith(("OMP_", "GOMP_", "KMP_")) or k == "OPENBLAS_NUM_THREADS"}
 print(json.dumps({"platform": d[0].platform, "device": d[0].device_kind, "n_devices": len(d),
-                  "cpu_count": os.cpu_count(), "cpu_model": model, "host": platform.node(),
+                  "cpu_count": os.cpu_count(), "cpus_usable": usable, "omp_env": omp or None,
+                  "cpu_model": model, "host": platform.node(),
                   "jax": jax.__version__, "python": platform.python_version()}))
 """
 
@@ -187,6 +192,7 @@ def run(args) -> int:
                            f"{record.get('device')}; choose another --out")
     record |= {"device": info["device"], "platform": info["platform"],
                "n_devices": info["n_devices"], "cpu_count": info["cpu_count"],
+               "cpus_usable": info.get("cpus_usable"), "omp_env": info.get("omp_env"),
                "cpu_model": info.get("cpu_model"),
                "host": info["host"], "python": info["python"], "jax": info["jax"],
                "size": size, "commit": _commit(), "commit_dirty": _dirty(),

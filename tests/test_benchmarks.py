@@ -228,6 +228,8 @@ def test_the_paper_suite_summary_keeps_each_devices_newest_run_and_splits_compil
 def test_the_device_probe_names_the_cpu():
     info = runner.probe()
     assert info["platform"] == "cpu" and info["cpu_count"] >= 1
+    if hasattr(os, "sched_getaffinity"):
+        assert info["cpus_usable"] == len(os.sched_getaffinity(0))
     try:
         with open("/proc/cpuinfo") as f:
             model = next((line.split(":", 1)[1].strip() for line in f
