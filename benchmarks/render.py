@@ -195,10 +195,22 @@ def paper(entries) -> list[str]:
                    *(f"{k} s" for k in stages), "wall s"], rows)
 
 
+def _compile_and_run(seconds: float, compile_s: float | None,
+                     compile_wall_s: float | None) -> dict:
+    out = {"compile_s": compile_s}
+    if compile_wall_s is not None:
+        return out | {"compile_wall_s": compile_wall_s, "run_s": seconds - compile_wall_s}
+    return out | {"run_s": seconds - (compile_s or 0.0)
+                  if (compile_s or 0.0) <= seconds else None}
+
+
 def paper_suite(runs: list[dict]) -> dict:
     """The newest paper-suite measurement of each device: {"devices": [{device, date, commit,
     preset, run_dir, cold_s, warm_s, stages: {"cold"|"warm": {stage: {compile_s, run_s}}}}]},
-    run_s being a stage's seconds less its compile seconds; newest first."""
+    newest first. compile_s sums every program's compile seconds (programs compiled at once in
+    several threads each count); run_s is a stage's wall seconds less those during which
+    something compiled (compile_wall_s, recorded since 2026-12-24), or, for older runs, less
+    compile_s where that is smaller (else None: the split is not known)."""
     out, seen = [], set()
     for run in runs:  # newest first
         for _, data in run["data"].get("paper", []):
@@ -212,8 +224,8 @@ def paper_suite(runs: list[dict]) -> dict:
                 if total is None:
                     continue
                 compile_s = data.get(f"{kind}_compile_s") or {}
-                stages[kind] = {k: {"compile_s": compile_s.get(k),
-                                    "run_s": v - (compile_s.get(k) or 0.0)}
+                wall = data.get(f"{kind}_compile_wall_s") or {}
+                stages[kind] = {k: _compile_and_run(v, compile_s.get(k), wall.get(k))
                                 for k, v in total.items()}
             out.append({"device": device, "date": run["date"], "commit": run.get("commit"),
                         "preset": data.get("preset"),

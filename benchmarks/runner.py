@@ -130,18 +130,21 @@ def _collect_paper(run_dir: str, entry: dict) -> None:
         with open(os.path.join(run_dir, name, "sweep.json")) as f:
             report["preset"] = json.load(f).get("preset")
         kind = name.removeprefix("paper_")
-        seconds, compile_s, programs, slowest = {}, {}, {}, {}
+        seconds, compile_s, compile_wall, programs, slowest = {}, {}, {}, {}, {}
         for record in _invocation_stages(timings):
             for k, v in record.get("stages", {}).items():
                 if not v.get("reused"):
                     seconds[k] = seconds.get(k, 0.0) + v["seconds"]
                     compile_s[k] = compile_s.get(k, 0.0) + (v.get("compile_seconds") or 0.0)
+                    if "compile_wall_seconds" in v:  # timings from before it lack it
+                        compile_wall[k] = compile_wall.get(k, 0.0) + v["compile_wall_seconds"]
                     if "programs" in v:  # timings from before the count lack it
                         programs[k] = programs.get(k, 0) + v["programs"]
                     for name, s in v.get("slowest_programs", []):
                         slowest.setdefault(k, {})[name] = slowest.get(k, {}).get(name, 0.0) + s
         report |= {"device": timings.get("device"), f"{kind}_s": cmd["seconds"],
                    f"{kind}_stages_s": seconds, f"{kind}_compile_s": compile_s,
+                   f"{kind}_compile_wall_s": compile_wall,
                    f"{kind}_programs": programs,
                    f"{kind}_slowest_programs": {  # each invocation's slowest, summed by name
                        k: sorted(v.items(), key=lambda kv: -kv[1])[:5]

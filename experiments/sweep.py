@@ -53,11 +53,13 @@ class CompileClock:
     """What JAX has spent compiling in this process, from jax.monitoring's duration events
     (tracing, lowering, XLA's compile), which arrive in the compiling thread: `since(mark)`
     tallies the events after a `mark()`, of every thread (programs compiled concurrently count
-    each their own time) or of the calling thread alone. Programs count XLA compiles, a
-    compilation-cache hit included: every jitted function at a new shape, and every eager
-    operation at a new shape (`jnp.asarray` of a host array is one)."""
+    each their own time) or of the calling thread alone, and the wall-clock seconds during which
+    at least one of them was compiling. Programs count XLA compiles, a compilation-cache hit
+    included: every jitted function at a new shape, and every eager operation at a new shape
+    (`jnp.asarray` of a host array is one)."""
 
-    _log: list = []  # (thread id, program name, seconds, whether XLA's compile)
+    # (thread id, program name, seconds, whether XLA's compile, perf_counter at its end)
+    _log: list = []
     _listening = False
     _lock = threading.Lock()
 
@@ -71,7 +73,7 @@ class CompileClock:
             def listen(event: str, duration: float, **kwargs) -> None:
                 if event in COMPILE_EVENTS:
                     entry = (threading.get_ident(), program_name(kwargs.get("fun_name")),
-                             duration, event == BACKEND_COMPILE_EVENT)
+                             duration, event == BACKEND_COMPILE_EVENT, time.perf_counter())
                     with cls._lock:
                         cls._log.append(entry)
 
@@ -91,20 +93,33 @@ class CompileClock:
         with cls._lock:
             events = [e for e in cls._log[mark:] if not this_thread or e[0] == me]
         by_name: dict = {}
-        for _, name, seconds, _ in events:
+        for _, name, seconds, _, _ in events:
             by_name[name] = by_name.get(name, 0.0) + seconds
         return CompileTally(seconds=sum(e[2] for e in events),
-                            programs=sum(1 for e in events if e[3]), by_name=by_name)
+                            programs=sum(1 for e in events if e[3]), by_name=by_name,
+                            wall_seconds=covered_seconds([(e[4] - e[2], e[4]) for e in events]))
+
+
+def covered_seconds(intervals) -> float:
+    """The length of the union of (start, end) intervals."""
+    total, reach = 0.0, -float("inf")
+    for start, end in sorted(intervals):
+        if end > reach:
+            total += end - max(start, reach)
+            reach = end
+    return total
 
 
 @dataclasses.dataclass(frozen=True)
 class CompileTally:
     """seconds: tracing, lowering and XLA compile summed; programs: XLA compiles; by_name:
-    seconds per program name."""
+    seconds per program name; wall_seconds: the wall-clock time during which at least one of
+    them ran (less than `seconds` where threads compiled at once)."""
 
     seconds: float
     programs: int
     by_name: dict
+    wall_seconds: float = 0.0
 
 
 def program_name(fun_name) -> str:
@@ -162,9 +177,11 @@ class Sweep:
         compiled = CompileClock.since(mark, this_thread=side_by_side)
         with self._timings_lock:
             entry = self.timings.setdefault(stage, {"seconds": 0.0, "compile_seconds": 0.0,
+                                                    "compile_wall_seconds": 0.0,
                                                     "programs": 0, "reused": True})
             entry["seconds"] += time.perf_counter() - t0
             entry["compile_seconds"] += compiled.seconds
+            entry["compile_wall_seconds"] += compiled.wall_seconds
             entry["programs"] += compiled.programs
             names = self._compile_names.setdefault(stage, {})
             for name, seconds in compiled.by_name.items():

@@ -127,8 +127,9 @@ def test_the_paper_suites_stage_times_add_up_over_a_resumed_sweeps_invocations(t
     (cold / "timings.json").write_text(json.dumps({
         "device": "gpu", "complete": True, "earlier": [killed], "stages": {
             "dataset": {"seconds": 0.1, "compile_seconds": 0.0, "reused": True},
-            "cae": {"seconds": 60.0, "compile_seconds": 20.0, "programs": 12,
-                    "slowest_programs": [["train", 15.0], ["init", 2.0]], "reused": False}}}))
+            "cae": {"seconds": 60.0, "compile_seconds": 20.0, "compile_wall_seconds": 18.0,
+                    "programs": 12, "slowest_programs": [["train", 15.0], ["init", 2.0]],
+                    "reused": False}}}))
     entry = {"commands": [{"argv": ["rm"], "rc": 0, "seconds": 0.1},
                           {"argv": ["python", "-m", "experiments.sweep"], "rc": 0,
                            "seconds": 230.0, "invocations_s": [160.0, 70.0]}]}
@@ -137,6 +138,7 @@ def test_the_paper_suites_stage_times_add_up_over_a_resumed_sweeps_invocations(t
     assert paper["cold_s"] == 230.0 and paper["cold_invocations"] == 2
     assert paper["cold_stages_s"] == {"dataset": 150.0, "cae": 60.0}
     assert paper["cold_compile_s"] == {"dataset": 70.0, "cae": 20.0}
+    assert paper["cold_compile_wall_s"] == {"cae": 18.0}  # the killed one's predates it
     assert paper["cold_programs"] == {"cae": 12}  # the killed invocation's record predates it
     assert paper["cold_slowest_programs"] == {"cae": [["train", 15.0], ["init", 2.0]]}
     row = render.paper([({"date": "2026-12-23", "device": "gpu", "commit": "abcdef123",
@@ -197,8 +199,9 @@ def test_the_paper_suite_summary_keeps_each_devices_newest_run_and_splits_compil
         d.mkdir()
         (d / "paper.json").write_text(json.dumps({
             "preset": "smoke", "device": device, "cold_s": cold, "warm_s": cold / 2,
-            "cold_stages_s": {"explore": 50.0, "cae": 7.0},
-            "cold_compile_s": {"explore": 36.0, "cae": 6.5},
+            "cold_stages_s": {"explore": 50.0, "cae": 7.0, "dataset": 100.0, "fidelity": 9.0},
+            "cold_compile_s": {"explore": 36.0, "cae": 6.5, "dataset": 150.0, "fidelity": 1.0},
+            "cold_compile_wall_s": {"fidelity": 0.5},
             "warm_stages_s": {"explore": 28.0}, "warm_compile_s": {"explore": 15.0}}))
         (d / "run.json").write_text(json.dumps({
             "device": device, "started": started, "commit": name,
@@ -212,6 +215,11 @@ def test_the_paper_suite_summary_keeps_each_devices_newest_run_and_splits_compil
     assert [(d["device"], d["commit"], d["cold_s"]) for d in devices] == [
         ("cpu", "b", 90.0), ("NVIDIA H100", "c", 300.0)]
     assert devices[0]["stages"]["cold"]["explore"] == {"compile_s": 36.0, "run_s": 14.0}
+    # three threads compiled at once: the summed compile seconds exceed the stage's wall
+    # seconds, and without the wall-clock compile time the split is not known
+    assert devices[0]["stages"]["cold"]["dataset"] == {"compile_s": 150.0, "run_s": None}
+    assert devices[0]["stages"]["cold"]["fidelity"] == {
+        "compile_s": 1.0, "compile_wall_s": 0.5, "run_s": 8.5}
     assert devices[0]["stages"]["warm"] == {"explore": {"compile_s": 15.0, "run_s": 13.0}}
     # a CPU run that names its model is another device than the CPUs that did not
     d = run_dir("d", "2026-12-18T10:00:00Z", "cpu", 160.0)

@@ -99,6 +99,9 @@ def test_compile_clock_counts_programs_and_host_arrays_put_on_the_device_compile
     first = clock.since(mark)
     assert first.programs == 1 and set(first.by_name) == {"triple_plus_one"}
     assert first.seconds == pytest.approx(first.by_name["triple_plus_one"]) and first.seconds > 0
+    # one thread's phases (trace, lower, compile) follow each other: their wall time is at most
+    # their sum
+    assert 0 < first.wall_seconds <= first.seconds + 1e-6
     f(x)
     jax.device_put(x)
     assert clock.since(mark).programs == 1
@@ -110,6 +113,15 @@ def test_compile_clock_counts_programs_and_host_arrays_put_on_the_device_compile
     worker.start()
     worker.join()
     assert clock.since(mark).programs == 1 and clock.since(mark, this_thread=True).programs == 0
+    assert all(isinstance(t["compile_wall_seconds"], float) for t in timings["stages"].values())
+
+
+def test_covered_seconds_is_the_length_of_a_union_of_intervals():
+    covered = sweep_mod.covered_seconds
+    assert covered([]) == 0.0
+    assert covered([(0.0, 2.0), (1.0, 3.0), (5.0, 6.0)]) == pytest.approx(4.0)  # overlap once
+    assert covered([(0.0, 10.0), (2.0, 3.0), (4.0, 5.0)]) == pytest.approx(10.0)  # nested
+    assert covered([(3.0, 4.0), (0.0, 1.0)]) == pytest.approx(2.0)  # any order
 
 
 def test_rerun_reuses_every_stage(tiny_sweep):
