@@ -108,6 +108,34 @@ def assign(params: ClusterParams, x):
 
 _assign = jax.jit(assign)  # one program per shape (op by op, each operation compiles its own)
 
+MIN_COMPONENTS = 8  # `padded_components` pads K up to this, or to the next power of two
+
+
+def components_bucket(k: int) -> int:
+    """The padded component count for K regions: MIN_COMPONENTS, or the next power of two."""
+    return max(MIN_COMPONENTS, 1 << max(int(k) - 1, 0).bit_length())
+
+
+def padded_components(params: ClusterParams, k: int | None = None) -> ClusterParams:
+    """params (numpy or device leaves, with or without a leading run axis) with components
+    appended up to k (default: `components_bucket`) that no point is assigned to: log weight
+    -inf, zero mean, identity precisions (their score is -inf). `assign` gives the same labels,
+    and one compiled `assign` serves every region count up to k, the paper's sweep over 2-7
+    regions included. Returned as numpy arrays."""
+    log_w, means, chol = (np.asarray(a) for a in (params.log_weights, params.means,
+                                                   params.precisions_cholesky))
+    n, d = log_w.shape[-1], means.shape[-1]
+    k = components_bucket(n) if k is None else k
+    if k < n:
+        raise ValueError(f"cannot pad {n} components down to {k}")
+    extra = k - n
+    lead = log_w.shape[:-1]
+    eye = np.broadcast_to(np.eye(d, dtype=chol.dtype), lead + (extra, d, d))
+    return ClusterParams(
+        log_weights=np.concatenate([log_w, np.full(lead + (extra,), -np.inf, log_w.dtype)], -1),
+        means=np.concatenate([means, np.zeros(lead + (extra, d), means.dtype)], -2),
+        precisions_cholesky=np.concatenate([chol, eye], -3))
+
 
 def check_points(x, n_regions: int, what: str = "points") -> np.ndarray:
     """x as float64 [n, d], or a ValueError saying what is wrong with it."""
@@ -139,7 +167,8 @@ def _fit_options(cfg: ClusterConfig) -> dict:
 def _finish(raw: tuple, x: np.ndarray, cfg: ClusterConfig) -> ClusterParams:
     params = ClusterParams(*(np.asarray(a, np.float32) for a in raw))
     if cfg.canonical_order:
-        counts = np.bincount(np.asarray(_assign(params, x.astype(np.float32))),
+        counts = np.bincount(np.asarray(_assign(padded_components(params),
+                                                x.astype(np.float32))),
                              minlength=cfg.n_regions)
         order = np.argsort(-counts, kind="stable")
         params = jax.tree.map(lambda a: a[order], params)

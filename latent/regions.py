@@ -254,9 +254,10 @@ def _draw(keys, n: int, bootstrap_size: int):
     return boot.astype(jnp.int32), k_embed, k_cluster, seeds
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2))
-def _random_labels(keys, n: int, n_regions: int):
-    """RandomIM: uniformly random labels [R, N], one key per run."""
+@functools.partial(jax.jit, static_argnums=(1,))
+def _random_labels(keys, n: int, n_regions):
+    """RandomIM: uniformly random labels [R, N], one key per run. n_regions is an argument, not
+    a constant: one program for every region count, the same draws (checked for 1-8)."""
     return jax.vmap(lambda k: jax.random.randint(k, (n,), 0, n_regions, dtype=jnp.int32))(keys)
 
 
@@ -301,7 +302,7 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
 
     refits = np.zeros(runs, np.int32)
     if m.features is None:
-        labels = np.asarray(_random_labels(k_cluster, n, cfgs.n_regions))[:runs]
+        labels = np.asarray(_random_labels(k_cluster, n, np.int32(cfgs.n_regions)))[:runs]
         fit = RegionFit(bootstrap=jax.device_put(boot_np), embedding=None, clusters=None,
                         cluster_key=cluster_key, refits=refits, method=key)
         return labels, fit
@@ -345,7 +346,8 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
     params = clustering.fit_clusters_many([z_np[r, boot_np[r]] for r in range(runs)],
                                           cfgs.cluster, np.asarray(seeds)[:runs])
     params = jax.tree.map(lambda *a: np.stack(a), *params)
-    labels = np.asarray(_assign_batch(jax.tree.map(padded, params), padded(z_np)))[:runs]
+    labels = np.asarray(_assign_batch(jax.tree.map(padded, clustering.padded_components(params)),
+                                      padded(z_np)))[:runs]
     fit = RegionFit(bootstrap=jax.device_put(boot_np), embedding=emb,
                     clusters=jax.device_put(params), cluster_key=cluster_key,
                     refits=refits, method=key)
@@ -399,9 +401,9 @@ def apply_regions(fit: RegionFit, object_codes, actions, outcomes,
     if METHODS[fit.method].features is None:
         n = np.asarray(actions).shape[0]
         key = jax.random.wrap_key_data(fit.cluster_key)[None]
-        return np.asarray(_random_labels(key, n, cfgs.n_regions))[0]
+        return np.asarray(_random_labels(key, n, np.int32(cfgs.n_regions)))[0]
     z = embed_points(fit, object_codes, actions, outcomes, cfgs)
-    return np.asarray(_assign(fit.clusters, z))
+    return np.asarray(_assign(clustering.padded_components(fit.clusters), z))
 
 
 @functools.cache
@@ -426,7 +428,8 @@ def apply_regions_batch(fits: RegionFit, object_codes, actions, outcomes,
     if not all(np.isfinite(a).all() for a in arrays):
         raise ValueError("the points have NaN or inf: drop invalid interactions")
     label = _batch_labeller(fits.method, cfgs.triplet, cfgs.region.scale_features)
-    return np.asarray(label(fits.embedding, fits.clusters, *arrays))
+    return np.asarray(label(fits.embedding, clustering.padded_components(fits.clusters),
+                            *arrays))
 
 
 # ---------------------------------------------------------------------------------------------

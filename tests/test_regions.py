@@ -295,6 +295,27 @@ def test_assign_reproduces_sklearn_kmeans(blobs):
     assert same.mean() > 0.995
 
 
+def test_padded_components_keep_every_label_and_one_assign_serves_every_region_count(blobs):
+    """The paper's sweep over 2-7 regions: each count's fit, padded to the bucket's 8
+    components (never chosen), labels every point as unpadded, batched over runs too, and the
+    compiled assign is the same program for all six counts."""
+    before = clustering._assign._cache_size()
+    for k in range(2, 8):
+        cfg = ClusterConfig(n_regions=k, canonical_order=False)
+        params = clustering.fit_clusters(blobs, cfg, seed=k)
+        padded = clustering.padded_components(params)
+        assert padded.means.shape == (clustering.MIN_COMPONENTS, 3)
+        np.testing.assert_array_equal(np.asarray(clustering._assign(padded, blobs)),
+                                      np.asarray(clustering.assign(params, blobs)))
+        batched = jax.tree.map(lambda a: np.stack([a, a]), params)
+        np.testing.assert_array_equal(clustering.padded_components(batched).means[1],
+                                      padded.means)
+    assert clustering._assign._cache_size() - before <= 1
+    assert clustering.components_bucket(9) == 16
+    with pytest.raises(ValueError, match="cannot pad"):
+        clustering.padded_components(params, 2)
+
+
 @pytest.mark.parametrize("method", clustering.CLUSTER_METHODS)
 def test_fits_in_worker_processes_equal_fits_here(blobs, method):
     rng = np.random.default_rng(2)
