@@ -18,7 +18,6 @@ import zlib
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from im.config import ExplorationConfig
@@ -243,7 +242,7 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
             thetas.append(np.full(n_runs, part.cfg.theta, np.int32))
             leaks.append(np.full(n_runs, LEAKS[part.cfg.activation], np.float32))
         spans.append((list(part.labels), n_runs, part.cfg.region_slots))
-    run_keys = np.asarray(jax.random.key_data(jnp.concatenate(run_keys)))  # gathered on the host
+    run_keys = np.concatenate([np.asarray(jax.random.key_data(k)) for k in run_keys])  # on the host
     all_labels = np.concatenate(all_labels).astype(np.int32)
     all_tests, epsilons = np.concatenate(all_tests), np.concatenate(epsilons)
     thetas, leaks = np.concatenate(thetas), np.concatenate(leaks)

@@ -474,10 +474,14 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
 
 
 def model_io(cfg: ExplorationConfig, object_codes, actions, outcomes):
-    """(inputs, targets) of the local models: forward [I_enc, A] -> O, inverse [I_enc, O] -> A."""
+    """(inputs, targets) of the local models: forward [I_enc, A] -> O, inverse [I_enc, O] -> A.
+    Host arrays are joined on the host (numpy in, numpy out): eagerly on a device, the join
+    would compile a program for every shape."""
+    arrays = (object_codes, actions, outcomes)
+    xp = np if all(isinstance(a, np.ndarray) for a in arrays) else jnp
     if cfg.model == "forward":
-        return jnp.concatenate([object_codes, actions], axis=-1), outcomes
-    return jnp.concatenate([object_codes, outcomes], axis=-1), actions
+        return xp.concatenate([object_codes, actions], axis=-1), outcomes
+    return xp.concatenate([object_codes, outcomes], axis=-1), actions
 
 
 def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: int | None = None,

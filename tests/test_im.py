@@ -355,6 +355,9 @@ def test_model_io_forward_and_inverse():
     assert x.shape == (4, 13) and float(x[0, -1]) == 2.0 and float(y[0, 0]) == 3.0
     x, y = model_io(dataclasses.replace(CFG, model="inverse"), codes, act, out)
     assert x.shape == (4, 13) and float(x[0, -1]) == 3.0 and float(y[0, 0]) == 2.0
+    # host arrays stay on the host (an eager join on the device compiles per shape)
+    x, y = model_io(CFG, *(np.asarray(a) for a in (codes, act, out)))
+    assert isinstance(x, np.ndarray) and x.shape == (4, 13) and float(x[0, -1]) == 2.0
 
 
 def test_adam_matches_optax_adam():
