@@ -212,6 +212,20 @@ def test_recalibration_pools_exactly(trainer, state, images):
     np.testing.assert_allclose(a["var"], b["var"], rtol=1e-4, atol=1e-6)
 
 
+def test_recalibration_compiles_only_its_chunk_statistics(images):
+    """The chunks' statistics are pooled on the host: eagerly on a device, every BatchNorm
+    layer's shape compiled six small programs (42 at the paper's width)."""
+    from experiments.sweep import CompileClock
+
+    cfg = dataclasses.replace(CFG, channels=(5, 3))  # layer shapes no other test compiles
+    trainer = cae.make_cae_trainer(cfg)
+    state = trainer.init(jax.random.PRNGKey(0), images)
+    mark = CompileClock.mark()
+    stats = trainer.recalibrate(state, images).batch_stats
+    assert set(CompileClock.since(mark).by_name) <= {"_chunk_stats"}
+    assert all(leaf.dtype == np.float32 for leaf in jax.tree.leaves(stats))
+
+
 def test_interaction_codes(state, images):
     index = np.array([3, 3, 0, 47, 5])
     codes = cae.interaction_codes(state, images, index)
