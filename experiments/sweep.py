@@ -142,6 +142,9 @@ class Sweep:
                  log=print, dataset_path: str | None = None, reuse_only: bool = False,
                  fidelity_sample: int | None = None, cae_from: tuple[str, ...] = ()):
         self.preset, self.dir, self.progress = preset, SweepDir(out), progress
+        # every stage computes at the preset's matmul precision, also one called directly
+        # (experiments.routing_sensitivity, a notebook) rather than through run()
+        set_precision(preset.matmul_precision)
         self.cae_from = tuple(cae_from)
         self.fidelity_sample = (preset.fidelity_sample if fidelity_sample is None
                                 else fidelity_sample)

@@ -685,6 +685,20 @@ def test_matmul_precision_flag_sets_the_preset_and_changes_its_hash():
         parse(["--preset", "tiny", "--out", "x", "--matmul-precision", "tf32"])
 
 
+def test_a_sweep_sets_its_presets_precision_when_made(tmp_path):
+    """Stages called directly (experiments.routing_sensitivity, a notebook), not through run(),
+    compute at the preset's precision too, not at a GPU's TF32 default."""
+    import jax
+
+    before = jax.config.jax_default_matmul_precision
+    try:
+        jax.config.update("jax_default_matmul_precision", "default")
+        sweep_mod.Sweep(configs.get_preset("tiny"), str(tmp_path / "s"), log=None)
+        assert jax.config.jax_default_matmul_precision == "highest"
+    finally:
+        jax.config.update("jax_default_matmul_precision", before)
+
+
 def test_config_hash_leaves_out_result_neutral_fields():
     """Execution knobs that cannot change results (minibatches_per_iteration: the same training
     bit for bit, tests/test_im.py) do not invalidate stored results; real changes do."""
