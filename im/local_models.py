@@ -119,7 +119,12 @@ def make_local_models(cfg: ExplorationConfig, in_dim: int, out_dim: int):
         return put(params, r, p_r), put(opt_state, r, o_r)
 
     if cfg.train_kernel == "fused":
-        from im import fused_training  # imports Pallas: loaded only when asked for
+        try:  # imports Pallas' Triton backend: loaded only when asked for
+            from im import fused_training
+        except ImportError as e:  # JAX 0.11 deprecates the backend; a later JAX drops it
+            raise ValueError(
+                f"train_kernel='fused' needs Pallas' Triton backend, which JAX {jax.__version__} "
+                f"does not provide ({e}); use train_kernel='xla', the default") from e
 
         fused = fused_training.make_fused_train(cfg, in_dim, out_dim)
 

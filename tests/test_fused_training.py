@@ -157,6 +157,28 @@ def test_fused_rejects_what_it_does_not_cover(changes, message):
         local_models.make_local_models(cfg, IN, OUT)
 
 
+def test_a_jax_without_pallas_triton_backend_is_a_clear_error(monkeypatch):
+    """JAX 0.11 deprecates Pallas' Triton backend: where a JAX lacks it, asking for the fused
+    kernel is one clear error that names the XLA loop, not an ImportError from inside."""
+    import builtins
+    import sys
+
+    real_import = builtins.__import__
+
+    def without_triton(name, *args, **kwargs):
+        if name == "jax.experimental.pallas" and "triton" in (args[2] or ()):
+            raise ImportError("cannot import name 'triton'")
+        return real_import(name, *args, **kwargs)
+
+    import im
+
+    monkeypatch.delitem(sys.modules, "im.fused_training", raising=False)
+    monkeypatch.delattr(im, "fused_training", raising=False)
+    monkeypatch.setattr(builtins, "__import__", without_triton)
+    with pytest.raises(ValueError, match="train_kernel='xla'"):
+        local_models.make_local_models(dataclasses.replace(CFG, train_kernel="fused"), IN, OUT)
+
+
 def test_config_checks_train_kernel():
     with pytest.raises(ValueError, match="train_kernel"):
         ExplorationConfig(train_kernel="triton")
