@@ -66,14 +66,13 @@ def run_variant(preset, physics: str, out: str, base_physics: str, dataset_path=
     before a GPU explores; `until="explore"` on a GPU machine). runs: the --runs the preset
     was given (None: the preset's own), which decides the variant's directory."""
     from experiments import report
-    from experiments.sweep import Sweep, set_precision
+    from experiments.sweep import Sweep
 
     sweep = Sweep(variant_preset(preset, physics),
                   variant_dir(out, base_physics, physics, runs),
                   progress=progress, log=lambda *a, **k: log(f"[{physics}]", *a, **k),
                   dataset_path=dataset_path, fidelity_sample=fidelity_sample,
-                  cae_from=(out,))
-    set_precision(sweep.preset.matmul_precision)
+                  cae_from=(out,))  # a Sweep sets its preset's matmul precision
     sweep.dir.claim(sweep.preset.name, sweep.preset.seed)
     sweep.dataset()
     world = sweep.fidelity()

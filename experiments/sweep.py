@@ -39,7 +39,7 @@ from experiments.store import (
     write_json,
     write_npz,
 )
-from mjx_sim import compile_cache, files, xla_flags
+from mjx_sim import compile_cache, files, precision, xla_flags
 from mjx_sim import physics as physics_mod
 
 STAGES = ("dataset", "cae", "regions", "explore", "statistics", "figures", "report")
@@ -742,8 +742,6 @@ def peak_device_bytes() -> int | None:
 def set_precision(name: str) -> None:
     """Matmul precision for every stage: "highest" (full float32; on GPUs no TF32) or "default"
     (TF32 allowed on Ampere/Hopper: faster, not bit-comparable with CPU results)."""
-    from mjx_sim import precision
-
     precision.apply(name)
 
 
@@ -832,10 +830,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--train-kernel", default=None, choices=("xla", "fused"),
                    help="how the local models train: xla (default) or fused, one Pallas "
                         "kernel per training call (GPU; im/fused_training.py)")
-    p.add_argument("--matmul-precision", default=None, choices=cfg_mod.MATMUL_PRECISIONS,
-                   help="JAX's matmul precision for every stage (default: the preset's, "
-                        "highest: full float32; a GPU's default allows TF32, with which "
-                        "--train-kernel fused ran 121x the sequential reference on an H100)")
+    precision.add_argument(p, default=None,
+                           help_default="the preset's, for every stage; highest: full float32; "
+                           "a GPU's default allows TF32, with which --train-kernel fused ran "
+                           "121x the sequential reference on an H100")
     p.add_argument("--chunk", type=int, default=None,
                    help="runs per device in each compiled call of the exploration (default: "
                         "the preset's; the paper's: all at once)")

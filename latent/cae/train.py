@@ -57,16 +57,14 @@ def _pool_stats(stats: list, weights: list):
     """Pool BatchNorm {"mean", "var"} dicts of several batches (weights sum to 1). On the host:
     the same float32 operations one by one as eagerly on a device, where each layer's shape
     would compile its own program for each."""
-    return _pool_host(jax.tree.map(np.asarray, stats), weights)
-
-
-def _pool_host(stats: list, weights: list):
     first = stats[0]
     if isinstance(first, dict) and set(first) == {"mean", "var"}:
-        mean = sum(w * s["mean"] for s, w in zip(stats, weights, strict=True))
-        second = sum(w * (s["var"] + s["mean"] ** 2) for s, w in zip(stats, weights, strict=True))
+        means = [np.asarray(s["mean"]) for s in stats]
+        variances = [np.asarray(s["var"]) for s in stats]
+        mean = sum(w * m for m, w in zip(means, weights, strict=True))
+        second = sum(w * (v + m ** 2) for m, v, w in zip(means, variances, weights, strict=True))
         return {"mean": mean, "var": np.maximum(second - mean ** 2, 0.0)}
-    return {k: _pool_host([s[k] for s in stats], weights) for k in first}
+    return {k: _pool_stats([s[k] for s in stats], weights) for k in first}
 
 
 def optimizer(cfg: CAEConfig) -> optax.GradientTransformation:
