@@ -17,6 +17,7 @@ import json
 import os
 import re
 
+from benchmarks.bench_report import datasheet_peak_tflops
 from benchmarks.suites import ROOT
 from mjx_sim import files
 
@@ -31,7 +32,8 @@ class RenderError(ValueError):
 
 
 # suites whose commands write one JSON per variant, named PREFIX + variant
-_VARIANT_PREFIXES = {"scan_variants_": "scan-variants", "sim_graphs_": "sim-graphs",
+_VARIANT_PREFIXES = {"scan_variants_": "scan-variants", "scan_sizes_": "scan-sizes",
+                     "sim_graphs_": "sim-graphs",
                      "solver_profile_": "solver-profile"}
 
 
@@ -132,16 +134,24 @@ def scan(entries) -> list[str]:
         if run.get("variant"):
             kernel += f" ({run['variant']})"
         peak = data.get("scan_peak_device_bytes")
+        precision = data.get("matmul_precision") or "default"
+        achieved = data.get("achieved_tflops")
+        # the datasheet's dense peak at the run's precision where the run did not record one
+        peak_tflops = data.get("peak_tflops") or datasheet_peak_tflops(data.get("device") or
+                                                                       run["device"], precision)
         rows.append(_where(run) + [
-            f"{data['runs']} x {data['steps']}", data.get("matmul_precision") or "default",
+            f"{data['runs']} x {data['steps']}", precision,
             kernel, f"{data['compile_s']:.1f}", f"{data['run_s']:.2f}",
             f"{data['per_run_s']:.4f}", _num(data.get("reference_per_run_s"), ".2f"),
             f"**{data['speedup_per_run']:.0f}x**" if data.get("speedup_per_run") else "",
             f"{data['us_per_sequential_update']:.1f}", _num(data.get("lockstep_factor"), ".2f"),
+            _num(achieved, ".2f"),
+            _num(achieved and peak_tflops and 100 * achieved / peak_tflops, ".1f"),
             _num(peak and peak / 2**30, ".2f"), f"{data['final_mse']:.5f}"])
     return _table(["device", "date", "runs x steps", "matmul precision", "training loop",
                    "compile s", "run s", "s per run", "reference s per run", "speed-up per run",
-                   "us per update", "lock-step", "peak GiB", "final MSE"], rows)
+                   "us per update", "lock-step", "TFLOP/s", "% of peak", "peak GiB",
+                   "final MSE"], rows)
 
 
 def _dtype_label(dtype: str, precision: str) -> str:
@@ -345,7 +355,7 @@ def live(entries) -> list[str]:
 
 RENDERERS = {"sim": sim, "live": live, "dataset": dataset, "scan": scan, "encoders": encoders,
              "paper": paper, "determinism": determinism, "multi-device": multi_device,
-             "scan-variants": scan, "sim-graphs": sim, "sim-hessian": sim,
+             "scan-variants": scan, "scan-sizes": scan, "sim-graphs": sim, "sim-hessian": sim,
              "solver-profile": solver_profile, "update-cost": update_cost,
              "determinism-det": determinism, "routing": routing, "statistics": statistics}
 # suites whose tables also read another suite's JSON (a sim run with --dataset-out)

@@ -239,21 +239,37 @@ def _multi_device(size, run_dir, ctx):
 def _scan_variants(size, run_dir, ctx):
     """The scan with the fused training kernel and the XLA loop's levers, each beside its own
     sequential reference (one run), so each ratio is of one process."""
+    # the XLA loop's levers first (the default's), then the fused kernel's
     variants = {
-        "fused_tf32": ["--train-kernel", "fused", "--matmul-precision", "default"],
         "highest": [],
+        "graphs_while": [],
+        "unroll4": ["--minibatches-per-iteration", 4],
+        "graphs_while_unroll4": ["--minibatches-per-iteration", 4],
+        "fused_tf32": ["--train-kernel", "fused", "--matmul-precision", "default"],
         "fused_tf32_c128": ["--train-kernel", "fused", "--fused-hidden-chunk", 128,
                             "--matmul-precision", "default"],
-        "unroll4": ["--minibatches-per-iteration", 4],
-        "graphs_while": [],
         "fused": ["--train-kernel", "fused"],
     }
     sizes = ["--runs", 200, "--steps", 400] if size == "gpu" else ["--runs", 4, "--steps", 20,
                                                                     "--pool", 2048]
     return [(_script("exploration_scan.py", *sizes, "--reference-runs", 1, *args, "--out",
                      _json(run_dir, f"scan_variants_{name}")),
-             {"XLA_FLAGS": GRAPHS_WHILE} if name == "graphs_while" else {})
+             {"XLA_FLAGS": GRAPHS_WHILE} if name.startswith("graphs_while") else {})
             for name, args in variants.items() if size == "gpu" or "fused" not in name]
+
+
+# runs per compiled call for the scan-sizes suite: a preset's `chunk` candidates
+SCAN_SIZES = (96, 192, 384, 768)
+
+
+def _scan_sizes(size, run_dir, ctx):
+    """The scan at several runs per call (no reference): how a call's time grows with its
+    runs, which sets the chunk that packs a preset's explorations best."""
+    runs, steps = (SCAN_SIZES, 400) if size == "gpu" else ((4, 8), 20)
+    pool = [] if size == "gpu" else ["--pool", 2048]
+    return [_script("exploration_scan.py", "--runs", n, "--steps", steps, *pool,
+                    "--reference-runs", 0, "--out", _json(run_dir, f"scan_sizes_{n}"))
+            for n in runs]
 
 
 def _routing(size, run_dir, ctx):
@@ -315,6 +331,9 @@ SUITES = {s.name: s for s in (
           "of one host", _multi_device, needs_devices=2),
     Suite("scan-variants", "the scan with the fused Pallas training kernel and the XLA loop's "
           "levers (GPU tuning)", _scan_variants, experimental=True),
+    Suite("scan-sizes", "the scan at several runs per compiled call: a call's time against "
+          "its runs, for choosing a preset's chunk (GPU tuning)", _scan_sizes,
+          experimental=True),
     Suite("update-cost", "the local models' minibatch loop alone at several run counts (GPU "
           "tuning)", _update_cost, experimental=True),
 )}

@@ -21,7 +21,7 @@ import jax
 import numpy as np
 
 from im.config import ExplorationConfig
-from im.exploration import make_explorer, model_io, region_model, run_many
+from im.exploration import evaluation_width, make_explorer, model_io, region_model, run_many
 from im.local_models import LEAKS
 from im.region_adaptation import RegionModel
 from latent import checkpoint as checkpoint_mod
@@ -114,13 +114,17 @@ def region_points(keys: RunKeys, run_ids, method: str, pool: Pool,
 class ExplorePart(NamedTuple):
     """One variant's share of a batched exploration call: its config, {method: labels [R, N]},
     test masks [R, N] and the key stream its runs draw from; for adaptive regions also
-    {method: (points [R, N, d] or None, ClusterParams [R, K, ...] or None)} (`region_points`)."""
+    {method: (points [R, N, d] or None, ClusterParams [R, K, ...] or None)} (`region_points`).
+    also: other variants' {method: labels [R, N]} that differ from `labels` on the test rows
+    only (a variant scoring the same runs another way, e.g. routed): the runs are scored by
+    each as well, which gives those variants' results without running them again."""
 
     cfg: ExplorationConfig
     labels: dict
     tests: np.ndarray
     stream: str
     regions: dict | None = None
+    also: tuple = ()
 
 
 def _region_models(parts: list, program: ExplorationConfig) -> RegionModel:
@@ -206,19 +210,36 @@ def _check_part(part: ExplorePart) -> None:
     if cfg.adaptive_regions and (part.regions is None or set(part.regions) != set(part.labels)):
         raise ValueError("adaptive regions need each method's points and clusters "
                          "(ExplorePart.regions, from pipeline.region_points)")
+    if part.also and cfg.adaptive_regions:
+        raise ValueError("adaptive regions relabel the test rows: no other scoring (also)")
+    for other in part.also:
+        if set(other) != set(part.labels):
+            raise ValueError(f"also: methods {sorted(other)} are not the part's "
+                             f"{sorted(part.labels)}")
+        for m, lab in other.items():
+            lab = np.asarray(lab)
+            if lab.shape != tests.shape or lab.min() < 0 or lab.max() >= cfg.n_regions:
+                raise ValueError(f"also, {m}: labels must be [{tests.shape}] in "
+                                 f"[0, {cfg.n_regions})")
+            if not np.array_equal(lab[~tests], np.asarray(part.labels[m])[~tests]):
+                raise ValueError(f"also, {m}: the labels differ from the part's on explorable "
+                                 f"rows; only how test rows are scored may differ")
 
 
 def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
                   chunk: int | None = None, checkpoint: str | None = None,
-                  log=None) -> list[dict]:
+                  log=None, scorings: int = 0) -> list[dict]:
     """Several variants' explorations as one batch of runs (one program, as few compiled calls
     as the chunk size allows). The exploration is a chain of small dependent updates, so a
     device that the runs do not saturate (a GPU with the paper's small models) takes little
     more time for a larger batch: batching the epsilon or region-count variants saves whole
     calls and compiles. (Expected, not yet measured on a GPU.) Every part must have the same
-    `program_config`. Returns one `explore_methods` result per part, in order; each run's
-    numbers depend on its own inputs alone, not on what it was batched with (up to float32
-    rounding, which may differ between batch shapes)."""
+    `program_config`. Returns one `explore_methods` result per part, in order, then one per
+    labelling in each part's `also`, in order; each run's numbers depend on its own inputs
+    alone, not on what it was batched with (up to float32 rounding, which may differ between
+    batch shapes). scorings: the other scorings every run carries at least (a part with fewer
+    than that repeats its own labels), so that batches with and without `also` can share one
+    program."""
     if not parts:
         return []
     program = program_config(parts[0].cfg)
@@ -232,11 +253,17 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
     inputs, targets = model_io(program, *pool.scaled)
     explorer = _explorer(explorer_config(program), inputs.shape[1], targets.shape[1])
     run_keys, all_labels, all_tests, epsilons, thetas, leaks, spans = [], [], [], [], [], [], []
+    # other scorings: as many for every run (a part with fewer repeats its own labels)
+    n_also = max([scorings] + [len(part.also) for part in parts])
+    also_labels = []
     for part in parts:
         n_runs = np.asarray(part.tests).shape[0]
         for m in part.labels:
             run_keys.append(keys.keys(f"{part.stream}/{m}", np.arange(n_runs)))
             all_labels.append(np.asarray(part.labels[m]))
+            others = [np.asarray(o[m]) for o in part.also]
+            also_labels.append(np.stack(others + [all_labels[-1]] * (n_also - len(others)),
+                                        axis=1) if n_also else None)
             all_tests.append(np.asarray(part.tests))
             epsilons.append(np.full(n_runs, part.cfg.epsilon, np.float32))
             thetas.append(np.full(n_runs, part.cfg.theta, np.int32))
@@ -246,8 +273,14 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
     all_labels = np.concatenate(all_labels).astype(np.int32)
     all_tests, epsilons = np.concatenate(all_tests), np.concatenate(epsilons)
     thetas, leaks = np.concatenate(thetas), np.concatenate(leaks)
+    also_labels = np.concatenate(also_labels).astype(np.int32) if n_also else None
     models = _region_models(parts, program) if program.adaptive_regions else None
     total = len(all_labels)
+    # the test rows' padded length of all the runs, so that every call has one shape whatever
+    # runs it holds (adaptive regions: the flat form, their regions change)
+    eval_width = (evaluation_width(all_tests) if program.adaptive_regions else
+                  max(evaluation_width(all_tests, regions=lab, n_regions=program.region_slots)
+                      for lab in [all_labels] + [also_labels[:, e] for e in range(n_also)]))
     # a given chunk is every device's share of every call, a smaller batch padded up to it:
     # batches of one program then share one compiled shape whatever their run counts, and each
     # device runs the program one device would, so results do not depend on the device count
@@ -270,7 +303,8 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
             try:
                 _, rec, initial = run_many(
                     explorer, jax.random.wrap_key_data(key_data), inputs, targets, labels, tests,
-                    epsilons=eps, thetas=theta, leaks=leak,
+                    epsilons=eps, thetas=theta, leaks=leak, eval_width=eval_width,
+                    also_regions=None if also_labels is None else also_labels[rows],
                     region_models=None if models is None else jax.device_put(
                         jax.tree.map(lambda a, rows=rows: np.asarray(a)[rows], models)))
             except Exception as e:  # noqa: BLE001  (XLA raises its own runtime error type)
@@ -284,6 +318,10 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
                 continue
             piece = {f: np.asarray(getattr(rec, f))[:stop - start] for f in RECORD_FIELDS
                      + tuple(f for f in OPTIONAL_FIELDS if getattr(rec, f) is not None)}
+            if n_also:
+                initial, piece["also_initial_mse"] = (np.asarray(a)[:stop - start]
+                                                      for a in initial)
+                piece["also_mse"] = np.asarray(rec.also_mse)[:stop - start]
             piece["initial_mse"] = np.asarray(initial)[:stop - start]
             if checkpoint:  # orbax writes to a temporary directory and renames it when complete
                 checkpoint_mod.save(os.path.join(checkpoint, f"runs-{start:06d}-{stop:06d}"),
@@ -291,16 +329,21 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
         chunks.append(piece)
         start = stop
     rec = {f: np.concatenate([np.asarray(c[f]) for c in chunks]) for f in chunks[0]}
-    out, row = [], 0
-    for methods, n_runs, k in spans:
-        res = {}
+    also_mse, also_initial = rec.pop("also_mse", None), rec.pop("also_initial_mse", None)
+    out, scored, row = [], [], 0
+    for part, (methods, n_runs, k) in zip(parts, spans, strict=True):
+        res, others = {}, [{} for _ in part.also]
         for m in methods:
             # per-region records back to the part's own regions (padding dropped)
             res[m] = {f: v[row:row + n_runs, ..., :k] if f in PER_REGION else v[row:row + n_runs]
                       for f, v in rec.items()}
+            for e, other in enumerate(others):  # the same runs, scored by another labelling
+                other[m] = dict(res[m], mse=also_mse[row:row + n_runs, :, e],
+                                initial_mse=also_initial[row:row + n_runs, e])
             row += n_runs
         out.append(res)
-    return out
+        scored.extend(others)
+    return out + scored
 
 
 def _out_of_memory(e: Exception) -> bool:

@@ -262,12 +262,14 @@ def report(sweep, stats: dict) -> dict:
         lines += _live_lines(name, s)
     lines += ["", "## Stage times", "", "Where and how long each output was computed (from "
               "the stage records; a resumed sweep keeps the original times; variants run as one "
-              "batch share its time evenly):", "",
+              "batch share its time evenly, a variant scored from another's runs takes none):", "",
               "| output | seconds | device | finished |", "|---|---:|---|---|"]
     records = stage_records(sweep.dir.root)
     for name, r in records.items():
         shared = (f" (one batch with {', '.join(r['batched_with'])})"
-                  if r.get("batched_with") else "")
+                  if r.get("batched_with") else
+                  f" (the runs of {r['scored_from_runs_of'].removeprefix('experiments/')}, "
+                  f"scored its way)" if r.get("scored_from_runs_of") else "")
         lines.append(f"| {name}{shared} | {r.get('seconds', float('nan')):.1f} | "
                      f"{r.get('device', '?')} | {r.get('finished', '?')} |")
     by_stage: dict = {}

@@ -168,6 +168,10 @@ class Sweep:
         self.cae_checkpoint_s = 300.0  # seconds between saves of the CAE's training
         # the compiled live loop's steps per scan and rollouts per simulator call
         self.live_scan_steps, self.live_sim_chunk = 25, None
+        # the other scorings every frozen-region batch carries: the most twins any of the
+        # preset's variants has (`explore_ahead`), so that batches with and without twins
+        # run one program
+        self._scorings = _most_twins(preset.experiments)
 
     # -- helpers ------------------------------------------------------------------------------
 
@@ -525,60 +529,112 @@ class Sweep:
         and recorded on their own."""
         from experiments import pipeline
 
-        def stage_name(v):
-            return f"experiments/{experiment.name}/{v.name}"
-
         out, groups = {}, {}
         for v in experiment.variants:
             key = self.variant_key(v)
-            if self.dir.done(stage_name(v), key):
+            if self.dir.done(_stage_name(experiment, v), key):
                 with self._timed("explore", reused=True):
-                    out[v.name] = unflatten(read_npz(self.dir.path(f"{stage_name(v)}.npz")))
+                    out[v.name] = unflatten(read_npz(self.dir.path(
+                        f"{_stage_name(experiment, v)}.npz")))
             elif v.live is not None:
-                out[v.name] = self.explore_live(experiment, v, key, stage_name(v))
+                out[v.name] = self.explore_live(experiment, v, key, _stage_name(experiment, v))
             else:
-                groups.setdefault(pipeline.program_config(v.explore), []).append((v, key))
+                groups.setdefault(pipeline.program_config(v.explore), []).append(
+                    _Pending(experiment, v, key))
         for pending in self._bar(list(groups.values()), f"explore {experiment.name}"):
-            group, keys = [v for v, _ in pending], [key for _, key in pending]
-            parts = [pipeline.ExplorePart(
-                v.explore, {m: self.evaluation_labels(v, m) for m in v.methods},
-                self.tests(v.n_runs), v.key_stream or f"explore/{experiment.name}/{v.name}",
-                {m: self.region_points(v, m) for m in v.methods}
-                if v.explore.adaptive_regions else None)
-                for v in group]
-            t0 = time.perf_counter()
-            with self._timed("explore"):
-                group_key = cfg_mod.config_hash(keys)
-                chunks = self.dir.path(f"experiments/{experiment.name}/"
-                                       f"{group[0].name}.chunks-{group_key}")
-                results = pipeline.explore_parts(parts, self.pool(),
-                                                 pipeline.RunKeys(self.preset.seed),
-                                                 self.preset.chunk, checkpoint=chunks,
-                                                 log=self.log)
-                seconds = (time.perf_counter() - t0) / len(group)  # shared evenly
-                for v, key, res in zip(group, keys, results, strict=True):
-                    name = stage_name(v)
-                    diverged = check_finite(res, experiment.name, v.name, self.preset.seed,
-                                            self.log)
-                    self.dir.forget(name)
-                    write_npz(self.dir.path(f"{name}.npz"), flatten(res))
-                    self.dir.finish(name, key, [f"{name}.npz"], seconds, diverged=diverged,
-                                    batched_with=[u.name for u in group if u is not v])
-                    out[v.name] = res
-            shutil.rmtree(chunks, ignore_errors=True)  # the variants' files hold it all now
-            took = f"{time.perf_counter() - t0:.1f} s"
-            from latent.regions import METHOD_NAMES
-
-            for v in group:
-                finals = ", ".join(f"{METHOD_NAMES[m]} "
-                                   f"{np.nanmean(r['mse'][:, -1]):.5f}"
-                                   for m, r in out[v.name].items())
-                self.log(f"explore {experiment.name}/{v.name}: {finals}"
-                         + ("" if len(group) > 1 else f" ({took})"))
-            if len(group) > 1:
-                self.log(f"explore {experiment.name}: {', '.join(v.name for v in group)} "
-                         f"in one batch ({took})")
+            for p, res in zip(pending, self._explore_batch(pending), strict=True):
+                out[p.variant.name] = res
         return {v.name: out[v.name] for v in experiment.variants}
+
+    def explore_ahead(self, experiments) -> None:
+        """Pending pool explorations of several `experiments` computed together before
+        `explore` reads them back, where that saves runs; the same results either way.
+
+        - A variant that repeats another's runs and differs only in how its test rows are
+          scored (the routed comparison: main's runs, routed) is not run again: the other's
+          runs are scored its way too (`pipeline.ExplorePart.also`).
+        - With a chunk (every compiled call the same number of runs), the variants of all the
+          experiments that share a program (`pipeline.program_config`) run as one batch, back
+          to back in calls of that size, instead of one batch per experiment with its last call
+          padded up to the chunk: fewer calls and padded runs (a run's numbers do not depend on
+          the runs beside it in a call of a given shape). Without a chunk each experiment keeps
+          its own batch: other batch sizes would be other programs, rounding otherwise."""
+        from experiments import pipeline
+
+        pending: list[_Pending] = []
+        for e in experiments:
+            for v in e.variants:
+                key = self.variant_key(v)
+                if v.live is not None or self.dir.done(_stage_name(e, v), key):
+                    continue
+                original = next((p for p in pending if _scores_runs_of(e, v, p.experiment,
+                                                                      p.variant)), None)
+                if original is not None:
+                    original.twins.append(_Pending(e, v, key))
+                else:
+                    pending.append(_Pending(e, v, key))
+        groups = {}
+        for p in pending:
+            scope = None if self.preset.chunk is not None else p.experiment.name
+            groups.setdefault((scope, pipeline.program_config(p.variant.explore)), []).append(p)
+        batches = [g for g in groups.values()
+                   if any(p.twins for p in g) or len({p.experiment.name for p in g}) > 1]
+        for batch in self._bar(batches, "explore (experiments together)"):
+            self._explore_batch(batch)
+
+    def _explore_batch(self, pending: list[_Pending]) -> list[dict]:
+        """Variants of one program explored as one batch of runs (`pipeline.explore_parts`),
+        their twins scored from the same runs; each variant's and twin's results written and
+        recorded as its stage. Returns each variant's {method: arrays}, in order, then each
+        twin's."""
+        from experiments import pipeline
+        from latent.regions import METHOD_NAMES
+
+        parts = [pipeline.ExplorePart(
+            p.variant.explore, self._labels(p.variant), self.tests(p.variant.n_runs),
+            _stream(p.experiment, p.variant),
+            {m: self.region_points(p.variant, m) for m in p.variant.methods}
+            if p.variant.explore.adaptive_regions else None,
+            also=tuple(self._labels(t.variant) for t in p.twins))
+            for p in pending]
+        done = pending + [t for p in pending for t in p.twins]  # explore_parts' result order
+        names = [_stage_name(p.experiment, p.variant).removeprefix("experiments/")
+                 for p in done]
+        t0 = time.perf_counter()
+        with self._timed("explore"):
+            chunks = self.dir.path(f"{_stage_name(pending[0].experiment, pending[0].variant)}"
+                                   f".chunks-{cfg_mod.config_hash([p.key for p in done])}")
+            results = pipeline.explore_parts(
+                parts, self.pool(), pipeline.RunKeys(self.preset.seed), self.preset.chunk,
+                checkpoint=chunks, log=self.log,
+                scorings=0 if pending[0].variant.explore.adaptive_regions else self._scorings)
+            seconds = (time.perf_counter() - t0) / len(pending)  # shared evenly
+            twin_of = {id(t): p for p in pending for t in p.twins}
+            for p, name, res in zip(done, names, results, strict=True):
+                diverged = check_finite(res, p.experiment.name, p.variant.name,
+                                        self.preset.seed, self.log)
+                stage = _stage_name(p.experiment, p.variant)
+                self.dir.forget(stage)
+                write_npz(self.dir.path(f"{stage}.npz"), flatten(res))
+                original = twin_of.get(id(p))
+                extra = ({"scored_from_runs_of": _stage_name(original.experiment,
+                                                             original.variant)}
+                         if original else {"batched_with": [n for n in names if n != name]})
+                self.dir.finish(stage, key=p.key, files=[f"{stage}.npz"],
+                                seconds=0.0 if original else seconds, diverged=diverged,
+                                **extra)
+        shutil.rmtree(chunks, ignore_errors=True)  # the variants' files hold it all now
+        took = f"{time.perf_counter() - t0:.1f} s"
+        for name, res in zip(names, results, strict=True):
+            finals = ", ".join(f"{METHOD_NAMES[m]} {np.nanmean(r['mse'][:, -1]):.5f}"
+                               for m, r in res.items())
+            self.log(f"explore {name}: {finals}" + ("" if len(done) > 1 else f" ({took})"))
+        if len(done) > 1:
+            self.log(f"explore: {', '.join(names)} in one batch ({took})")
+        return results
+
+    def _labels(self, variant) -> dict:
+        return {m: self.evaluation_labels(variant, m) for m in variant.methods}
 
     def explore_live(self, experiment: cfg_mod.Experiment, variant, key: str, name: str) -> dict:
         """One live variant's runs (`experiments.live`), computed and stored as a stage."""
@@ -666,6 +722,7 @@ class Sweep:
         if last < STAGES.index("explore"):
             return None
         if last == STAGES.index("explore"):  # e.g. a GPU's part, the CPU's to follow
+            self.explore_ahead(experiments)
             for e in experiments:
                 self.explore(e)
             self._write_timings()
@@ -673,6 +730,7 @@ class Sweep:
         stats = {}
         with self._timed("figures"):
             self.cae_figure()
+        self.explore_ahead(experiments)
         for e in experiments:
             results = self.explore(e)
             stats[e.name] = self.statistics(e, results)
@@ -967,6 +1025,47 @@ def _live_loop(cfg: cfg_mod.LiveConfig) -> str | None:
         return resolve_loop(cfg)
     except ValueError:
         return None
+
+
+def _stage_name(experiment: cfg_mod.Experiment, variant) -> str:
+    return f"experiments/{experiment.name}/{variant.name}"
+
+
+def _stream(experiment: cfg_mod.Experiment, variant) -> str:
+    """The key stream a variant's runs draw from."""
+    return variant.key_stream or f"explore/{experiment.name}/{variant.name}"
+
+
+@dataclasses.dataclass
+class _Pending:
+    """A pool exploration to compute: its experiment, variant, stage key, and the variants
+    that score its runs another way (`Sweep.explore_ahead`)."""
+
+    experiment: cfg_mod.Experiment
+    variant: cfg_mod.Variant
+    key: str
+    twins: list = dataclasses.field(default_factory=list)
+
+
+def _most_twins(experiments) -> int:
+    """The most variants that score one variant's runs their own way (`_scores_runs_of`)."""
+    variants = [(e, v) for e in experiments for v in e.variants]
+    twins = [sum(_scores_runs_of(e, v, oe, o) for e, v in variants[i + 1:])
+             for i, (oe, o) in enumerate(variants)]
+    return max(twins, default=0)
+
+
+def _scores_runs_of(experiment, variant, other_experiment, other) -> bool:
+    """Whether `variant` makes exactly `other`'s runs (same key stream and configs) and differs
+    only in how its test rows are scored (its routing): then only its test rows' labels
+    differ, and exploration never samples test rows."""
+    if variant.live is not None or other.live is not None or variant.routing == other.routing:
+        return False
+    if variant.explore.adaptive_regions:  # refits relabel the test rows by their outcome
+        return False
+    same = dataclasses.replace(variant, name=other.name, label=other.label, value=other.value,
+                               routing=other.routing, key_stream=other.key_stream)
+    return same == other and _stream(experiment, variant) == _stream(other_experiment, other)
 
 
 def _region_batches(record: dict | None) -> list[list[int]]:

@@ -60,6 +60,8 @@ class ExplorationState:
     trend: jax.Array  # [theta_trend] the overall error of the latest steps, newest last
     trend_count: jax.Array  # steps recorded in trend (may exceed its length)
     regions: RegionState | None = None  # adaptive regions only
+    # [E, R] each region's test SSE under E other labellings of the test rows (`Scoring`)
+    also_sse: jax.Array | None = None
 
 
 @struct.dataclass
@@ -79,6 +81,7 @@ class StepRecord:
     sizes: jax.Array | None = None
     relabelled: jax.Array | None = None
     split: jax.Array | None = None
+    also_mse: jax.Array | None = None  # [E] the weighted test MSE under each `Scoring` labelling
 
 
 def weighted_mse(test_sse, n_test, out_dim):
@@ -114,6 +117,18 @@ class RegionTestRows(NamedTuple):
     rows: jax.Array
 
 
+class Scoring(NamedTuple):
+    """E other labellings of a run's test rows to score its models by as well, each step (the
+    weighted MSE as if each test row belonged to its region under that labelling), for runs
+    that would differ from this one only in how they are scored: labels [E, N] (equal to the
+    run's own on the explorable rows; only test rows are scored), rows [E, n_regions, M_r]
+    (`evaluation_rows` of each labelling), n_test [E, n_regions] (`region_test_counts`)."""
+
+    labels: jax.Array
+    rows: jax.Array
+    n_test: jax.Array
+
+
 def eval_set(inputs, targets, region, test, test_rows=None) -> EvalSet | RegionTestRows:
     """test_rows: None (evaluate the whole pool under the mask), [M] int32 row indices of the
     test rows, or [n_regions, M_r] row indices by region, padded with -1 (see
@@ -129,11 +144,26 @@ def eval_set(inputs, targets, region, test, test_rows=None) -> EvalSet | RegionT
     return EvalSet(inputs[rows], targets[rows], region[rows], valid & test[rows])
 
 
+def evaluation_width(tests, multiple: int = 512, regions=None,
+                     n_regions: int | None = None) -> int:
+    """The M (regions None) or M_r that `evaluation_rows` gives these runs, found without
+    building the rows: pass it as `width` to calls over subsets of them."""
+    tests = np.asarray(tests, bool)
+    if regions is None:
+        most = int(tests.sum(axis=1).max(initial=0))
+    else:
+        regions = np.asarray(regions)
+        most = max((int(np.bincount(reg[t], minlength=n_regions).max(initial=0))
+                    for t, reg in zip(tests, regions, strict=True)), default=0)
+    return _round_up(most, multiple, tests.shape[1])
+
+
 def _round_up(n: int, multiple: int, cap: int) -> int:
     return min(max(-(-max(n, 1) // multiple) * multiple, 1), cap)
 
 
-def evaluation_rows(tests, multiple: int = 512, regions=None, n_regions: int | None = None):
+def evaluation_rows(tests, multiple: int = 512, regions=None, n_regions: int | None = None,
+                    width: int | None = None):
     """Indices of each run's test rows, padded with -1, for `Explorer.run(test_rows=)`.
 
     regions None: [runs, M] int32, M the largest test count rounded up to `multiple` (at most
@@ -141,6 +171,8 @@ def evaluation_rows(tests, multiple: int = 512, regions=None, n_regions: int | N
     regions [runs, N] int labels and n_regions given: [runs, n_regions, M_r] int32, each run's
     test rows of each region (ascending); M_r is the largest count over runs and regions,
     rounded up the same way. A region without test rows is all -1.
+    width: M (or M_r) itself instead, at least the largest count (`evaluation_width` of a
+    larger set of runs, so that calls over parts of it share one shape).
     """
     tests = np.asarray(tests, bool)
     if tests.ndim != 2:
@@ -148,7 +180,8 @@ def evaluation_rows(tests, multiple: int = 512, regions=None, n_regions: int | N
     if (regions is None) != (n_regions is None):
         raise ValueError("evaluation_rows: give both regions and n_regions, or neither")
     if regions is None:  # the flat form: all test rows as one region's
-        return evaluation_rows(tests, multiple, np.zeros(tests.shape, np.int32), 1)[:, 0]
+        return evaluation_rows(tests, multiple, np.zeros(tests.shape, np.int32), 1,
+                               width)[:, 0]
     regions = np.asarray(regions)
     if regions.shape != tests.shape or not np.issubdtype(regions.dtype, np.integer):
         raise ValueError(f"regions ({regions.dtype} {regions.shape}) must be int labels of the "
@@ -167,8 +200,11 @@ def evaluation_rows(tests, multiple: int = 512, regions=None, n_regions: int | N
         per_run.append(np.split(idx[np.argsort(reg[idx], kind="stable")],
                                 np.cumsum(np.bincount(reg[idx], minlength=n_regions))[:-1]))
     most = max((len(a) for run in per_run for a in run), default=0)
-    out = np.full((tests.shape[0], n_regions, _round_up(most, multiple, tests.shape[1])), -1,
-                  np.int32)
+    if width is None:
+        width = _round_up(most, multiple, tests.shape[1])
+    elif width < most:
+        raise ValueError(f"width {width} is less than the {most} test rows of a region")
+    out = np.full((tests.shape[0], n_regions, width), -1, np.int32)
     for i, run in enumerate(per_run):
         for r, idx in enumerate(run):
             out[i, r, : len(idx)] = idx
@@ -180,9 +216,10 @@ class Explorer(NamedTuple):
       regions=None, leak=None) -> state;
     step(state, inputs, targets, region, test, n_test, evaluation=None) -> (state, StepRecord);
     run(key, inputs[N, in], targets[N, out], region[N], test[N], epsilon=None, test_rows=None,
-      theta=None, regions=None, leak=None) -> (final state, StepRecord stacked over steps, MSE
-      after the initial training). regions: the run's RegionModel, for adaptive regions (which then
-      take test_rows [M] or None).
+      theta=None, regions=None, leak=None, also=None) -> (final state, StepRecord stacked over
+      steps, MSE after the initial training; with `also`, that and the [E] MSEs under its
+      labellings). regions: the run's RegionModel, for adaptive regions (which then take
+      test_rows [M] or None). also: a `Scoring`, test rows [n_regions, M_r] only.
     epsilon None: cfg.epsilon; theta None: cfg.theta (the adaptive window's start); leak None:
     cfg.activation's (`local_models.LEAKS`). All three are traced, not compiled in, so runs of
     different rates, windows or activations can share one program and one batch. test_rows
@@ -231,6 +268,17 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         err = sq_error(minibatch.take(params, r), ev.inputs, ev.targets, leak) * out_dim
         return jnp.sum(jnp.where(ev.mask & (ev.region == r), err, 0.0))
 
+    def also_region_sse(params, r, also: Scoring, inputs, targets, test, leak):
+        """[E] region r's test SSE under each of `also`'s labellings (a Python loop: E is
+        small, and each is then the very computation a run scored that way makes)."""
+        return jnp.stack([region_test_sse(params, r, RegionTestRows(also.rows[e]), inputs,
+                                          targets, also.labels[e], test, leak)
+                          for e in range(also.labels.shape[0])])
+
+    def also_mse(also_sse, also: Scoring):
+        return jnp.stack([weighted_mse(also_sse[e], also.n_test[e], out_dim)
+                          for e in range(also.labels.shape[0])])
+
     def check(ev):
         if isinstance(ev, RegionTestRows) and ev.rows.shape[0] != n_regions:
             raise ValueError(f"test rows by region must be [{n_regions}, M_r], got "
@@ -247,8 +295,10 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
                           log_count=rs.log_count + jnp.sum(valid).astype(jnp.int32))
 
     def init(key, inputs, targets, region, test, epsilon=None, evaluation=None, theta=None,
-             regions: RegionModel | None = None, leak=None):
+             regions: RegionModel | None = None, leak=None, also: Scoring | None = None):
         ev = check(eval_set(inputs, targets, region, test) if evaluation is None else evaluation)
+        if also is not None and adaptive_regions:
+            raise ValueError("adaptive regions relabel the test rows: no other scoring")
         epsilon = jnp.asarray(cfg.epsilon if epsilon is None else epsilon, inputs.dtype)
         theta = jnp.asarray(cfg.theta if theta is None else theta, jnp.int32)
         leak = jnp.asarray(local_models.LEAKS[cfg.activation] if leak is None else leak,
@@ -272,7 +322,7 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
 
         def initial_set(r, carry):
             """Region r's first interactions and its model's first training."""
-            params, opt_state, buffer, count, seen, sse, rs = carry
+            params, opt_state, buffer, count, seen, sse, rs, also_sse = carry
             k_sample, k_train = jax.random.split(jax.random.fold_in(k_regions, r))
             rows, valid = sample(k_sample, explorable & (region == r), cfg.initial_samples)
             n = jnp.sum(valid).astype(jnp.int32)
@@ -286,22 +336,27 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
                                       k_train, cfg.initial_epochs, leak)
             sse = sse.at[r].set(region_test_sse(params, r, ev, inputs, targets, region, test,
                                                 leak))
-            return params, opt_state, buffer, count, seen, sse, rs
+            if also is not None:
+                also_sse = also_sse.at[:, r].set(also_region_sse(params, r, also, inputs,
+                                                                 targets, test, leak))
+            return params, opt_state, buffer, count, seen, sse, rs, also_sse
 
         # a loop, not an unrolled Python for: the training is compiled once, not once per
         # region (each copy costs seconds of compile)
-        params, opt_state, buffer, count, seen, sse, rs = jax.lax.fori_loop(
+        also_sse = (None if also is None else
+                    jnp.zeros((also.labels.shape[0], n_regions), inputs.dtype))
+        params, opt_state, buffer, count, seen, sse, rs, also_sse = jax.lax.fori_loop(
             0, n_regions, initial_set,
             (params, opt_state, jnp.full((n_regions, cap), 0, jnp.int32),
              jnp.zeros((n_regions,), jnp.int32), jnp.zeros(region.shape, bool),
-             jnp.zeros((n_regions,), inputs.dtype), rs))
+             jnp.zeros((n_regions,), inputs.dtype), rs, also_sse))
         return ExplorationState(
             params=params, opt_state=opt_state, buffer=buffer, count=count, seen=seen,
             errors=jnp.zeros((n_regions, cfg.steps), inputs.dtype),
             cycles=jnp.zeros((n_regions,), jnp.int32), lp=jnp.zeros((n_regions,), inputs.dtype),
             test_sse=sse, epsilon=epsilon, key=key, theta=theta,
             trend=jnp.zeros((cfg.theta_trend,), inputs.dtype),
-            trend_count=jnp.zeros((), jnp.int32), regions=rs, leak=leak)
+            trend_count=jnp.zeros((), jnp.int32), regions=rs, leak=leak, also_sse=also_sse)
 
     def choose(s: ExplorationState, available):
         """The step's region among the `available` ones [K] (learning progress, epsilon-greedy)
@@ -310,9 +365,11 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         return lp_mod.select_region(k_select, s.lp, available, s.epsilon), (key, k_sample,
                                                                             k_train)
 
-    def step(s: ExplorationState, inputs, targets, region, test, n_test, evaluation=None):
+    def step(s: ExplorationState, inputs, targets, region, test, n_test, evaluation=None,
+             also: Scoring | None = None):
         """One exploration step. With adaptive regions the state's labels are the regions
-        (`region` is ignored) and `evaluation` must carry them (see `run`)."""
+        (`region` is ignored) and `evaluation` must carry them (see `run`). also: the
+        Scoring the state was initialised with."""
         if s.regions is not None:
             region = s.regions.labels
         avail_rows = ~test & ~s.seen
@@ -320,10 +377,11 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
                                         num_segments=n_regions) > 0
         r, keys = choose(s, available)
         rows, valid = sample(keys[1], avail_rows & (region == r), cfg.k)
-        return learn(s, r, keys, rows, valid, inputs, targets, region, test, n_test, evaluation)
+        return learn(s, r, keys, rows, valid, inputs, targets, region, test, n_test, evaluation,
+                     also=also)
 
     def learn(s: ExplorationState, r, keys, rows, valid, inputs, targets, region, test, n_test,
-              evaluation=None, filed=None):
+              evaluation=None, filed=None, also: Scoring | None = None):
         """The rest of a step once region r's new interactions are known: rows [k] of inputs
         (valid ones first) are measured with region r's model (e_n), filed into the buffers of
         their regions, and region r's model trains. filed None: every row is region r's (the
@@ -374,6 +432,11 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         sse = s.test_sse.at[r].set(region_test_sse(params, r, ev, inputs, targets, region,
                                                      test, s.leak))
         extra = {}
+        also_sse = s.also_sse
+        if also is not None:
+            also_sse = also_sse.at[:, r].set(also_region_sse(params, r, also, inputs, targets,
+                                                             test, s.leak))
+            extra["also_mse"] = also_mse(also_sse, also)
         if rs is not None:
             extra = {"sizes": count, "relabelled": rs.relabelled, "split": rs.split}
             rs = log_rows(rs, rows, valid).replace(relabelled=jnp.zeros_like(rs.relabelled),
@@ -381,7 +444,8 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         new = ExplorationState(params=params, opt_state=opt_state, buffer=buffer, count=count,
                                seen=seen, errors=errors, cycles=cycles, lp=lp, test_sse=sse,
                                epsilon=s.epsilon, key=key, theta=theta, trend=trend,
-                               trend_count=trend_count, regions=rs, leak=s.leak)
+                               trend_count=trend_count, regions=rs, leak=s.leak,
+                               also_sse=also_sse)
         record = StepRecord(region=r, lp=lp, error=latest,
                             mse=weighted_mse(sse, n_test, out_dim), n_new=n_new,
                             n_used=jnp.sum(count), theta=theta if adaptive else None, **extra)
@@ -432,15 +496,19 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         return s.replace(test_sse=sse)
 
     def run(key, inputs, targets, region, test, epsilon=None, test_rows=None, theta=None,
-            regions: RegionModel | None = None, leak=None):
+            regions: RegionModel | None = None, leak=None, also: Scoring | None = None):
         region = region.astype(jnp.int32)
         n_test = region_test_counts(region, test, n_regions)
         ev = eval_set(inputs, targets, region, test, test_rows)
-        s = init(key, inputs, targets, region, test, epsilon, ev, theta, regions, leak)
+        if also is not None and not isinstance(ev, RegionTestRows):
+            raise ValueError("another scoring needs test rows by region, [n_regions, M_r]")
+        s = init(key, inputs, targets, region, test, epsilon, ev, theta, regions, leak, also)
         initial_mse = weighted_mse(s.test_sse, n_test, out_dim)
+        if also is not None:
+            initial_mse = (initial_mse, also_mse(s.also_sse, also))
         if not adaptive_regions:
             s, records = jax.lax.scan(
-                lambda s, _: step(s, inputs, targets, region, test, n_test, ev), s, None,
+                lambda s, _: step(s, inputs, targets, region, test, n_test, ev, also), s, None,
                 length=cfg.steps)
             return s, records, initial_mse
 
@@ -486,13 +554,18 @@ def model_io(cfg: ExplorationConfig, object_codes, actions, outcomes):
 
 def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: int | None = None,
              devices=None, epsilons=None, thetas=None, region_models: RegionModel | None = None,
-             leaks=None):
+             leaks=None, eval_width: int | None = None, also_regions=None):
     """Runs vmapped over a leading run axis of keys, regions, tests, epsilons, thetas, leaks and
     region_models (shared pool), in chunks of `chunk` runs so that a batch that would not fit on
     the device is split; one compile. epsilons: [R] exploration rates, thetas: [R] LP windows,
     leaks: [R] the local models' hidden slopes (None: the explorer's cfg.epsilon, cfg.theta,
     cfg.activation's leak for all). region_models: each run's
     RegionModel (leaves with a leading run axis), needed by adaptive regions only.
+    eval_width: the test rows' padded length (`evaluation_width` of a set of runs these are
+    part of; None: these runs' own), so that calls over parts of one set share one shape.
+    also_regions: [R, E, N] int labels, each run's E other labellings of its test rows to score
+    it by as well (`Scoring`; frozen regions only); the third output is then (initial MSE [R],
+    initial MSEs under them [R, E]) and the records' also_mse [R, T, E].
 
     The run axis of each chunk is sharded over `devices` (None: all of `jax.devices()`) on a
     1-D mesh with axis "runs"; the pool (inputs, targets) is replicated. A chunk is rounded up to
@@ -526,12 +599,17 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
         # jax arrays: a multi-process jit refuses numpy inputs with a sharding of several hosts
         region_models = jax.device_put(region_models)
         # regions change: each run's test rows as one set, [runs, M]
-        test_rows = jax.device_put(evaluation_rows(tests))
+        test_rows = jax.device_put(evaluation_rows(tests, width=eval_width))
     else:
         region_models = None
         # evaluate each step on the updated region's test rows only: [runs, n_regions, M_r]
         test_rows = jax.device_put(evaluation_rows(tests, regions=np.asarray(regions),
-                                                   n_regions=explorer.cfg.region_slots))
+                                                   n_regions=explorer.cfg.region_slots,
+                                                   width=eval_width))
+    also = None
+    if also_regions is not None:
+        also = jax.device_put(_scorings(also_regions, tests, explorer.cfg.region_slots,
+                                        eval_width, explorer.cfg.adaptive_regions))
     chunk = n if chunk is None else max(1, min(chunk, n))
     chunk = devices_mod.padded_size(chunk, mesh.size)  # every device gets chunk / size runs
     fn = _sharded_run(explorer.run, mesh)
@@ -539,21 +617,45 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
     for start in range(0, n, chunk):
         sl = slice(start, start + chunk)
         batch = (keys[sl], regions[sl], tests[sl], epsilons[sl], test_rows[sl], thetas[sl],
-                 jax.tree.map(lambda a, sl=sl: a[sl], region_models), leaks[sl])
+                 jax.tree.map(lambda a, sl=sl: a[sl], region_models), leaks[sl],
+                 jax.tree.map(lambda a, sl=sl: a[sl], also))
         m = batch[0].shape[0]
         # keep one shape, one compile: pad the chunk by repeating its first run
-        k, r, t, eps, rows, th, rm, lk = devices_mod.pad_batch(batch, chunk)
-        outs.append(devices_mod.unpad(fn(k, inputs, targets, r, t, eps, rows, th, rm, lk), m))
+        k, r, t, eps, rows, th, rm, lk, al = devices_mod.pad_batch(batch, chunk)
+        outs.append(devices_mod.unpad(fn(k, inputs, targets, r, t, eps, rows, th, rm, lk, al),
+                                      m))
     out = outs[0] if len(outs) == 1 else jax.tree.map(lambda *a: jnp.concatenate(a), *outs)
     return devices_mod.gather_to_host(out)
+
+
+def _scorings(also_regions, tests, n_regions: int, width, adaptive: bool) -> Scoring:
+    """Every run's Scoring ([R, E, ...] leaves, numpy) from its other labellings [R, E, N]."""
+    if adaptive:
+        raise ValueError("adaptive regions relabel the test rows: no other scoring")
+    labels = np.asarray(also_regions)
+    tests = np.asarray(tests, bool)
+    if labels.ndim != 3 or labels.shape[0] != tests.shape[0] or labels.shape[2:] != \
+            tests.shape[1:] or not np.issubdtype(labels.dtype, np.integer):
+        raise ValueError(f"also_regions must be int labels [runs, E, N] = [{tests.shape[0]}, "
+                         f"E, {tests.shape[1]}], got {labels.dtype} {labels.shape}")
+    labels = labels.astype(np.int32)
+    if width is None:
+        width = max(evaluation_width(tests, regions=labels[:, e], n_regions=n_regions)
+                    for e in range(labels.shape[1]))
+    rows = np.stack([evaluation_rows(tests, regions=labels[:, e], n_regions=n_regions,
+                                     width=width) for e in range(labels.shape[1])], axis=1)
+    n_test = np.stack([[np.bincount(lab[t], minlength=n_regions) for lab in run]
+                       for run, t in zip(labels, tests, strict=True)]).astype(np.int32)
+    return Scoring(labels, rows, n_test)
 
 
 @functools.lru_cache(maxsize=16)
 def _sharded_run(run, mesh):
     """jit(shard_map(vmap(run))) per (explorer, mesh): repeated run_many calls reuse the compile.
     Axis 0 of keys, regions, tests, epsilons, test rows (by region too), thetas, region
-    models and leaks is the run axis."""
-    return devices_mod.jit_sharded_vmap(run, mesh, in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, 0))
+    models, leaks and other scorings is the run axis."""
+    return devices_mod.jit_sharded_vmap(run, mesh,
+                                        in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, 0, 0))
 
 
 def region_model(points, clusters: ClusterParams, n_slots: int, dim: int | None = None,

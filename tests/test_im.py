@@ -14,6 +14,7 @@ from im.exploration import (
     RegionTestRows,
     eval_set,
     evaluation_rows,
+    evaluation_width,
     make_explorer,
     model_io,
     region_test_counts,
@@ -282,6 +283,18 @@ def test_evaluation_rows_by_region_hand_made():
     # the flat form is unchanged
     np.testing.assert_array_equal(evaluation_rows(tests, multiple=1),
                                   [[0, 1, 3, 4, 6], [1, 2, 3, -1, -1]])
+    # a width found over more runs: each subset of them gets that shape, the same rows
+    for multiple in (1, 3):
+        width = evaluation_width(tests, multiple, regions=regions, n_regions=4)
+        assert width == evaluation_rows(tests, multiple, regions, 4).shape[-1]
+        assert evaluation_width(tests[1:], multiple, regions[1:], 4) <= width
+        np.testing.assert_array_equal(
+            evaluation_rows(tests[1:], multiple, regions[1:], 4, width=width), rows[1:, :, :width]
+            if multiple == 1 else evaluation_rows(tests, multiple, regions, 4)[1:])
+    assert evaluation_width(tests, 1) == 5 == evaluation_rows(tests, 1).shape[-1]
+    assert evaluation_rows(tests[1:], 1, width=5).shape == (1, 5)
+    with pytest.raises(ValueError, match="less than the 2 test rows"):
+        evaluation_rows(tests, 1, regions, 4, width=1)
     with pytest.raises(ValueError, match="both regions and n_regions"):
         evaluation_rows(tests, regions=regions)
     with pytest.raises(ValueError, match="both regions and n_regions"):

@@ -206,7 +206,8 @@ def test_kill_and_resume_equals_uninterrupted(tiny_sweep, tmp_path):
     assert proc.poll() is None, "the sweep finished before it could be killed"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    assert not (out / "experiments/epsilon/eps_1.stage.json").exists()
+    # main's batch held epsilon's runs too (`Sweep.explore_ahead`): the live runs come later
+    assert not (out / "experiments/live/live.stage.json").exists()
     killed = json.loads((out / "timings.json").read_text())  # its stages up to the kill
     assert killed["complete"] is False and not killed["stages"]["dataset"]["reused"]
     for f in out.rglob("*.npz"):  # every file in place is whole (temporaries have other names)
@@ -603,6 +604,89 @@ def test_variants_differing_in_epsilon_theta_and_region_count_run_as_one_batch(t
     other = dataclasses.replace(preset.explore, k=preset.explore.k + 1)
     with pytest.raises(ValueError, match="differ in more than epsilon"):
         pipeline.explore_parts([parts[0], parts[1]._replace(cfg=other)], sw.pool(), keys)
+
+
+def test_experiments_sharing_a_program_explore_as_one_batch_with_their_own_results(tiny_sweep):
+    """With a chunk, the pending pool explorations of different experiments that share a
+    program run as one batch (`Sweep.explore_ahead`), recorded as such; a variant's results
+    equal those of its experiment's batch alone, bit for bit."""
+    from experiments import pipeline
+
+    out, _ = tiny_sweep
+    preset = configs.get_preset("tiny")
+    assert preset.chunk is not None
+    sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
+    experiment = preset.experiment("epsilon")
+    parts = [pipeline.ExplorePart(v.explore, {m: sw.evaluation_labels(v, m) for m in v.methods},
+                                  sw.tests(v.n_runs), f"explore/epsilon/{v.name}")
+             for v in experiment.variants]
+    alone = pipeline.explore_parts(parts, sw.pool(), pipeline.RunKeys(preset.seed),
+                                   preset.chunk)
+    for v, res in zip(experiment.variants, alone, strict=True):
+        record = sw.dir.done(f"experiments/epsilon/{v.name}", sw.variant_key(v))
+        assert {"main/main", "routed/main", "live/pool"} <= set(record["batched_with"])
+        stored = sweep_mod.unflatten(read_npz(out / f"experiments/epsilon/{v.name}.npz"))
+        assert set(stored) == set(res)
+        for m in res:
+            for f, value in res[m].items():
+                np.testing.assert_array_equal(stored[m][f], value, err_msg=f"{m}:{f}")
+
+
+def test_the_routed_comparison_is_main_s_runs_scored_its_way_not_run_again(tiny_sweep):
+    """routed/main is main's runs (same stream and configs, only its test rows' labels
+    differ): the sweep scores main's runs by its labels too instead of running them again
+    (`ExplorePart.also`); its results equal its own exploration's, bit for bit."""
+    from experiments import pipeline
+
+    out, _ = tiny_sweep
+    preset = configs.get_preset("tiny")
+    sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
+    main_e, routed_e = preset.experiment("main"), preset.experiment("routed")
+    v_main, v_routed = main_e.variants[0], routed_e.variants[0]
+    assert sweep_mod._scores_runs_of(routed_e, v_routed, main_e, v_main)
+    assert not sweep_mod._scores_runs_of(main_e, v_main, main_e, v_main)
+    eps = preset.experiment("epsilon")
+    assert not any(sweep_mod._scores_runs_of(eps, v, main_e, v_main) for v in eps.variants)
+    assert sweep_mod._most_twins(preset.experiments) == 1
+    assert sweep_mod._most_twins(configs.get_preset("paper").experiments) == 1
+    assert sweep_mod._most_twins((main_e, eps)) == 0
+    record = sw.dir.done("experiments/routed/main", sw.variant_key(v_routed))
+    assert record["scored_from_runs_of"] == "experiments/main/main"
+    assert "the runs of main/main, scored its way" in (out / "report.md").read_text()
+    part = pipeline.ExplorePart(v_routed.explore, sw._labels(v_routed), sw.tests(v_routed.n_runs),
+                                v_routed.key_stream)
+    alone = pipeline.explore_parts([part], sw.pool(), pipeline.RunKeys(preset.seed),
+                                   preset.chunk)[0]
+    stored = sweep_mod.unflatten(read_npz(out / "experiments/routed/main.npz"))
+    for m in alone:
+        for f, value in alone[m].items():
+            np.testing.assert_array_equal(stored[m][f], value, err_msg=f"{m}:{f}")
+
+
+def test_other_scorings_are_checked(tiny_sweep):
+    """ExplorePart.also: labels that differ on explorable rows, other methods or adaptive
+    regions are refused with one line."""
+    from experiments import pipeline
+
+    out, _ = tiny_sweep
+    preset = configs.get_preset("tiny")
+    sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
+    v = preset.experiment("main").variants[0]
+    labels, tests = sw._labels(v), sw.tests(v.n_runs)
+    part = pipeline.ExplorePart(v.explore, labels, tests, "s")
+    moved = {m: np.where(tests, lab, (lab + 1) % v.explore.n_regions)
+             for m, lab in labels.items()}
+    keys = pipeline.RunKeys(0)
+    with pytest.raises(ValueError, match="differ from the part's on explorable rows"):
+        pipeline.explore_parts([part._replace(also=(moved,))], sw.pool(), keys)
+    with pytest.raises(ValueError, match="are not the part's"):
+        pipeline.explore_parts([part._replace(also=({"latent": labels["latent"]},))],
+                               sw.pool(), keys)
+    adaptive = configs.adaptive_regions(v.explore)
+    with pytest.raises(ValueError, match="no other scoring"):
+        pipeline.explore_parts([part._replace(cfg=adaptive, also=(labels,),
+                                              regions={m: (None, None) for m in labels})],
+                               sw.pool(), keys)
 
 
 def test_routed_comparison_repeats_main_runs_and_scores_them_by_routed_regions(tiny_sweep):
