@@ -9,7 +9,7 @@ import os
 import numpy as np
 
 from experiments import paper_numbers as paper
-from experiments.store import read_json, stage_records, write_json, write_text
+from experiments.store import read_json, read_npz, stage_records, write_json, write_text
 from latent.regions import METHOD_NAMES
 
 
@@ -154,6 +154,21 @@ def _verdicts(stats: dict) -> list[str]:
     return lines
 
 
+def _code_neighbour_line(nb: dict) -> str:
+    """One sentence on how the CAE's codes keep the objects apart
+    (`latent.report.code_neighbours`)."""
+    by = nb["by_type"]
+    if not by:
+        return "Codes: fewer than two objects of any type."
+    types = ", ".join(f"{t} {v['nearest_adjacent']:.0%}" for t, v in by.items())
+    own = ", ".join(f"{t} {v['nearest_of_own_type']:.0%}" for t, v in by.items())
+    return (f"Codes: each object's nearest code among its type's is that of an adjacent grid "
+            f"value (the cup's yaw around the circle) for {types} of the objects; the nearest "
+            f"code of all is of the object's own type for {own}; the closest two objects' "
+            f"codes are {nb['min_distance']:.3f} apart, the median pair "
+            f"{nb['median_distance']:.3f}.")
+
+
 def physics_section(root: str, checksum: str | None = None) -> tuple[dict | None, list[str]]:
     """The physics study's table under the sweep directory `root` (`physics_table.read_table`)
     and the report's section on it; (None, []) without one. checksum: the sweep's own dataset
@@ -240,6 +255,13 @@ def report(sweep, stats: dict) -> dict:
                   f"targets' own entropy, {r['bce_floor']:.4f}), depth RMSE over the objects' "
                   f"pixels {r['object_rmse_m'] * 1e3:.1f} mm, largest pixel error "
                   f"{r['max_abs_m'] * 1e3:.0f} mm."]
+        codes_path = sweep.dir.path("cae", "codes.npz")
+        if os.path.exists(codes_path):
+            from latent.report import code_neighbours, image_objects
+
+            nb = code_neighbours(read_npz(codes_path)["codes"], *image_objects(data))
+            summary["cae"] = dict(r, code_neighbours=nb)
+            lines += ["", _code_neighbour_line(nb)]
         if os.path.exists(sweep.dir.path("figures", "cae_reconstruction.png")):
             lines += ["", "![CAE reconstructions](figures/cae_reconstruction.png)"]
     study, physics_lines = physics_section(sweep.dir.root, data.metadata["checksum"])

@@ -65,6 +65,48 @@ class Annotations:
         return np.where(g == 0, 0, 2 * g - 1 + lifted).astype(np.int64)
 
 
+def code_neighbours(codes, object_type, value_index, cyclic=("cup",)) -> dict:
+    """Whether the object codes keep the objects apart and in order: for each object type,
+    the share of its objects whose nearest code among that type's is an adjacent grid value
+    (index +- 1; around the circle for a `cyclic` parameter, the cup's yaw), and the share
+    whose nearest code of all is of its own type; the closest two objects' distance and the
+    median over all pairs (Euclidean, in code units).
+
+    codes [I, d] one per object image; object_type [I] int (an index into OBJECT_NAMES);
+    value_index [I] int, the object's place in its type's grid of values."""
+    codes = np.asarray(codes, np.float64)
+    object_type, value_index = np.asarray(object_type), np.asarray(value_index)
+    dist = np.linalg.norm(codes[:, None] - codes[None], axis=-1)
+    np.fill_diagonal(dist, np.inf)
+    out = {"min_distance": float(dist.min()) if len(codes) > 1 else None,
+           "median_distance": float(np.median(dist[np.isfinite(dist)]))
+           if len(codes) > 1 else None, "by_type": {}}
+    for t in np.unique(object_type):
+        own = np.flatnonzero(object_type == t)
+        name = OBJECT_NAMES[int(t)]
+        if len(own) < 2:
+            continue
+        nearest = own[dist[np.ix_(own, own)].argmin(axis=1)]
+        step = np.abs(value_index[nearest] - value_index[own])
+        n_values = int(value_index[own].max()) + 1
+        if name in cyclic:
+            step = np.minimum(step, n_values - step)
+        out["by_type"][name] = {
+            "objects": len(own),
+            "nearest_adjacent": float(np.mean(step == 1)),
+            "nearest_of_own_type": float(np.mean(object_type[dist[own].argmin(axis=1)] == t)),
+            "min_distance": float(dist[np.ix_(own, own)].min())}
+    return out
+
+
+def image_objects(data) -> tuple[np.ndarray, np.ndarray]:
+    """(object type [I], value index [I]) of each of a dataset's object images."""
+    n = len(data.images)
+    types, values = np.full(n, -1), np.full(n, -1)
+    types[data.image_index], values[data.image_index] = data.object_type, data.object_index
+    return types, values
+
+
 def _shares(values, n_values, mask):
     counts = np.bincount(values[mask], minlength=n_values).astype(float)
     return counts / max(counts.sum(), 1.0)

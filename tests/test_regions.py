@@ -552,3 +552,29 @@ def test_pairwise_ari_gives_scikit_learns_adjusted_rand_index_for_every_pair():
     assert pairwise_ari(similar[:1]) == []
     with pytest.raises(ValueError, match="R, N"):
         pairwise_ari(similar[0])
+
+
+def test_code_neighbours_hand_made():
+    """Four cups on a circle of yaws (one code out of order) and three cylinders on a line,
+    the largest cylinder's code next to a cup's."""
+    angle = np.arange(4) * np.pi / 2
+    cups = np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    cups[[1, 2]] = cups[[2, 1]]  # yaws 1 and 2 swapped: their nearest codes are not adjacent
+    cylinders = np.array([[5.0, 0.0], [6.0, 0.0], [1.2, 0.0]])  # the last beside cup 0
+    codes = np.concatenate([cups, cylinders])
+    types = np.array([0, 0, 0, 0, 1, 1, 1])
+    values = np.array([0, 1, 2, 3, 0, 1, 2])
+    nb = report.code_neighbours(codes, types, values)
+    cup, cyl = nb["by_type"]["cup"], nb["by_type"]["cylinder"]
+    # cup codes sit on the circle at yaws 0, 2, 1, 3: each one's nearest cup codes are at
+    # +-90 degrees (ties to the lower index), i.e. yaws 0 -> 2 (no), 1 -> 0 (yes) ...
+    assert cup["objects"] == 4
+    assert cup["nearest_adjacent"] == pytest.approx(0.5)
+    assert cup["nearest_of_own_type"] == pytest.approx(0.75)  # cup 0's nearest is a cylinder
+    # cylinder 2 (code 1.2) is nearest to cylinder 0 (code 5): two grid steps
+    assert cyl["nearest_adjacent"] == pytest.approx(2 / 3)
+    assert cyl["nearest_of_own_type"] == pytest.approx(2 / 3)
+    assert nb["min_distance"] == pytest.approx(0.2)
+    # not cyclic: yaw 3 and yaw 0 are then 3 steps apart
+    linear = report.code_neighbours(codes, types, values, cyclic=())
+    assert linear["by_type"]["cup"]["nearest_adjacent"] <= cup["nearest_adjacent"]

@@ -52,6 +52,11 @@ def test_sweep_writes_every_output(tiny_sweep):
     # the encoder's section: its figure is drawn from the CAE checkpoint the cae stage saved
     assert "## Object encoder (CAE)" in report and "figures/cae_reconstruction.png" in report
     assert summary["cae"]["bce"] >= summary["cae"]["bce_floor"] > 0
+    # how the codes keep the objects apart (tiny: 2 objects a type, each the other's neighbour)
+    by_type = summary["cae"]["code_neighbours"]["by_type"]
+    assert set(by_type) == {"cup", "cylinder", "sphere"}
+    assert all(v["objects"] == 2 and v["nearest_adjacent"] == 1.0 for v in by_type.values())
+    assert "Codes: each object's nearest code" in report
     assert summary["fidelity"]["physics"] == "v3" and summary["fidelity"]["floor"] > 0
     from mjx_sim import dataset as ds
 
