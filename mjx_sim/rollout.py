@@ -336,18 +336,26 @@ def make_mjx_rollout(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfi
         m = model_of(p)
         d = mjx.make_data(m).replace(qpos=p.qpos0)
         d = d.replace(ctrl=jnp.concatenate([p.qpos0[:6], jnp.stack([p.finger_open] * 2)]))
-        # the first tick reads the hand's site before stepping: kinematics is all it needs.
-        # mjx.step runs the whole forward pass itself from qpos, qvel and ctrl, so a forward
-        # here would only double the program that is traced and compiled
-        d = mjx.kinematics(m, d)
+
+        def substep(j, carry):
+            d, first = carry
+            d = mjx.step(m, d)
+            # a step's forward pass computes the sites at the state it starts from: after the
+            # first substep, the site where the tick began
+            return d, jnp.where(j == 0, d.site_xpos[tcp], first)
 
         def tick(carry, xs):
             d, touched, vmax, contact_speed, still, read, finger = carry
             target, i = xs
             finger = jnp.where(touched, jnp.maximum(close, finger - step_close), finger)
-            tcp_before = d.site_xpos[tcp]
+            # the hand's site before the tick: the previous tick's last forward pass, as in C
+            # MuJoCo; at the first tick the site at qpos0, from the first substep's forward
+            # pass (a kinematics pass of its own before the scan would add a tenth to the
+            # program traced and compiled)
+            tcp_prev = d.site_xpos[tcp]
             d = d.replace(ctrl=jnp.concatenate([target, jnp.stack([finger, finger])]))
-            d = jax.lax.fori_loop(0, substeps, lambda _, d: mjx.step(m, d), d)
+            d, tcp_first = jax.lax.fori_loop(0, substeps, substep, (d, tcp_prev))
+            tcp_before = jnp.where(i == 0, tcp_first, tcp_prev)
             c = d._impl.contact
             hit = ~touched & jnp.any(pair_mask & (c.dist < 0))
             speed = jnp.linalg.norm(d.site_xpos[tcp] - tcp_before) / ro.dt
