@@ -262,6 +262,7 @@ def _random_labels(keys, n: int, n_regions):
 
 
 _assign_batch = jax.jit(jax.vmap(clustering.assign))
+CHEAP_RUNS = 64  # runs the draws and the assignment are padded to at least (form_regions_batch)
 _assign = jax.jit(clustering.assign)
 
 
@@ -286,18 +287,23 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
     codes, acts, outs = check_inputs(object_codes, actions, outcomes, cfgs.region.bootstrap_size)
     n, runs = acts.shape[0], len(keys)
     # the device programs run on a bucket of runs (copies of run 0 after the real ones, cut
-    # off on return): one compile serves every run count up to it
+    # off on return): one compile serves every run count up to it. The embedding's training
+    # pads to the nearest bucket (its cost grows with the runs); the draws and the assignment,
+    # a few operations a run, to at least CHEAP_RUNS, so that the run counts of a preset's
+    # experiments (the paper's 40, 30 and 10) share one program each
     size = devices.bucket(runs, 8)
+    cheap = max(size, CHEAP_RUNS)
 
-    def padded(a):
-        return devices.pad_rows(a, size)
+    def padded(a, to=size):
+        return devices.pad_rows(a, to)
 
     def real(tree):  # sliced on the host: slicing on the device compiles per shape
         return jax.device_put(jax.tree.map(lambda a: np.asarray(a)[:runs], tree))
 
-    padded_keys = jax.random.wrap_key_data(padded(jax.random.key_data(keys)))
+    padded_keys = jax.random.wrap_key_data(padded(jax.random.key_data(keys), cheap))
     boot, k_embed, k_cluster, seeds = _draw(padded_keys, n, cfgs.region.bootstrap_size)
     boot_np = np.asarray(boot)[:runs]
+    boot = jax.device_put(np.asarray(boot)[:size])  # the embedding's runs, cut on the host
     cluster_key = real(jax.random.key_data(k_cluster))
 
     refits = np.zeros(runs, np.int32)
@@ -346,8 +352,9 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
     params = clustering.fit_clusters_many([z_np[r, boot_np[r]] for r in range(runs)],
                                           cfgs.cluster, np.asarray(seeds)[:runs])
     params = jax.tree.map(lambda *a: np.stack(a), *params)
-    labels = np.asarray(_assign_batch(jax.tree.map(padded, clustering.padded_components(params)),
-                                      padded(z_np)))[:runs]
+    labels = np.asarray(_assign_batch(
+        jax.tree.map(lambda a: padded(a, cheap), clustering.padded_components(params)),
+        padded(z_np, cheap)))[:runs]
     fit = RegionFit(bootstrap=jax.device_put(boot_np), embedding=emb,
                     clusters=jax.device_put(params), cluster_key=cluster_key,
                     refits=refits, method=key)

@@ -211,6 +211,27 @@ def test_random_labels_are_uniform():
     assert (labels[0] != labels[1]).mean() > 0.7  # independent runs: ~3/4 disagree
 
 
+def test_run_counts_up_to_cheap_runs_share_the_draws_and_assignment_programs(pool, batch):
+    """The draws and the region assignment run padded to at least CHEAP_RUNS runs: the paper's
+    40, 30 and 10 runs share one program each; the labels of a run do not depend on it."""
+    keys = jax.random.split(jax.random.key(7), 40)
+    # ObjectIM: a fixed (not learnt) embedding, so its runs' regions are those of their keys
+    before = (regions._draw._cache_size(), regions._assign_batch._cache_size(),
+              regions._random_labels._cache_size())
+    labels = {n: regions.form_regions_batch(keys[:n], "object", *pool, CFGS)[0]
+              for n in (40, 30, 10)}
+    random = {n: regions.form_regions_batch(keys[:n], "random", *pool, CFGS)[0]
+              for n in (40, 30, 10)}
+    after = (regions._draw._cache_size(), regions._assign_batch._cache_size(),
+             regions._random_labels._cache_size())
+    # at most one new program each (none where the batch fixture compiled it already)
+    assert all(a - b <= 1 for a, b in zip(after, before, strict=True)), (before, after)
+    for n in (30, 10):
+        np.testing.assert_array_equal(labels[n], labels[40][:n])
+        np.testing.assert_array_equal(random[n], random[40][:n])
+    np.testing.assert_array_equal(labels[40][:2], batch["object"][0])
+
+
 def test_method_names():
     assert regions.method_key("LatentIM") == "latent" == regions.method_key("latent")
     assert [m.name for m in regions.METHODS.values()] == [
