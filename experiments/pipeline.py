@@ -328,8 +328,14 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
                                     piece, {"rows": [start, stop]}, overwrite=True)
         chunks.append(piece)
         start = stop
-    rec = {f: np.concatenate([np.asarray(c[f]) for c in chunks]) for f in chunks[0]}
+    # the fields every chunk has (a chunk restored from a run before other scorings existed
+    # has none of theirs; it is then only in a batch without them)
+    rec = {f: np.concatenate([np.asarray(c[f]) for c in chunks]) for f in chunks[0]
+           if all(f in c for c in chunks)}
     also_mse, also_initial = rec.pop("also_mse", None), rec.pop("also_initial_mse", None)
+    if any(part.also for part in parts) and also_mse is None:
+        raise ValueError(f"explore_parts: the chunks restored from {checkpoint} hold no other "
+                         f"scorings; delete that folder to compute them")
     out, scored, row = [], [], 0
     for part, (methods, n_runs, k) in zip(parts, spans, strict=True):
         res, others = {}, [{} for _ in part.also]

@@ -213,8 +213,9 @@ def evaluation_rows(tests, multiple: int = 512, regions=None, n_regions: int | N
 
 class Explorer(NamedTuple):
     """init(key, inputs, targets, region, test, epsilon=None, evaluation=None, theta=None,
-      regions=None, leak=None) -> state;
-    step(state, inputs, targets, region, test, n_test, evaluation=None) -> (state, StepRecord);
+      regions=None, leak=None, also=None) -> state;
+    step(state, inputs, targets, region, test, n_test, evaluation=None, also=None) ->
+      (state, StepRecord);
     run(key, inputs[N, in], targets[N, out], region[N], test[N], epsilon=None, test_rows=None,
       theta=None, regions=None, leak=None, also=None) -> (final state, StepRecord stacked over
       steps, MSE after the initial training; with `also`, that and the [E] MSEs under its
@@ -438,7 +439,7 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
                                                              test, s.leak))
             extra["also_mse"] = also_mse(also_sse, also)
         if rs is not None:
-            extra = {"sizes": count, "relabelled": rs.relabelled, "split": rs.split}
+            extra.update(sizes=count, relabelled=rs.relabelled, split=rs.split)
             rs = log_rows(rs, rows, valid).replace(relabelled=jnp.zeros_like(rs.relabelled),
                                                    split=jnp.full_like(rs.split, -1))
         new = ExplorationState(params=params, opt_state=opt_state, buffer=buffer, count=count,
