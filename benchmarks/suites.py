@@ -77,6 +77,9 @@ def _sim(size, run_dir, ctx):
 # steps and MJX's solver iterations then run as graph nodes instead of one launch per kernel
 GRAPHS_WHILE = ("--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,"
                 "CONDITIONAL")
+# XLA's GPU autotuning (of each matmul's kernel) off: the scan's compile without it, and what
+# the kernels it would have picked save at run time
+NO_AUTOTUNE = "--xla_gpu_autotune_level=0"
 # the live loop's simulator calls: a chunk at 8 and at 40 runs per method (default_sim_chunk)
 SIM_GRAPHS_BATCHES = (216, 1072)
 
@@ -245,6 +248,7 @@ def _scan_variants(size, run_dir, ctx):
         "graphs_while": [],
         "unroll4": ["--minibatches-per-iteration", 4],
         "graphs_while_unroll4": ["--minibatches-per-iteration", 4],
+        "autotune0": [],
         "fused_tf32": ["--train-kernel", "fused", "--matmul-precision", "default"],
         "fused_tf32_c128": ["--train-kernel", "fused", "--fused-hidden-chunk", 128,
                             "--matmul-precision", "default"],
@@ -254,7 +258,8 @@ def _scan_variants(size, run_dir, ctx):
                                                                     "--pool", 2048]
     return [(_script("exploration_scan.py", *sizes, "--reference-runs", 1, *args, "--out",
                      _json(run_dir, f"scan_variants_{name}")),
-             {"XLA_FLAGS": GRAPHS_WHILE} if name.startswith("graphs_while") else {})
+             {"XLA_FLAGS": GRAPHS_WHILE} if name.startswith("graphs_while") else
+             {"XLA_FLAGS": NO_AUTOTUNE} if name == "autotune0" else {})
             for name, args in variants.items() if size == "gpu" or "fused" not in name]
 
 
