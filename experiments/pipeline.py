@@ -201,29 +201,26 @@ def _check_part(part: ExplorePart) -> None:
         r = int(np.argmin(explorable))
         raise ValueError(f"k = {cfg.k} interactions per step is larger than run {r}'s whole "
                          f"explorable pool ({int(explorable[r])} interactions)")
-    for m, lab in part.labels.items():
-        if np.asarray(lab).shape != tests.shape:
-            raise ValueError(f"{m}: labels have shape {np.asarray(lab).shape}, the test masks "
-                             f"{tests.shape}")
-        if np.asarray(lab).min() < 0 or np.asarray(lab).max() >= cfg.n_regions:
-            raise ValueError(f"{m}: region labels outside [0, {cfg.n_regions})")
+    for other in part.also:
+        if set(other) != set(part.labels):
+            raise ValueError(f"also: methods {sorted(other)} are not the part's "
+                             f"{sorted(part.labels)}")
+    for prefix, labels in [("", part.labels)] + [("also, ", o) for o in part.also]:
+        for m, lab in labels.items():
+            lab = np.asarray(lab)
+            if lab.shape != tests.shape:
+                raise ValueError(f"{prefix}{m}: labels have shape {lab.shape}, the test masks "
+                                 f"{tests.shape}")
+            if lab.min() < 0 or lab.max() >= cfg.n_regions:
+                raise ValueError(f"{prefix}{m}: region labels outside [0, {cfg.n_regions})")
+            if prefix and not np.array_equal(lab[~tests], np.asarray(part.labels[m])[~tests]):
+                raise ValueError(f"also, {m}: the labels differ from the part's on explorable "
+                                 f"rows; only how test rows are scored may differ")
     if cfg.adaptive_regions and (part.regions is None or set(part.regions) != set(part.labels)):
         raise ValueError("adaptive regions need each method's points and clusters "
                          "(ExplorePart.regions, from pipeline.region_points)")
     if part.also and cfg.adaptive_regions:
         raise ValueError("adaptive regions relabel the test rows: no other scoring (also)")
-    for other in part.also:
-        if set(other) != set(part.labels):
-            raise ValueError(f"also: methods {sorted(other)} are not the part's "
-                             f"{sorted(part.labels)}")
-        for m, lab in other.items():
-            lab = np.asarray(lab)
-            if lab.shape != tests.shape or lab.min() < 0 or lab.max() >= cfg.n_regions:
-                raise ValueError(f"also, {m}: labels must be [{tests.shape}] in "
-                                 f"[0, {cfg.n_regions})")
-            if not np.array_equal(lab[~tests], np.asarray(part.labels[m])[~tests]):
-                raise ValueError(f"also, {m}: the labels differ from the part's on explorable "
-                                 f"rows; only how test rows are scored may differ")
 
 
 def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,

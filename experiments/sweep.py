@@ -597,26 +597,25 @@ class Sweep:
             if p.variant.explore.adaptive_regions else None,
             also=tuple(self._labels(t.variant) for t in p.twins))
             for p in pending]
-        done = pending + [t for p in pending for t in p.twins]  # explore_parts' result order
+        # explore_parts' result order: the variants, then their twins, each with its original
+        done = [(p, None) for p in pending] + [(t, p) for p in pending for t in p.twins]
         names = [_stage_name(p.experiment, p.variant).removeprefix("experiments/")
-                 for p in done]
+                 for p, _ in done]
         t0 = time.perf_counter()
         with self._timed("explore"):
             chunks = self.dir.path(f"{_stage_name(pending[0].experiment, pending[0].variant)}"
-                                   f".chunks-{cfg_mod.config_hash([p.key for p in done])}")
+                                   f".chunks-{cfg_mod.config_hash([p.key for p, _ in done])}")
             results = pipeline.explore_parts(
                 parts, self.pool(), pipeline.RunKeys(self.preset.seed), self.preset.chunk,
                 checkpoint=chunks, log=self.log,
                 scorings=0 if pending[0].variant.explore.adaptive_regions else self._scorings)
             seconds = (time.perf_counter() - t0) / len(pending)  # shared evenly
-            twin_of = {id(t): p for p in pending for t in p.twins}
-            for p, name, res in zip(done, names, results, strict=True):
+            for (p, original), name, res in zip(done, names, results, strict=True):
                 diverged = check_finite(res, p.experiment.name, p.variant.name,
                                         self.preset.seed, self.log)
                 stage = _stage_name(p.experiment, p.variant)
                 self.dir.forget(stage)
                 write_npz(self.dir.path(f"{stage}.npz"), flatten(res))
-                original = twin_of.get(id(p))
                 extra = ({"scored_from_runs_of": _stage_name(original.experiment,
                                                              original.variant)}
                          if original else {"batched_with": [n for n in names if n != name]})
@@ -646,9 +645,8 @@ class Sweep:
         # the loop's state every few minutes, so that a killed sweep resumes mid-run
         saved = self.dir.path(f"{name}.checkpoint-{key}")
         with self._timed("explore"):
-            res = live.run_live(self, variant, variant.live,
-                                variant.key_stream or f"explore/{experiment.name}/"
-                                                      f"{variant.name}", log=self.log,
+            res = live.run_live(self, variant, variant.live, _stream(experiment, variant),
+                                log=self.log,
                                 timings=self.live_timings, checkpoint=saved,
                                 checkpoint_s=self.live_checkpoint_s,
                                 scan_steps=self.live_scan_steps, sim_chunk=self.live_sim_chunk)
