@@ -56,7 +56,8 @@ class CompileClock:
     each their own time) or of the calling thread alone, and the wall-clock seconds during which
     at least one of them was compiling. Programs count XLA compiles, a compilation-cache hit
     included: every jitted function at a new shape, and every eager operation at a new shape
-    (`jnp.asarray` of a host array is one)."""
+    (`jnp.asarray` of a host array is one). exclude_thread: a thread whose events are left
+    out (one that runs another stage beside)."""
 
     # (thread id, program name, seconds, whether XLA's compile, perf_counter at its end)
     _log: list = []
@@ -87,11 +88,13 @@ class CompileClock:
             return len(cls._log)
 
     @classmethod
-    def since(cls, mark: int = 0, this_thread: bool = False) -> CompileTally:
+    def since(cls, mark: int = 0, this_thread: bool = False,
+              exclude_thread: int | None = None) -> CompileTally:
         cls._listen()
         me = threading.get_ident()
         with cls._lock:
-            events = [e for e in cls._log[mark:] if not this_thread or e[0] == me]
+            events = [e for e in cls._log[mark:] if (not this_thread or e[0] == me)
+                      and e[0] != exclude_thread]
         by_name: dict = {}
         for _, name, seconds, _, _ in events:
             by_name[name] = by_name.get(name, 0.0) + seconds
@@ -156,7 +159,9 @@ class Sweep:
         self._running = False  # inside run(): timings.json is written after each stage
         self._timings_lock = threading.Lock()
         self._compile_names: dict = {}  # stage -> {program name: compile seconds}
-        self._side_by_side = False  # the fidelity report runs beside the CAE (accelerators)
+        # the fidelity report runs in a second thread beside the later stages (accelerators)
+        self._side_by_side = False
+        self._fidelity_thread: int | None = None
         self.live_timings: dict = {}  # experiments.live's phases, summed over live variants
         self._data = self._codes = self._pool = None
         self._routed: dict = {}
@@ -177,11 +182,15 @@ class Sweep:
 
     @contextlib.contextmanager
     def _timed(self, stage: str, reused: bool = False):
-        # while two stages run side by side each counts its own thread's compiles
+        # while the fidelity report runs beside, it counts its own thread's compiles and the
+        # other stages every other thread's
         side_by_side = self._side_by_side
         t0, mark = time.perf_counter(), CompileClock.mark()
         yield
-        compiled = CompileClock.since(mark, this_thread=side_by_side)
+        beside = self._fidelity_thread if side_by_side else None
+        compiled = (CompileClock.since(mark, this_thread=True)
+                    if beside == threading.get_ident() else
+                    CompileClock.since(mark, exclude_thread=beside))
         with self._timings_lock:
             entry = self.timings.setdefault(stage, {"seconds": 0.0, "compile_seconds": 0.0,
                                                     "compile_wall_seconds": 0.0,
@@ -713,52 +722,72 @@ class Sweep:
         self.dir.note(overrides=list(self.preset.overrides))
         experiments = selected_experiments(self.preset, only)
         self.dataset()
-        if last >= STAGES.index("cae"):
-            self._fidelity_and_cae()
-        else:
-            self.fidelity()
-        if last < STAGES.index("explore"):
-            return None
-        if last == STAGES.index("explore"):  # e.g. a GPU's part, the CPU's to follow
+        with self._fidelity_beside() as fidelity_done:
+            if last >= STAGES.index("cae"):
+                self.cae()
+            if last < STAGES.index("explore"):
+                return None
+            if last == STAGES.index("explore"):  # e.g. a GPU's part, the CPU's to follow
+                self.explore_ahead(experiments)
+                for e in experiments:
+                    self.explore(e)
+                fidelity_done()
+                self._write_timings()
+                return None
+            stats = {}
+            with self._timed("figures"):
+                self.cae_figure()
             self.explore_ahead(experiments)
             for e in experiments:
-                self.explore(e)
-            self._write_timings()
-            return None
-        stats = {}
-        with self._timed("figures"):
-            self.cae_figure()
-        self.explore_ahead(experiments)
-        for e in experiments:
-            results = self.explore(e)
-            stats[e.name] = self.statistics(e, results)
-            with self._timed("figures"):
-                analysis.figures(e, results, stats[e.name], self)
-        with self._timed("report"):
-            summary = report_mod.report(self, stats)
+                results = self.explore(e)
+                stats[e.name] = self.statistics(e, results)
+                with self._timed("figures"):
+                    analysis.figures(e, results, stats[e.name], self)
+            fidelity_done()  # the report reads it
+            with self._timed("report"):
+                summary = report_mod.report(self, stats)
         self._write_timings()
         return summary
 
-    def _fidelity_and_cae(self) -> None:
-        """The fidelity report (C MuJoCo and scikit-learn on the host's cores) and the CAE.
-        On an accelerator they run side by side, the report in a second thread, since the
-        CAE trains on the device; on a CPU one after the other, as they share its cores."""
+    @contextlib.contextmanager
+    def _fidelity_beside(self):
+        """The fidelity report (C MuJoCo and scikit-learn on the host's cores) beside the
+        stages that follow the dataset. On an accelerator it runs in a second thread from the
+        CAE to the report, since those stages' work is on the device; on a CPU it runs first,
+        as they share its cores. Yields a function that waits for it (raising its error); the
+        context waits for it too on the way out, so no stage is left half written."""
         import jax
 
         if jax.default_backend() == "cpu":
             self.fidelity()
-            self.cae()
+            yield lambda: None
             return
-        from concurrent.futures import ThreadPoolExecutor
+        error: list = []
 
+        def work():
+            try:
+                self.fidelity()
+            except BaseException as e:  # noqa: BLE001  (handed to the main thread)
+                error.append(e)
+
+        thread = threading.Thread(target=work, name="fidelity")
         self._side_by_side = True
-        try:
-            with ThreadPoolExecutor(1, thread_name_prefix="fidelity") as pool:
-                report = pool.submit(self.fidelity)
-                self.cae()
-                report.result()  # its error, if any, once the CAE is done
-        finally:
+        thread.start()
+        self._fidelity_thread = thread.ident
+
+        def done():
+            thread.join()
             self._side_by_side = False
+            if error:
+                raise error[0]
+
+        try:
+            yield done
+        except BaseException:
+            thread.join()  # its error, if any, gives way to this one
+            self._side_by_side = False
+            raise
+        done()
 
     def _write_timings(self, complete: bool = True) -> None:
         """timings.json: this invocation's record on top (rewritten after each stage,

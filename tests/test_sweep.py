@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -83,8 +84,6 @@ def test_compile_clock_counts_programs_and_host_arrays_put_on_the_device_compile
     """Each stage records the programs XLA compiled and the slowest by name; a host array
     through jax.device_put compiles none, through jnp.asarray one per shape (why the pipeline
     puts its arrays)."""
-    import threading
-
     import jax
     import jax.numpy as jnp
 
@@ -118,6 +117,7 @@ def test_compile_clock_counts_programs_and_host_arrays_put_on_the_device_compile
     worker.start()
     worker.join()
     assert clock.since(mark).programs == 1 and clock.since(mark, this_thread=True).programs == 0
+    assert clock.since(mark, exclude_thread=worker.ident).programs == 0
     assert all(isinstance(t["compile_wall_seconds"], float) for t in timings["stages"].values())
 
 
@@ -169,6 +169,60 @@ def test_on_an_accelerator_the_fidelity_report_runs_beside_the_cae_to_the_same_f
     parts = json.loads((tmp_path / "side/fidelity.stage.json").read_text())["timings_s"]
     assert {"kinematics", "floor", "chaos", "chaos_plan", "chaos_simulate", "figures"} <= set(
         parts) and parts["chaos"] >= parts["chaos_simulate"] > 0
+
+
+def test_on_an_accelerator_the_fidelity_report_runs_beside_the_later_stages(tmp_path,
+                                                                            monkeypatch):
+    """The fidelity report runs in its own thread while the stages after the dataset run, is
+    waited for where asked (and on the way out whatever happens), hands its error to the main
+    thread, and each side's timings count only its own thread's compiles."""
+    import jax
+
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    sw = sweep_mod.Sweep(configs.get_preset("tiny"), str(tmp_path), progress=False, log=None)
+    main_thread, body_running, seen = threading.get_ident(), threading.Event(), {}
+    x = np.arange(7 * 5 * 3, dtype=np.float32).reshape(7, 5, 3)  # shapes no other test uses
+
+    def fidelity():
+        assert body_running.wait(60)  # runs while the main thread is in the block
+        with sw._timed("fidelity"):
+            jax.jit(lambda a: a * 5.0 - 2.0)(x)
+        seen["thread"] = threading.get_ident()
+        return {}
+
+    monkeypatch.setattr(sw, "fidelity", fidelity)
+    with sw._fidelity_beside() as done:
+        assert sw._side_by_side
+        with sw._timed("cae"):
+            jax.jit(lambda a: a * 7.0 + 3.0)(x[:2])
+            jax.jit(lambda a: a * 7.0 - 3.0)(x[:3])
+            body_running.set()
+            time.sleep(0.5)
+        done()
+        assert not sw._side_by_side and seen["thread"] != main_thread
+    assert sw.timings["fidelity"]["programs"] == 1 and sw.timings["cae"]["programs"] == 2
+    assert sw.timings["cae"]["side_by_side"] and sw.timings["fidelity"]["side_by_side"]
+
+    def failing():
+        raise RuntimeError("fidelity failed")
+
+    monkeypatch.setattr(sw, "fidelity", failing)
+    with pytest.raises(RuntimeError, match="fidelity failed"):
+        with sw._fidelity_beside() as done:
+            done()
+    assert not sw._side_by_side
+    # an error in the main thread wins, once the report's thread has ended
+    finished = threading.Event()
+
+    def slow():
+        time.sleep(0.3)
+        finished.set()
+
+    monkeypatch.setattr(sw, "fidelity", slow)
+    with pytest.raises(KeyError, match="main"):
+        with sw._fidelity_beside():
+            raise KeyError("main")
+    assert finished.is_set() and not sw._side_by_side
 
 
 def test_timings_are_written_after_each_stage_so_a_killed_sweep_keeps_them(tmp_path):
