@@ -131,6 +131,7 @@ def _collect_paper(run_dir: str, entry: dict) -> None:
             report["preset"] = json.load(f).get("preset")
         kind = name.removeprefix("paper_")
         seconds, compile_s, compile_wall, programs, slowest = {}, {}, {}, {}, {}
+        phases, cache = {}, {}
         for record in _invocation_stages(timings):
             for k, v in record.get("stages", {}).items():
                 if not v.get("reused"):
@@ -140,12 +141,20 @@ def _collect_paper(run_dir: str, entry: dict) -> None:
                         compile_wall[k] = compile_wall.get(k, 0.0) + v["compile_wall_seconds"]
                     if "programs" in v:  # timings from before the count lack it
                         programs[k] = programs.get(k, 0) + v["programs"]
+                    for phase, s in v.get("compile_phases_seconds", {}).items():
+                        phases.setdefault(k, {})[phase] = phases.get(k, {}).get(phase, 0.0) + s
+                    if "cache_hits" in v:  # timings from before the count lack it
+                        hits, misses = cache.get(k, (0, 0))
+                        cache[k] = (hits + v["cache_hits"], misses + v["cache_misses"])
                     for name, s in v.get("slowest_programs", []):
                         slowest.setdefault(k, {})[name] = slowest.get(k, {}).get(name, 0.0) + s
         report |= {"device": timings.get("device"), f"{kind}_s": cmd["seconds"],
                    f"{kind}_stages_s": seconds, f"{kind}_compile_s": compile_s,
                    f"{kind}_compile_wall_s": compile_wall,
                    f"{kind}_programs": programs,
+                   # trace, lower and XLA compile (or cache read) seconds; cache reads, writes
+                   f"{kind}_compile_phases_s": phases,
+                   f"{kind}_cache_hits_misses": cache,
                    f"{kind}_slowest_programs": {  # each invocation's slowest, summed by name
                        k: sorted(v.items(), key=lambda kv: -kv[1])[:5]
                        for k, v in slowest.items()},

@@ -47,6 +47,9 @@ STAGES = ("dataset", "cae", "regions", "explore", "statistics", "figures", "repo
 BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
                   "/jax/core/compile/jaxpr_to_mlir_module_duration", BACKEND_COMPILE_EVENT)
+PHASE_NAMES = ("trace", "lower", "compile")  # COMPILE_EVENTS' phases, in order
+# the persistent compilation cache: an executable read back, one written
+CACHE_EVENTS = ("/jax/compilation_cache/cache_hits", "/jax/compilation_cache/cache_misses")
 
 
 class CompileClock:
@@ -59,8 +62,9 @@ class CompileClock:
     (`jnp.asarray` of a host array is one). exclude_thread: a thread whose events are left
     out (one that runs another stage beside)."""
 
-    # (thread id, program name, seconds, whether XLA's compile, perf_counter at its end)
+    # (thread id, program name, seconds, phase (COMPILE_EVENTS' index), perf_counter at its end)
     _log: list = []
+    _cache_log: list = []  # (thread id, CACHE_EVENTS name, perf_counter)
     _listening = False
     _lock = threading.Lock()
 
@@ -74,33 +78,49 @@ class CompileClock:
             def listen(event: str, duration: float, **kwargs) -> None:
                 if event in COMPILE_EVENTS:
                     entry = (threading.get_ident(), program_name(kwargs.get("fun_name")),
-                             duration, event == BACKEND_COMPILE_EVENT, time.perf_counter())
+                             duration, COMPILE_EVENTS.index(event), time.perf_counter())
                     with cls._lock:
                         cls._log.append(entry)
 
+            def count(event: str, **kwargs) -> None:
+                if event in CACHE_EVENTS:
+                    entry = (threading.get_ident(), event, time.perf_counter())
+                    with cls._lock:
+                        cls._cache_log.append(entry)
+
             jax.monitoring.register_event_duration_secs_listener(listen)
+            jax.monitoring.register_event_listener(count)
             cls._listening = True
 
     @classmethod
-    def mark(cls) -> int:
+    def mark(cls) -> tuple[int, int]:
         cls._listen()
         with cls._lock:
-            return len(cls._log)
+            return len(cls._log), len(cls._cache_log)
 
     @classmethod
-    def since(cls, mark: int = 0, this_thread: bool = False,
+    def since(cls, mark: tuple[int, int] = (0, 0), this_thread: bool = False,
               exclude_thread: int | None = None) -> CompileTally:
         cls._listen()
         me = threading.get_ident()
+
+        def keep(thread):
+            return (not this_thread or thread == me) and thread != exclude_thread
+
         with cls._lock:
-            events = [e for e in cls._log[mark:] if (not this_thread or e[0] == me)
-                      and e[0] != exclude_thread]
+            events = [e for e in cls._log[mark[0]:] if keep(e[0])]
+            cache = [e[1] for e in cls._cache_log[mark[1]:] if keep(e[0])]
         by_name: dict = {}
-        for _, name, seconds, _, _ in events:
+        phases = dict.fromkeys(PHASE_NAMES, 0.0)
+        for _, name, seconds, phase, _ in events:
             by_name[name] = by_name.get(name, 0.0) + seconds
+            phases[PHASE_NAMES[phase]] += seconds
         return CompileTally(seconds=sum(e[2] for e in events),
-                            programs=sum(1 for e in events if e[3]), by_name=by_name,
-                            wall_seconds=covered_seconds([(e[4] - e[2], e[4]) for e in events]))
+                            programs=sum(1 for e in events if PHASE_NAMES[e[3]] == "compile"),
+                            by_name=by_name,
+                            wall_seconds=covered_seconds([(e[4] - e[2], e[4]) for e in events]),
+                            phases=phases, cache_hits=cache.count(CACHE_EVENTS[0]),
+                            cache_misses=cache.count(CACHE_EVENTS[1]))
 
 
 def covered_seconds(intervals) -> float:
@@ -117,12 +137,17 @@ def covered_seconds(intervals) -> float:
 class CompileTally:
     """seconds: tracing, lowering and XLA compile summed; programs: XLA compiles; by_name:
     seconds per program name; wall_seconds: the wall-clock time during which at least one of
-    them ran (less than `seconds` where threads compiled at once)."""
+    them ran (less than `seconds` where threads compiled at once); phases: `seconds` split
+    into trace, lower and compile (XLA's, or reading its result from the persistent cache);
+    cache_hits, cache_misses: executables read from and written to the persistent cache."""
 
     seconds: float
     programs: int
     by_name: dict
     wall_seconds: float = 0.0
+    phases: dict = dataclasses.field(default_factory=dict)
+    cache_hits: int = 0
+    cache_misses: int = 0
 
 
 def program_name(fun_name) -> str:
@@ -199,6 +224,11 @@ class Sweep:
             entry["compile_seconds"] += compiled.seconds
             entry["compile_wall_seconds"] += compiled.wall_seconds
             entry["programs"] += compiled.programs
+            phases = entry.setdefault("compile_phases_seconds", dict.fromkeys(PHASE_NAMES, 0.0))
+            for phase, seconds in compiled.phases.items():
+                phases[phase] += seconds
+            entry["cache_hits"] = entry.get("cache_hits", 0) + compiled.cache_hits
+            entry["cache_misses"] = entry.get("cache_misses", 0) + compiled.cache_misses
             names = self._compile_names.setdefault(stage, {})
             for name, seconds in compiled.by_name.items():
                 names[name] = names.get(name, 0.0) + seconds

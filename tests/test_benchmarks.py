@@ -129,7 +129,8 @@ def test_the_paper_suites_stage_times_add_up_over_a_resumed_sweeps_invocations(t
             "dataset": {"seconds": 0.1, "compile_seconds": 0.0, "reused": True},
             "cae": {"seconds": 60.0, "compile_seconds": 20.0, "compile_wall_seconds": 18.0,
                     "programs": 12, "slowest_programs": [["train", 15.0], ["init", 2.0]],
-                    "reused": False}}}))
+                    "compile_phases_seconds": {"trace": 3.0, "lower": 1.0, "compile": 16.0},
+                    "cache_hits": 4, "cache_misses": 8, "reused": False}}}))
     entry = {"commands": [{"argv": ["rm"], "rc": 0, "seconds": 0.1},
                           {"argv": ["python", "-m", "experiments.sweep"], "rc": 0,
                            "seconds": 230.0, "invocations_s": [160.0, 70.0]}]}
@@ -141,6 +142,8 @@ def test_the_paper_suites_stage_times_add_up_over_a_resumed_sweeps_invocations(t
     assert paper["cold_compile_wall_s"] == {"cae": 18.0}  # the killed one's predates it
     assert paper["cold_programs"] == {"cae": 12}  # the killed invocation's record predates it
     assert paper["cold_slowest_programs"] == {"cae": [["train", 15.0], ["init", 2.0]]}
+    assert paper["cold_compile_phases_s"] == {"cae": {"trace": 3.0, "lower": 1.0, "compile": 16.0}}
+    assert paper["cold_cache_hits_misses"] == {"cae": [4, 8]}
     row = render.paper([({"date": "2026-12-23", "device": "gpu", "commit": "abcdef123",
                           "commit_dirty": True}, paper)])[2]
     assert "**230** (2 invocations)" in row and "| abcdef1+ |" in row  # tree != commit

@@ -12,13 +12,18 @@ PROGRAM = """
 import sys
 import jax, jax.numpy as jnp
 from jax import monitoring
+from experiments.sweep import CompileClock
 from mjx_sim import compile_cache
 hits = []
 monitoring.register_event_listener(
     lambda name, **kw: hits.append(name) if name.endswith("cache_hits") else None)
 print("cache:", compile_cache.enable(sys.argv[1]))
-jax.jit(lambda x: jnp.sin(x) @ x.T + jnp.cos(x).sum())(jnp.ones((32, 32))).block_until_ready()
+x = jax.device_put(jnp.ones((32, 32)))
+mark = CompileClock.mark()
+jax.jit(lambda x: jnp.sin(x) @ x.T + jnp.cos(x).sum())(x).block_until_ready()
+tally = CompileClock.since(mark)
 print("hits:", len(hits))
+print("tally:", tally.cache_hits, tally.cache_misses, tally.programs)
 """
 
 
@@ -35,10 +40,12 @@ def test_a_second_process_reuses_the_cache_and_corrupt_entries_warn_once(tmp_pat
     cache = tmp_path / "cache"
     first, _ = _run(cache)
     assert first["cache"] == str(cache) and first["hits"] == "0"
+    assert first["tally"] == "0 1 1"  # the sweep's clock: one program, written to the cache
     entries = [p for p in cache.iterdir() if not p.name.startswith(".")]
     assert entries  # a program compiled in milliseconds is kept
     second, _ = _run(cache)
     assert int(second["hits"]) >= 1
+    assert second["tally"] == "1 0 1"  # read back: still one program, now a hit
     for p in entries:
         p.write_bytes(b"not a compiled program")
     third, err = _run(cache)

@@ -103,6 +103,8 @@ def test_compile_clock_counts_programs_and_host_arrays_put_on_the_device_compile
     first = clock.since(mark)
     assert first.programs == 1 and set(first.by_name) == {"triple_plus_one"}
     assert first.seconds == pytest.approx(first.by_name["triple_plus_one"]) and first.seconds > 0
+    assert first.seconds == pytest.approx(sum(first.phases.values()))
+    assert set(first.phases) == {"trace", "lower", "compile"} and first.phases["compile"] > 0
     # one thread's phases (trace, lower, compile) follow each other: their wall time is at most
     # their sum
     assert 0 < first.wall_seconds <= first.seconds + 1e-6
@@ -119,6 +121,9 @@ def test_compile_clock_counts_programs_and_host_arrays_put_on_the_device_compile
     assert clock.since(mark).programs == 1 and clock.since(mark, this_thread=True).programs == 0
     assert clock.since(mark, exclude_thread=worker.ident).programs == 0
     assert all(isinstance(t["compile_wall_seconds"], float) for t in timings["stages"].values())
+    for t in timings["stages"].values():  # the phases add up to the compile seconds
+        assert sum(t["compile_phases_seconds"].values()) == pytest.approx(t["compile_seconds"])
+        assert t["cache_hits"] >= 0 and t["cache_misses"] >= 0
 
 
 def test_covered_seconds_is_the_length_of_a_union_of_intervals():
