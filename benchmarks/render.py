@@ -125,6 +125,11 @@ def dataset(entries) -> list[str]:
 
 def scan(entries) -> list[str]:
     rows = []
+    # each run's rows by runs a call (scan-sizes), in the order given otherwise
+    first = {}
+    for i, (run, _) in enumerate(entries):
+        first.setdefault(run.get("dir"), i)
+    entries = sorted(entries, key=lambda e: (first[e[0].get("dir")], e[1].get("runs") or 0))
     for run, data in entries:
         kernel = data.get("train_kernel", "xla")
         if data.get("fused_hidden_chunk"):

@@ -586,8 +586,8 @@ class Sweep:
         return {v.name: out[v.name] for v in experiment.variants}
 
     def explore_ahead(self, experiments) -> None:
-        """Pending pool explorations of several `experiments` computed together before
-        `explore` reads them back, where that saves runs; the same results either way.
+        """The pending pool explorations of `experiments`, computed before `explore` reads
+        them back, together where that saves runs; the same results either way.
 
         - A variant that repeats another's runs and differs only in how its test rows are
           scored (the routed comparison: main's runs, routed) is not run again: the other's
@@ -597,7 +597,9 @@ class Sweep:
           to back in calls of that size, instead of one batch per experiment with its last call
           padded up to the chunk: fewer calls and padded runs (a run's numbers do not depend on
           the runs beside it in a call of a given shape). Without a chunk each experiment keeps
-          its own batch: other batch sizes would be other programs, rounding otherwise."""
+          its own batch: other batch sizes would be other programs, rounding otherwise.
+        - Every pending batch is computed here (`_explore_batches`: on an accelerator one
+          compiles while another runs); `explore` then reads them back."""
         from experiments import pipeline
 
         pending: list[_Pending] = []
@@ -616,32 +618,60 @@ class Sweep:
         for p in pending:
             scope = None if self.preset.chunk is not None else p.experiment.name
             groups.setdefault((scope, pipeline.program_config(p.variant.explore)), []).append(p)
-        batches = [g for g in groups.values()
-                   if any(p.twins for p in g) or len({p.experiment.name for p in g}) > 1]
-        for batch in self._bar(batches, "explore (experiments together)"):
-            self._explore_batch(batch)
+        self._explore_batches(list(groups.values()))
 
-    def _explore_batch(self, pending: list[_Pending]) -> list[dict]:
-        """Variants of one program explored as one batch of runs (`pipeline.explore_parts`),
-        their twins scored from the same runs; each variant's and twin's results written and
-        recorded as its stage. Returns each variant's {method: arrays}, in order, then each
-        twin's."""
+    def _batch_parts(self, pending: list[_Pending]) -> list:
+        """The `pipeline.ExplorePart`s of a batch: its variants' region labels (the regions
+        stage, computed here where not yet), test rows, key streams and twins' labels."""
         from experiments import pipeline
-        from latent.regions import METHOD_NAMES
 
-        parts = [pipeline.ExplorePart(
+        return [pipeline.ExplorePart(
             p.variant.explore, self._labels(p.variant), self.tests(p.variant.n_runs),
             _stream(p.experiment, p.variant),
             {m: self.region_points(p.variant, m) for m in p.variant.methods}
             if p.variant.explore.adaptive_regions else None,
             also=tuple(self._labels(t.variant) for t in p.twins))
             for p in pending]
+
+    def _explore_batches(self, batches: list[list[_Pending]]) -> None:
+        """Several batches (`_explore_batch`), their parts prepared first. On an accelerator
+        two run at once from two threads, so that one compiles on the host while the other
+        runs on the device (the same programs on the same inputs: the same results); on a CPU
+        one after the other, as compiling and running share its cores."""
+        import jax
+
+        parts = [self._batch_parts(b) for b in batches]
+        self.pool()  # built once, here, not by two threads at once
+        if jax.default_backend() == "cpu" or len(batches) < 2:
+            for batch, part in zip(self._bar(batches, "explore"), parts, strict=True):
+                self._explore_batch(batch, part)
+            return
+        from concurrent.futures import ThreadPoolExecutor
+
+        with self._timed("explore"), ThreadPoolExecutor(
+                2, thread_name_prefix="explore") as workers:
+            futures = [workers.submit(self._explore_batch, batch, part, timed=False)
+                       for batch, part in zip(batches, parts, strict=True)]
+            for future in self._bar(futures, "explore"):
+                future.result()
+
+    def _explore_batch(self, pending: list[_Pending], parts: list | None = None,
+                       timed: bool = True) -> list[dict]:
+        """Variants of one program explored as one batch of runs (`pipeline.explore_parts`),
+        their twins scored from the same runs; each variant's and twin's results written and
+        recorded as its stage. parts: `_batch_parts(pending)` where already made; timed:
+        whether this call times itself as the explore stage (not where a caller times several
+        at once). Returns each variant's {method: arrays}, in order, then each twin's."""
+        from experiments import pipeline
+        from latent.regions import METHOD_NAMES
+
+        parts = self._batch_parts(pending) if parts is None else parts
         # explore_parts' result order: the variants, then their twins, each with its original
         done = [(p, None) for p in pending] + [(t, p) for p in pending for t in p.twins]
         names = [_stage_name(p.experiment, p.variant).removeprefix("experiments/")
                  for p, _ in done]
         t0 = time.perf_counter()
-        with self._timed("explore"):
+        with self._timed("explore") if timed else contextlib.nullcontext():
             chunks = self.dir.path(f"{_stage_name(pending[0].experiment, pending[0].variant)}"
                                    f".chunks-{cfg_mod.config_hash([p.key for p, _ in done])}")
             results = pipeline.explore_parts(

@@ -230,6 +230,57 @@ def test_on_an_accelerator_the_fidelity_report_runs_beside_the_later_stages(tmp_
     assert finished.is_set() and not sw._side_by_side
 
 
+@pytest.mark.slow  # about 8 s
+def test_on_an_accelerator_two_explorations_run_at_once_to_the_same_results(
+        tiny_sweep, tmp_path, monkeypatch):
+    """Where JAX's backend is not the CPU the pending batches run two at a time from two
+    threads (one compiling while the other runs): every stored array as one after the other
+    (the CPU computes both here), each variant's stage recorded, the stage timed once.
+    Without a chunk, so that each experiment is a batch of its own; two experiments."""
+    import shutil
+
+    import jax
+
+    ref, _ = tiny_sweep
+    preset = dataclasses.replace(configs.get_preset("tiny"), chunk=None)
+    only = ("main", "epsilon")
+    pool = [(e, v) for e in preset.experiments for v in e.variants
+            if v.live is None and e.name in only]
+    outs = {}
+    for backend in ("cpu", "gpu"):
+        out = outs[backend] = tmp_path / backend
+        shutil.copytree(ref, out)
+        store = SweepDir(str(out))
+        for e, v in pool:
+            store.forget(f"experiments/{e.name}/{v.name}")
+        monkeypatch.setattr(jax, "default_backend", lambda backend=backend: backend)
+        sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
+        calls, threads = [], set()
+        explore_batch = sw._explore_batch
+
+        def watched(pending, parts=None, timed=True, calls=calls, threads=threads,
+                    explore_batch=explore_batch):
+            calls.append(timed)
+            threads.add(threading.get_ident())
+            return explore_batch(pending, parts, timed)
+
+        monkeypatch.setattr(sw, "_explore_batch", watched)
+        sw.run(only=",".join(only), until="explore")
+        assert len(calls) == 2 and not sw.timings["explore"]["reused"]
+        if backend == "gpu":
+            assert not any(calls) and threading.get_ident() not in threads and len(threads) == 2
+        else:
+            assert all(calls) and threads == {threading.get_ident()}
+        for e, v in pool:
+            assert store.done(f"experiments/{e.name}/{v.name}", sw.variant_key(v))
+    for e, v in pool:
+        name = f"experiments/{e.name}/{v.name}.npz"
+        a, b = read_npz(outs["cpu"] / name), read_npz(outs["gpu"] / name)
+        assert a.keys() == b.keys(), name
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=f"{name} {k}")
+
+
 def test_timings_are_written_after_each_stage_so_a_killed_sweep_keeps_them(tmp_path):
     """Inside run() each timed stage rewrites this invocation's record (complete: false);
     the next invocation keeps it under "earlier". Outside run() nothing is written."""
