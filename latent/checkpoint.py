@@ -25,9 +25,11 @@ The module knows nothing about any model, so the CAE (``latent.cae``) and the VA
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
+import threading
 import uuid
 from typing import Any
 
@@ -69,6 +71,22 @@ def _check_metadata(metadata) -> dict:
         raise TypeError(f"metadata must be JSON-serialisable: {e}") from e
 
 
+# orbax's checkpointers are not safe to run from two threads at once (seen with two saves to
+# different paths: one's temporary directory was removed under the other), so a process's
+# saves and reads take turns
+_ORBAX = threading.RLock()
+
+
+def _one_at_a_time(fn):
+    @functools.wraps(fn)
+    def locked(*args, **kwargs):
+        with _ORBAX:
+            return fn(*args, **kwargs)
+
+    return locked
+
+
+@_one_at_a_time
 def save(path: str | os.PathLike, pytree: Any, metadata: dict | None = None,
          overwrite: bool = False) -> str:
     """Write `pytree` and the JSON-serialisable `metadata` as one orbax checkpoint directory.
@@ -116,6 +134,7 @@ def _check_exists(path: str) -> None:
         raise FileNotFoundError(f"no checkpoint at {path}")
 
 
+@_one_at_a_time
 def read_metadata(path: str | os.PathLike) -> dict:
     """The metadata dict of the checkpoint at `path`, without reading its arrays."""
     path = os.path.abspath(os.fspath(path))
@@ -125,6 +144,7 @@ def read_metadata(path: str | os.PathLike) -> dict:
     return dict(restored[_METADATA] or {})
 
 
+@_one_at_a_time
 def restore(path: str | os.PathLike, target: Any = None) -> tuple[Any, dict]:
     """Read the checkpoint at `path`: ``(pytree, metadata)``.
 

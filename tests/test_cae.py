@@ -341,6 +341,32 @@ def test_checkpoint_generic(tmp_path):
         checkpoint.save(tmp_path / "u", tree, {"bad": object()})
 
 
+def test_checkpoints_saved_from_two_threads_at_once_all_restore(tmp_path):
+    """Two threads saving and overwriting their own checkpoints at the same time (the sweep's
+    explorations on an accelerator): each ends with what it wrote last."""
+    import threading
+
+    errors = []
+
+    def work(name):
+        try:
+            for i in range(6):
+                checkpoint.save(tmp_path / name, {"x": np.full(64, i, np.float32)},
+                                {"i": i}, overwrite=True)
+        except Exception as e:  # noqa: BLE001  (reported below)
+            errors.append(e)
+
+    threads = [threading.Thread(target=work, args=(name,)) for name in ("a", "b")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    for name in ("a", "b"):
+        got, meta = checkpoint.restore(tmp_path / name)
+        assert meta == {"i": 5} and np.all(np.asarray(got["x"]) == 5)
+
+
 def test_checkpoint_written_on_another_device_restores_here(tmp_path):
     """A GPU sweep's checkpoints must restore on a CPU: orbax records each jax.Array's device,
     and without an explicit target sharding it refuses another topology."""
