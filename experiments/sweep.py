@@ -184,9 +184,10 @@ class Sweep:
         self._running = False  # inside run(): timings.json is written after each stage
         self._timings_lock = threading.Lock()
         self._compile_names: dict = {}  # stage -> {program name: compile seconds}
-        # the fidelity report runs in a second thread beside the later stages (accelerators)
+        # a stage running in a second thread beside the main one's (accelerators: the CAE
+        # beside the dataset, then the fidelity report beside the later stages)
         self._side_by_side = False
-        self._fidelity_thread: int | None = None
+        self._beside_thread: int | None = None
         self.live_timings: dict = {}  # experiments.live's phases, summed over live variants
         self._data = self._codes = self._pool = None
         self._routed: dict = {}
@@ -207,12 +208,12 @@ class Sweep:
 
     @contextlib.contextmanager
     def _timed(self, stage: str, reused: bool = False):
-        # while the fidelity report runs beside, it counts its own thread's compiles and the
-        # other stages every other thread's
+        # while a stage runs beside, it counts its own thread's compiles and the other stages
+        # every other thread's
         side_by_side = self._side_by_side
         t0, mark = time.perf_counter(), CompileClock.mark()
         yield
-        beside = self._fidelity_thread if side_by_side else None
+        beside = self._beside_thread if side_by_side else None
         compiled = (CompileClock.since(mark, this_thread=True)
                     if beside == threading.get_ident() else
                     CompileClock.since(mark, exclude_thread=beside))
@@ -269,11 +270,7 @@ class Sweep:
                 self._data = ds.load(self.dataset_path)
             self.log(f"dataset: {len(self._data)} interactions from {self.dataset_path}")
             return self._data
-        stage = overrides.stage_configs(self.preset)
-        # the stage's dataset field is the default grid of the same physics (as it always was:
-        # the preset's grid is hashed beside it), so that v1 sweeps keep their keys
-        key = cfg_mod.config_hash(self.preset.dataset, dataclasses.replace(
-            stage, dataset=ds.DatasetConfig(physics=self.preset.dataset.physics)))
+        stage, key = self._dataset_stage()
         path = self.dir.path("dataset", "dataset.npz")
         if self.dir.done("dataset", key):
             with self._timed("dataset", reused=True):
@@ -294,6 +291,58 @@ class Sweep:
         shutil.rmtree(partial, ignore_errors=True)
         self._data = ds.load(path)  # what later stages see is what the file holds
         return self._data
+
+    def _dataset_stage(self):
+        """(the simulation's stage configs, the dataset stage's key)."""
+        from mjx_sim import dataset as ds
+
+        stage = overrides.stage_configs(self.preset)
+        # the stage's dataset field is the default grid of the same physics (as it always was:
+        # the preset's grid is hashed beside it), so that v1 sweeps keep their keys
+        return stage, cfg_mod.config_hash(self.preset.dataset, dataclasses.replace(
+            stage, dataset=ds.DatasetConfig(physics=self.preset.dataset.physics)))
+
+    @contextlib.contextmanager
+    def _cae_beside_dataset(self, cae: bool):
+        """Around the dataset stage: where it is to be simulated on an accelerator and the CAE
+        follows (`cae`), the CAE trains in a second thread meanwhile on the objects' images,
+        rendered first (`mjx_sim.dataset.render_images`): the images need no simulation, and
+        the dataset's compiles run on the host while the CAE runs on the device. Checked on
+        the way out against the images the dataset holds (a CAE of other images is dropped,
+        to be computed again)."""
+        import jax
+
+        if (not cae or jax.default_backend() == "cpu" or self._data is not None
+                or self.dataset_path or self.reuse_only
+                or self.dir.done("dataset", self._dataset_stage()[1])):
+            yield
+            return
+        from mjx_sim import dataset as ds
+
+        images = ds.render_images(self._dataset_stage()[0])
+        error: list = []
+
+        def work():
+            try:
+                self.cae(images)
+            except BaseException as e:  # noqa: BLE001  (handed to the main thread)
+                error.append(e)
+
+        thread = threading.Thread(target=work, name="cae")
+        self._side_by_side = True
+        thread.start()
+        self._beside_thread = thread.ident
+        try:
+            yield
+        finally:
+            thread.join()
+            self._side_by_side = False
+        if error:
+            raise error[0]
+        if not np.array_equal(self.dataset().images, images):
+            self.log("cae: the dataset's images differ from those rendered for the CAE; "
+                     "training it again on the dataset's")
+            self._codes = None
 
     def fidelity(self) -> dict:
         """dataset/fidelity.json and figures/world_*.png: the simulated world's physical
@@ -323,24 +372,26 @@ class Sweep:
     def _dataset_key(self) -> str:
         return self.dataset().metadata["checksum"]
 
-    def _images_key(self) -> str:
-        """Digest of the distinct objects' depth images, all the CAE sees: they are rendered
-        at the objects' nominal poses, so datasets of other physics share them (and a CAE)."""
-        images = np.ascontiguousarray(self.dataset().images)
+    def _images_key(self, images=None) -> str:
+        """Digest of the distinct objects' depth images (default: the dataset's), all the CAE
+        sees: they are rendered at the objects' nominal poses, so datasets of other physics
+        share them (and a CAE)."""
+        images = np.ascontiguousarray(self.dataset().images if images is None else images)
         digest = hashlib.sha256(f"{images.dtype}{images.shape}".encode())
         digest.update(images.tobytes())
         return digest.hexdigest()[:16]
 
-    def cae(self):
+    def cae(self, images=None):
         """I_enc of every distinct image [n_images, code_dim]: computed, reused from DIR, or
         copied from a sweep directory in `cae_from` that holds the CAE of the same images and
-        config."""
+        config. images: the dataset's distinct images where they are known before it is
+        (`_cae_beside_dataset`); default: the dataset's."""
         from latent import cae
 
         if self._codes is not None:
             return self._codes
-        data = self.dataset()
-        key = cfg_mod.config_hash("images", self._images_key(), self.preset.cae,
+        images = self.dataset().images if images is None else images
+        key = cfg_mod.config_hash("images", self._images_key(images), self.preset.cae,
                                   self.preset.cae_image_size, self.preset.matmul_precision)
         codes_path = self.dir.path("cae", "codes.npz")
         if self.dir.done("cae", key):
@@ -375,7 +426,7 @@ class Sweep:
         self.dir.forget("cae")
         t0 = time.perf_counter()
         with self._timed("cae"):
-            images = downsample(data.images, self.preset.cae_image_size)
+            images = downsample(images, self.preset.cae_image_size)
             # a killed sweep resumes the training from its last checkpoint (every few minutes)
             training = self.dir.path("cae", "training")
             state, history = cae.fit_cae(images, self.preset.cae, progress=self.progress,
@@ -781,7 +832,8 @@ class Sweep:
         self.dir.claim(self.preset.name, self.preset.seed)
         self.dir.note(overrides=list(self.preset.overrides))
         experiments = selected_experiments(self.preset, only)
-        self.dataset()
+        with self._cae_beside_dataset(last >= STAGES.index("cae")):
+            self.dataset()
         with self._fidelity_beside() as fidelity_done:
             if last >= STAGES.index("cae"):
                 self.cae()
@@ -833,7 +885,7 @@ class Sweep:
         thread = threading.Thread(target=work, name="fidelity")
         self._side_by_side = True
         thread.start()
-        self._fidelity_thread = thread.ident
+        self._beside_thread = thread.ident
 
         def done():
             thread.join()

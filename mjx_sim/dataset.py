@@ -222,6 +222,19 @@ def render_objects(configs: StageConfigs, object_type: str, values: np.ndarray,
     return np.stack([np.asarray(render(*pose)) for pose in poses]).astype(np.float32), compile_s
 
 
+def render_images(configs: StageConfigs) -> np.ndarray:
+    """The distinct objects' depth images, as `generate` stores them (`Dataset.images`, in
+    the same order), rendered without simulating anything: what the CAE trains on."""
+    images = []
+    for type_id in sorted(set(_grid_rows(configs)[0]["type"].tolist())):
+        object_type = scene.OBJECT_TYPES[type_id]
+        values = scene.object_size_values(configs.scene.objects, object_type,
+                                          configs.dataset.n_object_values)
+        models = object_models(configs, object_type, values)
+        images.append(render_objects(configs, object_type, values, models)[0])
+    return np.concatenate(images)
+
+
 def _batches(rows: np.ndarray, batch_size: int):
     return [rows[start:start + batch_size] for start in range(0, len(rows), batch_size)]
 

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from experiments import configs
+from experiments import configs, overrides
 from experiments import sweep as sweep_mod
 from experiments.store import SweepDir, read_npz
 
@@ -228,6 +228,52 @@ def test_on_an_accelerator_the_fidelity_report_runs_beside_the_later_stages(tmp_
         with sw._fidelity_beside():
             raise KeyError("main")
     assert finished.is_set() and not sw._side_by_side
+
+
+@pytest.mark.slow  # about 20 s: two tiny datasets and three CAEs
+def test_on_an_accelerator_the_cae_trains_beside_the_dataset_to_the_same_codes(
+        tiny_sweep, tmp_path, monkeypatch):
+    """Where JAX's backend is not the CPU and the dataset is to be simulated, the CAE trains
+    in a second thread meanwhile, on images rendered without simulating: the same images as
+    the dataset's (mjx_sim.dataset.render_images), the same codes as one after the other."""
+    import jax
+
+    from mjx_sim import dataset as ds
+
+    ref, _ = tiny_sweep
+    data = ds.load(str(ref / "dataset/dataset.npz"))
+    preset = configs.get_preset("tiny")
+    stage = overrides.stage_configs(preset)
+    np.testing.assert_array_equal(ds.render_images(stage), data.images)
+    # the C engine named, since "auto" would pick MJX off the CPU
+    preset = dataclasses.replace(preset, dataset=dataclasses.replace(preset.dataset,
+                                                                     engine="c"))
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    sw = sweep_mod.Sweep(preset, str(tmp_path / "beside"), progress=False, log=None)
+    threads = {}
+    cae = sw.cae
+
+    def watched(images=None):
+        threads[threading.get_ident()] = images is not None
+        return cae(images)
+
+    monkeypatch.setattr(sw, "cae", watched)
+    sw.run(until="cae")
+    assert threading.get_ident() not in [t for t, given in threads.items() if given]
+    assert any(threads.values())  # trained from the rendered images, in another thread
+    assert sw.timings["cae"]["side_by_side"] and sw.timings["dataset"]["side_by_side"]
+    assert not sw.timings["cae"]["reused"] and not sw.timings["dataset"]["reused"]
+    np.testing.assert_array_equal(read_npz(ref / "cae/codes.npz")["codes"],
+                                  read_npz(tmp_path / "beside/cae/codes.npz")["codes"])
+    assert sw._side_by_side is False
+    # images rendered otherwise than the dataset's: that CAE is dropped and trained again
+    monkeypatch.setattr(ds, "render_images", lambda stage: data.images[::-1].copy())
+    logged = []
+    sw = sweep_mod.Sweep(preset, str(tmp_path / "other"), progress=False, log=logged.append)
+    sw.run(until="cae")
+    assert any("differ from those rendered" in line for line in logged)
+    np.testing.assert_array_equal(read_npz(ref / "cae/codes.npz")["codes"],
+                                  read_npz(tmp_path / "other/cae/codes.npz")["codes"])
 
 
 @pytest.mark.slow  # about 8 s
