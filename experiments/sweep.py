@@ -312,37 +312,53 @@ class Sweep:
         to be computed again)."""
         import jax
 
+        stage, key = self._dataset_stage()
         if (not cae or jax.default_backend() == "cpu" or self._data is not None
-                or self.dataset_path or self.reuse_only
-                or self.dir.done("dataset", self._dataset_stage()[1])):
+                or self.dataset_path or self.reuse_only or self.dir.done("dataset", key)):
             yield
             return
         from mjx_sim import dataset as ds
 
-        images = ds.render_images(self._dataset_stage()[0])
-        error: list = []
-
-        def work():
-            try:
-                self.cae(images)
-            except BaseException as e:  # noqa: BLE001  (handed to the main thread)
-                error.append(e)
-
-        thread = threading.Thread(target=work, name="cae")
-        self._side_by_side = True
-        thread.start()
-        self._beside_thread = thread.ident
-        try:
+        images = ds.render_images(stage)
+        with self._beside("cae", lambda: self.cae(images)):
             yield
-        finally:
-            thread.join()
-            self._side_by_side = False
-        if error:
-            raise error[0]
         if not np.array_equal(self.dataset().images, images):
             self.log("cae: the dataset's images differ from those rendered for the CAE; "
                      "training it again on the dataset's")
             self._codes = None
+
+    @contextlib.contextmanager
+    def _beside(self, name: str, work):
+        """`work()` in a second thread (named `name`) beside the main thread's stages, each
+        side timed with its own thread's compiles (`_timed`). Yields a function that waits for
+        it and raises its error; the context waits for it too on the way out, where an error
+        of the main thread's wins over its."""
+        error: list = []
+
+        def run():
+            try:
+                work()
+            except BaseException as e:  # noqa: BLE001  (handed to the main thread)
+                error.append(e)
+
+        thread = threading.Thread(target=run, name=name)
+        self._side_by_side = True
+        thread.start()
+        self._beside_thread = thread.ident
+
+        def done():
+            thread.join()
+            self._side_by_side = False
+            if error:
+                raise error[0]
+
+        try:
+            yield done
+        except BaseException:
+            thread.join()  # its error, if any, gives way to this one
+            self._side_by_side = False
+            raise
+        done()
 
     def fidelity(self) -> dict:
         """dataset/fidelity.json and figures/world_*.png: the simulated world's physical
@@ -874,32 +890,8 @@ class Sweep:
             self.fidelity()
             yield lambda: None
             return
-        error: list = []
-
-        def work():
-            try:
-                self.fidelity()
-            except BaseException as e:  # noqa: BLE001  (handed to the main thread)
-                error.append(e)
-
-        thread = threading.Thread(target=work, name="fidelity")
-        self._side_by_side = True
-        thread.start()
-        self._beside_thread = thread.ident
-
-        def done():
-            thread.join()
-            self._side_by_side = False
-            if error:
-                raise error[0]
-
-        try:
+        with self._beside("fidelity", self.fidelity) as done:
             yield done
-        except BaseException:
-            thread.join()  # its error, if any, gives way to this one
-            self._side_by_side = False
-            raise
-        done()
 
     def _write_timings(self, complete: bool = True) -> None:
         """timings.json: this invocation's record on top (rewritten after each stage,
