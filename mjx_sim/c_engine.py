@@ -20,8 +20,12 @@ import contextlib
 import dataclasses
 import multiprocessing
 import os
+import pickle
+import shutil
 import sys
+import tempfile
 import types
+import weakref
 
 import mujoco
 import numpy as np
@@ -130,9 +134,10 @@ def interaction(m: mujoco.MjModel, ctl: Control, qpos0, targets, finger_open):
 _worker_models: list[mujoco.MjModel] | None = None
 
 
-def _init_worker(models, cpus):
+def _init_worker(models_path, cpus):
     global _worker_models
-    _worker_models = models
+    with open(models_path, "rb") as f:
+        _worker_models = pickle.load(f)
     _use_cpus(cpus)
 
 
@@ -172,7 +177,7 @@ class Runner:
         self.workers = workers or (len(self.cpus) if self.cpus else os.cpu_count()) or 1
         self.processes = processes and self.workers > 1
         self._pool = None
-        self.worker_cpus: dict[int, set[int] | None] = {}  # pid -> CPUs, once the pool started
+        self.worker_cpus: dict[int, set[int] | None] = {}  # pid -> CPUs of the workers up at start
 
     def __call__(self, variant, qpos0, targets, finger_open) -> list:
         n = len(variant)
@@ -191,15 +196,26 @@ class Runner:
     def start(self) -> None:
         """Starts the worker processes now (else on the first batch that needs them)."""
         # spawn, not fork: the parent runs JAX's threads, which a fork would copy. The pool
-        # starts a worker per task submitted while none is idle: one no-op task per worker
-        # starts them all here, within _bare_main
+        # spawns a worker per task submitted while none is idle: one no-op task per worker
+        # spawns them all here, within _bare_main. The models go to the workers as a file, not
+        # as the initializer's arguments: a spawn writes those into a pipe that the new process
+        # reads once its interpreter is up, so past the pipe's buffer (64 KiB; 12 cylinder
+        # models pickle to 470 KB) each spawn waited for the last worker's start. Workers may
+        # still be starting when the no-op tasks are done (the first ones up can run them
+        # all), so the file stays until close() or the runner's collection
+        tmp = tempfile.mkdtemp(prefix="c_engine_")
+        self._models_dir = weakref.finalize(self, shutil.rmtree, tmp, ignore_errors=True)
+        models_path = os.path.join(tmp, "models.pkl")
+        with open(models_path, "wb") as f:
+            pickle.dump(self.variants, f)
         with _bare_main():
             self._pool = concurrent.futures.ProcessPoolExecutor(
                 self.workers, mp_context=multiprocessing.get_context("spawn"),
-                initializer=_init_worker, initargs=(self.variants, self.cpus))
+                initializer=_init_worker, initargs=(models_path, self.cpus))
             self.worker_cpus = dict(self._pool.map(_worker_cpus, range(self.workers)))
 
     def close(self):
         if self._pool is not None:
             self._pool.shutdown()
             self._pool = None
+            self._models_dir()

@@ -117,6 +117,38 @@ def test_c_engine_on_worker_processes_equals_threads_bit_for_bit(configs, cylind
     assert valid.all() and lifted.any() and not lifted.all()  # grasps and pushes alike
 
 
+def test_c_engine_workers_get_their_models_from_a_file_not_the_spawn_pipe(
+        configs, cylinder_models, monkeypatch):
+    """A spawned worker reads its initializer's arguments from a pipe once its interpreter is
+    up, and the parent's write blocks past the pipe's buffer: the models (12 cylinder models
+    pickle to about 470 KB) go as a file, so that the workers start side by side; the file is
+    removed with the pool."""
+    import concurrent.futures
+    import pickle
+
+    from mjx_sim import c_engine
+
+    ctl = rollout.control(cylinder_models[0], configs.scene, configs.action)
+    pools = []
+
+    class Recording(concurrent.futures.ProcessPoolExecutor):
+        def __init__(self, *args, **kwargs):
+            pools.append(kwargs["initargs"])
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(c_engine.concurrent.futures, "ProcessPoolExecutor", Recording)
+    runner = c_engine.Runner(cylinder_models, ctl, workers=2)
+    try:
+        runner.start()
+        (path, _), = pools
+        assert len(pickle.dumps(pools[0])) < 4096 < len(pickle.dumps(cylinder_models))
+        with open(path, "rb") as f:
+            assert len(pickle.load(f)) == len(cylinder_models)
+    finally:
+        runner.close()
+    assert not os.path.exists(path)
+
+
 def test_c_engine_workers_run_on_every_cpu_when_started_from_a_pinned_thread(
         configs, cylinder_models, monkeypatch):
     """A thread that loads OpenMP under OMP_PROC_BIND is pinned to one core, and what it starts
