@@ -201,6 +201,54 @@ def test_training_is_reproducible(trainer, images):
                                   b.params["decoder"]["out"]["kernel"])
 
 
+def test_an_epoch_of_one_step_is_that_step_on_the_shuffled_images(trainer, images):
+    """An epoch of one batch runs as one program (order, step and mean): the step that
+    train_step takes on the images of the epoch's order, bit for bit."""
+    st = trainer.init(jax.random.PRNGKey(1), images)
+    key, n = jax.random.PRNGKey(7), CFG.batch_size + 4  # one batch; 4 images left out
+    a, la = trainer.train_epoch(st, key, images[:n])
+    b, lb = trainer.train_step(st, images[:n][np.asarray(jax.random.permutation(key, n))
+                                              [:CFG.batch_size]])
+    assert float(la) == float(lb)
+    assert jax.tree.all(jax.tree.map(lambda u, v: bool(jnp.array_equal(u, v)), a.params,
+                                     b.params))
+
+
+def test_fit_reads_an_epochs_loss_only_once_later_epochs_are_queued(images, monkeypatch):
+    """fit_cae waits for an epoch (reads its loss) only when EPOCHS_IN_FLIGHT later ones are
+    queued, and for the rest at the end: the device never idles between epochs for Python."""
+    from latent.cae import fit as cae_fit
+
+    events, real = [], cae.make_cae_trainer(CFG)
+
+    class Loss:
+        def __init__(self, epoch, value):
+            self.epoch, self.value = epoch, value
+
+        def __float__(self):
+            events.append(("read", self.epoch))
+            return float(self.value)
+
+    def train_epoch(state, key, x, validate=True):
+        epoch = sum(e[0] == "run" for e in events)
+        events.append(("run", epoch))
+        state, loss = real.train_epoch(state, key, x, validate)
+        return state, Loss(epoch, loss)
+
+    monkeypatch.setattr(cae_fit, "make_cae_trainer",
+                        lambda cfg: real._replace(train_epoch=train_epoch))
+    epochs, lag = 7, cae_fit.EPOCHS_IN_FLIGHT
+    _, history = cae_fit.fit_cae(images, dataclasses.replace(CFG, epochs=epochs), progress=False)
+    expected = []
+    for e in range(epochs):
+        expected.append(("run", e))
+        if e >= lag:
+            expected.append(("read", e - lag))
+    expected += [("read", e) for e in range(epochs - lag, epochs)]
+    assert events == expected
+    assert len(history["loss"]) == len(history["epoch_s"]) == epochs
+
+
 def test_recalibration_pools_exactly(trainer, state, images):
     """Chunked recalibration (16 + 16 + 16) pools to the statistics of one pass over all 48 (in
     the first BatchNorm; deeper ones see each chunk's own normalisation, so differ a little)."""

@@ -3,6 +3,7 @@ saved now and then with `latent.cae.checkpoint` so that an interrupted training 
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import json
 import os
@@ -15,6 +16,8 @@ import numpy as np
 from latent.cae.checkpoint import load_cae, save_cae
 from latent.cae.model import CAEConfig, check_images
 from latent.cae.train import TrainState, make_cae_trainer, reconstruction_error
+
+EPOCHS_IN_FLIGHT = 4
 
 
 def fit_cae(images, cfg: CAEConfig | None = None, progress: bool = True,
@@ -35,9 +38,10 @@ def fit_cae(images, cfg: CAEConfig | None = None, progress: bool = True,
         precision), stored and compared as a string.
       log: where the resume is reported (print-like; default: nowhere).
     Returns (state, history) with history["loss"]: mean training-mode BCE per epoch,
-    history["epoch_s"]: wall time per epoch, history["final"]: `reconstruction_error` at the end
-    (eval mode, after BatchNorm recalibration if cfg.recalibrate_bn), history["resumed_at"]: the
-    epoch training resumed from (0: from the start).
+    history["epoch_s"]: seconds from one epoch's end to the next's as the host sees them (the
+    first from the start, its compile included), history["final"]: `reconstruction_error` at
+    the end (eval mode, after BatchNorm recalibration if cfg.recalibrate_bn),
+    history["resumed_at"]: the epoch training resumed from (0: from the start).
     """
     cfg = CAEConfig() if cfg is None else cfg
     x = check_images(images, cfg)
@@ -58,18 +62,35 @@ def fit_cae(images, cfg: CAEConfig | None = None, progress: bool = True,
         from tqdm.auto import tqdm
 
         epochs = bar = tqdm(epochs, desc="CAE", unit="epoch", initial=first, total=cfg.epochs)
-    saved_at = time.perf_counter()
+    # Epochs run ahead of the host by up to EPOCHS_IN_FLIGHT: an epoch's loss is read (which
+    # waits for it) only when that many later ones are queued, so the device never waits for
+    # Python between epochs (which other threads of a sweep may hold up); memory: that many
+    # training states at once
+    pending = collections.deque()
+    ended = saved_at = time.perf_counter()
+
+    def read(count):
+        nonlocal ended
+        for _ in range(count):
+            losses.append(float(pending.popleft()))
+            now = time.perf_counter()
+            times.append(now - ended)
+            ended = now
+
+    # every epoch's shuffling key at once (the same keys: fold_in is exact integer arithmetic)
+    epoch_keys = np.asarray(jax.vmap(jax.random.fold_in, (None, 0))(
+        train_key, jnp.arange(first, cfg.epochs))) if cfg.epochs > first else None
     for epoch in epochs:
-        t0 = time.perf_counter()
-        state, loss = trainer.train_epoch(state, jax.random.fold_in(train_key, epoch), xd,
-                                          validate=False)
-        losses.append(float(loss))
-        times.append(time.perf_counter() - t0)
-        if bar is not None:
+        state, loss = trainer.train_epoch(state, epoch_keys[epoch - first], xd, validate=False)
+        pending.append(loss)
+        read(max(0, len(pending) - EPOCHS_IN_FLIGHT))
+        if bar is not None and losses:
             bar.set_postfix(bce=f"{losses[-1]:.5f}")
         if checkpoint and time.perf_counter() - saved_at >= checkpoint_s:
+            read(len(pending))
             _save_training(checkpoint, state, identity, losses, times)
             saved_at = time.perf_counter()
+    read(len(pending))
     if bar is not None:
         bar.close()
     if cfg.recalibrate_bn and cfg.epochs > 0:

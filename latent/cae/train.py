@@ -114,16 +114,30 @@ def make_cae_trainer(cfg: CAEConfig) -> CAETrainer:
     def _train_batch(state, images, idx):
         return step(state, prep(images[idx]))
 
-    @functools.partial(jax.jit, static_argnums=1)
-    def _epoch_order(key, n):
+    def _order(key, n):
         b = min(cfg.batch_size, n)
         return jax.random.permutation(key, n)[: (n // b) * b].reshape(n // b, b)
 
+    _epoch_order = jax.jit(_order, static_argnums=1)
+
+    @jax.jit
+    def _one_step_epoch(state, key, images):
+        # an epoch of one step (the paper's: 36 images, batches of 32) as one program, its order
+        # and mean included: one dispatch an epoch, where the steps' loop dispatches four; each
+        # waits for the GIL, which other threads of a sweep (tracing) hold for most of it.
+        # Epochs of more steps keep the loop: unrolled in one program they compiled longer and
+        # rounded otherwise (XLA fused across steps)
+        state, loss = step(state, prep(images[_order(key, images.shape[0])[0]]))
+        return state, jnp.mean(jnp.stack([loss]))
+
     def _train_epoch(state, key, images):
+        images = jnp.asarray(images)
+        n = images.shape[0]
+        if n < 2 * min(cfg.batch_size, n):
+            return _one_step_epoch(state, key, images)
         # A Python loop over jitted steps, not lax.scan: on XLA:CPU convolutions inside a scan
         # (a while loop) ran ~15x slower than the same step called from Python.
-        images = jnp.asarray(images)
-        order = _epoch_order(key, images.shape[0])
+        order = _epoch_order(key, n)
         losses = []
         for i in range(order.shape[0]):
             state, loss = _train_batch(state, images, order[i])
