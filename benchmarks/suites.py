@@ -291,6 +291,11 @@ def _statistics(size, run_dir, ctx):
     return [_script("statistics_speed.py", "--out", _json(run_dir, "statistics"))]
 
 
+def _host_contention(size, run_dir, ctx):
+    return [_script(os.path.join("experimental", "host_contention.py"),
+                    "--out", _json(run_dir, "host_contention"))]
+
+
 def _update_cost(size, run_dir, ctx):
     runs = [200, 1, 25] if size == "gpu" else [4, 1]
     return [_script(os.path.join("experimental", "update_cost.py"), "--runs", *runs,
@@ -341,5 +346,8 @@ SUITES = {s.name: s for s in (
           experimental=True),
     Suite("update-cost", "the local models' minibatch loop alone at several run counts (GPU "
           "tuning)", _update_cost, experimental=True),
+    Suite("host-contention", "the CAE's training (and the C engine's pool start) alone and "
+          "beside a busy Python thread, as beside a sweep's tracing", _host_contention,
+          experimental=True),
 )}
 MAIN = tuple(n for n, s in SUITES.items() if not s.experimental)
