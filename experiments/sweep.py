@@ -22,7 +22,9 @@ import dataclasses
 import hashlib
 import os
 import shutil
+import subprocess
 import sys
+import tempfile
 import threading
 import time
 
@@ -360,9 +362,16 @@ class Sweep:
             raise
         done()
 
-    def fidelity(self) -> dict:
+    def fidelity(self, own_process: bool = False) -> dict:
         """dataset/fidelity.json and figures/world_*.png: the simulated world's physical
-        fidelity (mjx_sim.fidelity); the chaos index re-simulates with the C engine."""
+        fidelity (mjx_sim.fidelity); the chaos index re-simulates with the C engine.
+
+        Args:
+          own_process: compute the report in a process of its own (`python -m
+            mjx_sim.fidelity` on the dataset's file, JAX on the CPU), not in this one: beside
+            other stages its Python (scikit-learn's boosting loop, the C engine's dispatch)
+            then waits for no other thread's GIL. The same report as in this process.
+        """
         from mjx_sim import fidelity
 
         key = cfg_mod.config_hash(self._dataset_key(), fidelity.FIDELITY_VERSION,
@@ -372,8 +381,11 @@ class Sweep:
             return read_json(path) if os.path.exists(path) else {}
         t0, parts = time.perf_counter(), {}
         with self._timed("fidelity"):
-            report = fidelity.report(self.dataset(), sample=self.fidelity_sample, engine="c",
-                                     progress=self.progress, timings=parts)
+            if own_process:
+                report = self._fidelity_in_a_process(parts)
+            else:
+                report = fidelity.report(self.dataset(), sample=self.fidelity_sample,
+                                         engine="c", progress=self.progress, timings=parts)
             write_json(path, report)
             os.makedirs(self.dir.path("figures"), exist_ok=True)
             t1 = time.perf_counter()
@@ -384,6 +396,29 @@ class Sweep:
                         time.perf_counter() - t0, timings_s=parts)
         self.log("\n".join(fidelity.markdown(report)[:1]))
         return report
+
+    def _fidelity_in_a_process(self, timings: dict) -> dict:
+        """The fidelity report of the dataset's file from `python -m mjx_sim.fidelity`."""
+        import jax
+
+        self.dataset()  # the file exists from here on
+        data_path = self.dataset_path or self.dir.path("dataset", "dataset.npz")
+        os.makedirs(self.dir.path("dataset"), exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=self.dir.path("dataset"),
+                                         prefix="fidelity_") as tmp:
+            out, times = os.path.join(tmp, "report.json"), os.path.join(tmp, "timings.json")
+            cmd = [sys.executable, "-m", "mjx_sim.fidelity", data_path,
+                   "--sample", str(self.fidelity_sample), "--engine", "c", "--out", out,
+                   "--timings-out", times,
+                   "--matmul-precision", jax.config.jax_default_matmul_precision or "default"]
+            done = subprocess.run(cmd, env={**os.environ, "JAX_PLATFORMS": "cpu"},
+                                  capture_output=True, text=True)
+            if done.returncode != 0:
+                tail = "\n".join(done.stderr.strip().splitlines()[-5:])
+                raise SweepError(f"the fidelity report's process failed (exit "
+                                 f"{done.returncode}):\n{tail}")
+            timings.update(read_json(times))
+            return read_json(out)
 
     def _dataset_key(self) -> str:
         return self.dataset().metadata["checksum"]
@@ -890,7 +925,7 @@ class Sweep:
             self.fidelity()
             yield lambda: None
             return
-        with self._beside("fidelity", self.fidelity) as done:
+        with self._beside("fidelity", lambda: self.fidelity(own_process=True)) as done:
             yield done
 
     def _write_timings(self, complete: bool = True) -> None:

@@ -372,6 +372,9 @@ def main(argv=None) -> int:
                         help="engine of the re-simulation (default c: C MuJoCo on every core)")
     parser.add_argument("--no-floor", action="store_true",
                         help="skip the learnability floor (gradient boosting)")
+    parser.add_argument("--timings-out", default=None,
+                        help="write the report's seconds by part (kinematics, floor, chaos and "
+                             "the chaos re-simulation's phases) as JSON here")
     parser.add_argument("--figures", default=None,
                         help="also draw the two figures as FIGURES_orientation.png, "
                              "FIGURES_contact.png")
@@ -390,10 +393,14 @@ def main(argv=None) -> int:
               "read-out and contact speeds are not reported; the other checks run",
               file=sys.stderr)
     precision.apply(args.matmul_precision)
-    r = report(data, sample=args.sample, floor=not args.no_floor, engine=args.engine)
+    timings = {}
+    r = report(data, sample=args.sample, floor=not args.no_floor, engine=args.engine,
+               timings=timings)
     print("\n".join(markdown(r)))
     if args.out:
         files.write_json(args.out, r)
+    if args.timings_out:
+        files.write_json(args.timings_out, timings)
     if args.figures:
         plot(data, args.figures)
     return 0

@@ -154,8 +154,9 @@ def test_rerun_reuses_every_stage(tiny_sweep):
 def test_on_an_accelerator_the_fidelity_report_runs_beside_the_cae_to_the_same_files(
         tiny_sweep, tmp_path, monkeypatch):
     """Where JAX's backend is not the CPU the fidelity report (host work) runs in a second
-    thread while the CAE trains: the same report and codes as one after the other (the CPU
-    computes both here, deterministically), each stage timed with its own thread's compiles."""
+    thread, computed by a process of its own, while the CAE trains: the same report and codes
+    as one after the other in this process (the CPU computes both here, deterministically),
+    each stage timed with its own thread's compiles."""
     import jax
 
     ref, _ = tiny_sweep
@@ -188,7 +189,8 @@ def test_on_an_accelerator_the_fidelity_report_runs_beside_the_later_stages(tmp_
     main_thread, body_running, seen = threading.get_ident(), threading.Event(), {}
     x = np.arange(7 * 5 * 3, dtype=np.float32).reshape(7, 5, 3)  # shapes no other test uses
 
-    def fidelity():
+    def fidelity(own_process=False):
+        assert own_process  # its Python beside the main thread's, in a process of its own
         assert body_running.wait(60)  # runs while the main thread is in the block
         with sw._timed("fidelity"):
             jax.jit(lambda a: a * 5.0 - 2.0)(x)
@@ -208,7 +210,7 @@ def test_on_an_accelerator_the_fidelity_report_runs_beside_the_later_stages(tmp_
     assert sw.timings["fidelity"]["programs"] == 1 and sw.timings["cae"]["programs"] == 2
     assert sw.timings["cae"]["side_by_side"] and sw.timings["fidelity"]["side_by_side"]
 
-    def failing():
+    def failing(own_process=False):
         raise RuntimeError("fidelity failed")
 
     monkeypatch.setattr(sw, "fidelity", failing)
@@ -219,7 +221,7 @@ def test_on_an_accelerator_the_fidelity_report_runs_beside_the_later_stages(tmp_
     # an error in the main thread wins, once the report's thread has ended
     finished = threading.Event()
 
-    def slow():
+    def slow(own_process=False):
         time.sleep(0.3)
         finished.set()
 
@@ -228,6 +230,27 @@ def test_on_an_accelerator_the_fidelity_report_runs_beside_the_later_stages(tmp_
         with sw._fidelity_beside():
             raise KeyError("main")
     assert finished.is_set() and not sw._side_by_side
+
+
+def test_a_fidelity_report_process_that_fails_is_an_error_with_its_last_lines(
+        tiny_sweep, tmp_path, monkeypatch):
+    import subprocess
+
+    ref, _ = tiny_sweep
+    sw = sweep_mod.Sweep(configs.get_preset("tiny"), str(tmp_path), progress=False, log=None,
+                         dataset_path=str(ref / "dataset/dataset.npz"))
+    calls = []
+
+    def failed(cmd, **kwargs):
+        calls.append((cmd, kwargs["env"]["JAX_PLATFORMS"]))
+        return subprocess.CompletedProcess(cmd, 3, "", "warming up\nTraceback\nMemoryError\n")
+
+    monkeypatch.setattr(sweep_mod.subprocess, "run", failed)
+    with pytest.raises(sweep_mod.SweepError, match=r"exit 3\):\nwarming up\nTraceback\nMemoryErr"):
+        sw.fidelity(own_process=True)
+    (cmd, platforms), = calls
+    assert cmd[1:4] == ["-m", "mjx_sim.fidelity", str(ref / "dataset/dataset.npz")]
+    assert platforms == "cpu" and not (tmp_path / "dataset/fidelity.json").exists()
 
 
 @pytest.mark.slow  # about 20 s: two tiny datasets and three CAEs
