@@ -20,6 +20,7 @@ import contextlib
 import threading
 
 import jax.numpy as jnp
+import numpy as np
 
 TOLERANCE = 1e-6  # m; MJX's repeats are exact copies
 # one thread's trace at a time (the dataset stage lowers its engines in threads), re-entrant
@@ -72,3 +73,27 @@ def unique_contacts(enabled: bool = True):
         finally:
             table.clear()
             table.update(saved)
+
+
+def contact_geoms(mx) -> np.ndarray | None:
+    """The geom pair of each of `mjx.collision`'s contact slots for the MJX model `mx`, in its
+    order ([ncon, 2]), read off MJX's static grouping without tracing or compiling anything:
+    each collision group's pairs repeated by its collider's slots per pair, the groups by condim
+    (ascending) in their order. None where the order is not static (a broad phase or contact
+    cap, `max_geom_pairs` or `max_contact_points`, picks slots at run time) or where MJX lacks
+    the grouping this reads (other than mujoco-mjx 3.17's)."""
+    from mujoco.mjx._src import collision_driver as cd
+
+    groups = getattr(cd, "_geom_groups", None)
+    table = getattr(cd, "_COLLISION_FUNC", None)
+    if not callable(groups) or not isinstance(table, dict):
+        return None
+    if cd._numeric(mx, "max_geom_pairs") > -1 or cd._numeric(mx, "max_contact_points") > -1:
+        return None
+    by_condim: dict = {}
+    for key, geom_ids in groups(mx).items():
+        pairs = np.asarray(geom_ids, np.int64).reshape(-1, 3)[:, :2]
+        by_condim.setdefault(key.condim, []).append(np.repeat(pairs, table[key.types].ncon,
+                                                              axis=0))
+    slots = [a for condim in sorted(by_condim) for a in by_condim[condim]]
+    return np.concatenate(slots) if slots else np.zeros((0, 2), np.int64)

@@ -315,10 +315,12 @@ def make_mjx_rollout(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfi
     ro = control(variants[0], scene_cfg, action_cfg, rollout_cfg)
     substeps, close, step_close, tcp = ro.substeps, ro.close, ro.step_close, ro.tcp
     qadr, vadr = ro.qadr, ro.vadr
-    # the static contact list (geom pairs, in MJX's order) is filled in by the collision
-    # pass; compiling mjx.collision alone costs a fraction of mjx.forward's compile
-    d_probe = jax.jit(mjx.collision)(mx[0], mjx.make_data(mx[0]))
-    pair_mask = jnp.asarray(contact_pair_mask(variants[0], np.asarray(d_probe._impl.contact.geom)))
+    # the static contact list (geom pairs, in MJX's order), read off MJX's grouping; where
+    # the order is not static, off a collision pass (its compile: seconds an engine)
+    geoms = mjx_contacts.contact_geoms(mx[0])
+    if geoms is None:
+        geoms = np.asarray(jax.jit(mjx.collision)(mx[0], mjx.make_data(mx[0]))._impl.contact.geom)
+    pair_mask = jnp.asarray(contact_pair_mask(variants[0], geoms))
 
     def model_of(p: Plan):
         if sized is not None:

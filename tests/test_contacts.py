@@ -136,3 +136,38 @@ def test_unique_contacts_without_mjxs_table_is_a_clear_error(monkeypatch):
             pass
     with mjx_contacts.unique_contacts(False):  # switched off: nothing needed
         pass
+
+
+def _collision_pass_geoms(m: mujoco.MjModel) -> np.ndarray:
+    mx = mjx.put_model(m)
+    return np.asarray(jax.jit(mjx.collision)(mx, mjx.make_data(mx))._impl.contact.geom)
+
+
+def _scene_model(object_type: str) -> mujoco.MjModel:
+    from mjx_sim import dataset
+
+    configs = dataset.StageConfigs()
+    values = scene.object_size_values(configs.scene.objects, object_type,
+                                      configs.dataset.n_object_values)
+    return dataset.object_models(configs, object_type, values[:1])[0]
+
+
+@pytest.mark.parametrize("object_type", [
+    "sphere", pytest.param("cup", marks=pytest.mark.slow),  # the cup's pass: ~9 s to compile
+    pytest.param("cylinder", marks=pytest.mark.slow)])
+def test_contact_slots_read_off_the_grouping_are_those_of_a_collision_pass(object_type):
+    """The engine reads its contact slots' geom pairs off MJX's static grouping instead of
+    compiling a collision pass: the same pairs in the same order, for each scene."""
+    m = _scene_model(object_type)
+    geoms = mjx_contacts.contact_geoms(mjx.put_model(m))
+    np.testing.assert_array_equal(geoms, _collision_pass_geoms(m))
+    assert len(geoms) > 0
+
+
+def test_contact_slots_picked_at_run_time_are_not_read_off_the_grouping():
+    """With a broad phase (max_geom_pairs) the slots are chosen while the program runs: no
+    static list, so the engine falls back on a collision pass."""
+    spec = mujoco.MjSpec.from_string(scene.scene_xml(physics.get("v3").scene, "sphere", 0.05))
+    spec.add_numeric(name="max_geom_pairs", data=[2])
+    assert mjx_contacts.contact_geoms(mjx.put_model(spec.compile())) is None
+    assert mjx_contacts.contact_geoms(mjx.put_model(_scene_model("sphere"))) is not None
