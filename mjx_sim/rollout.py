@@ -247,7 +247,8 @@ def _stack_varying(models: list[mjx.Model]):
         any(not np.array_equal(np.asarray(ls[i]), np.asarray(leaves[0][i])) for ls in leaves[1:])
         for i in range(len(leaves[0]))
     ]
-    stacked = [jnp.stack([jnp.asarray(ls[i]) for ls in leaves]) if v else leaves[0][i]
+    # stacked on the host, then put on the device: jnp.stack compiles a program per leaf shape
+    stacked = [jnp.asarray(np.stack([np.asarray(ls[i]) for ls in leaves])) if v else leaves[0][i]
                for i, v in enumerate(varying)]
     return treedef, stacked, varying
 
