@@ -409,8 +409,10 @@ class Sweep:
             out, times = os.path.join(tmp, "report.json"), os.path.join(tmp, "timings.json")
             cmd = [sys.executable, "-m", "mjx_sim.fidelity", data_path,
                    "--sample", str(self.fidelity_sample), "--engine", "c", "--out", out,
-                   "--timings-out", times,
-                   "--matmul-precision", jax.config.jax_default_matmul_precision or "default"]
+                   "--timings-out", times]
+            matmul = jax.config.jax_default_matmul_precision or "default"
+            if matmul in precision.PRECISIONS:  # else (a name only JAX knows) the CLI's default
+                cmd += ["--matmul-precision", matmul]
             done = subprocess.run(cmd, env={**os.environ, "JAX_PLATFORMS": "cpu"},
                                   capture_output=True, text=True)
             if done.returncode != 0:
