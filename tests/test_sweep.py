@@ -251,6 +251,19 @@ def test_a_fidelity_report_process_that_fails_is_an_error_with_its_last_lines(
     (cmd, platforms), = calls
     assert cmd[1:4] == ["-m", "mjx_sim.fidelity", str(ref / "dataset/dataset.npz")]
     assert platforms == "cpu" and not (tmp_path / "dataset/fidelity.json").exists()
+    # a precision named as only JAX names it is not handed to the CLI, which would refuse it
+    import jax
+
+    before = jax.config.jax_default_matmul_precision
+    try:
+        for name, handed in (("highest", True), ("tensorfloat32", False)):
+            jax.config.update("jax_default_matmul_precision", name)
+            with pytest.raises(sweep_mod.SweepError):
+                sw.fidelity(own_process=True)
+            assert (["--matmul-precision", name] == calls[-1][0][-2:]) == handed
+            assert ("--matmul-precision" in calls[-1][0]) == handed
+    finally:
+        jax.config.update("jax_default_matmul_precision", before)
 
 
 @pytest.mark.slow  # about 20 s: two tiny datasets and three CAEs
