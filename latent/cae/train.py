@@ -123,12 +123,11 @@ def make_cae_trainer(cfg: CAEConfig) -> CAETrainer:
     @jax.jit
     def _one_step_epoch(state, key, images):
         # an epoch of one step (the paper's: 36 images, batches of 32) as one program, its order
-        # and mean included: one dispatch an epoch, where the steps' loop dispatches four; each
-        # waits for the GIL, which other threads of a sweep (tracing) hold for most of it.
-        # Epochs of more steps keep the loop: unrolled in one program they compiled longer and
-        # rounded otherwise (XLA fused across steps)
-        state, loss = step(state, prep(images[_order(key, images.shape[0])[0]]))
-        return state, jnp.mean(jnp.stack([loss]))
+        # included (its mean loss is the step's): one dispatch an epoch, where the steps' loop
+        # dispatches four; each waits for the GIL, which other threads of a sweep (tracing)
+        # hold for most of it. Epochs of more steps keep the loop: unrolled in one program
+        # they compiled longer and rounded otherwise (XLA fused across steps)
+        return step(state, prep(images[_order(key, images.shape[0])[0]]))
 
     def _train_epoch(state, key, images):
         images = jnp.asarray(images)
