@@ -44,6 +44,8 @@ from experiments.store import (
 from mjx_sim import compile_cache, files, precision, xla_flags
 from mjx_sim import physics as physics_mod
 
+# explorations at once on an accelerator: one compiles on the host while the other runs
+EXPLORE_THREADS = 2
 STAGES = ("dataset", "cae", "regions", "explore", "statistics", "figures", "report")
 # JAX's compile phases (tracing, lowering, XLA's compile), as jax.monitoring reports them
 BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
@@ -62,7 +64,8 @@ class CompileClock:
     at least one of them was compiling. Programs count XLA compiles, a compilation-cache hit
     included: every jitted function at a new shape, and every eager operation at a new shape
     (`jnp.asarray` of a host array is one). exclude_thread: a thread whose events are left
-    out (one that runs another stage beside)."""
+    out (one that runs another stage beside); keep(thread id, perf_counter time): which
+    events count (those of the threads working for a stage, while they do)."""
 
     # (thread id, program name, seconds, phase (COMPILE_EVENTS' index), perf_counter at its end)
     _log: list = []
@@ -102,16 +105,17 @@ class CompileClock:
 
     @classmethod
     def since(cls, mark: tuple[int, int] = (0, 0), this_thread: bool = False,
-              exclude_thread: int | None = None) -> CompileTally:
+              exclude_thread: int | None = None, keep=None) -> CompileTally:
         cls._listen()
         me = threading.get_ident()
 
-        def keep(thread):
-            return (not this_thread or thread == me) and thread != exclude_thread
+        def counted(thread, at):
+            return ((not this_thread or thread == me) and thread != exclude_thread
+                    and (keep is None or keep(thread, at)))
 
         with cls._lock:
-            events = [e for e in cls._log[mark[0]:] if keep(e[0])]
-            cache = [e[1] for e in cls._cache_log[mark[1]:] if keep(e[0])]
+            events = [e for e in cls._log[mark[0]:] if counted(e[0], e[4])]
+            cache = [e[1] for e in cls._cache_log[mark[1]:] if counted(e[0], e[2])]
         by_name: dict = {}
         phases = dict.fromkeys(PHASE_NAMES, 0.0)
         for _, name, seconds, phase, _ in events:
@@ -186,10 +190,11 @@ class Sweep:
         self._running = False  # inside run(): timings.json is written after each stage
         self._timings_lock = threading.Lock()
         self._compile_names: dict = {}  # stage -> {program name: compile seconds}
-        # a stage running in a second thread beside the main one's (accelerators: the CAE
-        # beside the dataset, then the fidelity report beside the later stages)
-        self._side_by_side = False
-        self._beside_thread: int | None = None
+        # the threads working for stages beside the main thread's (accelerators: the CAE
+        # beside the dataset; the fidelity report, and the explorations, beside the later
+        # stages): [thread id, stage, perf_counter start, end or None while it works]
+        self._beside_log: list[list] = []
+        self._beside_lock = threading.Lock()
         self.live_timings: dict = {}  # experiments.live's phases, summed over live variants
         self._data = self._codes = self._pool = None
         self._routed: dict = {}
@@ -208,17 +213,46 @@ class Sweep:
 
     # -- helpers ------------------------------------------------------------------------------
 
+    @property
+    def _side_by_side(self) -> bool:
+        """Whether a stage runs beside the main thread's now."""
+        with self._beside_lock:
+            return any(w[3] is None for w in self._beside_log)
+
+    def _enter_beside(self, stage: str) -> None:
+        """The calling thread works for `stage`, beside the main thread, from now on."""
+        with self._beside_lock:
+            self._beside_log.append([threading.get_ident(), stage, time.perf_counter(), None])
+
+    def _exit_beside(self, stage: str) -> None:
+        """Every thread working for `stage` beside has stopped."""
+        now = time.perf_counter()
+        with self._beside_lock:
+            for w in self._beside_log:
+                if w[1] == stage and w[3] is None:
+                    w[3] = now
+
     @contextlib.contextmanager
     def _timed(self, stage: str, reused: bool = False):
-        # while a stage runs beside, it counts its own thread's compiles and the other stages
-        # every other thread's
-        side_by_side = self._side_by_side
-        t0, mark = time.perf_counter(), CompileClock.mark()
+        # a stage that runs beside counts the compiles of the threads working for it; any
+        # other stage those of every other thread, at the times they did not work beside
+        t0, mark, me = time.perf_counter(), CompileClock.mark(), threading.get_ident()
         yield
-        beside = self._beside_thread if side_by_side else None
-        compiled = (CompileClock.since(mark, this_thread=True)
-                    if beside == threading.get_ident() else
-                    CompileClock.since(mark, exclude_thread=beside))
+        t1 = time.perf_counter()
+        with self._beside_lock:
+            windows = [tuple(w) for w in self._beside_log]
+
+        def working(w, thread, at):
+            return w[0] == thread and w[2] <= at and (w[3] is None or at <= w[3])
+
+        mine = next((w[1] for w in windows if w[0] == me and w[3] is None), None)
+        if mine is not None:
+            compiled = CompileClock.since(mark, keep=lambda thread, at: any(
+                w[1] == mine and working(w, thread, at) for w in windows))
+        else:
+            compiled = CompileClock.since(mark, keep=lambda thread, at: not any(
+                working(w, thread, at) for w in windows))
+        side_by_side = any(w[2] <= t1 and (w[3] is None or w[3] >= t0) for w in windows)
         with self._timings_lock:
             entry = self.timings.setdefault(stage, {"seconds": 0.0, "compile_seconds": 0.0,
                                                     "compile_wall_seconds": 0.0,
@@ -238,7 +272,7 @@ class Sweep:
             entry["slowest_programs"] = [[name, round(seconds, 2)] for name, seconds in sorted(
                 names.items(), key=lambda kv: -kv[1])[:SLOWEST]]
             entry["reused"] = entry["reused"] and reused
-            if self._side_by_side:
+            if side_by_side:
                 entry["side_by_side"] = True
             peak = peak_device_bytes()
             if peak is not None:  # the process's peak so far (JAX cannot reset it per stage)
@@ -336,21 +370,24 @@ class Sweep:
         it and raises its error; the context waits for it too on the way out, where an error
         of the main thread's wins over its."""
         error: list = []
+        started = threading.Event()
 
         def run():
+            self._enter_beside(name)
+            started.set()
             try:
                 work()
             except BaseException as e:  # noqa: BLE001  (handed to the main thread)
                 error.append(e)
+            finally:
+                self._exit_beside(name)
 
         thread = threading.Thread(target=run, name=name)
-        self._side_by_side = True
         thread.start()
-        self._beside_thread = thread.ident
+        started.wait()  # the main thread's stages from here on leave its compiles out
 
         def done():
             thread.join()
-            self._side_by_side = False
             if error:
                 raise error[0]
 
@@ -358,7 +395,6 @@ class Sweep:
             yield done
         except BaseException:
             thread.join()  # its error, if any, gives way to this one
-            self._side_by_side = False
             raise
         done()
 
@@ -704,6 +740,12 @@ class Sweep:
           its own batch: other batch sizes would be other programs, rounding otherwise.
         - Every pending batch is computed here (`_explore_batches`: on an accelerator one
           compiles while another runs); `explore` then reads them back."""
+        self._explore_batches(self._pending_batches(experiments))
+
+    def _pending_batches(self, experiments) -> list[list[_Pending]]:
+        """`explore_ahead`'s batches: the pending pool variants of `experiments`, twins
+        attached to the variant whose runs they score, grouped by program (and by experiment
+        where the preset has no chunk)."""
         from experiments import pipeline
 
         pending: list[_Pending] = []
@@ -722,7 +764,67 @@ class Sweep:
         for p in pending:
             scope = None if self.preset.chunk is not None else p.experiment.name
             groups.setdefault((scope, pipeline.program_config(p.variant.explore)), []).append(p)
-        self._explore_batches(list(groups.values()))
+        return list(groups.values())
+
+    @contextlib.contextmanager
+    def _explorations_beside(self, experiments):
+        """Around the loop over `experiments` that reads back their explorations and computes
+        their statistics and figures: the pending batches (`explore_ahead`), computed before
+        it on a CPU, and on an accelerator beside it: their parts (the regions stage) are
+        prepared here, then they run two at a time in threads of their own (one compiling
+        while the other runs), so that the host's statistics and figures of the experiments
+        already explored overlap the device's later explorations. Yields explored(experiment),
+        which waits for the batches that hold its variants (raising their error). On an error
+        of the loop's, the batches not yet started are cancelled and the running ones waited
+        for."""
+        import jax
+
+        batches = self._pending_batches(experiments)
+        if jax.default_backend() == "cpu" or not batches:
+            self._explore_batches(batches)
+            yield lambda experiment: None
+            return
+        from concurrent.futures import ThreadPoolExecutor
+
+        parts = [self._batch_parts(b) for b in batches]
+        self.pool()  # built once, here, not by two threads at once
+        futures: list = []
+        submitted = threading.Event()
+
+        def run():
+            with self._timed("explore"), ThreadPoolExecutor(
+                    EXPLORE_THREADS, thread_name_prefix="explore",
+                    initializer=self._enter_beside,
+                    initargs=("explore",)) as workers:
+                try:
+                    futures.extend(workers.submit(self._explore_batch, batch, part,
+                                                  timed=False)
+                                   for batch, part in zip(batches, parts, strict=True))
+                finally:
+                    submitted.set()
+                for future in self._bar(list(futures), "explore"):
+                    future.result()
+
+        def holds(batch, experiment) -> bool:
+            return any(p.experiment.name == experiment.name
+                       or any(t.experiment.name == experiment.name for t in p.twins)
+                       for p in batch)
+
+        with self._beside("explore", run) as done:
+            def explored(experiment) -> None:
+                submitted.wait()
+                if len(futures) < len(batches):  # the submission failed: its error
+                    done()
+                for batch, future in zip(batches, futures, strict=False):
+                    if holds(batch, experiment):
+                        future.result()
+
+            try:
+                yield explored
+            except BaseException:
+                for future in futures:
+                    future.cancel()
+                raise
 
     def _batch_parts(self, pending: list[_Pending]) -> list:
         """The `pipeline.ExplorePart`s of a batch: its variants' region labels (the regions
@@ -753,7 +855,7 @@ class Sweep:
         from concurrent.futures import ThreadPoolExecutor
 
         with self._timed("explore"), ThreadPoolExecutor(
-                2, thread_name_prefix="explore") as workers:
+                EXPLORE_THREADS, thread_name_prefix="explore") as workers:
             futures = [workers.submit(self._explore_batch, batch, part, timed=False)
                        for batch, part in zip(batches, parts, strict=True)]
             for future in self._bar(futures, "explore"):
@@ -900,14 +1002,15 @@ class Sweep:
                 self._write_timings()
                 return None
             stats = {}
-            with self._timed("figures"):
-                self.cae_figure()
-            self.explore_ahead(experiments)
-            for e in experiments:
-                results = self.explore(e)
-                stats[e.name] = self.statistics(e, results)
+            with self._explorations_beside(experiments) as explored:
                 with self._timed("figures"):
-                    analysis.figures(e, results, stats[e.name], self)
+                    self.cae_figure()
+                for e in experiments:
+                    explored(e)
+                    results = self.explore(e)
+                    stats[e.name] = self.statistics(e, results)
+                    with self._timed("figures"):
+                        analysis.figures(e, results, stats[e.name], self)
             fidelity_done()  # the report reads it
             with self._timed("report"):
                 summary = report_mod.report(self, stats)

@@ -247,9 +247,10 @@ def _stack_varying(models: list[mjx.Model]):
         any(not np.array_equal(np.asarray(ls[i]), np.asarray(leaves[0][i])) for ls in leaves[1:])
         for i in range(len(leaves[0]))
     ]
-    # stacked on the host, then put on the device: jnp.stack compiles a program per leaf shape
-    stacked = [jnp.asarray(np.stack([np.asarray(ls[i]) for ls in leaves])) if v else leaves[0][i]
-               for i, v in enumerate(varying)]
+    # stacked on the host, then put on the device with device_put, which compiles nothing
+    # (jnp.stack and jnp.asarray compile a program per leaf shape)
+    stacked = [jax.device_put(np.stack([np.asarray(ls[i]) for ls in leaves])) if v
+               else leaves[0][i] for i, v in enumerate(varying)]
     return treedef, stacked, varying
 
 
@@ -321,7 +322,7 @@ def make_mjx_rollout(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfi
     geoms = mjx_contacts.contact_geoms(mx[0])
     if geoms is None:
         geoms = np.asarray(jax.jit(mjx.collision)(mx[0], mjx.make_data(mx[0]))._impl.contact.geom)
-    pair_mask = jnp.asarray(contact_pair_mask(variants[0], geoms))
+    pair_mask = jax.device_put(contact_pair_mask(variants[0], geoms))
 
     def model_of(p: Plan):
         if sized is not None:

@@ -363,6 +363,163 @@ def test_on_an_accelerator_two_explorations_run_at_once_to_the_same_results(
             np.testing.assert_array_equal(a[k], b[k], err_msg=f"{name} {k}")
 
 
+def _reexplore(ref, out, preset, only):
+    """A copy of the tiny sweep `ref` at `out` with the explorations and statistics of the
+    experiments `only` forgotten (the dataset, CAE, regions and fidelity report kept)."""
+    import shutil
+
+    shutil.copytree(ref, out)
+    store = SweepDir(str(out))
+    for e in preset.experiments:
+        if e.name in only:
+            store.forget(f"statistics/{e.name}")
+            for v in e.variants:
+                store.forget(f"experiments/{e.name}/{v.name}")
+    return store
+
+
+def test_on_an_accelerator_statistics_and_figures_overlap_the_later_explorations(
+        tiny_sweep, tmp_path, monkeypatch):
+    """Where JAX's backend is not the CPU the explorations run in threads beside the loop
+    over experiments: an experiment's statistics are computed while a later experiment's batch
+    still runs (here that batch waits for them), and every stored exploration and statistic is
+    the one computed one after the other (the CPU computes both here)."""
+    import jax
+
+    ref, _ = tiny_sweep
+    # no chunk: main (with its routed twin) and epsilon are two batches
+    preset = dataclasses.replace(configs.get_preset("tiny"), chunk=None)
+    only = ("main", "epsilon", "routed")
+    outs = {}
+    for backend in ("cpu", "gpu"):
+        out = outs[backend] = tmp_path / backend
+        _reexplore(ref, out, preset, only)
+        monkeypatch.setattr(jax, "default_backend", lambda backend=backend: backend)
+        sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
+        main_stats, waited = threading.Event(), {}
+        explore_batch, statistics = sw._explore_batch, sw.statistics
+
+        def batch(pending, parts=None, timed=True, explore_batch=explore_batch,
+                  main_stats=main_stats, waited=waited, backend=backend):
+            if backend == "gpu" and pending[0].experiment.name == "epsilon":
+                waited["main statistics first"] = main_stats.wait(60)
+            return explore_batch(pending, parts, timed)
+
+        def stats(e, results, statistics=statistics, main_stats=main_stats):
+            out = statistics(e, results)
+            if e.name == "main":
+                main_stats.set()
+            return out
+
+        monkeypatch.setattr(sw, "_explore_batch", batch)
+        monkeypatch.setattr(sw, "statistics", stats)
+        sw.run(only=",".join(only))
+        if backend == "gpu":
+            assert waited == {"main statistics first": True}
+            assert sw.timings["explore"]["side_by_side"] and not sw._side_by_side
+            assert not [t for t in threading.enumerate() if t.name.startswith("explore")]
+    for e in preset.experiments:
+        if e.name not in only:
+            continue
+        a, b = (json.loads((outs[k] / f"statistics/{e.name}.json").read_text())
+                for k in ("cpu", "gpu"))
+        assert a == b, e.name
+        for v in e.variants:
+            name = f"experiments/{e.name}/{v.name}.npz"
+            a, b = read_npz(outs["cpu"] / name), read_npz(outs["gpu"] / name)
+            assert a.keys() == b.keys(), name
+            for k in a:
+                np.testing.assert_array_equal(a[k], b[k], err_msg=f"{name} {k}")
+
+
+def test_explorations_beside_hand_over_their_errors_and_stop_with_the_loop(
+        tiny_sweep, tmp_path, monkeypatch):
+    """A batch's error reaches the loop at the experiment that waits for it; an error of the
+    loop's cancels the batches not yet started and is raised once the running ones end."""
+    import jax
+
+    ref, _ = tiny_sweep
+    preset = dataclasses.replace(configs.get_preset("tiny"), chunk=None)
+    experiments = [e for e in preset.experiments if e.name in ("main", "epsilon")]
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    _reexplore(ref, tmp_path / "a", preset, ("main", "epsilon"))
+    sw = sweep_mod.Sweep(preset, str(tmp_path / "a"), progress=False, log=None)
+    ran = []
+
+    def failing(pending, parts=None, timed=True):
+        ran.append(pending[0].experiment.name)
+        if pending[0].experiment.name == "epsilon":
+            raise RuntimeError("epsilon's batch failed")
+        time.sleep(0.2)
+        return []
+
+    monkeypatch.setattr(sw, "_explore_batch", failing)
+    reached = []
+    with pytest.raises(RuntimeError, match="epsilon's batch failed"):
+        with sw._explorations_beside(experiments) as explored:
+            explored(experiments[0])  # main's batch: no error
+            reached.append("main")
+            explored(experiments[1])
+            reached.append("epsilon")
+    assert reached == ["main"] and sorted(ran) == ["epsilon", "main"]
+    assert not sw._side_by_side
+
+    _reexplore(ref, tmp_path / "b", preset, ("main", "epsilon"))
+    sw = sweep_mod.Sweep(preset, str(tmp_path / "b"), progress=False, log=None)
+    started, release, ran = threading.Event(), threading.Event(), []
+
+    def slow(pending, parts=None, timed=True):
+        ran.append(pending[0].experiment.name)
+        started.set()
+        assert release.wait(60)
+        return []
+
+    monkeypatch.setattr(sw, "_explore_batch", slow)
+    # one worker busy, so that epsilon's batch waits in the queue when the loop fails
+    monkeypatch.setattr(sweep_mod, "EXPLORE_THREADS", 1)
+    with pytest.raises(KeyError, match="the loop failed"):
+        with sw._explorations_beside(experiments):
+            assert started.wait(60)
+            threading.Timer(0.3, release.set).start()
+            raise KeyError("the loop failed")
+    assert ran == ["main"] and not sw._side_by_side  # epsilon's batch never started
+    assert not [t for t in threading.enumerate() if t.name.startswith("explore")]
+
+
+def test_a_stage_beside_counts_the_compiles_of_its_threads_and_no_other(tmp_path):
+    """Compiles are each stage's own: a stage beside counts its threads' (a worker pool's
+    too, while they work for it), the main thread's stages every other thread's."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import jax
+
+    sw = sweep_mod.Sweep(configs.get_preset("tiny"), str(tmp_path), progress=False, log=None)
+    x = np.arange(3 * 5 * 11, dtype=np.float32).reshape(3, 5, 11)  # shapes no other test uses
+    go = threading.Event()
+
+    def beside():
+        with sw._timed("explore"), ThreadPoolExecutor(
+                2, thread_name_prefix="explore", initializer=sw._enter_beside,
+                initargs=("explore",)) as pool:
+            assert go.wait(60)
+            list(pool.map(lambda n: jax.jit(lambda a: a * 11.0 + n)(x[:n]), (1, 2, 3)))
+
+    with sw._beside("explore", beside) as done:
+        with sw._timed("statistics"):
+            jax.jit(lambda a: a * 13.0 - 1.0)(x)
+            go.set()
+            done()
+        with sw._timed("figures"):
+            # a thread that works for no stage beside: the main thread's stage counts it
+            t = threading.Thread(target=lambda: jax.jit(lambda a: a * 17.0)(x[:1]))
+            t.start()
+            t.join()
+    assert sw.timings["explore"]["programs"] == 3 and sw.timings["statistics"]["programs"] == 1
+    assert sw.timings["figures"]["programs"] == 1
+    assert sw.timings["explore"]["side_by_side"] and sw.timings["statistics"]["side_by_side"]
+    assert "side_by_side" not in sw.timings["figures"] and not sw._side_by_side
+
+
 def test_timings_are_written_after_each_stage_so_a_killed_sweep_keeps_them(tmp_path):
     """Inside run() each timed stage rewrites this invocation's record (complete: false);
     the next invocation keeps it under "earlier". Outside run() nothing is written."""
