@@ -770,13 +770,14 @@ class Sweep:
     def _explorations_beside(self, experiments):
         """Around the loop over `experiments` that reads back their explorations and computes
         their statistics and figures: the pending batches (`explore_ahead`), computed before
-        it on a CPU, and on an accelerator beside it: their parts (the regions stage) are
-        prepared here, then they run two at a time in threads of their own (one compiling
-        while the other runs), so that the host's statistics and figures of the experiments
-        already explored overlap the device's later explorations. Yields explored(experiment),
-        which waits for the batches that hold its variants (raising their error). On an error
-        of the loop's, the batches not yet started are cancelled and the running ones waited
-        for."""
+        it on a CPU, and on an accelerator beside it. There each batch's parts (its variants'
+        regions) are prepared here, one batch after another, and each batch is handed as soon
+        as its parts are ready to threads that run two batches at a time (one compiling while
+        the other runs): the host's region fits of later batches, then its statistics and
+        figures of the experiments already explored, overlap the device's explorations.
+        Yields explored(experiment), which waits for the batches that hold its variants
+        (raising their error). On an error here or in the loop, the batches not yet started
+        are cancelled and the running ones waited for."""
         import jax
 
         batches = self._pending_batches(experiments)
@@ -786,40 +787,44 @@ class Sweep:
             return
         from concurrent.futures import ThreadPoolExecutor
 
-        parts = [self._batch_parts(b) for b in batches]
         self.pool()  # built once, here, not by two threads at once
+        workers = ThreadPoolExecutor(EXPLORE_THREADS, thread_name_prefix="explore",
+                                     initializer=self._enter_beside, initargs=("explore",))
         futures: list = []
-        submitted = threading.Event()
+        first, submitted = threading.Event(), threading.Event()
 
-        def run():
-            with self._timed("explore"), ThreadPoolExecutor(
-                    EXPLORE_THREADS, thread_name_prefix="explore",
-                    initializer=self._enter_beside,
-                    initargs=("explore",)) as workers:
-                try:
-                    futures.extend(workers.submit(self._explore_batch, batch, part,
-                                                  timed=False)
-                                   for batch, part in zip(batches, parts, strict=True))
-                finally:
-                    submitted.set()
-                for future in self._bar(list(futures), "explore"):
-                    future.result()
+        def run():  # the explore stage: from its first batch handed over to its last done
+            try:
+                first.wait()
+                with self._timed("explore"):
+                    submitted.wait()
+                    for future in self._bar(list(futures), "explore"):
+                        future.result()
+            finally:
+                workers.shutdown(wait=True)
 
         def holds(batch, experiment) -> bool:
             return any(p.experiment.name == experiment.name
                        or any(t.experiment.name == experiment.name for t in p.twins)
                        for p in batch)
 
-        with self._beside("explore", run) as done:
-            def explored(experiment) -> None:
-                submitted.wait()
-                if len(futures) < len(batches):  # the submission failed: its error
-                    done()
-                for batch, future in zip(batches, futures, strict=False):
-                    if holds(batch, experiment):
-                        future.result()
+        def explored(experiment) -> None:
+            for batch, future in zip(batches, futures, strict=True):
+                if holds(batch, experiment):
+                    future.result()
 
+        with self._beside("explore", run):
             try:
+                try:
+                    for batch in batches:
+                        # this batch's regions while the batches before it explore
+                        parts = self._batch_parts(batch)
+                        futures.append(workers.submit(self._explore_batch, batch, parts,
+                                                      timed=False))
+                        first.set()
+                finally:
+                    first.set()
+                    submitted.set()
                 yield explored
             except BaseException:
                 for future in futures:

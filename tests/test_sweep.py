@@ -381,9 +381,10 @@ def _reexplore(ref, out, preset, only):
 def test_on_an_accelerator_statistics_and_figures_overlap_the_later_explorations(
         tiny_sweep, tmp_path, monkeypatch):
     """Where JAX's backend is not the CPU the explorations run in threads beside the loop
-    over experiments: an experiment's statistics are computed while a later experiment's batch
-    still runs (here that batch waits for them), and every stored exploration and statistic is
-    the one computed one after the other (the CPU computes both here)."""
+    over experiments: a batch's regions are prepared while the batch before it runs, an
+    experiment's statistics are computed while a later experiment's batch still runs (here
+    each of those waits for the other), and every stored exploration and statistic is the
+    one computed one after the other (the CPU computes both here)."""
     import jax
 
     ref, _ = tiny_sweep
@@ -396,14 +397,23 @@ def test_on_an_accelerator_statistics_and_figures_overlap_the_later_explorations
         _reexplore(ref, out, preset, only)
         monkeypatch.setattr(jax, "default_backend", lambda backend=backend: backend)
         sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
-        main_stats, waited = threading.Event(), {}
-        explore_batch, statistics = sw._explore_batch, sw.statistics
+        main_stats, main_running, waited = threading.Event(), threading.Event(), {}
+        explore_batch, statistics, batch_parts = sw._explore_batch, sw.statistics, sw._batch_parts
 
         def batch(pending, parts=None, timed=True, explore_batch=explore_batch,
-                  main_stats=main_stats, waited=waited, backend=backend):
+                  main_stats=main_stats, main_running=main_running, waited=waited,
+                  backend=backend):
+            if backend == "gpu" and pending[0].experiment.name == "main":
+                main_running.set()
             if backend == "gpu" and pending[0].experiment.name == "epsilon":
                 waited["main statistics first"] = main_stats.wait(60)
             return explore_batch(pending, parts, timed)
+
+        def prepared(pending, batch_parts=batch_parts, main_running=main_running,
+                     waited=waited, backend=backend):
+            if backend == "gpu" and pending[0].experiment.name == "epsilon":
+                waited["main's batch running"] = main_running.wait(60)
+            return batch_parts(pending)
 
         def stats(e, results, statistics=statistics, main_stats=main_stats):
             out = statistics(e, results)
@@ -413,9 +423,10 @@ def test_on_an_accelerator_statistics_and_figures_overlap_the_later_explorations
 
         monkeypatch.setattr(sw, "_explore_batch", batch)
         monkeypatch.setattr(sw, "statistics", stats)
+        monkeypatch.setattr(sw, "_batch_parts", prepared)
         sw.run(only=",".join(only))
         if backend == "gpu":
-            assert waited == {"main statistics first": True}
+            assert waited == {"main's batch running": True, "main statistics first": True}
             assert sw.timings["explore"]["side_by_side"] and not sw._side_by_side
             assert not [t for t in threading.enumerate() if t.name.startswith("explore")]
     for e in preset.experiments:
