@@ -240,12 +240,12 @@ def _batches(rows: np.ndarray, batch_size: int):
 
 
 def _compile_engines(configs: StageConfigs, prepared: dict, t_type, t_val, noise, r_path,
-                     phi_path, t_grip, planner) -> dict:
-    """Every object type's MJX engine, compiled for each of its batch lengths, concurrently:
-    XLA compiles outside the GIL, so the types' compiles overlap (lowering, in Python, does
-    not). With the compilation cache on, each engine's lowered program is kept too
-    (`exported`): a later process skips tracing and lowering it. Returns {(type id, batch
-    length): executable}."""
+                     phi_path, t_grip, planner):
+    """Every object type's MJX engine, compiled for each of its batch lengths, concurrently,
+    one thread each: XLA compiles outside the GIL, so the types' compiles overlap (lowering,
+    in Python, does not). With the compilation cache on, each engine's lowered program is
+    kept too (`exported`): a later process skips tracing and lowering it. Returns (the
+    threads' pool, to shut down, {(type id, batch length): future of the executable})."""
     jobs = {}
     for type_id, (values, _, engine) in prepared.items():
         object_type = scene.OBJECT_TYPES[type_id]
@@ -257,10 +257,22 @@ def _compile_engines(configs: StageConfigs, prepared: dict, t_type, t_val, noise
                 parts = ("mjx dataset engine", object_type, values.tolist(), configs.scene,
                          configs.action, configs.rollout)
                 jobs[type_id, len(idx)] = engine, jax.eval_shape(planner, *args), parts
-    with concurrent.futures.ThreadPoolExecutor(max_workers=len(jobs)) as pool:
-        futures = {key: pool.submit(lambda e, plan, parts: exported.compile(e, plan, *parts),
-                                    *job) for key, job in jobs.items()}
-        return {key: f.result() for key, f in futures.items()}
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(len(jobs), 1))
+    return pool, {key: pool.submit(lambda e, plan, parts: exported.compile(e, plan, *parts),
+                                   *job) for key, job in jobs.items()}
+
+
+def _in_compile_order(type_ids, futures: dict):
+    """The type ids, each once every one of its engines (`_compile_engines`' futures) has
+    compiled: the types that compile first are simulated while the others still compile."""
+    remaining = {t: sum(1 for key in futures if key[0] == t) for t in type_ids}
+    yield from (t for t, count in remaining.items() if count == 0)
+    by_future = {f: key for key, f in futures.items()}
+    for f in concurrent.futures.as_completed(by_future):
+        t = by_future[f][0]
+        remaining[t] -= 1
+        if remaining[t] == 0:
+            yield t
 
 
 def _make_engines(configs: StageConfigs, engine_name: str, type_ids, timings: dict) -> dict:
@@ -305,21 +317,51 @@ def simulate_rows(configs: StageConfigs, engine_name: str, prepared: dict, rows:
     reads it back instead of simulating it (the caller keys the folder by what the results
     depend on). The C engine's batches are saved in pieces of CHECKPOINT_ROWS (it simulates
     each row on its own, so the pieces change no result); an MJX batch is one piece (one
-    compiled shape). `timings["resumed_rows"]` counts the rows read back."""
+    compiled shape). `timings["resumed_rows"]` counts the rows read back. With MJX the
+    engines compile concurrently, and on an accelerator each object type is simulated as
+    soon as its engines have compiled, while the others still compile (on a CPU, once all
+    have: simulating would take the compiles' cores); `timings["compile"]` is the time until
+    the last has (on an accelerator it overlaps `timings["simulate"]`) plus the planner's
+    compiles."""
+    t_type, t_val, t_grip = rows["type"], rows["value"], rows["gripper"]
+    r_path, phi_path = rows["r_path"], rows["phi_path"]
+    planner = rollout.row_planner(configs.scene, configs.action)
+    engines = {}  # (type id, batch length) -> future of the compiled MJX engine
+    order, pool = list(prepared), None
+    if engine_name == "mjx":
+        t0 = time.perf_counter()  # the plans' shapes from a trace (nothing compiled for them)
+        pool, engines = _compile_engines(configs, prepared, t_type, t_val, noise, r_path,
+                                         phi_path, t_grip, jax.vmap(rollout.make_planner(
+                                             configs.scene, configs.action)))
+        compiled_at = []  # the compile phase: until the last engine has compiled
+        for f in engines.values():
+            f.add_done_callback(lambda _: compiled_at.append(time.perf_counter()))
+        if jax.default_backend() == "cpu":  # simulating would take the compiles' cores
+            concurrent.futures.wait(engines.values())
+        else:
+            order = _in_compile_order(order, engines)
+    try:
+        out = _simulate_in_order(configs, engine_name, prepared, order, engines, rows, noise,
+                                 planner, timings, bar, simulate_by_type, checkpoint)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+    if engines:
+        timings["compile"] += max(compiled_at) - t0
+    return out
+
+
+def _simulate_in_order(configs, engine_name, prepared, order, engines, rows, noise, planner,
+                       timings, bar, simulate_by_type, checkpoint) -> dict:
+    """`simulate_rows`' loop over the object types in `order` (MJX on an accelerator: as
+    their engines compile, so that the first types simulate while the others compile)."""
     cfg = configs.dataset
     t_type, t_val, t_grip = rows["type"], rows["value"], rows["gripper"]
     r_path, phi_path = rows["r_path"], rows["phi_path"]
     n = len(t_type)
-    planner = rollout.row_planner(configs.scene, configs.action)
-    engines = {}  # (type id, batch length) -> compiled MJX engine
-    if engine_name == "mjx":
-        t0 = time.perf_counter()  # the plans' shapes from a trace (nothing compiled for them)
-        engines = _compile_engines(configs, prepared, t_type, t_val, noise, r_path, phi_path,
-                                   t_grip, jax.vmap(rollout.make_planner(configs.scene,
-                                                                         configs.action)))
-        timings["compile"] += time.perf_counter() - t0
     out = {"ik_error": np.zeros(n, np.float32)}
-    for type_id, (values, _, engine) in prepared.items():
+    for type_id in order:
+        values, _, engine = prepared[type_id]
         object_type = scene.OBJECT_TYPES[type_id]
         for idx in _batches(np.flatnonzero(t_type == type_id), cfg.batch_size):
             plan_args = rollout.plan_inputs(configs.scene.objects, object_type, values,
@@ -330,7 +372,7 @@ def simulate_rows(configs: StageConfigs, engine_name: str, prepared: dict, rows:
             compile_s = planner.compile_s - compiled  # new lengths compile ahead of running
             timings["compile"] += compile_s
             timings["plan"] += time.perf_counter() - t0 - compile_s
-            run = engines[type_id, len(idx)] if engine_name == "mjx" else engine
+            run = engines[type_id, len(idx)].result() if engine_name == "mjx" else engine
             whole = engine_name == "mjx" or not checkpoint
             for piece in [slice(None)] if whole else _batches(np.arange(len(idx)),
                                                               CHECKPOINT_ROWS):

@@ -234,3 +234,53 @@ def test_mjx_dataset_records_its_contacts_and_agrees_with_c(configs):
     assert parity.format_agreement(r).startswith(f"{len(made['c'])} interactions: engines "
                                                  "mjx (unique contacts) / c on")
     assert r["same_lifted_flag"] == 1.0
+
+
+def test_object_types_are_simulated_in_the_order_their_engines_finish_compiling():
+    """`simulate_rows` simulates an object type once every engine of it has compiled, the
+    first done first, while the others still compile; a type with nothing to compile first."""
+    from concurrent.futures import Future
+
+    futures = {(0, 8): Future(), (1, 8): Future(), (1, 4): Future(), (2, 8): Future()}
+    order = dataset._in_compile_order([0, 1, 2, 3], futures)
+    assert next(order) == 3
+    futures[2, 8].set_result("sphere engine")
+    assert next(order) == 2
+    futures[1, 8].set_result("cylinder engine, 8 rows")  # one of type 1's two: not yet
+    futures[0, 8].set_result("cup engine")
+    assert next(order) == 0
+    futures[1, 4].set_result("cylinder engine, 4 rows")
+    assert next(order) == 1
+    assert next(order, None) is None
+
+
+@pytest.mark.slow  # about 50 s: a cylinder and a sphere engine compiled on the CPU
+def test_simulating_each_type_as_its_engines_compile_gives_the_same_grid(configs, monkeypatch):
+    """On an accelerator (faked here; the CPU computes) the object types are simulated in the
+    order their MJX engines finish compiling: the same arrays as all compiled first."""
+    import jax
+
+    from mjx_sim import exported
+
+    grid = dataclasses.replace(TINY, object_types=("cylinder", "sphere"), n_directions=2,
+                               engine="mjx")
+    compiled, compile_once = {}, exported.compile
+
+    def memo(fn, args, *parts, **kw):  # the second grid reuses the first's executables
+        key = (repr(parts), repr(jax.tree.map(lambda a: (a.shape, a.dtype), args)))
+        if key not in compiled:
+            compiled[key] = compile_once(fn, args, *parts, **kw)
+        return compiled[key]
+
+    monkeypatch.setattr(exported, "compile", memo)
+    made = {}
+    for backend in ("cpu", "gpu"):
+        monkeypatch.setattr(jax, "default_backend", lambda backend=backend: backend)
+        made[backend] = dataset.generate(dataclasses.replace(configs, dataset=grid),
+                                         progress=False, log=None)
+    assert len(compiled) == 2  # one engine per type, compiled once
+    a, b = made["cpu"], made["gpu"]
+    for field in dataclasses.fields(a):
+        x, y = getattr(a, field.name), getattr(b, field.name)
+        if isinstance(x, np.ndarray):
+            np.testing.assert_array_equal(x, y, err_msg=field.name)
