@@ -287,12 +287,13 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
     codes, acts, outs = check_inputs(object_codes, actions, outcomes, cfgs.region.bootstrap_size)
     n, runs = acts.shape[0], len(keys)
     # the device programs run on a bucket of runs (copies of run 0 after the real ones, cut
-    # off on return): one compile serves every run count up to it. The embedding's training
-    # pads to the nearest bucket (its cost grows with the runs); the draws and the assignment,
-    # a few operations a run, to at least CHEAP_RUNS, so that the run counts of a preset's
-    # experiments (the paper's 40, 30 and 10) share one program each
-    size = devices.bucket(runs, 8)
-    cheap = max(size, CHEAP_RUNS)
+    # off on return): one compile serves every run count up to it. A learnt embedding's
+    # training pads to the nearest bucket (its cost grows with the runs); the draws, the
+    # assignment and the feature methods' scalers, a few operations a run, to at least
+    # CHEAP_RUNS, so that the run counts of a preset's experiments (the paper's 40, 30 and
+    # 10) share one program each
+    cheap = max(devices.bucket(runs, 8), CHEAP_RUNS)
+    size = devices.bucket(runs, 8) if m.learnt else cheap
 
     def padded(a, to=size):
         return devices.pad_rows(a, to)

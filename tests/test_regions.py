@@ -213,19 +213,20 @@ def test_random_labels_are_uniform():
 
 
 def test_run_counts_up_to_cheap_runs_share_the_draws_and_assignment_programs(pool, batch):
-    """The draws and the region assignment run padded to at least CHEAP_RUNS runs, so that
-    run counts in different buckets (the paper's 40, 30 and 10; here 40 and 24) share one
-    program each; the labels of a run do not depend on it."""
+    """The draws, the region assignment and the feature methods' scalers run padded to at
+    least CHEAP_RUNS runs, so that run counts in different buckets (the paper's 40, 30 and
+    10; here 40 and 24) share one program each; the labels of a run do not depend on it."""
     keys = jax.random.split(jax.random.key(7), 40)
     # ObjectIM: a fixed (not learnt) embedding, so its runs' regions are those of their keys
+    scalers = regions._programs("object", CFGS)[0]
     before = (regions._draw._cache_size(), regions._assign_batch._cache_size(),
-              regions._random_labels._cache_size())
+              regions._random_labels._cache_size(), scalers._cache_size())
     labels = {n: regions.form_regions_batch(keys[:n], "object", *pool, CFGS)[0]
               for n in (40, 24)}
     random = {n: regions.form_regions_batch(keys[:n], "random", *pool, CFGS)[0]
               for n in (40, 24)}
     after = (regions._draw._cache_size(), regions._assign_batch._cache_size(),
-             regions._random_labels._cache_size())
+             regions._random_labels._cache_size(), scalers._cache_size())
     # at most one new program each (none where the batch fixture compiled it already)
     assert all(a - b <= 1 for a, b in zip(after, before, strict=True)), (before, after)
     # two buckets, neither the batch fixture's (2 runs), one program each
