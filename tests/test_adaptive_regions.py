@@ -58,8 +58,10 @@ def test_em_step_is_scikit_learns():
         gm.fit(x)
     p0 = ClusterParams(jnp.log(jnp.asarray(w0, jnp.float32)), jnp.asarray(means0, jnp.float32),
                        ra.precision_cholesky(jnp.asarray(covs0, jnp.float32)))
-    p1, _ = ra.em_step(p0, jnp.ones(3, bool), jnp.asarray(x, jnp.float32),
-                       jnp.ones(len(x), jnp.float32), 1e-6)
+    # jitted, as the exploration runs it: one program (eagerly, each operation compiles alone)
+    p1, _ = jax.jit(ra.em_step, static_argnums=4)(p0, jnp.ones(3, bool),
+                                                  jnp.asarray(x, jnp.float32),
+                                                  jnp.ones(len(x), jnp.float32), 1e-6)
     np.testing.assert_allclose(np.exp(p1.log_weights), gm.weights_, rtol=1e-4)
     np.testing.assert_allclose(p1.means, gm.means_, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(ra.covariances(p1), gm.covariances_, rtol=1e-3, atol=1e-5)
@@ -215,24 +217,29 @@ def test_a_bimodal_region_splits_and_unimodal_ones_do_not(toy_pool):
 def test_small_linear_algebra_matches_lapack():
     """The refit's Cholesky factors, triangular inverses, covariances and principal axes (JAX
     ops, no LAPACK call) against numpy's LAPACK, on well-conditioned d x d covariances."""
+    # jitted, as the exploration runs them: one program a shape (eagerly, every call traces
+    # its loop again and runs it operation by operation)
+    cholesky, lower_inverse, precision_cholesky, covariances, principal_axis = (
+        jax.jit(f) for f in (ra.cholesky, ra.lower_inverse, ra.precision_cholesky,
+                             ra.covariances, ra.principal_axis))
     rng = np.random.default_rng(5)
     for d in (1, 3, 8):
         a = rng.normal(size=(6, d, d))
         cov = (a @ np.swapaxes(a, -1, -2) / d + 0.1 * np.eye(d)).astype(np.float32)
-        low = np.asarray(ra.cholesky(jnp.asarray(cov)))
+        low = np.asarray(cholesky(jnp.asarray(cov)))
         np.testing.assert_allclose(low, np.linalg.cholesky(cov.astype(np.float64)), rtol=1e-4,
                                    atol=1e-5)
-        np.testing.assert_allclose(np.asarray(ra.lower_inverse(jnp.asarray(low))),
+        np.testing.assert_allclose(np.asarray(lower_inverse(jnp.asarray(low))),
                                    np.linalg.inv(low.astype(np.float64)), rtol=1e-4, atol=1e-4)
-        pc = ra.precision_cholesky(jnp.asarray(cov))
+        pc = precision_cholesky(jnp.asarray(cov))
         assert np.allclose(np.tril(np.asarray(pc), -1), 0.0)  # upper triangular, as sklearn's
         params = ClusterParams(jnp.zeros(6), jnp.zeros((6, d)), pc)
-        np.testing.assert_allclose(np.asarray(ra.covariances(params)), cov, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(covariances(params)), cov, rtol=1e-4, atol=1e-5)
         for c in cov:
             lam, vec = np.linalg.eigh(c.astype(np.float64))
             if d > 1 and lam[-2] > 0.9 * lam[-1]:
                 continue  # no clear principal axis: power iteration converges slowly
-            top, v = (np.asarray(t) for t in ra.principal_axis(jnp.asarray(c)))
+            top, v = (np.asarray(t) for t in principal_axis(jnp.asarray(c)))
             np.testing.assert_allclose(top, lam[-1], rtol=1e-4)
             np.testing.assert_allclose(np.abs(v @ vec[:, -1]), 1.0, atol=1e-4)
-    assert np.isnan(np.asarray(ra.cholesky(jnp.asarray([[1.0, 2.0], [2.0, 1.0]])))).any()
+    assert np.isnan(np.asarray(cholesky(jnp.asarray([[1.0, 2.0], [2.0, 1.0]])))).any()

@@ -81,7 +81,7 @@ def test_epsilon_one_is_uniform():
 def test_masked_update_leaves_other_regions_unchanged(pool):
     x, y, region, _ = pool
     init, _, _, train = local_models.make_local_models(CFG, IN, OUT)
-    params, opt = init(jax.random.key(0))
+    params, opt = jax.jit(init)(jax.random.key(0))
     buffer = jnp.arange(CFG.buffer_size, dtype=jnp.int32)
     new_params, new_opt = jax.jit(train, static_argnums=8)(params, opt, 2, x, y, buffer, 40,
                                                            jax.random.key(1), 2)
@@ -141,7 +141,7 @@ def test_relu_and_linear_runs_share_one_program_and_keep_their_results(run, pool
 
     module = local_models.LocalModel(8, OUT)
     x = jax.random.normal(jax.random.key(1), (32, IN))
-    params = module.init(jax.random.key(2), x)
+    params = jax.jit(module.init)(jax.random.key(2), x)
 
     def by_relu(p):
         d0, d1 = p["params"]["Dense_0"], p["params"]["Dense_1"]
@@ -150,10 +150,11 @@ def test_relu_and_linear_runs_share_one_program_and_keep_their_results(run, pool
     def by_leak(p):
         return module.apply(p, x, 0.0)
 
-    np.testing.assert_array_equal(by_leak(params), by_relu(params))
-    for a, b in zip(jax.tree.leaves(jax.grad(lambda p: jnp.sum(by_leak(p) ** 2))(params)),
-                    jax.tree.leaves(jax.grad(lambda p: jnp.sum(by_relu(p) ** 2))(params)),
-                    strict=True):
+    # jitted, as the exploration runs them (eagerly, every operation compiles alone)
+    np.testing.assert_array_equal(jax.jit(by_leak)(params), jax.jit(by_relu)(params))
+    grads = [jax.jit(jax.grad(lambda p, f=f: jnp.sum(f(p) ** 2)))(params)
+             for f in (by_leak, by_relu)]
+    for a, b in zip(*map(jax.tree.leaves, grads), strict=True):
         np.testing.assert_array_equal(a, b)
 
 
@@ -384,11 +385,13 @@ def test_adam_matches_optax_adam():
               "b": jnp.zeros(8, jnp.float32)}
     ours, ref = adam(1e-3), optax.adam(1e-3)
     s_ours, s_ref = ours.init(params), ref.init(params)
+    # jitted, as training runs them: one program each (eagerly, every operation compiles alone)
+    update_ours, update_ref = jax.jit(ours.update), jax.jit(ref.update)
     p_ours = p_ref = params
     for i in range(30):
         g = jax.tree.map(lambda a, i=i: jnp.sin(a * (i + 1)) + 0.1 * a, p_ref)
-        u_ours, s_ours = ours.update(g, s_ours)
-        u_ref, s_ref = ref.update(g, s_ref)
+        u_ours, s_ours = update_ours(g, s_ours)
+        u_ref, s_ref = update_ref(g, s_ref)
         p_ours, p_ref = optax.apply_updates(p_ours, u_ours), optax.apply_updates(p_ref, u_ref)
         for k in params:
             np.testing.assert_allclose(u_ours[k], u_ref[k], rtol=1e-5, atol=1e-10)

@@ -88,9 +88,10 @@ def test_dispatch_evaluates_the_active_items_and_at_most_two_chunks_more():
     rng = np.random.default_rng(3)
     types = rng.integers(0, 3, n)
     active = rng.uniform(size=n) < 0.8
-    jax.block_until_ready(live_world.dispatch_by_type(
-        jnp.asarray(types), jnp.asarray(active),
-        {"a": jnp.zeros(n), "b": jnp.zeros((n, 2))}, [counting(t) for t in range(3)], chunk))
+    # jitted, as the simulator runs it: one program (eagerly, every operation compiles alone)
+    jax.block_until_ready(jax.jit(lambda ty, act, items: live_world.dispatch_by_type(
+        ty, act, items, [counting(t) for t in range(3)], chunk))(
+        jnp.asarray(types), jnp.asarray(active), {"a": jnp.zeros(n), "b": jnp.zeros((n, 2))}))
     counts = np.bincount(types[active], minlength=3)
     assert sorted(seen) == sorted(t for t in range(3) for _ in range(-(-counts[t] // chunk)))
     assert len(seen) * chunk <= active.sum() + 2 * chunk
