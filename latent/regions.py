@@ -292,8 +292,9 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
     # assignment and the feature methods' scalers, a few operations a run, to at least
     # CHEAP_RUNS, so that the run counts of a preset's experiments (the paper's 40, 30 and
     # 10) share one program each
-    cheap = max(devices.bucket(runs, 8), CHEAP_RUNS)
-    size = devices.bucket(runs, 8) if m.learnt else cheap
+    bucket = devices.bucket(runs, 8)
+    cheap = max(bucket, CHEAP_RUNS)
+    size = bucket if m.learnt else cheap
 
     def padded(a, to=size):
         return devices.pad_rows(a, to)

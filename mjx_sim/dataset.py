@@ -244,8 +244,8 @@ def _compile_engines(configs: StageConfigs, prepared: dict, t_type, t_val, noise
     """Every object type's MJX engine, compiled for each of its batch lengths, concurrently,
     one thread each: XLA compiles outside the GIL, so the types' compiles overlap (lowering,
     in Python, does not). With the compilation cache on, each engine's lowered program is
-    kept too (`exported`): a later process skips tracing and lowering it. Returns (the
-    threads' pool, to shut down, {(type id, batch length): future of the executable})."""
+    kept too (`exported`): a later process skips tracing and lowering it. Returns
+    {(type id, batch length): future of (the executable, perf_counter when compiled)}."""
     jobs = {}
     for type_id, (values, _, engine) in prepared.items():
         object_type = scene.OBJECT_TYPES[type_id]
@@ -258,8 +258,11 @@ def _compile_engines(configs: StageConfigs, prepared: dict, t_type, t_val, noise
                          configs.action, configs.rollout)
                 jobs[type_id, len(idx)] = engine, jax.eval_shape(planner, *args), parts
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(len(jobs), 1))
-    return pool, {key: pool.submit(lambda e, plan, parts: exported.compile(e, plan, *parts),
-                                   *job) for key, job in jobs.items()}
+    futures = {key: pool.submit(lambda e, plan, parts: (exported.compile(e, plan, *parts),
+                                                        time.perf_counter()), *job)
+               for key, job in jobs.items()}
+    pool.shutdown(wait=False)  # its threads end once their compiles are done
+    return futures
 
 
 def _in_compile_order(type_ids, futures: dict):
@@ -323,42 +326,22 @@ def simulate_rows(configs: StageConfigs, engine_name: str, prepared: dict, rows:
     have: simulating would take the compiles' cores); `timings["compile"]` is the time until
     the last has (on an accelerator it overlaps `timings["simulate"]`) plus the planner's
     compiles."""
-    t_type, t_val, t_grip = rows["type"], rows["value"], rows["gripper"]
-    r_path, phi_path = rows["r_path"], rows["phi_path"]
-    planner = rollout.row_planner(configs.scene, configs.action)
-    engines = {}  # (type id, batch length) -> future of the compiled MJX engine
-    order, pool = list(prepared), None
-    if engine_name == "mjx":
-        t0 = time.perf_counter()  # the plans' shapes from a trace (nothing compiled for them)
-        pool, engines = _compile_engines(configs, prepared, t_type, t_val, noise, r_path,
-                                         phi_path, t_grip, jax.vmap(rollout.make_planner(
-                                             configs.scene, configs.action)))
-        compiled_at = []  # the compile phase: until the last engine has compiled
-        for f in engines.values():
-            f.add_done_callback(lambda _: compiled_at.append(time.perf_counter()))
-        if jax.default_backend() == "cpu":  # simulating would take the compiles' cores
-            concurrent.futures.wait(engines.values())
-        else:
-            order = _in_compile_order(order, engines)
-    try:
-        out = _simulate_in_order(configs, engine_name, prepared, order, engines, rows, noise,
-                                 planner, timings, bar, simulate_by_type, checkpoint)
-    finally:
-        if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
-    if engines:
-        timings["compile"] += max(compiled_at) - t0
-    return out
-
-
-def _simulate_in_order(configs, engine_name, prepared, order, engines, rows, noise, planner,
-                       timings, bar, simulate_by_type, checkpoint) -> dict:
-    """`simulate_rows`' loop over the object types in `order` (MJX on an accelerator: as
-    their engines compile, so that the first types simulate while the others compile)."""
     cfg = configs.dataset
     t_type, t_val, t_grip = rows["type"], rows["value"], rows["gripper"]
     r_path, phi_path = rows["r_path"], rows["phi_path"]
     n = len(t_type)
+    planner = rollout.row_planner(configs.scene, configs.action)
+    engines = {}  # (type id, batch length) -> future of the compiled MJX engine
+    order = list(prepared)
+    if engine_name == "mjx":
+        started = time.perf_counter()  # the plans' shapes from a trace (none compiled)
+        engines = _compile_engines(configs, prepared, t_type, t_val, noise, r_path, phi_path,
+                                   t_grip, jax.vmap(rollout.make_planner(configs.scene,
+                                                                         configs.action)))
+        if jax.default_backend() == "cpu":  # simulating would take the compiles' cores
+            concurrent.futures.wait(engines.values())
+        else:
+            order = _in_compile_order(order, engines)
     out = {"ik_error": np.zeros(n, np.float32)}
     for type_id in order:
         values, _, engine = prepared[type_id]
@@ -372,7 +355,7 @@ def _simulate_in_order(configs, engine_name, prepared, order, engines, rows, noi
             compile_s = planner.compile_s - compiled  # new lengths compile ahead of running
             timings["compile"] += compile_s
             timings["plan"] += time.perf_counter() - t0 - compile_s
-            run = engines[type_id, len(idx)].result() if engine_name == "mjx" else engine
+            run = engines[type_id, len(idx)].result()[0] if engine_name == "mjx" else engine
             whole = engine_name == "mjx" or not checkpoint
             for piece in [slice(None)] if whole else _batches(np.arange(len(idx)),
                                                               CHECKPOINT_ROWS):
@@ -403,6 +386,8 @@ def _simulate_in_order(configs, engine_name, prepared, order, engines, rows, noi
                 if bar is not None:
                     bar.update(len(at))
             out["ik_error"][idx] = np.asarray(plan.ik_error)
+    if engines:  # the compile phase: until the last engine had compiled
+        timings["compile"] += max(f.result()[1] for f in engines.values()) - started
     return out
 
 

@@ -280,6 +280,8 @@ def test_simulating_each_type_as_its_engines_compile_gives_the_same_grid(configs
                                          progress=False, log=None)
     assert len(compiled) == 2  # one engine per type, compiled once
     a, b = made["cpu"], made["gpu"]
+    # the compile phase is timed from its start to its last engine, on either path
+    assert a.metadata["timings_s"]["compile"] > 0 and b.metadata["timings_s"]["compile"] > 0
     for field in dataclasses.fields(a):
         x, y = getattr(a, field.name), getattr(b, field.name)
         if isinstance(x, np.ndarray):
