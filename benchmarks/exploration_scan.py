@@ -38,6 +38,7 @@ from im.config import ExplorationConfig  # noqa: E402
 from im.exploration import (  # noqa: E402
     eval_set,
     evaluation_rows,
+    evaluation_width,
     make_explorer,
     region_test_counts,
 )
@@ -126,12 +127,15 @@ def main(argv=None):
                               fused_moments_in_memory=args.fused_moments_in_memory,
                               fused_num_warps=args.fused_num_warps)
     pool = synthetic_pool(args.pool, cfg.n_regions)
-    # as run_many does: each step evaluates the updated region's test rows only; the
-    # synthetic pool's labels are shared by all runs, so one [n_regions, M_r] array serves all.
+    # as run_many does: each step evaluates the updated region's test rows only, padded to
+    # the run's test count (the sweep's width, `pipeline.explore_parts`); the synthetic pool's
+    # labels are shared by all runs, so one [n_regions, M_r] array serves all.
     # "gathered": every test row of the run each step ([M]), the form before
-    by_region = (dict(regions=np.asarray(pool[2])[None], n_regions=cfg.n_regions)
+    tests = np.asarray(pool[3])[None]
+    by_region = (dict(regions=np.asarray(pool[2])[None], n_regions=cfg.n_regions,
+                      width=evaluation_width(tests))
                  if args.evaluation == "region" else {})
-    rows = jnp.asarray(evaluation_rows(np.asarray(pool[3])[None], **by_region)[0])
+    rows = jnp.asarray(evaluation_rows(tests, **by_region)[0])
     explorer = make_explorer(cfg, 13, 5)
     run = jax.jit(jax.vmap(lambda k, *a: explorer.run(k, *a, None, rows),
                            in_axes=(0, None, None, None, None)))

@@ -46,6 +46,7 @@ from experiments.configs import LiveConfig
 from im.exploration import (
     eval_set,
     evaluation_rows,
+    evaluation_width,
     make_explorer,
     make_learn_new_rows,
     region_test_counts,
@@ -173,8 +174,11 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
     test[:, :n] = np.tile(tests, (len(methods), 1))
     keys = jnp.concatenate([run_keys.keys(f"{stream}/{m}", np.arange(n_runs)) for m in methods])
     # host arrays are put on the device, never through jnp.asarray: that compiles per shape
+    # padded to the most test rows of a run, which does not depend on the labels (as in
+    # `pipeline.explore_parts`): one program whatever the dataset's last bits
     test_rows = jax.device_put(evaluation_rows(test[:, :n], regions=region[:, :n],
-                                               n_regions=ex.n_regions))
+                                               n_regions=ex.n_regions,
+                                               width=evaluation_width(test[:, :n])))
     available = jax.device_put(np.stack([np.bincount(r[:n], minlength=ex.n_regions) > 0
                                          for r in region]))
     programs = host_programs(ex, in_dim, out_dim, min(cfg.neighbours, n))

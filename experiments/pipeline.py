@@ -273,11 +273,11 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
     also_labels = np.concatenate(also_labels).astype(np.int32) if n_also else None
     models = _region_models(parts, program) if program.adaptive_regions else None
     total = len(all_labels)
-    # the test rows' padded length of all the runs, so that every call has one shape whatever
-    # runs it holds (adaptive regions: the flat form, their regions change)
-    eval_width = (evaluation_width(all_tests) if program.adaptive_regions else
-                  max(evaluation_width(all_tests, regions=lab, n_regions=program.region_slots)
-                      for lab in [all_labels] + [also_labels[:, e] for e in range(n_also)]))
+    # the test rows' padded length: the most test rows of any run, a bound on every region's
+    # that follows from the splits alone. A bound from the labels would follow the dataset and
+    # the CAE, whose last bits differ between processes on a GPU, and so would change the
+    # program between runs of one preset (a miss in the persistent compilation cache).
+    eval_width = evaluation_width(all_tests)
     # a given chunk is every device's share of every call, a smaller batch padded up to it:
     # batches of one program then share one compiled shape whatever their run counts, and each
     # device runs the program one device would, so results do not depend on the device count

@@ -46,6 +46,11 @@ from mjx_sim import physics as physics_mod
 
 # explorations at once on an accelerator: one compiles on the host while the other runs
 EXPLORE_THREADS = 2
+# the fidelity report beside the stages on an accelerator gets a quarter of the host's cores
+# for its gradient boosting, its OpenMP threads sleeping when idle: with every core and
+# OpenMP's spinning wait, the floor and this process's XLA compiles slow each other down
+# (floor 264 s against 32 s alone on a 16-core H200 host)
+BESIDE_FLOOR_CORE_SHARE = 4
 STAGES = ("dataset", "cae", "regions", "explore", "statistics", "figures", "report")
 # JAX's compile phases (tracing, lowering, XLA's compile), as jax.monitoring reports them
 BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
@@ -445,12 +450,12 @@ class Sweep:
             out, times = os.path.join(tmp, "report.json"), os.path.join(tmp, "timings.json")
             cmd = [sys.executable, "-m", "mjx_sim.fidelity", data_path,
                    "--sample", str(self.fidelity_sample), "--engine", "c", "--out", out,
-                   "--timings-out", times]
+                   "--timings-out", times, "--floor-threads", str(_beside_floor_threads())]
             matmul = jax.config.jax_default_matmul_precision or "default"
             if matmul in precision.PRECISIONS:  # else (a name only JAX knows) the CLI's default
                 cmd += ["--matmul-precision", matmul]
-            done = subprocess.run(cmd, env={**os.environ, "JAX_PLATFORMS": "cpu"},
-                                  capture_output=True, text=True)
+            env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ, "JAX_PLATFORMS": "cpu"}
+            done = subprocess.run(cmd, env=env, capture_output=True, text=True)
             if done.returncode != 0:
                 tail = "\n".join(done.stderr.strip().splitlines()[-5:])
                 raise SweepError(f"the fidelity report's process failed (exit "
@@ -1291,6 +1296,13 @@ def main(argv=None) -> int:
     print(f"sweep {preset.name} done in {time.perf_counter() - t0:.1f} s: "
           f"{os.path.join(args.out, 'report.md')}")
     return 0
+
+
+def _beside_floor_threads() -> int:
+    """The fidelity floor's OpenMP threads beside the stages: its share of the usable cores."""
+    cores = (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+             else os.cpu_count() or 1)
+    return max(1, cores // BESIDE_FLOOR_CORE_SHARE)
 
 
 def _live_loop(cfg: cfg_mod.LiveConfig) -> str | None:

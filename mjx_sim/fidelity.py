@@ -167,8 +167,10 @@ def _fit_fold(x, y, train, test, pred, seed) -> None:
         pred[test, j] = model.fit(x[train], y[train, j]).predict(x[test])
 
 
-def learnability_floor(data: dataset_mod.Dataset, folds: int = 5, seed: int = 0) -> dict:
-    """Cross-validated gradient-boosting MSE from the models' inputs to the scaled outcome."""
+def learnability_floor(data: dataset_mod.Dataset, folds: int = 5, seed: int = 0,
+                       threads: int | None = None) -> dict:
+    """Cross-validated gradient-boosting MSE from the models' inputs to the scaled outcome.
+    threads: OpenMP threads of the fits (None: one below 10,000 rows, else every core)."""
     import threadpoolctl
     from sklearn.model_selection import KFold
 
@@ -178,7 +180,10 @@ def learnability_floor(data: dataset_mod.Dataset, folds: int = 5, seed: int = 0)
     pred = np.zeros_like(y)
     # below 10,000 rows one thread: OpenMP's threads gain nothing there, and where another
     # process holds a core they spin (240 rows: 7 s on one thread, 160 s on two)
-    threads = 1 if len(x) < 10_000 else None
+    if threads is None:
+        threads = 1 if len(x) < 10_000 else None
+    elif threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
     with threadpoolctl.threadpool_limits(threads):
         for train, test in KFold(folds, shuffle=True, random_state=seed).split(x):
             _fit_fold(x, y, train, test, pred, seed)
@@ -245,16 +250,17 @@ def _by_category(data, rows, diff) -> dict:
 
 def report(data: dataset_mod.Dataset, sample: int = 512, chaos: bool = True,
            floor: bool = True, engine: str | None = None, progress: bool = False,
-           timings: dict | None = None) -> dict:
+           timings: dict | None = None, floor_threads: int | None = None) -> dict:
     """The whole fidelity report as a JSON-ready dict. timings: a dict given here gets each
-    part's seconds (kinematics, floor, chaos) and the chaos re-simulation's phases (chaos_*)."""
+    part's seconds (kinematics, floor, chaos) and the chaos re-simulation's phases (chaos_*).
+    floor_threads: `learnability_floor`'s threads."""
     timings = {} if timings is None else timings
     t0 = time.perf_counter()
     out = kinematic_report(data)
     timings["kinematics"] = time.perf_counter() - t0
     if floor:
         t0 = time.perf_counter()
-        out["learnability_floor"] = learnability_floor(data)
+        out["learnability_floor"] = learnability_floor(data, threads=floor_threads)
         timings["floor"] = time.perf_counter() - t0
     if chaos and sample > 0:
         t0, phases = time.perf_counter(), {}
@@ -372,6 +378,9 @@ def main(argv=None) -> int:
                         help="engine of the re-simulation (default c: C MuJoCo on every core)")
     parser.add_argument("--no-floor", action="store_true",
                         help="skip the learnability floor (gradient boosting)")
+    parser.add_argument("--floor-threads", type=int, default=None,
+                        help="OpenMP threads of the floor's fits (default: one below 10,000 "
+                             "rows, else every core)")
     parser.add_argument("--timings-out", default=None,
                         help="write the report's seconds by part (kinematics, floor, chaos and "
                              "the chaos re-simulation's phases) as JSON here")
@@ -382,6 +391,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.sample < 0:
         parser.error(f"--sample must be >= 0, got {args.sample}")
+    if args.floor_threads is not None and args.floor_threads < 1:
+        parser.error(f"--floor-threads must be >= 1, got {args.floor_threads}")
     try:
         data = dataset_mod.load(args.dataset)
     except dataset_mod.DatasetError as e:
@@ -395,7 +406,7 @@ def main(argv=None) -> int:
     precision.apply(args.matmul_precision)
     timings = {}
     r = report(data, sample=args.sample, floor=not args.no_floor, engine=args.engine,
-               timings=timings)
+               timings=timings, floor_threads=args.floor_threads)
     print("\n".join(markdown(r)))
     if args.out:
         files.write_json(args.out, r)

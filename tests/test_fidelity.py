@@ -148,6 +148,27 @@ def test_learnability_floor_separates_a_function_from_noise():
     assert sum(random["share_by_dimension"].values()) == pytest.approx(1.0)
 
 
+def test_the_floor_fits_on_the_threads_it_is_given(monkeypatch):
+    """threads bounds the OpenMP pool of every fit (the sweep hands a share of the cores to
+    the report beside its stages); below 10,000 rows the default is one thread."""
+    import threadpoolctl
+
+    seen = []
+    monkeypatch.setattr(fidelity, "_fit_fold", lambda *a: seen.append(max(
+        (p["num_threads"] for p in threadpoolctl.threadpool_info()
+         if p["user_api"] == "openmp"), default=None)))
+    data = _synthetic(lambda rng, a, p: rng.uniform(0, 1, (len(a), 5)))
+    from sklearn.ensemble import HistGradientBoostingRegressor  # noqa: F401  (loads OpenMP)
+
+    if not any(p["user_api"] == "openmp" for p in threadpoolctl.threadpool_info()):
+        pytest.skip("scikit-learn without an OpenMP runtime")
+    fidelity.learnability_floor(data, folds=2, threads=2)
+    fidelity.learnability_floor(data, folds=2)
+    assert seen == [2, 2, 1, 1]
+    with pytest.raises(ValueError, match="threads must be >= 1"):
+        fidelity.learnability_floor(data, threads=0)
+
+
 def test_kinematic_report_of_a_generated_dataset(tiny_v2):
     r = fidelity.kinematic_report(tiny_v2)
     assert r["physics"] == "v2" and not r["missing_fields"]

@@ -77,6 +77,38 @@ def test_bad_test_fraction():
             dataclasses.replace(configs.get_preset("tiny"), test_fraction=fraction)
 
 
+class _Captured(Exception):
+    pass
+
+
+def test_the_test_rows_width_does_not_follow_the_labels(monkeypatch):
+    """Two labellings of the same test splits (balanced over 3 regions, and all in one) run
+    with one evaluation width, the most test rows of a run: a width from the labels would
+    change the compiled program whenever the dataset's last bits do (as between processes on
+    a GPU), and miss the persistent compilation cache."""
+    from im.exploration import evaluation_width
+
+    rng = np.random.default_rng(2)
+    n = 3000
+    scaled = tuple(rng.random((n, d)).astype(np.float32) for d in (8, 5, 5))
+    pool = pipeline.Pool(np.arange(n), *scaled, scaled)
+    tests = rng.random((2, n)) < 0.2  # about 600 test rows a run, 200 a balanced region
+    widths = []
+
+    def capture(*args, eval_width=None, **kwargs):
+        widths.append(eval_width)
+        raise _Captured
+
+    monkeypatch.setattr(pipeline, "run_many", capture)
+    balanced = np.tile(np.arange(n) % 3, (2, 1))
+    lumped = np.where(tests, 0, 1 + np.arange(n) % 2)
+    for labels in (balanced, lumped):
+        with pytest.raises(_Captured):
+            pipeline.explore_methods(EXPLORE, pool, {"random": labels}, tests,
+                                     pipeline.RunKeys(0), "w")
+    assert widths[0] == widths[1] == evaluation_width(tests) >= tests.sum(axis=1).max()
+
+
 @pytest.mark.slow  # about 10 s: one exploration compiled
 def test_a_chunk_pads_every_batch_to_one_compiled_shape():
     """explore_parts with a chunk: batches of 3 and 11 runs of one program (a fixed theta and

@@ -239,10 +239,11 @@ def test_a_fidelity_report_process_that_fails_is_an_error_with_its_last_lines(
     ref, _ = tiny_sweep
     sw = sweep_mod.Sweep(configs.get_preset("tiny"), str(tmp_path), progress=False, log=None,
                          dataset_path=str(ref / "dataset/dataset.npz"))
-    calls = []
+    calls, envs = [], []
 
     def failed(cmd, **kwargs):
         calls.append((cmd, kwargs["env"]["JAX_PLATFORMS"]))
+        envs.append(kwargs["env"])
         return subprocess.CompletedProcess(cmd, 3, "", "warming up\nTraceback\nMemoryError\n")
 
     monkeypatch.setattr(sweep_mod.subprocess, "run", failed)
@@ -251,6 +252,15 @@ def test_a_fidelity_report_process_that_fails_is_an_error_with_its_last_lines(
     (cmd, platforms), = calls
     assert cmd[1:4] == ["-m", "mjx_sim.fidelity", str(ref / "dataset/dataset.npz")]
     assert platforms == "cpu" and not (tmp_path / "dataset/fidelity.json").exists()
+    # its gradient boosting on a quarter of the cores, OpenMP's threads sleeping when idle
+    # (a value the user set is kept)
+    threads = int(cmd[cmd.index("--floor-threads") + 1])
+    assert threads == max(1, len(os.sched_getaffinity(0)) // 4)
+    assert envs[0]["OMP_WAIT_POLICY"] == "PASSIVE"
+    monkeypatch.setenv("OMP_WAIT_POLICY", "active")
+    with pytest.raises(sweep_mod.SweepError):
+        sw.fidelity(own_process=True)
+    assert envs[-1]["OMP_WAIT_POLICY"] == "active"
     # a precision named as only JAX names it is not handed to the CLI, which would refuse it
     import jax
 
