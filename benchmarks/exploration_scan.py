@@ -107,9 +107,12 @@ def main(argv=None):
     parser.add_argument("--fused-num-warps", type=int,
                         default=ExplorationConfig().fused_num_warps,
                         help="with --train-kernel fused: ExplorationConfig.fused_num_warps")
-    parser.add_argument("--evaluation", choices=("region", "gathered"), default="region",
-                        help="test rows evaluated per step: the updated region's (as run_many "
-                        "does) or all of the run's (the earlier form), for a side-by-side")
+    parser.add_argument("--evaluation", choices=("region", "region-tight", "gathered"),
+                        default="region",
+                        help="test rows evaluated per step: the updated region's padded to the "
+                        "run's test count (as the sweep does), the same padded only to the "
+                        "largest region's count (a width that follows the labels), or all of "
+                        "the run's (the earlier form), for a side-by-side")
     parser.add_argument("--repeats", type=int, default=2,
                         help="executions of the compiled scan: the first is the reported time, "
                         "the rest give the best time and check that results are bit-identical")
@@ -132,9 +135,9 @@ def main(argv=None):
     # labels are shared by all runs, so one [n_regions, M_r] array serves all.
     # "gathered": every test row of the run each step ([M]), the form before
     tests = np.asarray(pool[3])[None]
-    by_region = (dict(regions=np.asarray(pool[2])[None], n_regions=cfg.n_regions,
-                      width=evaluation_width(tests))
-                 if args.evaluation == "region" else {})
+    by_region = ({} if args.evaluation == "gathered" else
+                 dict(regions=np.asarray(pool[2])[None], n_regions=cfg.n_regions,
+                      width=evaluation_width(tests) if args.evaluation == "region" else None))
     rows = jnp.asarray(evaluation_rows(tests, **by_region)[0])
     explorer = make_explorer(cfg, 13, 5)
     run = jax.jit(jax.vmap(lambda k, *a: explorer.run(k, *a, None, rows),
