@@ -113,6 +113,9 @@ def main(argv=None):
                         "run's test count (as the sweep does), the same padded only to the "
                         "largest region's count (a width that follows the labels), or all of "
                         "the run's (the earlier form), for a side-by-side")
+    parser.add_argument("--eval-block", type=int, default=ExplorationConfig().eval_block,
+                        help="ExplorationConfig.eval_block: the region's test rows evaluated in "
+                        "blocks of this many (0: the whole padded width in one pass)")
     parser.add_argument("--repeats", type=int, default=2,
                         help="executions of the compiled scan: the first is the reported time, "
                         "the rest give the best time and check that results are bit-identical")
@@ -128,7 +131,8 @@ def main(argv=None):
                               train_kernel=args.train_kernel,
                               fused_hidden_chunk=args.fused_hidden_chunk,
                               fused_moments_in_memory=args.fused_moments_in_memory,
-                              fused_num_warps=args.fused_num_warps)
+                              fused_num_warps=args.fused_num_warps,
+                              eval_block=args.eval_block or None)
     pool = synthetic_pool(args.pool, cfg.n_regions)
     # as run_many does: each step evaluates the updated region's test rows only, padded to
     # the run's test count (the sweep's width, `pipeline.explore_parts`); the synthetic pool's
@@ -195,6 +199,7 @@ def main(argv=None):
     achieved = flops / run_s / 1e12
     report = {"device": device, "matmul_precision": precision,
               "runs": args.runs, "steps": args.steps, "evaluation": args.evaluation,
+              "eval_block": cfg.eval_block,
               "evaluated_rows_per_step": int(rows.shape[-1]),
               "pool": args.pool, "max_batches_per_epoch": args.max_batches,
               "compile_s": compile_s, "run_s": run_s, "per_run_s": per_run,

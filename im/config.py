@@ -62,6 +62,10 @@ class ExplorationConfig:
     fused_hidden_chunk: the fused kernel works through the hidden layer in chunks of this many
       units (a power of two >= 16; None: all at once), so that its temporaries need fewer
       registers; the first layer is recomputed in the backward pass.
+    eval_block: a step's test rows of the updated region (`RegionTestRows`) are evaluated in
+      blocks of this many, only as many blocks as the region has rows, so that a width padded
+      far past them (the sweep's: a run's test count) costs no work past them (None: the whole
+      padded width in one pass). Sums in another order: equal to rounding.
     """
 
     epsilon: float = 0.3
@@ -102,6 +106,7 @@ class ExplorationConfig:
     split_lp: float = dataclasses.field(default=0.0, metadata={"omit_when_default": True})
     refit_reg_covar: float = dataclasses.field(default=1e-6,
                                                metadata={"omit_when_default": True})
+    eval_block: int | None = dataclasses.field(default=512, metadata={"omit_when_default": True})
 
     def __post_init__(self):
         if not 0.0 <= self.epsilon <= 1.0:
@@ -130,6 +135,8 @@ class ExplorationConfig:
         if chunk is not None and (chunk < 16 or chunk & (chunk - 1)):
             raise ValueError(f"fused_hidden_chunk must be None or a power of two >= 16, got "
                              f"{chunk}")
+        if self.eval_block is not None and self.eval_block < 1:
+            raise ValueError(f"eval_block must be None or >= 1, got {self.eval_block}")
         if not self.learning_rate > 0:
             raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
         if self.theta_mode not in THETA_MODES:

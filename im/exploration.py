@@ -260,12 +260,28 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
 
     def region_test_sse(params, r, ev, inputs, targets, region, test, leak):
         """Summed squared error of region r's model on region r's test rows."""
-        if isinstance(ev, RegionTestRows):
-            # only region r's M_r rows, gathered like a run's test rows, not every test row:
-            # the other regions' models and so their SSE did not change. The region and test
-            # masks below still apply, so the value is the masked pool's even for rows that do
-            # not match the labels.
-            ev = eval_set(inputs, targets, region, test, ev.rows[r])
+        if not isinstance(ev, RegionTestRows):
+            return masked_sse(params, r, ev, leak)
+        # only region r's M_r rows, gathered like a run's test rows, not every test row: the
+        # other regions' models and so their SSE did not change. The region and test masks
+        # still apply, so the value is the masked pool's even for rows that do not match the
+        # labels.
+        rows, block = ev.rows[r], cfg.eval_block
+        if block is None or rows.shape[0] <= block:
+            return masked_sse(params, r, eval_set(inputs, targets, region, test, rows), leak)
+        # blocks up to the last row that is not padding (-1), however wide the padding
+        rows = jnp.pad(rows, (0, -rows.shape[0] % block), constant_values=-1)
+        used = jnp.max(jnp.where(rows >= 0, jnp.arange(1, rows.shape[0] + 1), 0))
+
+        def add_block(i, sse):
+            part = jax.lax.dynamic_slice_in_dim(rows, i * block, block)
+            return sse + masked_sse(params, r, eval_set(inputs, targets, region, test, part),
+                                    leak)
+
+        return jax.lax.fori_loop(0, (used + block - 1) // block, add_block,
+                                 jnp.zeros((), inputs.dtype))
+
+    def masked_sse(params, r, ev: EvalSet, leak):
         err = sq_error(minibatch.take(params, r), ev.inputs, ev.targets, leak) * out_dim
         return jnp.sum(jnp.where(ev.mask & (ev.region == r), err, 0.0))
 

@@ -262,6 +262,29 @@ def test_evaluating_test_rows_by_region_equals_the_masked_pool(explorer, run, po
         run(key, *pool, None, jnp.asarray(rows[:2]))  # not one row list per region
 
 
+def test_a_region_evaluated_in_blocks_past_wide_padding_equals_one_pass(pool):
+    """eval_block: a step's region rows padded to the run's whole test count (the sweep's
+    width) and evaluated in blocks of 16, as many as the region fills, give the one-pass
+    choices and MSEs on rows padded only to the largest region (to float32 rounding)."""
+    x, y, region, test = pool
+    tests, labels = np.asarray(test)[None], np.asarray(region)[None]
+    tight = evaluation_rows(tests, multiple=1, regions=labels, n_regions=CFG.n_regions)[0]
+    wide = evaluation_rows(tests, regions=labels, n_regions=CFG.n_regions,
+                           width=evaluation_width(tests))[0]
+    assert wide.shape[1] > 2 * tight.shape[1] and tight.shape[1] > 16
+    cfg = dataclasses.replace(CFG, steps=4)
+    key = jax.random.key(3)
+    outs = [jax.jit(make_explorer(dataclasses.replace(cfg, eval_block=block), IN, OUT).run)(
+        key, x, y, region, test, None, jnp.asarray(rows))
+        for block, rows in ((None, tight), (16, wide))]
+    np.testing.assert_array_equal(np.asarray(outs[0][1].region), np.asarray(outs[1][1].region))
+    np.testing.assert_allclose(np.asarray(outs[0][1].mse), np.asarray(outs[1][1].mse),
+                               rtol=1e-5)
+    np.testing.assert_allclose(float(outs[0][2]), float(outs[1][2]), rtol=1e-5)
+    with pytest.raises(ValueError, match="eval_block"):
+        ExplorationConfig(eval_block=0)
+
+
 def test_evaluation_rows_by_region_hand_made():
     tests = np.array([[1, 1, 0, 1, 1, 0, 1],
                       [0, 1, 1, 1, 0, 0, 0]], bool)
