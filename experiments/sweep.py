@@ -65,12 +65,11 @@ class CompileClock:
     """What JAX has spent compiling in this process, from jax.monitoring's duration events
     (tracing, lowering, XLA's compile), which arrive in the compiling thread: `since(mark)`
     tallies the events after a `mark()`, of every thread (programs compiled concurrently count
-    each their own time) or of the calling thread alone, and the wall-clock seconds during which
-    at least one of them was compiling. Programs count XLA compiles, a compilation-cache hit
+    each their own time) or of those `keep` picks, and the wall-clock seconds during which at
+    least one of them was compiling. Programs count XLA compiles, a compilation-cache hit
     included: every jitted function at a new shape, and every eager operation at a new shape
-    (`jnp.asarray` of a host array is one). exclude_thread: a thread whose events are left
-    out (one that runs another stage beside); keep(thread id, perf_counter time): which
-    events count (those of the threads working for a stage, while they do)."""
+    (`jnp.asarray` of a host array is one). keep(thread id, perf_counter time): which events
+    count (those of the threads working for a stage, while they do; None: all)."""
 
     # (thread id, program name, seconds, phase (COMPILE_EVENTS' index), perf_counter at its end)
     _log: list = []
@@ -109,14 +108,11 @@ class CompileClock:
             return len(cls._log), len(cls._cache_log)
 
     @classmethod
-    def since(cls, mark: tuple[int, int] = (0, 0), this_thread: bool = False,
-              exclude_thread: int | None = None, keep=None) -> CompileTally:
+    def since(cls, mark: tuple[int, int] = (0, 0), keep=None) -> CompileTally:
         cls._listen()
-        me = threading.get_ident()
 
         def counted(thread, at):
-            return ((not this_thread or thread == me) and thread != exclude_thread
-                    and (keep is None or keep(thread, at)))
+            return keep is None or keep(thread, at)
 
         with cls._lock:
             events = [e for e in cls._log[mark[0]:] if counted(e[0], e[4])]
@@ -743,9 +739,11 @@ class Sweep:
           padded up to the chunk: fewer calls and padded runs (a run's numbers do not depend on
           the runs beside it in a call of a given shape). Without a chunk each experiment keeps
           its own batch: other batch sizes would be other programs, rounding otherwise.
-        - Every pending batch is computed here (`_explore_batches`: on an accelerator one
-          compiles while another runs); `explore` then reads them back."""
-        self._explore_batches(self._pending_batches(experiments))
+        - Every pending batch is computed here (`_explorations_beside`: on an accelerator two
+          at a time, one compiling while the other runs); `explore` then reads them back."""
+        with self._explorations_beside(experiments) as explored:
+            for e in experiments:
+                explored(e)
 
     def _pending_batches(self, experiments) -> list[list[_Pending]]:
         """`explore_ahead`'s batches: the pending pool variants of `experiments`, twins
@@ -850,26 +848,11 @@ class Sweep:
             for p in pending]
 
     def _explore_batches(self, batches: list[list[_Pending]]) -> None:
-        """Several batches (`_explore_batch`), their parts prepared first. On an accelerator
-        two run at once from two threads, so that one compiles on the host while the other
-        runs on the device (the same programs on the same inputs: the same results); on a CPU
-        one after the other, as compiling and running share its cores."""
-        import jax
-
+        """Several batches (`_explore_batch`) one after the other, their parts prepared
+        first: a CPU's way, as compiling and running share its cores."""
         parts = [self._batch_parts(b) for b in batches]
-        self.pool()  # built once, here, not by two threads at once
-        if jax.default_backend() == "cpu" or len(batches) < 2:
-            for batch, part in zip(self._bar(batches, "explore"), parts, strict=True):
-                self._explore_batch(batch, part)
-            return
-        from concurrent.futures import ThreadPoolExecutor
-
-        with self._timed("explore"), ThreadPoolExecutor(
-                EXPLORE_THREADS, thread_name_prefix="explore") as workers:
-            futures = [workers.submit(self._explore_batch, batch, part, timed=False)
-                       for batch, part in zip(batches, parts, strict=True)]
-            for future in self._bar(futures, "explore"):
-                future.result()
+        for batch, part in zip(self._bar(batches, "explore"), parts, strict=True):
+            self._explore_batch(batch, part)
 
     def _explore_batch(self, pending: list[_Pending], parts: list | None = None,
                        timed: bool = True) -> list[dict]:

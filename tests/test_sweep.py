@@ -113,13 +113,16 @@ def test_compile_clock_counts_programs_and_host_arrays_put_on_the_device_compile
     assert clock.since(mark).programs == 1
     jnp.asarray(x)
     assert clock.since(mark).programs == 2
-    # another thread's compile counts for everyone, not for this thread alone
+    # another thread's compile counts for everyone, and `keep` picks the threads and times
     mark = clock.mark()
     worker = threading.Thread(target=lambda: jax.jit(triple_plus_one)(x[:2]))
     worker.start()
     worker.join()
-    assert clock.since(mark).programs == 1 and clock.since(mark, this_thread=True).programs == 0
-    assert clock.since(mark, exclude_thread=worker.ident).programs == 0
+    me = threading.get_ident()
+    assert clock.since(mark).programs == 1
+    assert clock.since(mark, keep=lambda thread, at: thread == me).programs == 0
+    assert clock.since(mark, keep=lambda thread, at: thread == worker.ident).programs == 1
+    assert clock.since(mark, keep=lambda thread, at: at < 0).programs == 0
     assert all(isinstance(t["compile_wall_seconds"], float) for t in timings["stages"].values())
     for t in timings["stages"].values():  # the phases add up to the compile seconds
         assert sum(t["compile_phases_seconds"].values()) == pytest.approx(t["compile_seconds"])
@@ -325,8 +328,9 @@ def test_on_an_accelerator_the_cae_trains_beside_the_dataset_to_the_same_codes(
 @pytest.mark.slow  # about 8 s
 def test_on_an_accelerator_two_explorations_run_at_once_to_the_same_results(
         tiny_sweep, tmp_path, monkeypatch):
-    """Where JAX's backend is not the CPU the pending batches run two at a time from two
-    threads (one compiling while the other runs): every stored array as one after the other
+    """Where JAX's backend is not the CPU the pending batches run from the exploration
+    threads, two at a time (one compiling while the other runs), also when the sweep stops
+    after the explorations: every stored array as one after the other
     (the CPU computes both here), each variant's stage recorded, the stage timed once.
     Without a chunk, so that each experiment is a batch of its own; two experiments."""
     import shutil
@@ -360,7 +364,10 @@ def test_on_an_accelerator_two_explorations_run_at_once_to_the_same_results(
         sw.run(only=",".join(only), until="explore")
         assert len(calls) == 2 and not sw.timings["explore"]["reused"]
         if backend == "gpu":
-            assert not any(calls) and threading.get_ident() not in threads and len(threads) == 2
+            # the batches go to the workers as their regions are ready, so a worker done with
+            # the first may take the second (the overlap itself: the test below)
+            assert not any(calls) and threading.get_ident() not in threads
+            assert 1 <= len(threads) <= sweep_mod.EXPLORE_THREADS
         else:
             assert all(calls) and threads == {threading.get_ident()}
         for e, v in pool:
