@@ -127,6 +127,19 @@ class ExplorePart(NamedTuple):
     also: tuple = ()
 
 
+def stand_in_part(cfg: ExplorationConfig, methods, tests, stream: str,
+                  twins: int = 0) -> ExplorePart:
+    """An ExplorePart of the shapes a variant's part will have, every label 0 and `twins`
+    other scorings: for `explore_parts(..., compile_only=True)` before the regions are fitted.
+    Frozen regions only (adaptive regions' programs follow their fitted clusters' shapes)."""
+    if cfg.adaptive_regions:
+        raise ValueError("stand_in_part: adaptive regions need their fitted clusters")
+    zeros = np.zeros(np.shape(tests), np.int32)
+    labels = {m: zeros for m in methods}
+    return ExplorePart(cfg, labels, np.asarray(tests), stream,
+                       also=tuple(labels for _ in range(twins)))
+
+
 def _region_models(parts: list, program: ExplorationConfig) -> RegionModel:
     """Every part's and method's runs' RegionModels, stacked in explore_parts' run order, padded
     to the program's region slots and to the widest method's points."""
@@ -225,7 +238,7 @@ def _check_part(part: ExplorePart) -> None:
 
 def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
                   chunk: int | None = None, checkpoint: str | None = None,
-                  log=None, scorings: int = 0) -> list[dict]:
+                  log=None, scorings: int = 0, compile_only: bool = False) -> list[dict]:
     """Several variants' explorations as one batch of runs (one program, as few compiled calls
     as the chunk size allows). The exploration is a chain of small dependent updates, so a
     device that the runs do not saturate (a GPU with the paper's small models) takes little
@@ -236,7 +249,10 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
     alone, not on what it was batched with (up to float32 rounding, which may differ between
     batch shapes). scorings: the other scorings every run carries at least (a part with fewer
     than that repeats its own labels), so that batches with and without `also` can share one
-    program."""
+    program. compile_only: compile the program the calls would run and return [] (nothing
+    run): a later call of these shapes then runs at once. The shapes follow from the configs,
+    run counts, test masks and the pool's size, not from the labels' values, so parts with
+    stand-in labels (`stand_in_part`) compile the program of the real ones."""
     if not parts:
         return []
     program = program_config(parts[0].cfg)
@@ -284,6 +300,23 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
     n_devices = len(jax.devices())
     per_call = total if chunk is None else max(1, chunk) * n_devices
     inputs, targets = jax.device_put((inputs, targets))
+
+    def call(rows, compile_only=False):
+        # the runs' rows taken on the host: on the device each run count compiles a gather
+        key_data, labels, tests, eps, theta, leak = jax.device_put(
+            (run_keys[rows], all_labels[rows], all_tests[rows], epsilons[rows], thetas[rows],
+             leaks[rows]))
+        return run_many(
+            explorer, jax.random.wrap_key_data(key_data), inputs, targets, labels, tests,
+            epsilons=eps, thetas=theta, leaks=leak, eval_width=eval_width,
+            also_regions=None if also_labels is None else also_labels[rows],
+            region_models=None if models is None else jax.device_put(
+                jax.tree.map(lambda a: np.asarray(a)[rows], models)),
+            compile_only=compile_only)
+
+    if compile_only:
+        call(np.arange(per_call) % total, compile_only=True)
+        return []
     chunks, start = [], 0
     while start < total:
         found = _find_chunk(checkpoint, start)
@@ -293,17 +326,8 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
         else:
             stop = min(start + per_call, total)
             rows = np.arange(start, start + per_call) % total  # the last is padded: one shape
-            # the runs' rows taken on the host: on the device each run count compiles a gather
-            key_data, labels, tests, eps, theta, leak = jax.device_put(
-                (run_keys[rows], all_labels[rows], all_tests[rows], epsilons[rows], thetas[rows],
-                 leaks[rows]))
             try:
-                _, rec, initial = run_many(
-                    explorer, jax.random.wrap_key_data(key_data), inputs, targets, labels, tests,
-                    epsilons=eps, thetas=theta, leaks=leak, eval_width=eval_width,
-                    also_regions=None if also_labels is None else also_labels[rows],
-                    region_models=None if models is None else jax.device_put(
-                        jax.tree.map(lambda a, rows=rows: np.asarray(a)[rows], models)))
+                _, rec, initial = call(rows)
             except Exception as e:  # noqa: BLE001  (XLA raises its own runtime error type)
                 per_device = -(-per_call // n_devices)
                 if not _out_of_memory(e) or per_device == 1:

@@ -46,6 +46,9 @@ from mjx_sim import physics as physics_mod
 
 # explorations at once on an accelerator: one compiles on the host while the other runs
 EXPLORE_THREADS = 2
+# threads that compile the batches' programs ahead, on an accelerator, while the regions are
+# fitted and the first batches run (a batch then waits for its program instead of compiling)
+COMPILE_AHEAD_THREADS = 4
 # the fidelity report beside the stages on an accelerator gets a quarter of the host's cores
 # for its gradient boosting, its OpenMP threads sleeping when idle: with every core and
 # OpenMP's spinning wait, the floor and this process's XLA compiles slow each other down
@@ -773,11 +776,13 @@ class Sweep:
     def _explorations_beside(self, experiments):
         """Around the loop over `experiments` that reads back their explorations and computes
         their statistics and figures: the pending batches (`explore_ahead`), computed before
-        it on a CPU, and on an accelerator beside it. There each batch's parts (its variants'
-        regions) are prepared here, one batch after another, and each batch is handed as soon
-        as its parts are ready to threads that run two batches at a time (one compiling while
-        the other runs): the host's region fits of later batches, then its statistics and
-        figures of the experiments already explored, overlap the device's explorations.
+        it on a CPU, and on an accelerator beside it. There every batch's program is compiled
+        ahead by threads of its own (`_compile_batch`; its shapes do not need the regions),
+        each batch's parts (its variants' regions) are prepared here, one batch after another,
+        and each batch is handed as soon as its parts are ready to threads that run two
+        batches at a time, each once its program is compiled: the compiles and the host's
+        region fits of later batches, then its statistics and figures of the experiments
+        already explored, overlap the device's explorations.
         Yields explored(experiment), which waits for the batches that hold its variants
         (raising their error). On an error here or in the loop, the batches not yet started
         are cancelled and the running ones waited for."""
@@ -793,10 +798,13 @@ class Sweep:
         self.pool()  # built once, here, not by two threads at once
         workers = ThreadPoolExecutor(EXPLORE_THREADS, thread_name_prefix="explore",
                                      initializer=self._enter_beside, initargs=("explore",))
+        compilers = ThreadPoolExecutor(COMPILE_AHEAD_THREADS, thread_name_prefix="explore-ahead",
+                                       initializer=self._enter_beside, initargs=("explore",))
         futures: list = []
+        ahead: list = []  # each batch's compile ahead (None: not compiled ahead)
         first, submitted = threading.Event(), threading.Event()
 
-        def run():  # the explore stage: from its first batch handed over to its last done
+        def run():  # the explore stage: from its first program or batch handed over to its last
             try:
                 first.wait()
                 with self._timed("explore"):
@@ -805,6 +813,7 @@ class Sweep:
                         future.result()
             finally:
                 workers.shutdown(wait=True)
+                compilers.shutdown(wait=True, cancel_futures=True)
 
         def holds(batch, experiment) -> bool:
             return any(p.experiment.name == experiment.name
@@ -819,20 +828,47 @@ class Sweep:
         with self._beside("explore", run):
             try:
                 try:
-                    for batch in batches:
+                    # every batch's program, where its shapes are known before its regions
+                    ahead.extend(compilers.submit(self._compile_batch, batch)
+                                 if not batch[0].variant.explore.adaptive_regions else None
+                                 for batch in batches)
+                    first.set()
+                    for batch, compiling in zip(batches, ahead, strict=True):
                         # this batch's regions while the batches before it explore
                         parts = self._batch_parts(batch)
-                        futures.append(workers.submit(self._explore_batch, batch, parts,
-                                                      timed=False))
-                        first.set()
+                        futures.append(workers.submit(self._explore_batch_compiled, compiling,
+                                                      batch, parts))
                 finally:
                     first.set()
                     submitted.set()
                 yield explored
             except BaseException:
-                for future in futures:
+                for future in futures + [a for a in ahead if a is not None]:
                     future.cancel()
                 raise
+
+    def _compile_batch(self, pending: list[_Pending]) -> None:
+        """Compiles the program `_explore_batch(pending)` will run, from stand-in parts of its
+        shapes (`pipeline.stand_in_part`): before its regions are fitted."""
+        from experiments import pipeline
+
+        parts = [pipeline.stand_in_part(p.variant.explore, p.variant.methods,
+                                        self.tests(p.variant.n_runs),
+                                        _stream(p.experiment, p.variant), len(p.twins))
+                 for p in pending]
+        pipeline.explore_parts(parts, self.pool(), pipeline.RunKeys(self.preset.seed),
+                               self.preset.chunk, scorings=self._scorings, compile_only=True)
+
+    def _explore_batch_compiled(self, compiling, pending: list[_Pending], parts: list):
+        """`_explore_batch` once the compile ahead of its program (a future, or None) is done;
+        where that failed, the batch compiles its program itself (and meets the error, if it
+        is one of the program's)."""
+        if compiling is not None and not compiling.cancelled():
+            error = compiling.exception()
+            if error is not None and self.log:
+                self.log(f"explore: compiling ahead failed ({type(error).__name__}: {error}); "
+                         f"the batch compiles its program itself")
+        return self._explore_batch(pending, parts, timed=False)
 
     def _batch_parts(self, pending: list[_Pending]) -> list:
         """The `pipeline.ExplorePart`s of a batch: its variants' region labels (the regions

@@ -571,7 +571,8 @@ def model_io(cfg: ExplorationConfig, object_codes, actions, outcomes):
 
 def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: int | None = None,
              devices=None, epsilons=None, thetas=None, region_models: RegionModel | None = None,
-             leaks=None, eval_width: int | None = None, also_regions=None):
+             leaks=None, eval_width: int | None = None, also_regions=None,
+             compile_only: bool = False):
     """Runs vmapped over a leading run axis of keys, regions, tests, epsilons, thetas, leaks and
     region_models (shared pool), in chunks of `chunk` runs so that a batch that would not fit on
     the device is split; one compile. epsilons: [R] exploration rates, thetas: [R] LP windows,
@@ -583,6 +584,8 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
     also_regions: [R, E, N] int labels, each run's E other labellings of its test rows to score
     it by as well (`Scoring`; frozen regions only); the third output is then (initial MSE [R],
     initial MSEs under them [R, E]) and the records' also_mse [R, T, E].
+    compile_only: compile the program of these arguments' shapes and return None (nothing
+    run); a later call of the same shapes then neither traces nor compiles.
 
     The run axis of each chunk is sharded over `devices` (None: all of `jax.devices()`) on a
     1-D mesh with axis "runs"; the pool (inputs, targets) is replicated. A chunk is rounded up to
@@ -639,6 +642,9 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
         m = batch[0].shape[0]
         # keep one shape, one compile: pad the chunk by repeating its first run
         k, r, t, eps, rows, th, rm, lk, al = devices_mod.pad_batch(batch, chunk)
+        if compile_only:  # every chunk has this one shape
+            fn.lower(k, inputs, targets, r, t, eps, rows, th, rm, lk, al).compile()
+            return None
         outs.append(devices_mod.unpad(fn(k, inputs, targets, r, t, eps, rows, th, rm, lk, al),
                                       m))
     out = outs[0] if len(outs) == 1 else jax.tree.map(lambda *a: jnp.concatenate(a), *outs)

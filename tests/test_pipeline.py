@@ -107,6 +107,13 @@ def test_the_test_rows_width_does_not_follow_the_labels(monkeypatch):
             pipeline.explore_methods(EXPLORE, pool, {"random": labels}, tests,
                                      pipeline.RunKeys(0), "w")
     assert widths[0] == widths[1] == evaluation_width(tests) >= tests.sum(axis=1).max()
+    # stand-in labels (every one 0) for compiling ahead: the same width
+    with pytest.raises(_Captured):
+        pipeline.explore_parts([pipeline.stand_in_part(EXPLORE, ["random"], tests, "w")], pool,
+                               pipeline.RunKeys(0), compile_only=True)
+    assert widths[2] == widths[0]
+    with pytest.raises(ValueError, match="adaptive regions"):
+        pipeline.stand_in_part(configs.adaptive_regions(EXPLORE), ["random"], tests, "w")
 
 
 @pytest.mark.slow  # about 10 s: one exploration compiled

@@ -514,6 +514,29 @@ def test_explorations_beside_hand_over_their_errors_and_stop_with_the_loop(
     assert not [t for t in threading.enumerate() if t.name.startswith("explore")]
 
 
+def test_a_batch_compiled_ahead_from_stand_in_parts_then_runs_without_compiling(
+        tiny_sweep, tmp_path):
+    """`_compile_batch` compiles a batch's scan from stand-in labels, before its regions: the
+    batch itself then neither traces nor compiles it (the shapes do not follow the labels)."""
+    ref, _ = tiny_sweep
+    # 3 runs a call: a shape no other test compiles; main, routed and epsilon one batch
+    preset = dataclasses.replace(configs.get_preset("tiny"), chunk=3)
+    only = ("main", "epsilon", "routed")
+    store = _reexplore(ref, tmp_path / "s", preset, only)
+    sw = sweep_mod.Sweep(preset, str(tmp_path / "s"), progress=False, log=None)
+    batches = sw._pending_batches([e for e in preset.experiments if e.name in only])
+    assert len(batches) == 1 and batches[0][0].twins  # routed scores main's runs
+    clock = sweep_mod.CompileClock
+    mark = clock.mark()
+    sw._compile_batch(batches[0])
+    assert clock.since(mark).by_name.get("run", 0) > 0
+    mark = clock.mark()
+    sw._explore_batch(batches[0])
+    assert "run" not in clock.since(mark).by_name
+    for p in batches[0] + batches[0][0].twins:
+        assert store.done(f"experiments/{p.experiment.name}/{p.variant.name}", p.key)
+
+
 def test_a_stage_beside_counts_the_compiles_of_its_threads_and_no_other(tmp_path):
     """Compiles are each stage's own: a stage beside counts its threads' (a worker pool's
     too, while they work for it), the main thread's stages every other thread's."""
