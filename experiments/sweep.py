@@ -863,8 +863,13 @@ class Sweep:
         """`_explore_batch` once the compile ahead of its program (a future, or None) is done;
         where that failed, the batch compiles its program itself (and meets the error, if it
         is one of the program's)."""
-        if compiling is not None and not compiling.cancelled():
-            error = compiling.exception()
+        from concurrent.futures import CancelledError
+
+        if compiling is not None:
+            try:
+                error = compiling.exception()
+            except CancelledError:  # the sweep is stopping: the batch is cancelled too
+                error = None
             if error is not None and self.log:
                 self.log(f"explore: compiling ahead failed ({type(error).__name__}: {error}); "
                          f"the batch compiles its program itself")

@@ -537,6 +537,34 @@ def test_a_batch_compiled_ahead_from_stand_in_parts_then_runs_without_compiling(
         assert store.done(f"experiments/{p.experiment.name}/{p.variant.name}", p.key)
 
 
+def test_a_failed_compile_ahead_leaves_the_batch_to_compile_itself(tiny_sweep, tmp_path,
+                                                                   monkeypatch):
+    import jax
+
+    ref, _ = tiny_sweep
+    preset = dataclasses.replace(configs.get_preset("tiny"), chunk=None)
+    experiments = [e for e in preset.experiments if e.name in ("main", "epsilon")]
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    _reexplore(ref, tmp_path / "a", preset, ("main", "epsilon"))
+    logged, ran = [], []
+    sw = sweep_mod.Sweep(preset, str(tmp_path / "a"), progress=False, log=logged.append)
+
+    def failing(pending):
+        if pending[0].experiment.name == "epsilon":
+            raise MemoryError("no room to compile")
+
+    monkeypatch.setattr(sw, "_compile_batch", failing)
+    monkeypatch.setattr(sw, "_explore_batch", lambda pending, parts=None, timed=True:
+                        ran.append(pending[0].experiment.name) or [])
+    with sw._explorations_beside(experiments) as explored:
+        for e in experiments:
+            explored(e)
+    assert sorted(ran) == ["epsilon", "main"]
+    assert [line for line in logged if "compiling ahead failed" in line] == [
+        "explore: compiling ahead failed (MemoryError: no room to compile); the batch "
+        "compiles its program itself"]
+
+
 def test_a_stage_beside_counts_the_compiles_of_its_threads_and_no_other(tmp_path):
     """Compiles are each stage's own: a stage beside counts its threads' (a worker pool's
     too, while they work for it), the main thread's stages every other thread's."""
