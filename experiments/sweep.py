@@ -828,10 +828,17 @@ class Sweep:
         with self._beside("explore", run):
             try:
                 try:
-                    # every batch's program, where its shapes are known before its regions
-                    ahead.extend(compilers.submit(self._compile_batch, batch)
-                                 if not batch[0].variant.explore.adaptive_regions else None
-                                 for batch in batches)
+                    # every batch's program, where its shapes are known before its regions;
+                    # batches of one program share its compile
+                    compiles: dict = {}
+                    for batch in batches:
+                        if batch[0].variant.explore.adaptive_regions:
+                            ahead.append(None)
+                            continue
+                        shapes = self._program_shapes(batch)
+                        if shapes not in compiles:
+                            compiles[shapes] = compilers.submit(self._compile_batch, batch)
+                        ahead.append(compiles[shapes])
                     first.set()
                     for batch, compiling in zip(batches, ahead, strict=True):
                         # this batch's regions while the batches before it explore
@@ -844,8 +851,23 @@ class Sweep:
                 yield explored
             except BaseException:
                 for future in futures + [a for a in ahead if a is not None]:
-                    future.cancel()
+                    future.cancel()  # (a compile shared by batches: cancelled once, no matter)
                 raise
+
+    def _program_shapes(self, pending: list[_Pending]) -> tuple:
+        """What decides the program a batch of frozen regions runs (`pipeline.explore_parts`):
+        its program config at the batch's largest region count, the runs a call, the most
+        runs of a variant (the test rows' width follows from their splits) and the other
+        scorings each run carries. Batches that agree in these run one program."""
+        from experiments import pipeline
+
+        cfgs = [p.variant.explore for p in pending]
+        program = dataclasses.replace(pipeline.explorer_config(pipeline.program_config(cfgs[0])),
+                                      n_regions=max(c.n_regions for c in cfgs))
+        total = sum(len(p.variant.methods) * p.variant.n_runs for p in pending)
+        return (program, total if self.preset.chunk is None else self.preset.chunk,
+                max(p.variant.n_runs for p in pending),
+                max([self._scorings] + [len(p.twins) for p in pending]))
 
     def _compile_batch(self, pending: list[_Pending]) -> None:
         """Compiles the program `_explore_batch(pending)` will run, from stand-in parts of its

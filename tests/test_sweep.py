@@ -537,6 +537,24 @@ def test_a_batch_compiled_ahead_from_stand_in_parts_then_runs_without_compiling(
         assert store.done(f"experiments/{p.experiment.name}/{p.variant.name}", p.key)
 
 
+def test_batches_of_one_program_share_their_compile_ahead(tmp_path):
+    """`_program_shapes`: a forward and an inverse batch of as many runs, or another epsilon,
+    run one program (one compile ahead); wider models or another run count do not."""
+    preset = dataclasses.replace(configs.get_preset("tiny"), chunk=None)
+    sw = sweep_mod.Sweep(preset, str(tmp_path), progress=False, log=None)
+    main = next(e for e in preset.experiments if e.name == "main")
+    v = main.variants[0]
+
+    def shapes(**explore):
+        variant = dataclasses.replace(v, explore=dataclasses.replace(v.explore, **explore))
+        return sw._program_shapes([sweep_mod._Pending(main, variant, "k")])
+
+    assert shapes() == shapes(model="inverse") == shapes(epsilon=0.9)
+    assert shapes() != shapes(hidden=v.explore.hidden + 1)
+    more = dataclasses.replace(v, n_runs=v.n_runs + 1)
+    assert sw._program_shapes([sweep_mod._Pending(main, more, "k")]) != shapes()
+
+
 def test_a_failed_compile_ahead_leaves_the_batch_to_compile_itself(tiny_sweep, tmp_path,
                                                                    monkeypatch):
     import jax
