@@ -52,7 +52,8 @@ def estimated_work(cfg, rec, rows):
 
     FLOPs: 6 P per sample per minibatch update (forward + backward), 2 P per evaluated row per
     step (rows: [n_regions, M_r], the updated region's padded slice, or [M], all test rows; the
-    padding is computed too), with P the multiply-adds of one model. Sequential updates:
+    padding is computed too, but for cfg.eval_block's blocks only up to the largest region's
+    rows), with P the multiply-adds of one model. Sequential updates:
     under vmap each step's minibatch loop runs as long as its longest run, so the scan performs
     sum over steps of max over runs of the updates; SGD's updates depend on each other, so this
     count bounds the run time from below on any device.
@@ -78,6 +79,11 @@ def estimated_work(cfg, rec, rows):
         per_run += batches * cfg.epochs
         iterations += int(-(-batches.max() // cfg.minibatches_per_iteration)) * cfg.epochs
     m_r = int(np.shape(rows)[-1])  # rows evaluated per step
+    block = cfg.eval_block
+    if block is not None and np.ndim(rows) == 2 and m_r > block:
+        # in blocks, only as many as a region fills: at most the largest region's, rounded up
+        most = int((np.asarray(rows) >= 0).sum(axis=-1).max())
+        m_r = min(m_r, -(-most // block) * block)
     flop = 6.0 * p * cfg.batch_size * updates + 2.0 * p * m_r * runs * steps
     return flop, sequential, iterations, per_run
 

@@ -33,6 +33,7 @@ class RenderError(ValueError):
 
 # suites whose commands write one JSON per variant, named PREFIX + variant
 _VARIANT_PREFIXES = {"scan_variants_": "scan-variants", "scan_sizes_": "scan-sizes",
+                     "scan_eval_": "scan-eval",
                      "sim_graphs_": "sim-graphs",
                      "solver_profile_": "solver-profile"}
 
@@ -360,7 +361,8 @@ def live(entries) -> list[str]:
 
 RENDERERS = {"sim": sim, "live": live, "dataset": dataset, "scan": scan, "encoders": encoders,
              "paper": paper, "determinism": determinism, "multi-device": multi_device,
-             "scan-variants": scan, "scan-sizes": scan, "sim-graphs": sim, "sim-hessian": sim,
+             "scan-variants": scan, "scan-sizes": scan, "scan-eval": scan, "sim-graphs": sim,
+             "sim-hessian": sim,
              "solver-profile": solver_profile, "update-cost": update_cost,
              "determinism-det": determinism, "routing": routing, "statistics": statistics}
 # suites whose tables also read another suite's JSON (a sim run with --dataset-out)

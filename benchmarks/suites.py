@@ -277,6 +277,24 @@ def _scan_sizes(size, run_dir, ctx):
             for n in runs]
 
 
+# the scan's evaluation of the updated region's test rows: blocks over the sweep's width (a
+# run's test count; the default), larger blocks, one pass over that width, one pass over the
+# width of the largest region's rows (the labels')
+SCAN_EVAL = {"blocks512": ["--eval-block", 512], "blocks2048": ["--eval-block", 2048],
+             "one_pass": ["--eval-block", 0],
+             "labels_width": ["--evaluation", "region-tight", "--eval-block", 0]}
+
+
+def _scan_eval(size, run_dir, ctx):
+    """The scan's evaluation forms side by side (no reference) on the paper-sized pool, where
+    the widths differ (a small pool's are capped by its size): 200 and 768 runs a call on a
+    GPU, 8 on a CPU."""
+    runs, steps = ((200, 768), 400) if size == "gpu" else ((8,), 60)
+    return [_script("exploration_scan.py", "--runs", n, "--steps", steps, "--repeats", 3,
+                    "--reference-runs", 0, *args, "--out", _json(run_dir, f"scan_eval_{name}_{n}"))
+            for n in runs for name, args in SCAN_EVAL.items()]
+
+
 def _routing(size, run_dir, ctx):
     """Both routing engines on the paper-sized pool (the runner's --dataset grid, else a
     synthetic one of its shape): 200 runs (5 methods x 40) on a GPU, 4 on a CPU."""
@@ -344,6 +362,8 @@ SUITES = {s.name: s for s in (
     Suite("scan-sizes", "the scan at several runs per compiled call: a call's time against "
           "its runs, for choosing a preset's chunk (GPU tuning)", _scan_sizes,
           experimental=True),
+    Suite("scan-eval", "the scan's evaluation of a region's test rows: in blocks, in one pass, "
+          "over the fixed width or the labels' (GPU tuning)", _scan_eval, experimental=True),
     Suite("update-cost", "the local models' minibatch loop alone at several run counts (GPU "
           "tuning)", _update_cost, experimental=True),
     Suite("host-contention", "the CAE's training (and the C engine's pool start) alone and "
