@@ -1345,9 +1345,12 @@ def main(argv=None) -> int:
 
 
 def _beside_floor_threads() -> int:
-    """The fidelity floor's OpenMP threads beside the stages: its share of the usable cores."""
-    cores = (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
-             else os.cpu_count() or 1)
+    """The fidelity floor's OpenMP threads beside the stages: its share of the process's
+    cores (`c_engine.process_cpus`: not the calling thread's, which OpenMP may have pinned)."""
+    from mjx_sim import c_engine
+
+    cpus = c_engine.process_cpus()
+    cores = len(cpus) if cpus is not None else os.cpu_count() or 1
     return max(1, cores // BESIDE_FLOOR_CORE_SHARE)
 
 
