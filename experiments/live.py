@@ -376,7 +376,7 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
                 f: max(v, (timings.get("scan_memory_bytes") or {}).get(f, 0))
                 for f, v in memory.items()}
     routed_mse = _routed_mse(programs, state, inputs_pool, targets_pool, region[:, :n],
-                             test[:, :n], cfg)
+                             test[:, :n], cfg, routed_runs_per_pass(ex.n_regions, n, ex.hidden))
     res = {}
     for i, m in enumerate(methods):
         sl = slice(i * n_runs, (i + 1) * n_runs)
@@ -406,7 +406,8 @@ class HostPrograms(NamedTuple):
     choose: Callable  # (state, available) -> (region [B], key)
     learn: Callable  # make_learn_new_rows' arguments -> (state, record, x, y, reg)
     route: Callable  # (pool inputs [N, D], labels, train, points) -> region [B, Q]
-    routed_mse: Callable  # (params, routed labels, tests, x, y) -> weighted MSE [B]
+    # (params, routed labels, tests, x, y, runs_per_pass) -> weighted MSE [B]
+    routed_mse: Callable
 
 
 @functools.lru_cache(maxsize=8)
@@ -437,10 +438,25 @@ def host_programs(ex, in_dim: int, out_dim: int, neighbours: int) -> HostProgram
         choose=jax.jit(jax.vmap(explorer.choose)),
         learn=jax.jit(jax.vmap(make_learn_new_rows(explorer, ex.n_regions))),
         route=jax.jit(jax.vmap(route_one, in_axes=(None, 0, 0, 0))),
-        routed_mse=jax.jit(jax.vmap(routed_one, in_axes=(0, 0, 0, None, None))))
+        routed_mse=jax.jit(
+            lambda params, lab, t, x, y, runs_per_pass: jax.lax.map(
+                lambda a: routed_one(*a, x, y), (params, lab, t), batch_size=runs_per_pass),
+            static_argnames="runs_per_pass"))
 
 
-def _routed_mse(programs: HostPrograms, state, inputs, targets, labels, tests, cfg: LiveConfig):
+# the routed evaluation's [runs, regions, pool rows, hidden] activations per pass: at the
+# paper's size (200 runs x 5 regions x 46,656 rows x 512) one pass over all runs would be 89 GiB
+ROUTED_PASS_BYTES = 2 << 30
+
+
+def routed_runs_per_pass(n_regions: int, n_rows: int, hidden: int) -> int:
+    """Runs the routed evaluation scores at once, so that its hidden activations stay within
+    ROUTED_PASS_BYTES (at least one run)."""
+    return max(1, ROUTED_PASS_BYTES // (n_regions * n_rows * hidden * 4))
+
+
+def _routed_mse(programs: HostPrograms, state, inputs, targets, labels, tests, cfg: LiveConfig,
+                runs_per_pass: int):
     """Each run's final weighted MSE with every test row scored by the model of the region its
     inputs route to (latent.routing's "jax" engine, cfg.neighbours, on the raw inputs as the
     candidates are routed: `route_points`)."""
@@ -449,4 +465,5 @@ def _routed_mse(programs: HostPrograms, state, inputs, targets, labels, tests, c
     routed = route_tests_jax(labels, tests, inputs,
                              RoutingConfig(cfg.neighbours, levels=0, engine="jax"))
     return np.asarray(programs.routed_mse(state.params,
-                                          *jax.device_put((routed, tests, inputs, targets))))
+                                          *jax.device_put((routed, tests, inputs, targets)),
+                                          runs_per_pass=runs_per_pass))

@@ -704,6 +704,41 @@ def test_live_exploration_records(tiny_sweep):
     assert (out / "figures/live_mse.png").stat().st_size > 0
 
 
+def test_live_routed_mse_in_passes_of_runs_equals_a_hand_computation():
+    """The final routed MSE scores runs a few at a time (its activations grow with runs x
+    regions x pool rows x hidden: 89 GiB at the paper's size in one pass). Each pass size gives
+    each run's mean squared error of its test rows under their routed region's model."""
+    import jax
+
+    from experiments import live
+    from im.config import ExplorationConfig
+    from im.exploration import evaluation_rows, make_explorer
+
+    ex = ExplorationConfig(n_regions=3, hidden=16, steps=2, initial_samples=16)
+    in_dim, out_dim, runs, n = 4, 2, 5, 96
+    rng = np.random.default_rng(0)
+    x = np.tile(rng.normal(size=(n, in_dim)).astype(np.float32), (runs, 1, 1))
+    y = np.tile(rng.normal(size=(n, out_dim)).astype(np.float32), (runs, 1, 1))
+    reg = rng.integers(0, 3, (runs, n)).astype(np.int32)
+    test = rng.random((runs, n)) < 0.3
+    programs = live.host_programs(ex, in_dim, out_dim, 3)
+    rows = evaluation_rows(test, regions=reg, n_regions=3)
+    state = programs.init(jax.random.split(jax.random.key(1), runs), x, y, reg, test, rows)
+    routed = rng.integers(0, 3, (runs, n)).astype(np.int32)
+    explorer = make_explorer(ex, in_dim, out_dim)
+    expected = []
+    for b in range(runs):
+        pred = np.stack([np.asarray(explorer.predict(
+            jax.tree.map(lambda a, b=b, r=r: a[b, r], state.params), x[0])) for r in range(3)])
+        err = ((pred[routed[b], np.arange(n)] - y[0]) ** 2).sum(-1)
+        expected.append(err[test[b]].sum() / (test[b].sum() * out_dim))
+    for per_pass in (1, 2, runs):
+        got = programs.routed_mse(state.params, routed, test, x[0], y[0], runs_per_pass=per_pass)
+        np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-5)
+    assert live.routed_runs_per_pass(5, 46656, 512) == 4  # 2 GiB / (5 x 46,656 x 512 x 4 B)
+    assert live.routed_runs_per_pass(5, 10 ** 9, 512) == 1
+
+
 def test_live_runs_with_objects_shared_among_proposals(tiny_sweep, monkeypatch):
     """LiveConfig.objects = 2: each proposal round renders (and encodes) two objects per run
     still short of kappa, every step still simulates exactly what it kept."""
