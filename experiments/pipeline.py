@@ -83,12 +83,14 @@ def _split_masks(keys, n: int, fraction: float):
 
 
 def region_labels(keys: RunKeys, run_ids, method: str, pool: Pool,
-                  cfgs: region_mod.RegionConfigs, embeddings: dict | None = None
-                  ) -> tuple[np.ndarray, object]:
+                  cfgs: region_mod.RegionConfigs, embeddings: dict | None = None,
+                  compile_only: bool = False) -> tuple[np.ndarray, object] | None:
     """(labels [R, N], RegionFit) of the given runs; run r's regions depend on r alone.
-    embeddings: trained embeddings kept between calls (`regions.form_regions_batch`)."""
+    embeddings: trained embeddings kept between calls; compile_only: compile their fit, return
+    None (`regions.form_regions_batch`)."""
     return region_mod.form_regions_batch(keys.keys("regions", run_ids), method, pool.codes,
-                                         pool.actions, pool.outcomes, cfgs, embeddings)
+                                         pool.actions, pool.outcomes, cfgs, embeddings,
+                                         compile_only=compile_only)
 
 
 def fit_points(fit, pool: Pool, cfgs: region_mod.RegionConfigs):
@@ -138,6 +140,38 @@ def stand_in_part(cfg: ExplorationConfig, methods, tests, stream: str,
     labels = {m: zeros for m in methods}
     return ExplorePart(cfg, labels, np.asarray(tests), stream,
                        also=tuple(labels for _ in range(twins)))
+
+
+class ProgramShapes(NamedTuple):
+    """What decides the program `explore_parts` compiles for a batch of parts: the explorer's
+    config (the parts' program config at their most regions, the model kind fixed), the runs
+    a call, the test rows' padded width and the other scorings every run carries. Batches
+    that agree in it run one program, so one compile ahead serves them all."""
+
+    explorer: ExplorationConfig
+    per_call: int
+    eval_width: int
+    scorings: int
+
+
+def program_shapes(parts: list[ExplorePart], chunk: int | None = None,
+                   scorings: int = 0) -> ProgramShapes:
+    """`explore_parts(parts, chunk=chunk, scorings=scorings)`'s ProgramShapes; they follow
+    from the configs, run counts and test masks alone, not from the labels' values."""
+    program = dataclasses.replace(program_config(parts[0].cfg),
+                                  n_regions=max(part.cfg.n_regions for part in parts))
+    total = sum(len(part.labels) * np.shape(part.tests)[0] for part in parts)
+    # the test rows' padded length: the most test rows of any run, a bound on every region's
+    # that follows from the splits alone. A bound from the labels would follow the dataset and
+    # the CAE, whose last bits differ between processes on a GPU, and so would change the
+    # program between runs of one preset (a miss in the persistent compilation cache).
+    eval_width = evaluation_width(np.concatenate([np.asarray(part.tests) for part in parts]))
+    # a given chunk is every device's share of every call, a smaller batch padded up to it:
+    # batches of one program then share one compiled shape whatever their run counts, and each
+    # device runs the program one device would, so results do not depend on the device count
+    per_call = total if chunk is None else max(1, chunk) * len(jax.devices())
+    return ProgramShapes(explorer_config(program), per_call, eval_width,
+                         max([scorings] + [len(part.also) for part in parts]))
 
 
 def _region_models(parts: list, program: ExplorationConfig) -> RegionModel:
@@ -261,13 +295,13 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
             raise ValueError("explore_parts: the parts' configs differ in more than epsilon, "
                              "a fixed theta and n_regions")
         _check_part(part)
-    n_regions = max(part.cfg.n_regions for part in parts)
-    program = dataclasses.replace(program, n_regions=n_regions)
+    shapes = program_shapes(parts, chunk, scorings)
+    program = dataclasses.replace(program, n_regions=shapes.explorer.n_regions)
     inputs, targets = model_io(program, *pool.scaled)
-    explorer = _explorer(explorer_config(program), inputs.shape[1], targets.shape[1])
+    explorer = _explorer(shapes.explorer, inputs.shape[1], targets.shape[1])
     run_keys, all_labels, all_tests, epsilons, thetas, leaks, spans = [], [], [], [], [], [], []
     # other scorings: as many for every run (a part with fewer repeats its own labels)
-    n_also = max([scorings] + [len(part.also) for part in parts])
+    n_also = shapes.scorings
     also_labels = []
     for part in parts:
         n_runs = np.asarray(part.tests).shape[0]
@@ -289,16 +323,7 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
     also_labels = np.concatenate(also_labels).astype(np.int32) if n_also else None
     models = _region_models(parts, program) if program.adaptive_regions else None
     total = len(all_labels)
-    # the test rows' padded length: the most test rows of any run, a bound on every region's
-    # that follows from the splits alone. A bound from the labels would follow the dataset and
-    # the CAE, whose last bits differ between processes on a GPU, and so would change the
-    # program between runs of one preset (a miss in the persistent compilation cache).
-    eval_width = evaluation_width(all_tests)
-    # a given chunk is every device's share of every call, a smaller batch padded up to it:
-    # batches of one program then share one compiled shape whatever their run counts, and each
-    # device runs the program one device would, so results do not depend on the device count
-    n_devices = len(jax.devices())
-    per_call = total if chunk is None else max(1, chunk) * n_devices
+    eval_width, per_call, n_devices = shapes.eval_width, shapes.per_call, len(jax.devices())
     inputs, targets = jax.device_put((inputs, targets))
 
     def call(rows, compile_only=False):

@@ -49,11 +49,15 @@ EXPLORE_THREADS = 2
 # threads that compile the batches' programs ahead, on an accelerator, while the regions are
 # fitted and the first batches run (a batch then waits for its program instead of compiling)
 COMPILE_AHEAD_THREADS = 4
+# threads that compile the region fits of the batches ahead (`Sweep._region_fits_ahead`)
+REGION_COMPILE_THREADS = 2
 # the fidelity report beside the stages on an accelerator gets a quarter of the host's cores
 # for its gradient boosting, its OpenMP threads sleeping when idle: with every core and
 # OpenMP's spinning wait, the floor and this process's XLA compiles slow each other down
 # (floor 264 s against 32 s alone on a 16-core H200 host)
 BESIDE_FLOOR_CORE_SHARE = 4
+# the threads compiling the region fits ahead work beside as this (`_regions_ahead_done`)
+REGIONS_AHEAD = "regions ahead"
 STAGES = ("dataset", "cae", "regions", "explore", "statistics", "figures", "report")
 # JAX's compile phases (tracing, lowering, XLA's compile), as jax.monitoring reports them
 BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
@@ -257,11 +261,16 @@ class Sweep:
             compiled = CompileClock.since(mark, keep=lambda thread, at: not any(
                 working(w, thread, at) for w in windows))
         side_by_side = any(w[2] <= t1 and (w[3] is None or w[3] >= t0) for w in windows)
+        self._record(stage, time.perf_counter() - t0, compiled, reused, side_by_side)
+
+    def _record(self, stage: str, seconds: float, compiled: CompileTally, reused: bool,
+                side_by_side: bool) -> None:
+        """Adds `seconds` and the compiles `compiled` to the stage's timings."""
         with self._timings_lock:
             entry = self.timings.setdefault(stage, {"seconds": 0.0, "compile_seconds": 0.0,
                                                     "compile_wall_seconds": 0.0,
                                                     "programs": 0, "reused": True})
-            entry["seconds"] += time.perf_counter() - t0
+            entry["seconds"] += seconds
             entry["compile_seconds"] += compiled.seconds
             entry["compile_wall_seconds"] += compiled.wall_seconds
             entry["programs"] += compiled.programs
@@ -800,8 +809,14 @@ class Sweep:
                                      initializer=self._enter_beside, initargs=("explore",))
         compilers = ThreadPoolExecutor(COMPILE_AHEAD_THREADS, thread_name_prefix="explore-ahead",
                                        initializer=self._enter_beside, initargs=("explore",))
+        # the region fits' compiles ahead count as the regions stage's (`_record`), once
+        region_compilers = ThreadPoolExecutor(
+            REGION_COMPILE_THREADS, thread_name_prefix="explore-regions",
+            initializer=self._enter_beside, initargs=(REGIONS_AHEAD,))
+        regions_mark = CompileClock.mark()
         futures: list = []
         ahead: list = []  # each batch's compile ahead (None: not compiled ahead)
+        fits_ahead: list = []  # each batch's region fits' compiles ahead
         first, submitted = threading.Event(), threading.Event()
 
         def run():  # the explore stage: from its first program or batch handed over to its last
@@ -814,6 +829,7 @@ class Sweep:
             finally:
                 workers.shutdown(wait=True)
                 compilers.shutdown(wait=True, cancel_futures=True)
+                self._regions_ahead_done(region_compilers, regions_mark)
 
         def holds(batch, experiment) -> bool:
             return any(p.experiment.name == experiment.name
@@ -831,7 +847,10 @@ class Sweep:
                     # every batch's program, where its shapes are known before its regions;
                     # batches of one program share its compile
                     compiles: dict = {}
-                    for batch in batches:
+                    for batch, fits in zip(batches, self._region_fits_ahead(batches),
+                                           strict=True):
+                        fits_ahead.append([region_compilers.submit(self._compile_regions, *fit)
+                                           for fit in fits])
                         if batch[0].variant.explore.adaptive_regions:
                             ahead.append(None)
                             continue
@@ -840,8 +859,11 @@ class Sweep:
                             compiles[shapes] = compilers.submit(self._compile_batch, batch)
                         ahead.append(compiles[shapes])
                     first.set()
-                    for batch, compiling in zip(batches, ahead, strict=True):
-                        # this batch's regions while the batches before it explore
+                    for batch, compiling, fitting in zip(batches, ahead, fits_ahead,
+                                                         strict=True):
+                        # this batch's regions while the batches before it explore, once
+                        # their fits are compiled (not compiled twice at once)
+                        self._compiled_ahead(fitting, "regions")
                         parts = self._batch_parts(batch)
                         futures.append(workers.submit(self._explore_batch_compiled, compiling,
                                                       batch, parts))
@@ -850,51 +872,115 @@ class Sweep:
                     submitted.set()
                 yield explored
             except BaseException:
-                for future in futures + [a for a in ahead if a is not None]:
+                for future in futures + [a for a in ahead if a is not None] + [
+                        f for fits in fits_ahead for f in fits]:
                     future.cancel()  # (a compile shared by batches: cancelled once, no matter)
                 raise
 
-    def _program_shapes(self, pending: list[_Pending]) -> tuple:
-        """What decides the program a batch of frozen regions runs (`pipeline.explore_parts`):
-        its program config at the batch's largest region count, the runs a call, the most
-        runs of a variant (the test rows' width follows from their splits) and the other
-        scorings each run carries. Batches that agree in these run one program."""
+    def _region_fits_ahead(self, batches: list[list[_Pending]]) -> list[list[tuple]]:
+        """Per batch, the region fits whose programs its parts will compile (`_batch_parts`
+        -> `regions`), as `_compile_regions` arguments (region configs, method, first run,
+        stop): the runs not stored nor fitted by an earlier batch, not trained already by an
+        embedding of the same settings (`form_regions_batch`'s embeddings), each program
+        (`latent.regions.fit_program`) once over all batches."""
+        from latent import regions as region_mod
+
+        have: dict = {}  # (regions key, method) -> runs stored or fitted by an earlier batch
+        trained: dict = {}  # a learnt embedding's settings -> the runs it has trained
+        programs: set = set()
+        ahead = []
+        for batch in batches:
+            fits = []
+            for v in [x.variant for p in batch for x in [p, *p.twins]]:
+                for method in v.methods:
+                    key = self._regions_key(v.regions)
+                    if (key, method) not in have:
+                        record = self.dir.done(f"regions/{key}-{method}", key)
+                        have[key, method] = int(record.get("runs", 0)) if record else 0
+                    start = have[key, method]
+                    if v.n_runs <= start:
+                        continue
+                    have[key, method] = v.n_runs
+                    runs = set(range(start, v.n_runs))
+                    if region_mod.METHODS[region_mod.method_key(method)].learnt:
+                        settings = (region_mod.method_key(method), v.regions.triplet,
+                                    v.regions.region.scale_features,
+                                    v.regions.region.bootstrap_size)
+                        done = trained.setdefault(settings, set())
+                        if runs <= done:
+                            continue
+                        done |= runs
+                    program = region_mod.fit_program(method, v.regions, len(runs))
+                    if program is not None and program not in programs:
+                        programs.add(program)
+                        fits.append((v.regions, method, start, v.n_runs))
+            ahead.append(fits)
+        return ahead
+
+    def _compile_regions(self, region_cfgs, method: str, start: int, stop: int) -> None:
+        """Compiles the region fit of runs start..stop-1 (`pipeline.region_labels`), before
+        the batch that needs it prepares its parts."""
         from experiments import pipeline
 
-        cfgs = [p.variant.explore for p in pending]
-        program = dataclasses.replace(pipeline.explorer_config(pipeline.program_config(cfgs[0])),
-                                      n_regions=max(c.n_regions for c in cfgs))
-        total = sum(len(p.variant.methods) * p.variant.n_runs for p in pending)
-        return (program, total if self.preset.chunk is None else self.preset.chunk,
-                max(p.variant.n_runs for p in pending),
-                max([self._scorings] + [len(p.twins) for p in pending]))
+        pipeline.region_labels(pipeline.RunKeys(self.preset.seed), np.arange(start, stop),
+                               method, self.pool(), region_cfgs, compile_only=True)
+
+    def _compiled_ahead(self, compiling: list, what: str) -> None:
+        """Waits for compiles ahead (futures); one that failed is logged, and the batch that
+        needs it compiles its program itself (meeting the error, if it is the program's)."""
+        from concurrent.futures import CancelledError
+
+        for future in compiling:
+            try:
+                error = future.exception()
+            except CancelledError:  # the sweep is stopping
+                continue
+            if error is not None and self.log:
+                self.log(f"{what}: compiling ahead failed ({type(error).__name__}: {error}); "
+                         f"the batch compiles its program itself")
+
+    def _regions_ahead_done(self, region_compilers, mark) -> None:
+        """Stops the region fits' compilers and adds their compiles to the regions stage."""
+        region_compilers.shutdown(wait=True, cancel_futures=True)
+        with self._beside_lock:
+            windows = [tuple(w) for w in self._beside_log if w[1] == REGIONS_AHEAD]
+        self._exit_beside(REGIONS_AHEAD)
+        compiled = CompileClock.since(mark, keep=lambda thread, at: any(
+            w[0] == thread and w[2] <= at and (w[3] is None or at <= w[3]) for w in windows))
+        if compiled.programs or compiled.seconds:
+            self._record("regions", 0.0, compiled, reused=False, side_by_side=True)
+
+    def _program_shapes(self, pending: list[_Pending]):
+        """The program a batch of frozen regions runs (`pipeline.program_shapes`), from its
+        stand-in parts: batches that agree in it share one compile ahead."""
+        from experiments import pipeline
+
+        return pipeline.program_shapes(self._stand_in_parts(pending), self.preset.chunk,
+                                       self._scorings)
+
+    def _stand_in_parts(self, pending: list[_Pending]) -> list:
+        """A batch's parts of the shapes its real ones will have (`pipeline.stand_in_part`),
+        before its regions are fitted."""
+        from experiments import pipeline
+
+        return [pipeline.stand_in_part(p.variant.explore, p.variant.methods,
+                                       self.tests(p.variant.n_runs),
+                                       _stream(p.experiment, p.variant), len(p.twins))
+                for p in pending]
 
     def _compile_batch(self, pending: list[_Pending]) -> None:
         """Compiles the program `_explore_batch(pending)` will run, from stand-in parts of its
-        shapes (`pipeline.stand_in_part`): before its regions are fitted."""
+        shapes: before its regions are fitted."""
         from experiments import pipeline
 
-        parts = [pipeline.stand_in_part(p.variant.explore, p.variant.methods,
-                                        self.tests(p.variant.n_runs),
-                                        _stream(p.experiment, p.variant), len(p.twins))
-                 for p in pending]
-        pipeline.explore_parts(parts, self.pool(), pipeline.RunKeys(self.preset.seed),
-                               self.preset.chunk, scorings=self._scorings, compile_only=True)
+        pipeline.explore_parts(self._stand_in_parts(pending), self.pool(),
+                               pipeline.RunKeys(self.preset.seed), self.preset.chunk,
+                               scorings=self._scorings, compile_only=True)
 
     def _explore_batch_compiled(self, compiling, pending: list[_Pending], parts: list):
-        """`_explore_batch` once the compile ahead of its program (a future, or None) is done;
-        where that failed, the batch compiles its program itself (and meets the error, if it
-        is one of the program's)."""
-        from concurrent.futures import CancelledError
-
-        if compiling is not None:
-            try:
-                error = compiling.exception()
-            except CancelledError:  # the sweep is stopping: the batch is cancelled too
-                error = None
-            if error is not None and self.log:
-                self.log(f"explore: compiling ahead failed ({type(error).__name__}: {error}); "
-                         f"the batch compiles its program itself")
+        """`_explore_batch` once the compile ahead of its program (a future, or None) is done
+        (`_compiled_ahead`)."""
+        self._compiled_ahead([] if compiling is None else [compiling], "explore")
         return self._explore_batch(pending, parts, timed=False)
 
     def _batch_parts(self, pending: list[_Pending]) -> list:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import threading
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -32,7 +33,7 @@ from flax import struct
 from latent import clustering, triplet
 from latent.clustering import ClusterConfig, ClusterParams
 from latent.triplet import TripletConfig
-from mjx_sim import devices
+from mjx_sim import devices, xla_flags
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,12 +213,40 @@ def check_inputs(object_codes, actions, outcomes, min_rows: int = 1):
     return out["object_codes"], out["actions"], out["outcomes"]
 
 
-def _programs(key: str, cfgs: RegionConfigs):
+def _program_triplet(key: str, cfgs: RegionConfigs) -> TripletConfig:
     # a feature embedding reads only min_range of the triplet config: one program for every
     # triplet config (say the components' PCA and AE rows) instead of one each
-    triplet_cfg = (cfgs.triplet if METHODS[key].learnt
-                   else TripletConfig(min_range=cfgs.triplet.min_range))
-    return _compiled(key, triplet_cfg, cfgs.region.scale_features)
+    return (cfgs.triplet if METHODS[key].learnt
+            else TripletConfig(min_range=cfgs.triplet.min_range))
+
+
+_PROGRAMS_LOCK = threading.Lock()  # one jit object per program, whichever thread asks first
+
+
+def _programs(key: str, cfgs: RegionConfigs):
+    with _PROGRAMS_LOCK:
+        return _compiled(key, _program_triplet(key, cfgs), cfgs.region.scale_features)
+
+
+def _fit_runs(m: RegionMethod, runs: int) -> int:
+    """The runs the embedding fit of `runs` runs is padded to: a learnt embedding's training
+    to the nearest bucket (its cost grows with the runs), a feature method's scaler, a few
+    operations a run, to at least CHEAP_RUNS, so that a preset's run counts (the paper's 40,
+    30 and 10) share one program."""
+    bucket = devices.bucket(runs, 8)
+    return bucket if m.learnt else max(bucket, CHEAP_RUNS)
+
+
+def fit_program(method: str, cfgs: RegionConfigs, runs: int) -> tuple | None:
+    """What decides the embedding-fit program `form_regions_batch` compiles for `runs` runs
+    of a pool (None for RandomIM, which fits nothing): calls that agree in it share one
+    compile (`compile_only`)."""
+    key = method_key(method)
+    m = METHODS[key]
+    if m.features is None:
+        return None
+    return (key, _program_triplet(key, cfgs), cfgs.region.scale_features,
+            cfgs.region.bootstrap_size, _fit_runs(m, runs))
 
 
 @functools.cache
@@ -240,7 +269,9 @@ def _compiled(key: str, triplet_cfg: TripletConfig, scale_features: bool):
     def embed(fit, codes, actions, outcomes):
         return emb.apply(fit, m.features(codes, actions, outcomes))
 
-    return jax.jit(fit_embed), jax.jit(embed)
+    # the fits' kernels are small (a VAE of 18 -> 3 per run): compiled without autotuning
+    # (`xla_flags.UNTUNED`), often beside explorations on the device
+    return jax.jit(fit_embed, compiler_options=xla_flags.UNTUNED), jax.jit(embed)
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2))
@@ -267,7 +298,8 @@ _assign = jax.jit(clustering.assign)
 
 
 def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
-                       cfgs: RegionConfigs = RegionConfigs(), embeddings: dict | None = None):
+                       cfgs: RegionConfigs = RegionConfigs(), embeddings: dict | None = None,
+                       compile_only: bool = False):
     """Regions of R runs at once. keys [R] (one per run) -> (labels int32 [R, N], RegionFit with
     a leading run axis).
 
@@ -280,6 +312,10 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
     call for runs already fitted with the same settings (another region count or clustering of
     the same runs, or fewer of them) takes their fits instead of training again; a run's fit
     depends on its own key alone, so the labels are the same either way (tested).
+
+    compile_only: compile the embedding fit these runs need (`fit_program`) and return None
+    (nothing trained): a later call of as many runs then neither traces nor compiles it, say
+    after the compile ran in another thread beside other work.
     """
     key = method_key(method)
     m = METHODS[key]
@@ -287,14 +323,10 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
     codes, acts, outs = check_inputs(object_codes, actions, outcomes, cfgs.region.bootstrap_size)
     n, runs = acts.shape[0], len(keys)
     # the device programs run on a bucket of runs (copies of run 0 after the real ones, cut
-    # off on return): one compile serves every run count up to it. A learnt embedding's
-    # training pads to the nearest bucket (its cost grows with the runs); the draws, the
-    # assignment and the feature methods' scalers, a few operations a run, to at least
-    # CHEAP_RUNS, so that the run counts of a preset's experiments (the paper's 40, 30 and
-    # 10) share one program each
-    bucket = devices.bucket(runs, 8)
-    cheap = max(bucket, CHEAP_RUNS)
-    size = bucket if m.learnt else cheap
+    # off on return): one compile serves every run count up to it (`_fit_runs`); the draws
+    # and the assignment pad to at least CHEAP_RUNS
+    cheap = max(devices.bucket(runs, 8), CHEAP_RUNS)
+    size = _fit_runs(m, runs)
 
     def padded(a, to=size):
         return devices.pad_rows(a, to)
@@ -309,6 +341,12 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
     cluster_key = real(jax.random.key_data(k_cluster))
 
     refits = np.zeros(runs, np.int32)
+    if compile_only:
+        if m.features is not None:
+            raw_keys = np.asarray(jax.random.key_data(k_embed))[:runs]
+            _programs(key, cfgs)[0].lower(jax.random.wrap_key_data(padded(raw_keys)), boot,
+                                          codes, acts, outs).compile()
+        return None
     if m.features is None:
         labels = np.asarray(_random_labels(k_cluster, n, np.int32(cfgs.n_regions)))[:runs]
         fit = RegionFit(bootstrap=jax.device_put(boot_np), embedding=None, clusters=None,
@@ -417,7 +455,8 @@ def apply_regions(fit: RegionFit, object_codes, actions, outcomes,
 
 @functools.cache
 def _batch_labeller(key: str, triplet_cfg: TripletConfig, scale_features: bool):
-    embed = _compiled(key, triplet_cfg, scale_features)[1]
+    with _PROGRAMS_LOCK:
+        embed = _compiled(key, triplet_cfg, scale_features)[1]
     return jax.jit(jax.vmap(lambda fit, clusters, codes, actions, outcomes: clustering.assign(
         clusters, embed(fit, codes, actions, outcomes))))
 

@@ -19,6 +19,15 @@ device files not the level (it would reach the GPU kernels' LLVM too).
 import os
 from importlib import metadata
 
+# compiler options (`jax.jit(..., compiler_options=UNTUNED)`) for programs that run a few
+# times, or whose kernels are too small for the choice to matter: XLA's GPU autotuning, which
+# times candidate kernels on the device while it compiles, then costs more than it can save,
+# and far more while the device is busy. The CAE's BatchNorm recalibration compiled in 71.2 s
+# beside the dataset's simulation and in 3.4 s with nothing beside it, and the VAE fits of the
+# regions in 39.7 s against 3.2 s (NVIDIA H200, 2026-12-24, docs/performance.md). Other
+# backends ignore it.
+UNTUNED = {"xla_gpu_autotune_level": 0}
+
 CPU_FUSION_FLAG = "--xla_cpu_use_fusion_emitters=false"
 OPT_LEVEL_FLAG = "--xla_backend_optimization_level"
 CPU_OPT_LEVEL = 1

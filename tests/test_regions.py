@@ -236,6 +236,32 @@ def test_run_counts_up_to_cheap_runs_share_the_draws_and_assignment_programs(poo
     np.testing.assert_array_equal(labels[40][:2], batch["object"][0])
 
 
+def test_a_fit_compiled_ahead_then_trains_without_compiling(pool):
+    """compile_only compiles the embedding fit (`fit_program`) and trains nothing; a fit of
+    as many runs then neither traces nor compiles it (20 runs: a bucket no other test here
+    trains)."""
+    events = []
+
+    def listen(event, duration, **kwargs):
+        if "compile" in event and kwargs.get("fun_name") in ("fit_embed", "jit(fit_embed)"):
+            events.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    keys = jax.random.split(jax.random.key(11), 20)
+    assert regions.fit_program("latent", CFGS, 20) == regions.fit_program("latent", CFGS, 32)
+    assert regions.fit_program("latent", CFGS, 20) != regions.fit_program("latent", CFGS, 2)
+    assert regions.fit_program("random", CFGS, 20) is None
+    # a feature method's program: one for every triplet config
+    other = dataclasses.replace(CFGS, triplet=TripletConfig(epochs=3, encoder="ae"))
+    assert regions.fit_program("object", CFGS, 20) == regions.fit_program("object", other, 20)
+    assert regions.form_regions_batch(keys, "latent", *pool, CFGS, compile_only=True) is None
+    assert events, "compile_only compiled nothing"
+    events.clear()
+    labels, fit = regions.form_regions_batch(keys, "latent", *pool, CFGS)
+    assert not events, events
+    assert labels.shape == (20, N) and np.asarray(fit.refits).shape == (20,)
+
+
 def test_method_names():
     assert regions.method_key("LatentIM") == "latent" == regions.method_key("latent")
     assert [m.name for m in regions.METHODS.values()] == [

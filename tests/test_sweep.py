@@ -537,6 +537,64 @@ def test_a_batch_compiled_ahead_from_stand_in_parts_then_runs_without_compiling(
         assert store.done(f"experiments/{p.experiment.name}/{p.variant.name}", p.key)
 
 
+def test_region_fits_compiled_ahead_once_each_then_fitted_without_compiling(
+        tiny_sweep, tmp_path, monkeypatch):
+    """On an accelerator the batches' region fits are compiled ahead beside the main thread
+    (`_region_fits_ahead`): each program once over all batches, none for runs whose labels
+    are stored (main's) or whose embedding an earlier fit trained (a k-means twin of a VAE);
+    the main thread then fits the batches' regions without compiling a fit, and the regions
+    stage counts the compiles ahead."""
+    import jax
+
+    from latent import regions as region_mod
+
+    ref, _ = tiny_sweep
+    base = configs.get_preset("tiny")
+    every = {e.name: e for e in base.experiments}
+    eps = every["epsilon"]
+    v = eps.variants[0]
+    # a triplet config no other test trains: its VAE's fit is a new program
+    fresh = dataclasses.replace(v.regions, triplet=dataclasses.replace(v.regions.triplet,
+                                                                       epochs=7))
+    kmeans = dataclasses.replace(fresh, cluster=dataclasses.replace(fresh.cluster,
+                                                                    method="kmeans"))
+    experiments = (every["main"], dataclasses.replace(
+        eps, variants=(dataclasses.replace(v, regions=fresh),)), dataclasses.replace(
+        eps, name="epsilon_kmeans", variants=(dataclasses.replace(v, regions=kmeans),)))
+    preset = dataclasses.replace(base, chunk=None, experiments=experiments)
+    _reexplore(ref, tmp_path / "s", preset, ("main",))
+    sw = sweep_mod.Sweep(preset, str(tmp_path / "s"), progress=False, log=None)
+    batches = sw._pending_batches(list(experiments))
+    assert [b[0].experiment.name for b in batches] == ["main", "epsilon", "epsilon_kmeans"]
+    fits = sw._region_fits_ahead(batches)
+    learnt = [m for m in v.methods if m != "random"]
+    assert [[f[1:] for f in b] for b in fits] == [[], [(m, 0, v.n_runs) for m in learnt], []]
+    assert all(f[0] == fresh for f in fits[1])
+    programs = [region_mod.fit_program(f[1], f[0], f[3] - f[2]) for f in fits[1]]
+    assert len(set(programs)) == len(programs)
+
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    monkeypatch.setattr(sw, "_compile_batch", lambda pending: None)
+    monkeypatch.setattr(sw, "_explore_batch", lambda pending, parts=None, timed=True: [])
+    clock, me = sweep_mod.CompileClock, threading.get_ident()
+    mark = clock.mark()
+    with sw._explorations_beside(list(experiments)):
+        pass
+    assert "fit_embed" not in clock.since(mark, keep=lambda thread, at: thread == me).by_name
+    ahead = clock.since(mark, keep=lambda thread, at: thread != me)
+    assert ahead.by_name.get("fit_embed", 0) > 0
+    assert "fit_embed" in dict(sw.timings["regions"]["slowest_programs"])
+    assert sw.timings["regions"]["compile_seconds"] >= ahead.by_name["fit_embed"]
+    assert not sw._side_by_side
+    # the labels are those of a fit without compiling ahead
+    from experiments import pipeline
+
+    for m in v.methods:
+        labels, _ = pipeline.region_labels(pipeline.RunKeys(preset.seed), np.arange(v.n_runs),
+                                           m, sw.pool(), fresh)
+        np.testing.assert_array_equal(sw.regions(fresh, m, v.n_runs), labels)
+
+
 def test_batches_of_one_program_share_their_compile_ahead(tmp_path):
     """`_program_shapes`: a forward and an inverse batch of as many runs, or another epsilon,
     run one program (one compile ahead); wider models or another run count do not."""

@@ -14,6 +14,7 @@ import numpy as np
 import optax
 
 from latent.cae.model import CAE, CAEConfig, check_images, scale_depth, unscale_depth
+from mjx_sim import xla_flags
 
 
 @flax.struct.dataclass
@@ -82,7 +83,8 @@ def make_cae_trainer(cfg: CAEConfig) -> CAETrainer:
     def prep(images):
         return scale_depth(images, cfg)[..., None]
 
-    @jax.jit  # one program: eagerly, each layer's initialisation compiles its own
+    # one program: eagerly, each layer's initialisation compiles its own
+    @functools.partial(jax.jit, compiler_options=xla_flags.UNTUNED)
     def _init(key, x):
         variables = model.init(key, prep(x), train=False)
         params = variables["params"]
@@ -146,11 +148,12 @@ def make_cae_trainer(cfg: CAEConfig) -> CAETrainer:
     def variables(state):
         return {"params": state.params, "batch_stats": state.batch_stats}
 
-    @jax.jit
+    # run a few times a fit: compiled without autotuning (`xla_flags.UNTUNED`)
+    @functools.partial(jax.jit, compiler_options=xla_flags.UNTUNED)
     def _encode(state, images):
         return model.apply(variables(state), prep(images), method=CAE.encode)
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=xla_flags.UNTUNED)
     def _forward(state, images):
         x = prep(images)
         logits, _ = model.apply(variables(state), x, train=False)
@@ -178,7 +181,7 @@ def make_cae_trainer(cfg: CAEConfig) -> CAETrainer:
 
     recal_model = CAE(cfg, bn_momentum=0.0)  # momentum 0: running stats := this batch's
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=xla_flags.UNTUNED)
     def _chunk_stats(state, images):
         _, updates = recal_model.apply(variables(state), prep(images), train=True,
                                        mutable=["batch_stats"])
