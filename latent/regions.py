@@ -271,7 +271,7 @@ def _compiled(key: str, triplet_cfg: TripletConfig, scale_features: bool):
 
     # the fits' kernels are small (a VAE of 18 -> 3 per run): compiled without autotuning
     # (`xla_flags.UNTUNED`), often beside explorations on the device
-    return jax.jit(fit_embed, compiler_options=xla_flags.UNTUNED), jax.jit(embed)
+    return xla_flags.jit_untuned(fit_embed), jax.jit(embed)
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2))

@@ -89,8 +89,9 @@ ENV = "MJX_SIM_EXPORTED"  # "1": on, "0": off; unset: on where the backend is a 
 def enabled() -> bool:
     """Whether programs are kept: `MJX_SIM_EXPORTED` if set ("1" or "0"), else on a CPU only.
     On a GPU they are off by default: with them on, the paper grid's dataset stage stalled on
-    an H200 compiling the arm planner after its engines (2026-12-24, not yet isolated), and
-    what they save there is not yet measured."""
+    an H200 compiling the arm planner after its engines (2026-12-24; the planner now compiles
+    without autotuning, which timed kernels on a device busy simulating: a candidate cause,
+    not yet measured), and what they save there is not yet measured."""
     value = os.environ.get(ENV)
     if value is None:
         return jax.default_backend() == "cpu"

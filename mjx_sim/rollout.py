@@ -33,7 +33,7 @@ from flax import struct
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
-from mjx_sim import actions, c_engine, kinematics, mjx_contacts, mjx_solver, scene
+from mjx_sim import actions, c_engine, kinematics, mjx_contacts, mjx_solver, scene, xla_flags
 from mjx_sim import devices as devices_mod
 from mjx_sim.c_engine import contact_pair_mask  # noqa: F401 (rollout's API)
 
@@ -163,8 +163,9 @@ class RowPlanner:
     the seconds spent compiling."""
 
     def __init__(self, scene_cfg: scene.SceneConfig, action_cfg: actions.ActionConfig):
-        self._arm = jax.jit(jax.vmap(make_arm_planner(scene_cfg, action_cfg)))
-        self._place = jax.jit(jax.vmap(make_placement(scene_cfg)))
+        # run once a batch, compiled while other batches may simulate: without autotuning
+        self._arm = xla_flags.jit_untuned(jax.vmap(make_arm_planner(scene_cfg, action_cfg)))
+        self._place = xla_flags.jit_untuned(jax.vmap(make_placement(scene_cfg)))
         self._compiled = {}
         self._lock = threading.Lock()
         self.compile_s = 0.0

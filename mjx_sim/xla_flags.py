@@ -16,6 +16,7 @@ run made at XLA's default). Accelerator installs get neither flag, and a machine
 device files not the level (it would reach the GPU kernels' LLVM too).
 """
 
+import functools
 import os
 from importlib import metadata
 
@@ -27,6 +28,36 @@ from importlib import metadata
 # regions in 39.7 s against 3.2 s (NVIDIA H200, 2026-12-24, docs/performance.md). Other
 # backends ignore it.
 UNTUNED = {"xla_gpu_autotune_level": 0}
+
+
+class _Untuned:
+    """`jit_untuned`'s function: the UNTUNED jit where called at the top level, a plain jit
+    inside another trace (jit, vmap, eval_shape), where JAX refuses compiler options and the
+    outer program's own options apply. Attributes (lower, trace, ...) are the UNTUNED jit's."""
+
+    def __init__(self, fn, **jit_kwargs):
+        import jax
+
+        self._top = jax.jit(fn, compiler_options=UNTUNED, **jit_kwargs)
+        self._nested = jax.jit(fn, **jit_kwargs)
+        functools.update_wrapper(self, fn)
+
+    def __call__(self, *args, **kwargs):
+        import jax
+
+        inner = any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves((args, kwargs)))
+        return (self._nested if inner else self._top)(*args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self._top, name)
+
+
+def jit_untuned(fn=None, **jit_kwargs):
+    """`jax.jit(fn, compiler_options=UNTUNED, **jit_kwargs)`, callable inside other traces too
+    (there as a plain jit). Usable as a decorator, with or without arguments."""
+    if fn is None:
+        return functools.partial(jit_untuned, **jit_kwargs)
+    return _Untuned(fn, **jit_kwargs)
 
 CPU_FUSION_FLAG = "--xla_cpu_use_fusion_emitters=false"
 OPT_LEVEL_FLAG = "--xla_backend_optimization_level"

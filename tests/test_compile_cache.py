@@ -78,3 +78,32 @@ def test_directory_resolution(monkeypatch, tmp_path):
     monkeypatch.setenv(compile_cache.ENV, "off")
     assert compile_cache.resolve() is None
     assert compile_cache.resolve(str(tmp_path / "flag"), enabled=False) is None
+
+
+def test_untuned_programs_compile_with_the_option_and_nest_inside_other_traces(monkeypatch):
+    """`xla_flags.jit_untuned`: at the top level the program compiles with UNTUNED's options
+    (an unknown option there is an error, so they reach XLA); inside jit, vmap and eval_shape,
+    where JAX refuses compiler options on a nested jit, it is a plain jit, with equal results."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import pytest
+
+    from mjx_sim import xla_flags
+
+    def f(x):
+        return jnp.sin(x) @ x.T
+
+    untuned = xla_flags.jit_untuned(f)
+    x = jnp.arange(12.0).reshape(3, 4)
+    want = np.asarray(jax.jit(f)(x))
+    np.testing.assert_array_equal(np.asarray(untuned(x)), want)
+    np.testing.assert_array_equal(np.asarray(jax.jit(lambda a: untuned(a))(x)), want)
+    np.testing.assert_array_equal(np.asarray(jax.vmap(untuned)(x[None]))[0], want)
+    assert jax.eval_shape(untuned, x).shape == (3, 3)
+    assert untuned.__name__ == "f" and untuned.lower(x).compile() is not None
+    monkeypatch.setattr(xla_flags, "UNTUNED", {"no_such_option_anywhere": 1})
+    bogus = xla_flags.jit_untuned(f)
+    with pytest.raises(Exception, match="no_such_option_anywhere"):
+        bogus(x)
+    np.testing.assert_array_equal(np.asarray(jax.jit(lambda a: bogus(a))(x)), want)

@@ -84,7 +84,7 @@ def make_cae_trainer(cfg: CAEConfig) -> CAETrainer:
         return scale_depth(images, cfg)[..., None]
 
     # one program: eagerly, each layer's initialisation compiles its own
-    @functools.partial(jax.jit, compiler_options=xla_flags.UNTUNED)
+    @xla_flags.jit_untuned
     def _init(key, x):
         variables = model.init(key, prep(x), train=False)
         params = variables["params"]
@@ -149,11 +149,11 @@ def make_cae_trainer(cfg: CAEConfig) -> CAETrainer:
         return {"params": state.params, "batch_stats": state.batch_stats}
 
     # run a few times a fit: compiled without autotuning (`xla_flags.UNTUNED`)
-    @functools.partial(jax.jit, compiler_options=xla_flags.UNTUNED)
+    @xla_flags.jit_untuned
     def _encode(state, images):
         return model.apply(variables(state), prep(images), method=CAE.encode)
 
-    @functools.partial(jax.jit, compiler_options=xla_flags.UNTUNED)
+    @xla_flags.jit_untuned
     def _forward(state, images):
         x = prep(images)
         logits, _ = model.apply(variables(state), x, train=False)
@@ -181,7 +181,7 @@ def make_cae_trainer(cfg: CAEConfig) -> CAETrainer:
 
     recal_model = CAE(cfg, bn_momentum=0.0)  # momentum 0: running stats := this batch's
 
-    @functools.partial(jax.jit, compiler_options=xla_flags.UNTUNED)
+    @xla_flags.jit_untuned
     def _chunk_stats(state, images):
         _, updates = recal_model.apply(variables(state), prep(images), train=True,
                                        mutable=["batch_stats"])
