@@ -385,6 +385,7 @@ def make_mjx_rollout(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfi
         read0 = (jnp.array(False), (d.qpos, d.qvel[vadr:vadr + 6], jnp.array(0)))
         init = (d, jnp.array(False), jnp.zeros(2, d.qvel.dtype), zero + jnp.nan, jnp.array(0),
                 read0, p.finger_open)
+        init = _per_interaction(init, p)
         ticks = jnp.arange(len(p.arm_targets))
         (d, touched, vmax, contact_speed, _, read, _), _ = jax.lax.scan(
             tick, init, (p.arm_targets, ticks))
@@ -398,6 +399,17 @@ def make_mjx_rollout(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfi
                       settle_s=ro.settle_s(i).astype(d.qvel.dtype))
 
     return run_one
+
+
+def _per_interaction(tree, p: Plan):
+    """tree, every leaf made a function of the interaction's plan: under vmap every leaf is
+    then batched, as the scan's carry becomes after a tick anyway, so vmap batches the scan's
+    body once instead of tracing it again for each carry it finds batched on the way (a
+    fixpoint). The values are unchanged: select(c, x, x) is x, whatever c (XLA folds it);
+    lax.select, since jnp.where returns an empty array as it is, unbatched."""
+    flag = p.variant >= 0
+    return jax.tree.map(lambda x: jax.lax.select(jnp.broadcast_to(flag, jnp.shape(x)), x, x),
+                        tree)
 
 
 def make_c_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,

@@ -245,6 +245,32 @@ def test_collision_pairs_are_pruned(cylinder_models):
             assert bool(collide) == allowed, (m.geom(g1).name, m.geom(g2).name)
 
 
+def test_vmap_batches_each_loop_body_of_the_rollout_once(cylinder_models, make_plan, configs,
+                                                       monkeypatch):
+    """The rollout's initial carry is made a function of the plan (`rollout._per_interaction`):
+    vmap then batches the body of the tick loop once, not again for each carry it finds
+    batched on the way (the fixpoint of JAX's scan batching rule). Tracing only: JAX's
+    batching of jaxprs counted per jaxpr."""
+    from collections import Counter
+
+    batching = pytest.importorskip("jax._src.interpreters.batching")
+    real, counts = batching.batch_jaxpr, Counter()
+
+    def counting(closed_jaxpr, *args, **kwargs):
+        counts[id(closed_jaxpr.jaxpr), len(closed_jaxpr.jaxpr.eqns)] += 1
+        return real(closed_jaxpr, *args, **kwargs)
+
+    monkeypatch.setattr(batching, "batch_jaxpr", counting)
+    run_one = rollout.make_mjx_rollout(cylinder_models, configs.scene, configs.action)
+    plan = make_plan([("cylinder", 0, SMALL_CYLINDER, 0.28, 0.0, 1),
+                      ("cylinder", 1, 0.06, 0.30, 1.0, 0)])
+    jax.eval_shape(jax.vmap(run_one), plan)
+    # the tick loop's body (mjx.step's substeps inside) is over 9000 equations; without the
+    # per-interaction carry vmap batches it four times
+    ticks = {size: n for (_, size), n in counts.items() if size > 1000}
+    assert ticks and set(ticks.values()) == {1}, sorted(counts.items(), key=lambda kv: -kv[0][1])
+
+
 @pytest.fixture(scope="module")
 def mjx_cylinder_engine(cylinder_models, configs):
     return rollout.make_mjx_engine(cylinder_models, configs.scene, configs.action)
