@@ -7,6 +7,7 @@ interactions per second inside the live loop.
       [--agreement 512]   grid interactions run on both MJX engines (0: skip)
       [--c-interactions 256]  the same grid interactions in C MuJoCo (a parity yardstick)
       [--sweep-timings DIR/timings.json ...]  sweeps' live phases: interactions/s in the loop
+      [--loops-only]      only those, into the engines' rows already in --out
 
 For each type: the sized engine's steady-state interactions/s on continuous candidates, the
 grid engine's on as many grid interactions (the dataset stage's engine), their ratio; on grid
@@ -138,6 +139,20 @@ def loop_rate(path: str) -> dict | None:
     return {**live, **rates, "rate_of": of, "rate_per_s": rates[f"simulated_per_{of}_s"]}
 
 
+def measure_engines(args) -> dict:
+    """The report's engine rows, one per --types, written to --out as each comes."""
+    configs = dataset.StageConfigs()
+    device = jax.devices()[0]
+    report = {"device": device.device_kind, "platform": device.platform,
+              "cpu_count": os.cpu_count(), "sized_types": list(sizing.SIZED_TYPES), "rows": []}
+    print(f"device {device.device_kind}, {os.cpu_count()} CPU cores")
+    rng = np.random.default_rng(args.seed)
+    for object_type in args.types:
+        report["rows"].append(measure_type(args, configs, object_type, rng))
+        write_json(report, args.out)
+    return report
+
+
 def main(argv=None):
     xla_flags.set_cpu_flags()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -150,18 +165,18 @@ def main(argv=None):
     parser.add_argument("--c-interactions", type=int, default=256)
     parser.add_argument("--sweep-timings", nargs="+", default=[])
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--loops-only", action="store_true",
+                        help="measure no engine: the --sweep-timings loops' rates, set against "
+                             "the engines' rows of the report already at --out")
     args = parser.parse_args(argv)
     if args.batch < 1:
         parser.error("--batch must be >= 1")
-    configs = dataset.StageConfigs()
-    device = jax.devices()[0]
-    report = {"device": device.device_kind, "platform": device.platform,
-              "cpu_count": os.cpu_count(), "sized_types": list(sizing.SIZED_TYPES), "rows": []}
-    print(f"device {device.device_kind}, {os.cpu_count()} CPU cores")
-    rng = np.random.default_rng(args.seed)
-    for object_type in args.types:
-        report["rows"].append(measure_type(args, configs, object_type, rng))
-        write_json(report, args.out)
+    if args.loops_only:
+        if not os.path.isfile(args.out):
+            parser.error(f"--loops-only: no report at {args.out} to add the loops to")
+        report = read_json(args.out)
+    else:
+        report = measure_engines(args)
     report["loops"] = [lp for lp in map(loop_rate, args.sweep_timings) if lp]
     grid = [r["grid_per_s"] for r in report["rows"] if r.get("grid_per_s")]
     for lp in report["loops"]:

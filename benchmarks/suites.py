@@ -158,14 +158,24 @@ def _live(size, run_dir, ctx):
     x 16 candidates) for LIVE_GPU_STEPS steps, on the compiled loop and then on the host loop
     in the same sweep directory (dataset, CAE and regions made once); on a CPU the tiny
     preset's, host loop. The runner's --dataset (else the dataset suite's grid when it ran
-    first at this size) is read instead of simulating, and its --cae-from sweep's CAE is reused
-    instead of training one (the live experiment's time does not include the CAE)."""
+    first at this size, else the paper suite's cold sweep's grid) is read instead of simulating,
+    and its --cae-from sweep's CAE (else, on a GPU, the paper suite's cold sweep's: the same
+    preset's CAE of the same images) is reused instead of training one (the live experiment's
+    time does not include the CAE). On a GPU the scan's rate is written before the host loop
+    runs, so a host loop the time limit stops leaves it in live.json."""
     sweep = os.path.join(run_dir, "live_sweep")
     # on a CPU the suite runs the tiny preset, whose grid the dataset suite's (smoke) is not
     dataset = _grid(run_dir, ctx, suite_grid=size == "gpu")
+    cae_from = ctx.get("cae_from")
+    if size == "gpu":
+        cold = os.path.join(run_dir, PAPER_SWEEPS[0])
+        cold_grid = os.path.join(cold, "dataset", "dataset.npz")
+        dataset = dataset or (cold_grid if os.path.isfile(cold_grid) else None)
+        if not cae_from and os.path.isfile(os.path.join(cold, "cae", "codes.npz")):
+            cae_from = cold
     data = ["--dataset", dataset] if dataset else []
-    if ctx.get("cae_from"):
-        data += ["--cae-from", ctx["cae_from"]]
+    if cae_from:
+        data += ["--cae-from", cae_from]
     if size != "gpu":
         return [[PY, "-m", "experiments.sweep", "--preset", "tiny", "--only", "live", *data,
                  *_sets(ctx), "--until", "explore", "--no-progress", "--out", sweep],
@@ -182,9 +192,12 @@ def _live(size, run_dir, ctx):
     scan_timings = os.path.join(sweep, "timings_scan.json")
     keep = [PY, "-c", "import shutil, sys; shutil.copy(sys.argv[1], sys.argv[2])",
             os.path.join(sweep, "timings.json"), scan_timings]
-    return [sweep_cmd, keep, [*sweep_cmd, "--set", "live.loop=host"],
-            _script("live_throughput.py", "--sweep-timings", scan_timings,
-                    os.path.join(sweep, "timings.json"), "--out", _json(run_dir, "live"))]
+    out = _json(run_dir, "live")
+    return [sweep_cmd, keep, _script("live_throughput.py", "--sweep-timings", scan_timings,
+                                     "--out", out),
+            [*sweep_cmd, "--set", "live.loop=host"],
+            _script("live_throughput.py", "--loops-only", "--sweep-timings", scan_timings,
+                    os.path.join(sweep, "timings.json"), "--out", out)]
 
 
 PAPER_SWEEPS = ("paper_cold", "paper_warm")  # the paper suite's sweep directories

@@ -316,6 +316,53 @@ def test_the_live_suite_times_both_loops_on_a_gpu_and_reads_a_given_dataset(tmp_
     assert all(c[c.index("--cae-from") + 1] == "/s/v3" for c in sweeps)
 
 
+def test_on_a_gpu_the_live_suite_reuses_the_paper_suites_cold_sweep_and_keeps_the_scans_rate(
+        tmp_path):
+    """Where the paper suite ran first in the run directory, the live suite reads its cold
+    sweep's grid and reuses its CAE; the scan's rate is written before the host loop runs,
+    which then only adds its loop to the report."""
+    live = suites.SUITES["live"]
+    assert not any("--cae-from" in c for c in live.commands("gpu", str(tmp_path),
+                                                              {"n_devices": 1}))
+    cold = tmp_path / suites.PAPER_SWEEPS[0]
+    (cold / "dataset").mkdir(parents=True)
+    (cold / "cae").mkdir()
+    (cold / "dataset" / "dataset.npz").write_bytes(b"")
+    (cold / "cae" / "codes.npz").write_bytes(b"")
+    cmds = live.commands("gpu", str(tmp_path), {"n_devices": 1})
+    sweeps = [i for i, c in enumerate(cmds) if "experiments.sweep" in c]
+    for i in sweeps:
+        assert cmds[i][cmds[i].index("--dataset") + 1] == str(cold / "dataset" / "dataset.npz")
+        assert cmds[i][cmds[i].index("--cae-from") + 1] == str(cold)
+    throughput = [i for i, c in enumerate(cmds) if any("live_throughput" in a for a in c)]
+    assert len(throughput) == 2 and throughput[0] < sweeps[1] < throughput[1]
+    assert "--loops-only" not in cmds[throughput[0]] and "--loops-only" in cmds[throughput[1]]
+    # a given dataset or CAE sweep still wins; on a CPU (tiny preset) neither is taken
+    given = live.commands("gpu", str(tmp_path), {"n_devices": 1, "dataset": "/d/grid.npz",
+                                                 "cae_from": "/s/v3"})
+    assert all(c[c.index("--cae-from") + 1] == "/s/v3" and c[c.index("--dataset") + 1]
+               == "/d/grid.npz" for c in given if "experiments.sweep" in c)
+    assert "--cae-from" not in live.commands("cpu", str(tmp_path), {"n_devices": 1})[0]
+
+
+def test_live_throughput_loops_only_adds_the_loops_to_the_engines_rows(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(os.path.join(suites.ROOT, "benchmarks"))
+    import live_throughput
+
+    out, timings = tmp_path / "live.json", tmp_path / "timings.json"
+    with pytest.raises(SystemExit):
+        live_throughput.main(["--loops-only", "--out", str(out)])
+    rows = [{"object": "cup", "grid_per_s": 80.0}, {"object": "sphere", "grid_per_s": 120.0}]
+    out.write_text(json.dumps({"device": "X", "rows": rows}))
+    timings.write_text(json.dumps({"live_s": {"loop": "scan", "engine": "mjx", "scan_run": 10.0,
+                                              "simulated": 500}}))
+    live_throughput.main(["--loops-only", "--sweep-timings", str(timings), "--out", str(out)])
+    report = json.loads(out.read_text())
+    assert report["rows"] == rows and report["device"] == "X"
+    (loop,) = report["loops"]
+    assert loop["rate_per_s"] == 50.0 and loop["over_grid"] == pytest.approx(0.5)
+
+
 def test_the_runners_set_reaches_the_live_and_paper_sweeps_and_is_recorded(fake_suites,
                                                                           tmp_path):
     ctx = {"n_devices": 1, "overrides": ["live.objects=8", "cae.dtype=bfloat16"]}
