@@ -171,7 +171,8 @@ def _live(size, run_dir, ctx):
         cold = os.path.join(run_dir, PAPER_SWEEPS[0])
         cold_grid = os.path.join(cold, "dataset", "dataset.npz")
         dataset = dataset or (cold_grid if os.path.isfile(cold_grid) else None)
-        if not cae_from and os.path.isfile(os.path.join(cold, "cae", "codes.npz")):
+        # the sweep's record of a finished CAE stage, what --cae-from asks for
+        if not cae_from and os.path.isfile(os.path.join(cold, "cae.stage.json")):
             cae_from = cold
     data = ["--dataset", dataset] if dataset else []
     if cae_from:

@@ -326,9 +326,8 @@ def test_on_a_gpu_the_live_suite_reuses_the_paper_suites_cold_sweep_and_keeps_th
                                                               {"n_devices": 1}))
     cold = tmp_path / suites.PAPER_SWEEPS[0]
     (cold / "dataset").mkdir(parents=True)
-    (cold / "cae").mkdir()
     (cold / "dataset" / "dataset.npz").write_bytes(b"")
-    (cold / "cae" / "codes.npz").write_bytes(b"")
+    (cold / "cae.stage.json").write_text("{}")
     cmds = live.commands("gpu", str(tmp_path), {"n_devices": 1})
     sweeps = [i for i, c in enumerate(cmds) if "experiments.sweep" in c]
     for i in sweeps:
