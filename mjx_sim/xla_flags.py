@@ -59,6 +59,7 @@ def jit_untuned(fn=None, **jit_kwargs):
         return functools.partial(jit_untuned, **jit_kwargs)
     return _Untuned(fn, **jit_kwargs)
 
+
 CPU_FUSION_FLAG = "--xla_cpu_use_fusion_emitters=false"
 OPT_LEVEL_FLAG = "--xla_backend_optimization_level"
 CPU_OPT_LEVEL = 1
