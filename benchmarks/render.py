@@ -47,7 +47,7 @@ def suite_of(filename: str) -> str | None:
     if prefix := _variant_prefix(stem):
         return _VARIANT_PREFIXES[prefix]
     return {"multi_device": "multi-device", "update_cost": "update-cost",
-            "determinism_det": "determinism-det"}.get(stem, stem)
+            "determinism_det": "determinism-det", "rollout_trace": "rollout-trace"}.get(stem, stem)
 
 
 def _num(x, fmt: str, none: str = "") -> str:
@@ -296,6 +296,30 @@ def update_cost(entries) -> list[str]:
                    "compile s", "state traffic GB/s", "max |param diff| vs XLA loop"], rows)
 
 
+def rollout_trace(entries) -> list[str]:
+    """Per object type and variant: the median trace + lower seconds over the reps after the
+    first (which pays JAX's first-use costs; all reps where there is one), StableHLO lines,
+    and whether the variants' results were the same bit for bit."""
+    import statistics
+
+    rows = []
+    for run, data in entries:
+        by = {}
+        for r in data.get("rows", []):
+            by.setdefault((r["object"], r["variant"]), []).append(r)
+        for (obj, variant), rs in by.items():
+            later = [r["trace_lower_s"] for r in rs if r["rep"] > 0] or \
+                [r["trace_lower_s"] for r in rs]
+            shas = {r2["result_sha256"] for (o2, _), rs2 in by.items() if o2 == obj
+                    for r2 in rs2 if "result_sha256" in r2}
+            rows.append(_where(run) + [
+                obj, variant, f"{data.get('batch', '')}", f"{len(later)}",
+                f"{statistics.median(later):.2f}", f"{rs[0]['stablehlo_lines']:,}",
+                "" if not shas else ("yes" if len(shas) == 1 else "no")])
+    return _table(["device", "date", "object", "carry", "batch", "reps", "trace + lower s",
+                   "StableHLO lines", "same results"], rows)
+
+
 def routing(entries) -> list[str]:
     rows = []
     for run, data in entries:
@@ -364,7 +388,8 @@ RENDERERS = {"sim": sim, "live": live, "dataset": dataset, "scan": scan, "encode
              "scan-variants": scan, "scan-sizes": scan, "scan-eval": scan, "sim-graphs": sim,
              "sim-hessian": sim,
              "solver-profile": solver_profile, "update-cost": update_cost,
-             "determinism-det": determinism, "routing": routing, "statistics": statistics}
+             "determinism-det": determinism, "routing": routing, "statistics": statistics,
+             "rollout-trace": rollout_trace}
 # suites whose tables also read another suite's JSON (a sim run with --dataset-out)
 _ALSO = {"dataset": ("sim",)}
 

@@ -328,6 +328,11 @@ def _host_contention(size, run_dir, ctx):
                     "--out", _json(run_dir, "host_contention"))]
 
 
+def _rollout_trace(size, run_dir, ctx):
+    return [_script(os.path.join("experimental", "rollout_trace.py"), "--reps", 3,
+                    "--check-results", "--out", _json(run_dir, "rollout_trace"))]
+
+
 def _update_cost(size, run_dir, ctx):
     runs = [200, 1, 25] if size == "gpu" else [4, 1]
     return [_script(os.path.join("experimental", "update_cost.py"), "--runs", *runs,
@@ -380,6 +385,9 @@ SUITES = {s.name: s for s in (
           "over the fixed width or the labels' (GPU tuning)", _scan_eval, experimental=True),
     Suite("update-cost", "the local models' minibatch loop alone at several run counts (GPU "
           "tuning)", _update_cost, experimental=True),
+    Suite("rollout-trace", "tracing and lowering each type's vmapped MJX engine with the "
+          "per-interaction carry and without it, their results compared", _rollout_trace,
+          experimental=True),
     Suite("host-contention", "the CAE's training (and the C engine's pool start) alone and "
           "beside a busy Python thread, as beside a sweep's tracing", _host_contention,
           experimental=True),
