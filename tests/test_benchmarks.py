@@ -470,3 +470,18 @@ def test_the_solver_profile_suite_renders_each_batch_with_its_top_op(tmp_path):
     assert rows[2] == ("| gpu0 | 2026-12-23 | cup | 1,072 | mjx | 41.90 | 39.10 | 9 | 2.00 | "
                        "fusion_7 (30.50 ms) |")
     assert rows[3] == "| gpu0 | 2026-12-23 | cup | 1,072 | blocks | 10.20 | 9.50 | 9 | 2.00 |  |"
+
+
+def test_the_rollout_trace_table_takes_the_median_past_the_first_rep_and_compares_results():
+    def row(rep, variant, seconds, sha=None):
+        return {"rep": rep, "variant": variant, "object": "cup", "trace_lower_s": seconds,
+                "stablehlo_lines": 1000, **({"result_sha256": sha} if sha else {})}
+
+    data = {"batch": 8, "rows": [row(0, "new", 9.0, "a"), row(1, "new", 5.0), row(2, "new", 6.0),
+                                 row(0, "old", 9.0, "a"), row(1, "old", 8.0), row(2, "old", 7.0)]}
+    run = {"device": "d", "date": "2026-12-25"}
+    text = "\n".join(render.rollout_trace([(run, data)]))
+    assert "| cup | new | 8 | 2 | 5.50 | 1,000 | yes |" in text
+    assert "| cup | old | 8 | 2 | 7.50 | 1,000 | yes |" in text
+    data["rows"][3]["result_sha256"] = "b"
+    assert text.replace("yes", "no") == "\n".join(render.rollout_trace([(run, data)]))
