@@ -94,6 +94,43 @@ class ScanSpec(NamedTuple):
     encode_at_once: int = PROPOSALS_AT_ONCE
 
 
+def map_short_runs(fn, xs, short, batch_size: int):
+    """`jax.lax.map(fn, xs, batch_size=batch_size)` over the runs' leading axis, except that a
+    block of runs none of which is short is not computed: its outputs are zeros. A proposal
+    round's candidates of a run no longer short are all dropped, so its rendering, encoding
+    and routing would be wasted; the round's lock-step loop goes on while any run is short.
+    The blocks are lax.map's: whole blocks of batch_size runs, then the rest in one.
+
+    Args:
+      fn: a function of one run's arrays (a pytree of leaves without the run axis).
+      xs: a pytree of [n_runs, ...] arrays.
+      short: [n_runs] bool, the runs whose outputs are wanted.
+      batch_size: runs computed at once (vmapped), at least 1.
+    """
+    n = short.shape[0]
+    out = jax.eval_shape(fn, jax.tree.map(lambda a: a[0], xs))
+
+    def block(args):
+        x, wanted = args
+
+        def zeros(_):
+            return jax.tree.map(lambda o: jnp.zeros((wanted.shape[0], *o.shape), o.dtype), out)
+
+        return jax.lax.cond(jnp.any(wanted), jax.vmap(fn), zeros, x)
+
+    whole = n - n % batch_size
+    parts = []
+    if whole:
+        head = jax.tree.map(lambda a: a[:whole].reshape(whole // batch_size, batch_size,
+                                                        *a.shape[1:]), xs)
+        ys = jax.lax.map(block, (head, short[:whole].reshape(-1, batch_size)))
+        parts.append(jax.tree.map(lambda a: a.reshape(whole, *a.shape[2:]), ys))
+    if whole < n:
+        parts.append(block((jax.tree.map(lambda a: a[whole:], xs), short[whole:])))
+    return parts[0] if len(parts) == 1 else jax.tree.map(
+        lambda *p: jnp.concatenate(p), *parts)
+
+
 class ScanConsts(NamedTuple):
     """The scan's arrays that do not change over steps. available [B, K]; labels_pool,
     explorable [B, N] (each run's pool labels and rows it may route by); test [B, N'];
@@ -159,11 +196,12 @@ def make_step(spec: ScanSpec):
             short = count < k
             cand = jax.vmap(lambda key: share_objects(live_world.propose(
                 jax.random.fold_in(key, rnd), cfg.proposals, configs), cfg.objects))(keys)
-            # a bounded number of candidates at a time: images, CAE and distances in memory
-            codes_p, acts_p, x = jax.lax.map(encode_inputs, cand, batch_size=runs_per_chunk)
-            routed = jax.lax.map(lambda a: route_points(
+            # a bounded number of candidates at a time: images, CAE and distances in memory;
+            # only blocks with a run still short (the others' candidates are all dropped)
+            codes_p, acts_p, x = map_short_runs(encode_inputs, cand, short, runs_per_chunk)
+            routed = map_short_runs(lambda a: route_points(
                 consts.inputs_pool, a[0], a[1], a[2], neighbours, ex.n_regions),
-                (consts.labels_pool, consts.explorable, x), batch_size=runs_per_chunk)
+                (consts.labels_pool, consts.explorable, x), short, runs_per_chunk)
             match = (routed == r[:, None]) & short[:, None]
             slot = jnp.where(match, count[:, None] + jnp.cumsum(match, axis=1) - 1, k)
             put = jax.vmap(lambda old, new, at: old.at[at].set(new, mode="drop"))  # k: dropped

@@ -11,7 +11,8 @@ import pytest
 from experiments import configs, live, live_scan, overrides
 from experiments import sweep as sweep_mod
 
-pytestmark = pytest.mark.slow  # about 5 min on 2 cores: one scan compiled, MJX on the CPU
+# the tests of the scan itself: about 5 min on 2 cores, one scan compiled, MJX on the CPU
+slow = pytest.mark.slow
 
 SCAN = ["live.engine=mjx", "live.loop=scan"]
 
@@ -43,6 +44,7 @@ def _run(sw, preset, **kw):
     return live.run_live(sw, v, v.live, v.key_stream or "explore/live/live", scan_steps=2, **kw)
 
 
+@slow
 def test_the_scan_loop_records_what_it_kept_and_simulated(scan_sweep):
     sw, preset = scan_sweep
     v = preset.experiment("live").variants[1]
@@ -69,6 +71,7 @@ def test_the_scan_loop_records_what_it_kept_and_simulated(scan_sweep):
     assert sw.live_timings["scan_compile"] > 0 and sw.live_timings["loop"] == "scan"
 
 
+@slow
 def test_the_scan_loop_is_deterministic_and_resumes_bit_identical(scan_sweep, tmp_path,
                                                                  monkeypatch, dies_on_call):
     """The same seed gives the same runs; a loop killed in its second scan resumes from the
@@ -125,6 +128,7 @@ def test_candidates_encoded_at_once_keep_the_cae_activation_within_its_budget():
     assert live_scan.candidates_at_once(wide, 64) == 64
 
 
+@slow
 def test_the_scan_loop_renders_only_the_shared_objects(scan_sweep, monkeypatch):
     """LiveConfig.objects = 2 on the compiled loop: the renderer is traced for two objects a
     run, and every step still simulates exactly what it kept."""
@@ -150,3 +154,52 @@ def test_the_scan_loop_renders_only_the_shared_objects(scan_sweep, monkeypatch):
     for r in res.values():
         np.testing.assert_array_equal(np.diff(r["simulated"], axis=1, prepend=0), r["kept"])
         assert np.isfinite(r["mse"]).all()
+
+
+@slow
+def test_skipping_the_runs_no_longer_short_changes_no_result(scan_sweep, monkeypatch):
+    """The proposal rounds render, encode and route only blocks of runs still short of kappa
+    (`live_scan.map_short_runs`): the loop's results equal those of rounds that compute every
+    run's proposals."""
+    import jax
+
+    sw, preset = scan_sweep
+    stored = sweep_mod.unflatten(sweep_mod.read_npz(sw.dir.path("experiments/live/live.npz")))
+    monkeypatch.setattr(live_scan, "map_short_runs",
+                        lambda fn, xs, short, b: jax.lax.map(fn, xs, batch_size=b))
+    every = _run(sw, preset)
+    assert any((r["rounds"] > 1).any() for r in stored.values())  # some rounds skipped runs
+    for m in stored:
+        for f in stored[m]:
+            np.testing.assert_array_equal(every[m][f], stored[m][f], err_msg=f"{m}/{f}")
+
+
+def test_map_short_runs_computes_only_blocks_with_a_short_run():
+    """As lax.map in blocks of batch_size (the rest in one), zeros for blocks of runs none of
+    which is short, whose rows are never computed."""
+    import jax
+    import jax.numpy as jnp
+
+    rows = []
+
+    def fn(a):
+        x, y = a
+        jax.debug.callback(lambda v: rows.append(np.asarray(v).copy()), x[0, 0])
+        return {"sum": jnp.tanh(x @ y).sum(), "twice": x * 2.0}
+
+    rng = np.random.default_rng(0)
+    xs = (jnp.asarray(rng.normal(size=(7, 3, 4)), jnp.float32),
+          jnp.asarray(rng.normal(size=(7, 4, 5)), jnp.float32))
+    ref = jax.lax.map(fn, xs, batch_size=3)
+    run = jax.jit(lambda xs, short: live_scan.map_short_runs(fn, xs, short, 3))
+    for short in ([0, 0, 1, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0, 1], [1] * 7, [0] * 7):
+        short = np.asarray(short, bool)
+        blocks = np.repeat([short[i:i + 3].any() for i in range(0, 7, 3)], 3)[:7]
+        rows.clear()
+        got = jax.block_until_ready(run(xs, short))
+        for key in ref:
+            np.testing.assert_array_equal(np.asarray(got[key])[blocks],
+                                          np.asarray(ref[key])[blocks])
+            assert not np.asarray(got[key])[~blocks].any()
+        computed = np.asarray(xs[0])[blocks, 0, 0]
+        assert sorted(map(float, rows)) == sorted(map(float, computed))
