@@ -395,6 +395,7 @@ def _reexplore(ref, out, preset, only):
     return store
 
 
+@pytest.mark.slow  # about 23 s: the later experiments explored again
 def test_on_an_accelerator_statistics_and_figures_overlap_the_later_explorations(
         tiny_sweep, tmp_path, monkeypatch):
     """Where JAX's backend is not the CPU the explorations run in threads beside the loop
@@ -1785,6 +1786,7 @@ def test_live_progress_gives_the_pace_and_time_left():
     assert _pace(30.0, 12, 12) == ", 2.5 s a step"
 
 
+@pytest.mark.slow  # about 16 s: a live run killed and resumed
 def test_a_killed_live_run_resumes_from_its_checkpoint(tiny_sweep, tmp_path, monkeypatch,
                                                        dies_on_call):
     """The live loop saves its state after every step (checkpoint_s = 0); a run that dies at
