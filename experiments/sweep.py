@@ -175,6 +175,12 @@ def program_name(fun_name) -> str:
 SLOWEST = 5  # programs named in a stage's timings, by compile seconds
 
 
+def _working(window, thread: int, at: float) -> bool:
+    """Whether a beside window (thread, stage, start, end or None while open) had `thread`
+    working in it at time `at`."""
+    return window[0] == thread and window[2] <= at and (window[3] is None or at <= window[3])
+
+
 class Sweep:
     """One sweep over DIR; methods are the stages. log: a print-like function. reuse_only:
     read what DIR holds and compute nothing; a dataset, CAE or region stage it lacks (or holds
@@ -249,17 +255,13 @@ class Sweep:
         t1 = time.perf_counter()
         with self._beside_lock:
             windows = [tuple(w) for w in self._beside_log]
-
-        def working(w, thread, at):
-            return w[0] == thread and w[2] <= at and (w[3] is None or at <= w[3])
-
         mine = next((w[1] for w in windows if w[0] == me and w[3] is None), None)
         if mine is not None:
             compiled = CompileClock.since(mark, keep=lambda thread, at: any(
-                w[1] == mine and working(w, thread, at) for w in windows))
+                w[1] == mine and _working(w, thread, at) for w in windows))
         else:
             compiled = CompileClock.since(mark, keep=lambda thread, at: not any(
-                working(w, thread, at) for w in windows))
+                _working(w, thread, at) for w in windows))
         side_by_side = any(w[2] <= t1 and (w[3] is None or w[3] >= t0) for w in windows)
         self._record(stage, time.perf_counter() - t0, compiled, reused, side_by_side)
 
@@ -902,10 +904,8 @@ class Sweep:
                         continue
                     have[key, method] = v.n_runs
                     runs = set(range(start, v.n_runs))
-                    if region_mod.METHODS[region_mod.method_key(method)].learnt:
-                        settings = (region_mod.method_key(method), v.regions.triplet,
-                                    v.regions.region.scale_features,
-                                    v.regions.region.bootstrap_size)
+                    settings = region_mod.embedding_settings(method, v.regions)
+                    if settings is not None:
                         done = trained.setdefault(settings, set())
                         if runs <= done:
                             continue
@@ -946,7 +946,7 @@ class Sweep:
             windows = [tuple(w) for w in self._beside_log if w[1] == REGIONS_AHEAD]
         self._exit_beside(REGIONS_AHEAD)
         compiled = CompileClock.since(mark, keep=lambda thread, at: any(
-            w[0] == thread and w[2] <= at and (w[3] is None or at <= w[3]) for w in windows))
+            _working(w, thread, at) for w in windows))
         if compiled.programs or compiled.seconds:
             self._record("regions", 0.0, compiled, reused=False, side_by_side=True)
 

@@ -249,6 +249,16 @@ def fit_program(method: str, cfgs: RegionConfigs, runs: int) -> tuple | None:
             cfgs.region.bootstrap_size, _fit_runs(m, runs))
 
 
+def embedding_settings(method: str, cfgs: RegionConfigs) -> tuple | None:
+    """What a learnt embedding's training depends on besides the pool and the run's key (the
+    key of `form_regions_batch`'s embeddings, the pool's fingerprint apart); None for a
+    method whose embedding is not learnt."""
+    key = method_key(method)
+    if not METHODS[key].learnt:
+        return None
+    return (key, cfgs.triplet, cfgs.region.scale_features, cfgs.region.bootstrap_size)
+
+
 @functools.cache
 def _compiled(key: str, triplet_cfg: TripletConfig, scale_features: bool):
     """A method's jitted programs (cached per method and config):
@@ -341,13 +351,9 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
     cluster_key = real(jax.random.key_data(k_cluster))
 
     refits = np.zeros(runs, np.int32)
-    if compile_only:
-        if m.features is not None:
-            raw_keys = np.asarray(jax.random.key_data(k_embed))[:runs]
-            _programs(key, cfgs)[0].lower(jax.random.wrap_key_data(padded(raw_keys)), boot,
-                                          codes, acts, outs).compile()
-        return None
     if m.features is None:
+        if compile_only:
+            return None
         labels = np.asarray(_random_labels(k_cluster, n, np.int32(cfgs.n_regions)))[:runs]
         fit = RegionFit(bootstrap=jax.device_put(boot_np), embedding=None, clusters=None,
                         cluster_key=cluster_key, refits=refits, method=key)
@@ -355,11 +361,14 @@ def form_regions_batch(keys, method: str, object_codes, actions, outcomes,
 
     fit_embed, _ = _programs(key, cfgs)
     raw_keys = np.asarray(jax.random.key_data(k_embed))[:runs]
+    if compile_only:
+        fit_embed.lower(jax.random.wrap_key_data(padded(raw_keys)), boot, codes, acts,
+                        outs).compile()
+        return None
     store = None
     if embeddings is not None and m.learnt:
         store = embeddings.setdefault(
-            (key, cfgs.triplet, cfgs.region.scale_features, cfgs.region.bootstrap_size,
-             _fingerprint(codes, acts, outs)), {})
+            (*embedding_settings(method, cfgs), _fingerprint(codes, acts, outs)), {})
     for attempt in range(cfgs.region.max_refits + 1):
         run_keys = [k.tobytes() for k in raw_keys]
         if store is not None and all(k in store for k in run_keys):
