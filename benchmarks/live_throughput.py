@@ -120,10 +120,16 @@ def measure_type(args, configs, object_type, rng) -> dict:
 def loop_rate(path: str) -> dict | None:
     """Interactions per second inside the live loop, from a sweep's timings.json: of its
     simulate phase and of the whole loop (the host loop), or of the compiled scan's run (its
-    compile apart; the scan has no separate simulate phase)."""
-    live = read_json(path).get("live_s")
+    compile apart; the scan has no separate simulate phase). A sweep stopped mid-loop has no
+    finished loop's record; its loop's record so far (`live_progress`) is read instead, marked
+    partial with the steps it had done."""
+    timings = read_json(path)
+    live, partial = timings.get("live_s"), None
     if not live:
-        return None
+        live = timings.get("live_progress")
+        if not live or not live.get("steps_timed"):
+            return None
+        partial = {"steps_done": live["steps_done"], "steps": live["steps"]}
     if live.get("loop") == "scan":
         run = live.get("scan_run", 0.0)
         rates = {"simulated_per_simulate_s": None,
@@ -136,7 +142,8 @@ def loop_rate(path: str) -> dict | None:
     # the rate set against the dataset's engine standalone (the goal's yardstick): the host
     # loop's simulate phase, the scan's whole run (it has no separate simulate phase)
     of = "simulate" if rates["simulated_per_simulate_s"] is not None else "loop"
-    return {**live, **rates, "rate_of": of, "rate_per_s": rates[f"simulated_per_{of}_s"]}
+    return {**live, **rates, "rate_of": of, "rate_per_s": rates[f"simulated_per_{of}_s"],
+            "partial": partial}
 
 
 def measure_engines(args) -> dict:
@@ -184,9 +191,11 @@ def main(argv=None):
         lp["over_grid"] = rate / float(np.mean(grid)) if grid and rate else None
         simulating = ("" if lp["simulated_per_simulate_s"] is None
                       else f"{lp['simulated_per_simulate_s']:.0f}/s simulating, ")
+        stopped = ("" if not lp.get("partial") else
+                   f" (stopped after step {lp['partial']['steps_done']}/{lp['partial']['steps']})")
         print(f"  in the live loop ({lp['engine']}, {lp.get('loop', 'host')} loop): "
               f"{lp['simulated']} interactions, {simulating}"
-              f"{lp['simulated_per_loop_s']:.0f}/s of the whole loop")
+              f"{lp['simulated_per_loop_s']:.0f}/s of the whole loop{stopped}")
     write_json(report, args.out)
 
 

@@ -374,8 +374,13 @@ def live(entries) -> list[str]:
                 _num(a.get("c_vs_grid_same_lifted"), ".3f")])
         for loop in loops:
             rate = loop.get("rate_per_s")
+            objects = f", {loop['objects']} objects a round" if loop.get("objects") else ""
+            stopped = loop.get("partial")
+            stopped = f", stopped at step {stopped['steps_done']}/{stopped['steps']}" if stopped \
+                else ""
             rows.append(_where(run) + [
-                f"in the loop ({loop.get('engine', '?')}, {loop.get('loop', 'host')})",
+                f"in the loop ({loop.get('engine', '?')}, {loop.get('loop', 'host')}"
+                f"{objects}{stopped})",
                 f"{loop['simulated']:,}", _num(rate, ",.0f"), "",
                 _num(loop.get("over_grid"), ".2f", ""), "", "", ""])
     return _table(["device", "date", "object", "batch", "sized MJX /s", "grid MJX /s",

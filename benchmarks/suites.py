@@ -148,21 +148,26 @@ def _encoders(size, run_dir, ctx):
     return [_script("encoder_training.py", *args, "--out", _json(run_dir, "encoders"))]
 
 
-LIVE_GPU_STEPS = 25  # the live suite's steps on a GPU: the paper's batch, a sixteenth of its steps
+LIVE_GPU_STEPS = 10  # the live suite's steps on a GPU: the paper's batch, a fortieth of its steps
+LIVE_GPU_SCAN_STEPS = 5  # steps per compiled scan there: progress (and its rate) after each
+LIVE_SHARED_OBJECTS = 8  # the second scan's objects a run renders and encodes per round
 
 
 def _live(size, run_dir, ctx):
     """The live experiment alone through the sweep (its phases land in timings.json), then the
     candidate simulator against the dataset's engine, reading those phases. On a GPU the
     paper preset's live experiment at its own 40 runs per method (the step's batch: 5 x 40 runs
-    x 16 candidates) for LIVE_GPU_STEPS steps, on the compiled loop and then on the host loop
-    in the same sweep directory (dataset, CAE and regions made once); on a CPU the tiny
+    x 16 candidates) for LIVE_GPU_STEPS steps in scans of LIVE_GPU_SCAN_STEPS, on the compiled
+    loop, again with LIVE_SHARED_OBJECTS objects a run and round (what the CAE's encoding costs
+    of a step: unless the runner's --set gives live.objects), then on the host loop, all in
+    one sweep directory (dataset, CAE, regions and the pool runs made once); on a CPU the tiny
     preset's, host loop. The runner's --dataset (else the dataset suite's grid when it ran
     first at this size, else the paper suite's cold sweep's grid) is read instead of simulating,
     and its --cae-from sweep's CAE (else, on a GPU, the paper suite's cold sweep's: the same
     preset's CAE of the same images) is reused instead of training one (the live experiment's
-    time does not include the CAE). On a GPU the scan's rate is written before the host loop
-    runs, so a host loop the time limit stops leaves it in live.json."""
+    time does not include the CAE). On a GPU each loop's rate is written to live.json before
+    the next loop runs, and a loop the time limit stops leaves its rate so far in its sweep's
+    timings.json (`live_progress`)."""
     sweep = os.path.join(run_dir, "live_sweep")
     # on a CPU the suite runs the tiny preset, whose grid the dataset suite's (smoke) is not
     dataset = _grid(run_dir, ctx, suite_grid=size == "gpu")
@@ -183,22 +188,33 @@ def _live(size, run_dir, ctx):
                 _script("live_throughput.py", "--types", "sphere", "--batch", 8, "--repeats", 1,
                         "--agreement", 8, "--c-interactions", 8, "--sweep-timings",
                         os.path.join(sweep, "timings.json"), "--out", _json(run_dir, "live"))]
-    # the preset's adaptive-regions variant refits every 50 steps: it must refit within 25
+    # the preset's adaptive-regions variant refits every 50 steps: it must refit within 10
     steps = ["--set", f"explore.refit_period={max(LIVE_GPU_STEPS // 8, 2)}",
-             "--set", f"explore.steps={LIVE_GPU_STEPS}", *_sets(ctx)]
+             "--set", f"explore.steps={LIVE_GPU_STEPS}", "--live-scan-steps",
+             str(LIVE_GPU_SCAN_STEPS), *_sets(ctx)]
     # the fidelity report's chaos index re-simulates rows in C MuJoCo: not the live loop's cost
     sweep_cmd = [PY, "-m", "experiments.sweep", "--preset", "paper", "--only", "live", *data,
                  *steps, "--fidelity-sample", "0", "--until", "explore", "--no-progress",
                  "--out", sweep]
-    scan_timings = os.path.join(sweep, "timings_scan.json")
-    keep = [PY, "-c", "import shutil, sys; shutil.copy(sys.argv[1], sys.argv[2])",
-            os.path.join(sweep, "timings.json"), scan_timings]
+    timings = os.path.join(sweep, "timings.json")
+
+    def keep(name):  # a copy of the sweep's timings.json, which the next sweep rewrites
+        return [PY, "-c", "import shutil, sys; shutil.copy(sys.argv[1], sys.argv[2])", timings,
+                os.path.join(sweep, name)]
+
     out = _json(run_dir, "live")
-    return [sweep_cmd, keep, _script("live_throughput.py", "--sweep-timings", scan_timings,
-                                     "--out", out),
-            [*sweep_cmd, "--set", "live.loop=host"],
-            _script("live_throughput.py", "--loops-only", "--sweep-timings", scan_timings,
-                    os.path.join(sweep, "timings.json"), "--out", out)]
+    loops = [os.path.join(sweep, "timings_scan.json")]
+    cmds = [sweep_cmd, keep("timings_scan.json"),
+            _script("live_throughput.py", "--sweep-timings", *loops, "--out", out)]
+    if not any(a.startswith("live.objects=") for a in ctx.get("overrides") or ()):
+        loops.append(os.path.join(sweep, "timings_scan_shared.json"))
+        cmds += [[*sweep_cmd, "--set", f"live.objects={LIVE_SHARED_OBJECTS}"],
+                 keep("timings_scan_shared.json"),
+                 _script("live_throughput.py", "--loops-only", "--sweep-timings", *loops,
+                         "--out", out)]
+    return cmds + [[*sweep_cmd, "--set", "live.loop=host"],
+                   _script("live_throughput.py", "--loops-only", "--sweep-timings", *loops,
+                           timings, "--out", out)]
 
 
 PAPER_SWEEPS = ("paper_cold", "paper_warm")  # the paper suite's sweep directories

@@ -122,7 +122,7 @@ def resolve_loop(cfg: LiveConfig) -> str:
 def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
              timings: dict | None = None, checkpoint: str | None = None,
              checkpoint_s: float = 300.0, scan_steps: int = 25,
-             sim_chunk: int | None = None) -> dict:
+             sim_chunk: int | None = None, progress=None) -> dict:
     """Every method's live runs of one variant. Returns {method: {"mse" [R, T], "initial_mse"
     [R], "region" [R, T], "n_used" [R, T], "kept" [R, T] (candidates kept per step), "rounds"
     [R, T] (proposal rounds used), "filed_as_routed" [R, T] (kept candidates filed under the
@@ -136,7 +136,9 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
     and rollouts per simulator call of one object type (`live_scan.make_step`; None: a third
     of a step's kept candidates): the same computation in other batches, which XLA may round
     differently (docs/multi_host.md), so a run is reproduced bit for bit with the same
-    values."""
+    values. progress, when given, is called after each scan (compiled loop) or step (host
+    loop) with what the loop has done so far in this call (`_progress`): a run the time
+    limit stops still tells its rate."""
     from experiments import pipeline
     from latent.cae import downsample, encode
 
@@ -200,6 +202,11 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
         clock[phase] += now - tick[0]
         tick[0] = now
 
+    def report(done: int) -> None:
+        if progress is not None:
+            progress(_progress(clock, engine, loop, cfg.objects_per_round, done, steps,
+                               done - first, int(simulated.sum()) - simulated_first))
+
     def loop_state():
         """What a resumed loop needs; of x, y and reg only the rows the loop appends (the
         pool's part never changes)."""
@@ -220,6 +227,7 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
         if log:
             log(f"live: resumed after step {first}/{steps} from {checkpoint}")
     loop = resolve_loop(cfg)
+    simulated_first = int(simulated.sum())  # what a resumed run had simulated before
     if loop == "scan":
         from experiments import live_scan
 
@@ -253,6 +261,8 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
             state, x_d, y_d, reg_d, sim_d = carry
             simulated = np.asarray(sim_d, np.int64)
             done = t + length
+            clock["scan_run"] = time.perf_counter() - start
+            report(done)
             if log:
                 log(f"live: step {done}/{steps}, mean MSE {out['mse'][:, done - 1].mean():.5f}"
                     + _pace(time.perf_counter() - start, done - first, steps - first))
@@ -359,6 +369,7 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
             out["rounds"][:, t] = rounds
             out["filed_as_routed"][:, t] = ((filed == r[:, None]) & valid).sum(axis=1)
             out["simulated"][:, t] = simulated
+            report(t + 1)
             if log and (t == first or (t + 1) % max(steps // 4, 1) == 0):
                 log(f"live: step {t + 1}/{steps}, mean MSE {out['mse'][:, t].mean():.5f}"
                     + _pace(time.perf_counter() - start, t + 1 - first, steps - first))
@@ -371,6 +382,7 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
             timings[phase] = timings.get(phase, 0.0) + seconds
         timings["simulated"] = timings.get("simulated", 0) + int(simulated.sum())
         timings["engine"], timings["loop"] = engine, loop
+        timings["objects"] = cfg.objects_per_round
         if loop == "scan" and memory:  # the largest scan of the sweep's live variants
             timings["scan_memory_bytes"] = {
                 f: max(v, (timings.get("scan_memory_bytes") or {}).get(f, 0))
@@ -384,6 +396,16 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
         res[m]["initial_mse"] = initial[sl]
         res[m]["final_routed_mse"] = routed_mse[sl]
     return res
+
+
+def _progress(clock: dict, engine: str, loop: str, objects: int, done: int, steps: int,
+              timed: int, simulated: int) -> dict:
+    """A live loop's record so far: its phases' seconds (`clock`: PHASES on the host loop,
+    scan_compile and scan_run on the compiled one), the objects a run renders and encodes per
+    proposal round, steps_done of steps, and the steps and interactions simulated in this call
+    (steps_timed, simulated: a resumed run's earlier ones are not in the clock)."""
+    return {**clock, "engine": engine, "loop": loop, "objects": objects, "steps_done": done,
+            "steps": steps, "steps_timed": timed, "simulated": simulated}
 
 
 def _pace(elapsed: float, done: int, steps: int) -> str:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+import time
 import zlib
 from typing import NamedTuple
 
@@ -272,7 +273,8 @@ def _check_part(part: ExplorePart) -> None:
 
 def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
                   chunk: int | None = None, checkpoint: str | None = None,
-                  log=None, scorings: int = 0, compile_only: bool = False) -> list[dict]:
+                  log=None, scorings: int = 0, compile_only: bool = False,
+                  clock: dict | None = None) -> list[dict]:
     """Several variants' explorations as one batch of runs (one program, as few compiled calls
     as the chunk size allows). The exploration is a chain of small dependent updates, so a
     device that the runs do not saturate (a GPU with the paper's small models) takes little
@@ -286,7 +288,10 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
     program. compile_only: compile the program the calls would run and return [] (nothing
     run): a later call of these shapes then runs at once. The shapes follow from the configs,
     run counts, test masks and the pool's size, not from the labels' values, so parts with
-    stand-in labels (`stand_in_part`) compile the program of the real ones."""
+    stand-in labels (`stand_in_part`) compile the program of the real ones. clock, when
+    given, gains where the batch's time went: "calls" (compiled calls run), "call_s" (from a
+    call's start until its results are on the host: the device's work, and a compile where
+    none was made ahead), "checkpoint_s" (saving the chunks)."""
     if not parts:
         return []
     program = program_config(parts[0].cfg)
@@ -351,6 +356,7 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
         else:
             stop = min(start + per_call, total)
             rows = np.arange(start, start + per_call) % total  # the last is padded: one shape
+            began = time.perf_counter()
             try:
                 _, rec, initial = call(rows)
             except Exception as e:  # noqa: BLE001  (XLA raises its own runtime error type)
@@ -369,9 +375,15 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
                                                       for a in initial)
                 piece["also_mse"] = np.asarray(rec.also_mse)[:stop - start]
             piece["initial_mse"] = np.asarray(initial)[:stop - start]
+            saving = time.perf_counter()
             if checkpoint:  # orbax writes to a temporary directory and renames it when complete
                 checkpoint_mod.save(os.path.join(checkpoint, f"runs-{start:06d}-{stop:06d}"),
                                     piece, {"rows": [start, stop]}, overwrite=True)
+            if clock is not None:
+                clock["calls"] = clock.get("calls", 0) + 1
+                clock["call_s"] = clock.get("call_s", 0.0) + saving - began
+                clock["checkpoint_s"] = (clock.get("checkpoint_s", 0.0)
+                                         + time.perf_counter() - saving)
         chunks.append(piece)
         start = stop
     # the fields every chunk has (a chunk restored from a run before other scorings existed

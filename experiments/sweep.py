@@ -210,6 +210,7 @@ class Sweep:
         self._beside_log: list[list] = []
         self._beside_lock = threading.Lock()
         self.live_timings: dict = {}  # experiments.live's phases, summed over live variants
+        self.live_progress: dict | None = None  # the running (or last) live loop's so far
         self._data = self._codes = self._pool = None
         self._routed: dict = {}
         self._fits: dict = {}  # (region config key, method) -> (labels, RegionFit) in memory
@@ -1018,14 +1019,15 @@ class Sweep:
         done = [(p, None) for p in pending] + [(t, p) for p in pending for t in p.twins]
         names = [_stage_name(p.experiment, p.variant).removeprefix("experiments/")
                  for p, _ in done]
-        t0 = time.perf_counter()
+        t0, clock = time.perf_counter(), {}
         with self._timed("explore") if timed else contextlib.nullcontext():
             chunks = self.dir.path(f"{_stage_name(pending[0].experiment, pending[0].variant)}"
                                    f".chunks-{cfg_mod.config_hash([p.key for p, _ in done])}")
             results = pipeline.explore_parts(
                 parts, self.pool(), pipeline.RunKeys(self.preset.seed), self.preset.chunk,
                 checkpoint=chunks, log=self.log,
-                scorings=0 if pending[0].variant.explore.adaptive_regions else self._scorings)
+                scorings=0 if pending[0].variant.explore.adaptive_regions else self._scorings,
+                clock=clock)
             seconds = (time.perf_counter() - t0) / len(pending)  # shared evenly
             for (p, original), name, res in zip(done, names, results, strict=True):
                 diverged = check_finite(res, p.experiment.name, p.variant.name,
@@ -1038,9 +1040,12 @@ class Sweep:
                          if original else {"batched_with": [n for n in names if n != name]})
                 self.dir.finish(stage, key=p.key, files=[f"{stage}.npz"],
                                 seconds=0.0 if original else seconds, diverged=diverged,
-                                **extra)
+                                batch_clock=clock, **extra)
         shutil.rmtree(chunks, ignore_errors=True)  # the variants' files hold it all now
         took = f"{time.perf_counter() - t0:.1f} s"
+        if clock.get("calls"):  # where the batch's time went (restored chunks have none)
+            took += (f": {clock['calls']} call{'s' if clock['calls'] > 1 else ''} "
+                     f"{clock['call_s']:.1f} s, checkpoints {clock['checkpoint_s']:.1f} s")
         for name, res in zip(names, results, strict=True):
             finals = ", ".join(f"{METHOD_NAMES[m]} {np.nanmean(r['mse'][:, -1]):.5f}"
                                for m, r in res.items())
@@ -1066,7 +1071,8 @@ class Sweep:
                                 log=self.log,
                                 timings=self.live_timings, checkpoint=saved,
                                 checkpoint_s=self.live_checkpoint_s,
-                                scan_steps=self.live_scan_steps, sim_chunk=self.live_sim_chunk)
+                                scan_steps=self.live_scan_steps, sim_chunk=self.live_sim_chunk,
+                                progress=self._live_progress)
             diverged = check_finite(res, experiment.name, variant.name, self.preset.seed,
                                     self.log)
             self.dir.forget(name)
@@ -1078,6 +1084,14 @@ class Sweep:
             f"{METHOD_NAMES[m]} {np.nanmean(r['mse'][:, -1]):.5f}" for m, r in res.items())
             + f" ({took:.1f} s)")
         return res
+
+    def _live_progress(self, record: dict) -> None:
+        """A live loop's record so far (`live.run_live`'s progress) into timings.json, so that
+        a sweep stopped mid-run leaves its rate."""
+        with self._timings_lock:
+            self.live_progress = record
+            if self._running:
+                self._write_timings(complete=False)
 
     def _statistics_key(self, experiment: cfg_mod.Experiment) -> str:
         from experiments import analysis
@@ -1197,6 +1211,7 @@ class Sweep:
         return {"device": device_name(), "n_devices": jax.device_count(),
                 "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                 "stages": self.timings, "live_s": self.live_timings or None,
+                "live_progress": self.live_progress,
                 "dataset_stage_timings_s":
                 (self._data.metadata.get("timings_s") if self._data is not None else None)}
 

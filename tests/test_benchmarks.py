@@ -296,11 +296,21 @@ def test_the_live_suite_times_both_loops_on_a_gpu_and_reads_a_given_dataset(tmp_
     live = suites.SUITES["live"]
     cmds = live.commands("gpu", str(tmp_path), {"n_devices": 1, "dataset": "/d/grid.npz"})
     sweeps = [c for c in cmds if "experiments.sweep" in c]
-    assert len(sweeps) == 2 and all("/d/grid.npz" in c and "paper" in c for c in sweeps)
-    assert "live.loop=host" not in sweeps[0] and "live.loop=host" in sweeps[1]
-    assert sweeps[0][sweeps[0].index("--out") + 1] == sweeps[1][sweeps[1].index("--out") + 1]
-    timings = cmds[-1][cmds[-1].index("--sweep-timings") + 1:][:2]
-    assert timings[0].endswith("timings_scan.json") and timings[1].endswith("timings.json")
+    assert len(sweeps) == 3 and all("/d/grid.npz" in c and "paper" in c for c in sweeps)
+    # the scan, the scan with objects shared among a round's proposals, the host loop
+    assert not any("live.loop=host" in c or "live.objects=8" in c for c in sweeps[:1])
+    assert f"live.objects={suites.LIVE_SHARED_OBJECTS}" in sweeps[1]
+    assert "live.loop=host" in sweeps[2] and "live.objects=8" not in sweeps[2]
+    assert len({c[c.index("--out") + 1] for c in sweeps}) == 1
+    for c in sweeps:  # short steps in short scans: each scan's progress is written
+        assert c[c.index("--live-scan-steps") + 1] == str(suites.LIVE_GPU_SCAN_STEPS)
+        assert f"explore.steps={suites.LIVE_GPU_STEPS}" in c
+    timings = cmds[-1][cmds[-1].index("--sweep-timings") + 1:][:3]
+    assert [os.path.basename(t) for t in timings] == ["timings_scan.json",
+                                                      "timings_scan_shared.json", "timings.json"]
+    # objects the runner's --set gives: no second scan
+    given = live.commands("gpu", str(tmp_path), {"n_devices": 1, "overrides": ["live.objects=4"]})
+    assert len([c for c in given if "experiments.sweep" in c]) == 2
     cpu = live.commands("cpu", str(tmp_path), {"n_devices": 1})
     assert "--dataset" not in cpu[0] and "tiny" in cpu[0] and "--cae-from" not in cpu[0]
     # without --dataset: the dataset suite's grid of the same run directory, where it ran
@@ -334,8 +344,11 @@ def test_on_a_gpu_the_live_suite_reuses_the_paper_suites_cold_sweep_and_keeps_th
         assert cmds[i][cmds[i].index("--dataset") + 1] == str(cold / "dataset" / "dataset.npz")
         assert cmds[i][cmds[i].index("--cae-from") + 1] == str(cold)
     throughput = [i for i, c in enumerate(cmds) if any("live_throughput" in a for a in c)]
-    assert len(throughput) == 2 and throughput[0] < sweeps[1] < throughput[1]
-    assert "--loops-only" not in cmds[throughput[0]] and "--loops-only" in cmds[throughput[1]]
+    # each loop's rate before the next loop runs
+    assert len(throughput) == 3 and throughput[0] < sweeps[1] < throughput[1] < sweeps[2] \
+        < throughput[2]
+    assert "--loops-only" not in cmds[throughput[0]]
+    assert all("--loops-only" in cmds[i] for i in throughput[1:])
     # a given dataset or CAE sweep still wins; on a CPU (tiny preset) neither is taken
     given = live.commands("gpu", str(tmp_path), {"n_devices": 1, "dataset": "/d/grid.npz",
                                                  "cae_from": "/s/v3"})
@@ -360,6 +373,21 @@ def test_live_throughput_loops_only_adds_the_loops_to_the_engines_rows(tmp_path,
     assert report["rows"] == rows and report["device"] == "X"
     (loop,) = report["loops"]
     assert loop["rate_per_s"] == 50.0 and loop["over_grid"] == pytest.approx(0.5)
+    assert loop["partial"] is None
+    # a sweep stopped mid-loop: its loop's record so far, marked partial; none before a step
+    progress = {"loop": "scan", "engine": "mjx", "scan_compile": 30.0, "scan_run": 4.0,
+                "simulated": 100, "steps_done": 10, "steps": 25, "steps_timed": 5}
+    timings.write_text(json.dumps({"live_s": None, "live_progress": progress}))
+    live_throughput.main(["--loops-only", "--sweep-timings", str(timings), "--out", str(out)])
+    (loop,) = json.loads(out.read_text())["loops"]
+    assert loop["rate_per_s"] == 25.0 and loop["partial"] == {"steps_done": 10, "steps": 25}
+    text = "\n".join(render.live([({"device": "d", "date": "2026-12-25"},
+                                    {"loops": [{**loop, "objects": 8}]})]))
+    assert "in the loop (mjx, scan, 8 objects a round, stopped at step 10/25)" in text
+    timings.write_text(json.dumps({"live_s": None, "live_progress": {**progress,
+                                                                     "steps_timed": 0}}))
+    live_throughput.main(["--loops-only", "--sweep-timings", str(timings), "--out", str(out)])
+    assert json.loads(out.read_text())["loops"] == []
 
 
 def test_the_runners_set_reaches_the_live_and_paper_sweeps_and_is_recorded(fake_suites,

@@ -70,6 +70,9 @@ def test_sweep_writes_every_output(tiny_sweep):
     res = sweep_mod.unflatten(read_npz(out / "experiments/main/main.npz"))
     assert res["latent"]["mse"].shape == (2, 4)
     assert res["latent"]["lp"].shape == (2, 4, 3)
+    # where its batch's time went: the compiled calls (device work) and the chunks' saving
+    clock = json.loads((out / "experiments/main/main.stage.json").read_text())["batch_clock"]
+    assert clock["calls"] >= 1 and clock["call_s"] > 0 and clock["checkpoint_s"] > 0
     # the summary's mean is the mean of the stored curves' last step
     assert main["latent"]["mean"] == pytest.approx(float(res["latent"]["mse"][:, -1].mean()))
     report = (out / "report.md").read_text()
@@ -691,6 +694,11 @@ def test_timings_are_written_after_each_stage_so_a_killed_sweep_keeps_them(tmp_p
         timings = json.loads((tmp_path / "timings.json").read_text())
         assert timings["complete"] is False and stage in timings["stages"]
         assert timings["earlier"] == []  # rewritten in place, not stacked
+    # a live loop's record so far goes in too (a sweep stopped mid-loop keeps its rate)
+    sw._live_progress({"loop": "scan", "steps_done": 5, "steps": 10, "steps_timed": 5,
+                       "simulated": 40, "scan_run": 2.0})
+    timings = json.loads((tmp_path / "timings.json").read_text())
+    assert timings["live_progress"]["steps_done"] == 5 and timings["live_s"] is None
     again = sweep_mod.Sweep(preset, str(tmp_path), progress=False, log=None)
     again._running = True
     with again._timed("explore"):
@@ -816,9 +824,21 @@ def test_live_runs_with_objects_shared_among_proposals(tiny_sweep, monkeypatch):
 
     monkeypatch.setattr(live.cand_mod, "render", counting)
     sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
-    res = live.run_live(sw, v, v.live, v.key_stream or "explore/live/live")
+    records = []
+    res = live.run_live(sw, v, v.live, v.key_stream or "explore/live/live",
+                        progress=records.append)
     rounds = sum(int(r["rounds"].sum()) for r in res.values())
     assert sum(rendered) == 2 * rounds  # two objects a run and round, not the proposals
+    # the host loop reports after every step what it has done so far
+    steps = v.explore.steps
+    assert [r["steps_done"] for r in records] == list(range(1, steps + 1))
+    assert [r["steps_timed"] for r in records] == list(range(1, steps + 1))
+    kept = np.concatenate([r["kept"] for r in res.values()])
+    assert [r["simulated"] for r in records] == list(np.cumsum(kept.sum(axis=0)))
+    assert all(r["loop"] == "host" and r["steps"] == steps for r in records)
+    for phase in live.PHASES:
+        seconds = [r[phase] for r in records]
+        assert seconds == sorted(seconds) and seconds[-1] > 0, phase
     for r in res.values():
         np.testing.assert_array_equal(np.diff(r["simulated"], axis=1, prepend=0), r["kept"])
         assert r["kept"].max() <= v.explore.k and np.isfinite(r["final_routed_mse"]).all()
