@@ -223,7 +223,7 @@ PAPER_SWEEPS = ("paper_cold", "paper_warm")  # the paper suite's sweep directori
 def paper_suite_experiments(size: str) -> list[str]:
     """The experiments the paper suite times: at the gpu size every experiment of the paper
     preset but `live` (40 runs x 400 steps x 16 interactions simulated in the loop, timed by the
-    `live` suite for 25 steps instead); at the cpu size all of the smoke preset's."""
+    `live` suite for LIVE_GPU_STEPS steps instead); at the cpu size all of the smoke preset's."""
     from experiments import configs
 
     if size != "gpu":
