@@ -205,7 +205,9 @@ def paper(entries) -> list[str]:
             invocations = data.get(f"{kind}_invocations", 1)
             if invocations > 1:
                 wall += f" ({invocations} invocations)"
-            rows.append(_where(run) + [commit, data.get("preset") or "?", kind]
+            # MJX_SIM_EXPORTED=1 on a GPU: the engines loaded as exported programs, not traced
+            cache = kind + (", exported engines" if run.get("mjx_sim_exported") == "1" else "")
+            rows.append(_where(run) + [commit, data.get("preset") or "?", cache]
                         + [_num(s.get(k), ".1f", "-") for k in stages] + [wall])
     return _table(["device", "date", "commit", "preset", "compilation cache",
                    *(f"{k} s" for k in stages), "wall s"], rows)

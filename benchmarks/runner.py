@@ -209,7 +209,9 @@ def run(args) -> int:
                "host": info["host"], "python": info["python"], "jax": info["jax"],
                "size": size, "commit": _commit(), "commit_dirty": _dirty(),
                # every command inherits them (a suite's own variants add theirs per command)
-               "xla_flags": os.environ.get("XLA_FLAGS") or None, "updated": _now()}
+               "xla_flags": os.environ.get("XLA_FLAGS") or None,
+               "mjx_sim_exported": os.environ.get("MJX_SIM_EXPORTED") or None,
+               "updated": _now()}
     record.setdefault("started", _now())
     _write(run_dir, record)
     t0 = time.perf_counter()

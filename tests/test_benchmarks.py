@@ -147,6 +147,10 @@ def test_the_paper_suites_stage_times_add_up_over_a_resumed_sweeps_invocations(t
     row = render.paper([({"date": "2026-12-23", "device": "gpu", "commit": "abcdef123",
                           "commit_dirty": True}, paper)])[2]
     assert "**230** (2 invocations)" in row and "| abcdef1+ |" in row  # tree != commit
+    assert "| cold |" in row
+    exported = render.paper([({"date": "2026-12-23", "device": "gpu", "commit": "abcdef123",
+                               "mjx_sim_exported": "1"}, paper)])[2]
+    assert "| cold, exported engines |" in exported
 
 
 def test_suite_needing_devices_is_skipped_with_its_reason(fake_suites, tmp_path):
@@ -175,9 +179,12 @@ def test_bad_arguments_give_one_line_and_write_nothing(fake_suites, tmp_path, ca
     assert not (tmp_path / "X").exists()
 
 
-def test_report_fills_the_markers_and_check_sees_stale_tables(fake_suites, tmp_path, capsys):
+def test_report_fills_the_markers_and_check_sees_stale_tables(fake_suites, tmp_path, capsys,
+                                                              monkeypatch):
     out = tmp_path / "run"
+    monkeypatch.setenv("MJX_SIM_EXPORTED", "1")  # what every command inherits is recorded
     assert runner.main(["run", "scan", "--out", str(out)]) == 0
+    assert json.loads((out / "run.json").read_text())["mjx_sim_exported"] == "1"
     doc = tmp_path / "doc.md"
     doc.write_text("# x\n<!-- benchmarks: scan -->\nold\n<!-- /benchmarks: scan -->\ntail\n")
     summary = tmp_path / "paper_suite.json"
