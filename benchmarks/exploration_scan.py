@@ -41,6 +41,7 @@ from im.exploration import (  # noqa: E402
     evaluation_width,
     make_explorer,
     region_test_counts,
+    run_many,
 )
 from im.synthetic import synthetic_pool  # noqa: E402
 from mjx_sim import xla_flags  # noqa: E402
@@ -88,6 +89,36 @@ def estimated_work(cfg, rec, rows):
     return flop, sequential, iterations, per_run
 
 
+def time_sweep_path(explorer, keys, pool, scorings: int, repeats: int, rec) -> dict:
+    """The runs again through `run_many` as `experiments.pipeline.explore_parts` calls it:
+    each run its own labels and test mask ([R, N]), its test rows padded to the runs' test
+    count, `scorings` other labellings of its test rows scored every step (random labels: the
+    cost does not depend on their values), the results gathered to the host. Returns its
+    compile and run seconds and whether its records (regions chosen, MSE) equal the bare
+    scan's."""
+    inputs, targets, labels, tests = pool
+    n_runs, n = keys.shape[0], np.shape(labels)[0]
+    labels_r = np.tile(np.asarray(labels)[None], (n_runs, 1))
+    tests_r = np.tile(np.asarray(tests)[None], (n_runs, 1))
+    also = (np.random.default_rng(0).integers(0, explorer.cfg.n_regions, (n_runs, scorings, n))
+            if scorings else None)
+    kw = dict(eval_width=evaluation_width(tests_r), also_regions=also)
+    t0 = time.perf_counter()
+    run_many(explorer, keys, inputs, targets, labels_r, tests_r, compile_only=True, **kw)
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        _, got, initial = run_many(explorer, keys, inputs, targets, labels_r, tests_r, **kw)
+        got = jax.tree.map(np.asarray, (got, initial))[0]  # on the host, as the sweep takes it
+        times.append(time.perf_counter() - t0)
+    same = bool(np.array_equal(np.asarray(got.region), np.asarray(rec.region))
+                and np.allclose(np.asarray(got.mse), np.asarray(rec.mse), rtol=1e-4,
+                                equal_nan=True))
+    return {"scorings": scorings, "compile_s": compile_s, "run_s": times[0],
+            "repeat_run_s": times, "same_records": same}
+
+
 def main(argv=None):
     xla_flags.set_cpu_flags()  # the sweep's CPU flags: time what it runs
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -125,11 +156,19 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=2,
                         help="executions of the compiled scan: the first is the reported time, "
                         "the rest give the best time and check that results are bit-identical")
+    parser.add_argument("--sweep-path", type=int, default=None, metavar="E",
+                        help="also time the same runs through run_many as the sweep calls it "
+                             "(each run its own copy of the labels and test rows, padded to "
+                             "the runs' test count, results gathered to the host) with E other "
+                             "scorings (random labellings of the test rows; the paper preset's "
+                             "frozen-region batches carry 1)")
     parser.add_argument("--out", default="results/bench/scan.json")
     add_precision_arg(parser)
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error("--repeats must be at least 1")
+    if args.sweep_path is not None and args.sweep_path < 0:
+        parser.error("--sweep-path must be >= 0")
     precision = apply_precision(args)
     cfg = dataclasses.replace(ExplorationConfig(), steps=args.steps,
                               max_batches_per_epoch=args.max_batches,
@@ -168,6 +207,8 @@ def main(argv=None):
             jax.tree.leaves(outputs[0]), jax.tree.leaves(o), strict=True))
         for o in outputs[1:]) if args.repeats > 1 else None
     scan_peak = peak_device_bytes()
+    sweep_path = (None if args.sweep_path is None else
+                  time_sweep_path(explorer, keys, pool, args.sweep_path, args.repeats, rec))
     flops, sequential, iterations, run_updates = estimated_work(cfg, rec, rows)
     longest = int(run_updates.max())
     # the reference: the straightforward algorithm (one update per loop iteration), evaluating
@@ -229,6 +270,7 @@ def main(argv=None):
                               if args.peak_tflops is not None else "datasheet"),
               "fraction_of_peak": achieved / peak if peak else None,
               "scan_peak_device_bytes": scan_peak,
+              "sweep_path": sweep_path,
               "initial_mse": float(jnp.mean(initial)),
               "final_mse": float(jnp.mean(rec.mse[:, -1]))}
     print(f"device {report['device']}: {args.runs} runs x {args.steps} steps in {run_s:.2f} s "
@@ -245,6 +287,9 @@ def main(argv=None):
              f"{ref_updates:.0f} updates / the scan's) x {factors['time_per_update']:.3f} "
              f"(its {us_ref:.1f} us per update / the scan's)" if factors else "")
           + (f"; peak device memory {scan_peak / 2**30:.2f} GiB" if scan_peak else "")
+          + (f"; through run_many with {sweep_path['scorings']} other scorings "
+             f"{sweep_path['run_s']:.2f} s (compile {sweep_path['compile_s']:.1f} s, same "
+             f"records: {sweep_path['same_records']})" if sweep_path else "")
           + (f"; {args.repeats} executions {', '.join(f'{t:.2f}' for t in run_times)} s, "
              f"bit-identical: {bit_identical}" if args.repeats > 1 else ""))
     write_json(report, args.out)

@@ -33,7 +33,7 @@ class RenderError(ValueError):
 
 # suites whose commands write one JSON per variant, named PREFIX + variant
 _VARIANT_PREFIXES = {"scan_variants_": "scan-variants", "scan_sizes_": "scan-sizes",
-                     "scan_eval_": "scan-eval",
+                     "scan_eval_": "scan-eval", "scan_path_": "scan-path",
                      "sim_graphs_": "sim-graphs",
                      "solver_profile_": "solver-profile"}
 
@@ -154,6 +154,14 @@ def scan(entries) -> list[str]:
             _num(achieved, ".2f"),
             _num(achieved and peak_tflops and 100 * achieved / peak_tflops, ".1f"),
             _num(peak and peak / 2**30, ".2f"), f"{data['final_mse']:.5f}"])
+        path = data.get("sweep_path")
+        if path:  # the same runs through run_many, as the sweep calls it
+            rows.append(_where(run) + [
+                f"{data['runs']} x {data['steps']}", precision,
+                f"{kernel}, through run_many, {path['scorings']} other scorings"
+                + ("" if path["same_records"] else " (records differ)"),
+                f"{path['compile_s']:.1f}", f"{path['run_s']:.2f}",
+                f"{path['run_s'] / data['runs']:.4f}", "", "", "", "", "", "", "", ""])
     return _table(["device", "date", "runs x steps", "matmul precision", "training loop",
                    "compile s", "run s", "s per run", "reference s per run", "speed-up per run",
                    "us per update", "lock-step", "TFLOP/s", "% of peak", "peak GiB",
@@ -392,7 +400,8 @@ def live(entries) -> list[str]:
 
 RENDERERS = {"sim": sim, "live": live, "dataset": dataset, "scan": scan, "encoders": encoders,
              "paper": paper, "determinism": determinism, "multi-device": multi_device,
-             "scan-variants": scan, "scan-sizes": scan, "scan-eval": scan, "sim-graphs": sim,
+             "scan-variants": scan, "scan-sizes": scan, "scan-eval": scan, "scan-path": scan,
+             "sim-graphs": sim,
              "sim-hessian": sim,
              "solver-profile": solver_profile, "update-cost": update_cost,
              "determinism-det": determinism, "routing": routing, "statistics": statistics,

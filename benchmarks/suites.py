@@ -325,6 +325,17 @@ def _scan_eval(size, run_dir, ctx):
             for n in runs for name, args in SCAN_EVAL.items()]
 
 
+def _scan_path(size, run_dir, ctx):
+    """The bare scan against the same runs through `run_many` as the sweep calls it (each
+    run's own labels and test rows, results to the host), with no other scoring and with the
+    one the paper preset's frozen-region batches carry: 200 runs x 400 steps on the
+    paper-sized pool on a GPU (main's batch), 4 x 20 on a CPU."""
+    sizes = ["--runs", 200, "--steps", 400] if size == "gpu" else ["--runs", 4, "--steps", 20,
+                                                                    "--pool", 2048]
+    return [_script("exploration_scan.py", *sizes, "--reference-runs", 0, "--sweep-path", e,
+                    "--out", _json(run_dir, f"scan_path_{e}")) for e in (0, 1)]
+
+
 def _routing(size, run_dir, ctx):
     """Both routing engines on the paper-sized pool (the runner's --dataset grid, else a
     synthetic one of its shape): 200 runs (5 methods x 40) on a GPU, 4 on a CPU."""
@@ -399,6 +410,9 @@ SUITES = {s.name: s for s in (
           experimental=True),
     Suite("scan-eval", "the scan's evaluation of a region's test rows: in blocks, in one pass, "
           "over the fixed width or the labels' (GPU tuning)", _scan_eval, experimental=True),
+    Suite("scan-path", "the bare scan against the same runs through run_many as the sweep "
+          "calls it, without and with the routed comparison's extra scoring (GPU tuning)",
+          _scan_path, experimental=True),
     Suite("update-cost", "the local models' minibatch loop alone at several run counts (GPU "
           "tuning)", _update_cost, experimental=True),
     Suite("rollout-trace", "tracing and lowering each type's vmapped MJX engine with the "

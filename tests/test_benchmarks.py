@@ -520,3 +520,19 @@ def test_the_rollout_trace_table_takes_the_median_past_the_first_rep_and_compare
     assert "| cup | old | 8 | 2 | 7.50 | 1,000 | yes |" in text
     data["rows"][3]["result_sha256"] = "b"
     assert text.replace("yes", "no") == "\n".join(render.rollout_trace([(run, data)]))
+
+
+def test_the_scan_path_suite_times_the_sweeps_call_beside_the_bare_scan(tmp_path):
+    """Two processes, without and with one other scoring; the table gives each the bare
+    scan's row and a row of the same runs through run_many."""
+    cmds = suites.SUITES["scan-path"].commands("gpu", str(tmp_path), {"n_devices": 1})
+    assert [c[c.index("--sweep-path") + 1] for c in cmds] == ["0", "1"]
+    assert all(c[c.index("--runs") + 1] == "200" and c[c.index("--steps") + 1] == "400"
+               for c in cmds)
+    data = {"runs": 200, "steps": 400, "compile_s": 12.0, "run_s": 8.0, "per_run_s": 0.04,
+            "us_per_sequential_update": 100.0, "final_mse": 0.001,
+            "sweep_path": {"scorings": 1, "compile_s": 13.0, "run_s": 16.0,
+                           "repeat_run_s": [16.0], "same_records": True}}
+    lines = render.scan([({"device": "d", "date": "2026-12-25"}, data)])
+    assert "| xla, through run_many, 1 other scorings | 13.0 | 16.00 | 0.0800 |" in lines[-1]
+    assert render.suite_of("scan_path_1.json") == "scan-path"
