@@ -40,6 +40,7 @@ from im.exploration import (  # noqa: E402
     evaluation_rows,
     evaluation_width,
     make_explorer,
+    minibatch_updates,
     region_test_counts,
     run_many,
 )
@@ -64,21 +65,9 @@ def estimated_work(cfg, rec, rows):
     run r's is what the sequential reference does for key r. Counts come from the recorded
     region choices; the first training of each region (init, about 100 updates) is not counted."""
     p = 13 * cfg.hidden + cfg.hidden * 5
-    region = np.asarray(rec.region)  # [runs, steps]
-    runs, steps = region.shape
-    picks = np.zeros((runs, cfg.n_regions), np.int64)
-    updates = sequential = iterations = 0
-    per_run = np.zeros(runs, np.int64)
-    for t in range(steps):
-        picks[np.arange(runs), region[:, t]] += 1
-        count = cfg.initial_samples + cfg.k * picks[np.arange(runs), region[:, t]]
-        batches = -(-count // cfg.batch_size)
-        if cfg.max_batches_per_epoch is not None:
-            batches = np.minimum(batches, cfg.max_batches_per_epoch)
-        updates += int(batches.sum()) * cfg.epochs
-        sequential += int(batches.max()) * cfg.epochs
-        per_run += batches * cfg.epochs
-        iterations += int(-(-batches.max() // cfg.minibatches_per_iteration)) * cfg.epochs
+    per_run, sequential, iterations = minibatch_updates(cfg, rec.region)
+    updates = int(per_run.sum())
+    runs, steps = np.shape(rec.region)
     m_r = int(np.shape(rows)[-1])  # rows evaluated per step
     block = cfg.eval_block
     if block is not None and np.ndim(rows) == 2 and m_r > block:

@@ -22,7 +22,14 @@ import jax
 import numpy as np
 
 from im.config import ExplorationConfig
-from im.exploration import evaluation_width, make_explorer, model_io, region_model, run_many
+from im.exploration import (
+    evaluation_width,
+    make_explorer,
+    minibatch_updates,
+    model_io,
+    region_model,
+    run_many,
+)
 from im.local_models import LEAKS
 from im.region_adaptation import RegionModel
 from latent import checkpoint as checkpoint_mod
@@ -291,7 +298,9 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
     stand-in labels (`stand_in_part`) compile the program of the real ones. clock, when
     given, gains where the batch's time went: "calls" (compiled calls run), "call_s" (from a
     call's start until its results are on the host: the device's work, and a compile where
-    none was made ahead), "checkpoint_s" (saving the chunks)."""
+    none was made ahead), "checkpoint_s" (saving the chunks), "sequential_updates" (the
+    minibatch updates its calls' runs did one after another, `minibatch_updates`: call_s over
+    it is the time an update took) and "run_updates_max" (the most updates of one run)."""
     if not parts:
         return []
     program = program_config(parts[0].cfg)
@@ -380,6 +389,11 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
                 checkpoint_mod.save(os.path.join(checkpoint, f"runs-{start:06d}-{stop:06d}"),
                                     piece, {"rows": [start, stop]}, overwrite=True)
             if clock is not None:
+                # the minibatch updates the call's runs did one after another (lock-step)
+                per_run, sequential, _ = minibatch_updates(program, piece["region"])
+                clock["sequential_updates"] = clock.get("sequential_updates", 0) + sequential
+                clock["run_updates_max"] = max(clock.get("run_updates_max", 0),
+                                               int(per_run.max(initial=0)))
                 clock["calls"] = clock.get("calls", 0) + 1
                 clock["call_s"] = clock.get("call_s", 0.0) + saving - began
                 clock["checkpoint_s"] = (clock.get("checkpoint_s", 0.0)

@@ -569,6 +569,34 @@ def model_io(cfg: ExplorationConfig, object_codes, actions, outcomes):
     return xp.concatenate([object_codes, outcomes], axis=-1), actions
 
 
+def minibatch_updates(cfg: ExplorationConfig, region) -> tuple[np.ndarray, int, int]:
+    """(each run's minibatch updates [R], sequential updates, training-loop iterations) that
+    runs' recorded region choices (region [R, T]) imply: a step trains the chosen region's
+    model for cfg.epochs over its initial samples plus k rows a pick (`max_batches_per_epoch`
+    minibatches at most). Under vmap each step's loop runs as long as its longest run, so a
+    batch performs sum over steps of max over runs (sequential); SGD's updates depend on each
+    other, so this count bounds its run time from below on any device, and sequential over the
+    largest run's own count is what lock-step costs. Iterations: the same with
+    cfg.minibatches_per_iteration updates an iteration. The first training of each region
+    (init) is not counted."""
+    region = np.asarray(region)
+    runs, steps = region.shape
+    # adaptive regions' splits may take slots past n_regions
+    picks = np.zeros((runs, max(cfg.n_regions, int(region.max(initial=0)) + 1)), np.int64)
+    sequential = iterations = 0
+    per_run = np.zeros(runs, np.int64)
+    for t in range(steps):
+        picks[np.arange(runs), region[:, t]] += 1
+        count = cfg.initial_samples + cfg.k * picks[np.arange(runs), region[:, t]]
+        batches = -(-count // cfg.batch_size)
+        if cfg.max_batches_per_epoch is not None:
+            batches = np.minimum(batches, cfg.max_batches_per_epoch)
+        sequential += int(batches.max()) * cfg.epochs
+        per_run += batches * cfg.epochs
+        iterations += int(-(-batches.max() // cfg.minibatches_per_iteration)) * cfg.epochs
+    return per_run, sequential, iterations
+
+
 def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: int | None = None,
              devices=None, epsilons=None, thetas=None, region_models: RegionModel | None = None,
              leaks=None, eval_width: int | None = None, also_regions=None,

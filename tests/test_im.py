@@ -438,3 +438,23 @@ def test_minibatches_per_iteration_trains_identically(run, pool):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=name)
     with pytest.raises(ValueError, match="minibatches_per_iteration"):
         ExplorationConfig(minibatches_per_iteration=0)
+
+
+def test_minibatch_updates_follow_the_region_choices_by_hand():
+    """Two runs, 3 steps, initial 4 samples, k 2, batch 3, 2 epochs: a pick of a region
+    trains on 4 + 2 x (its picks so far) rows, ceil(rows / 3) minibatches an epoch."""
+    import dataclasses
+
+    from im.config import ExplorationConfig
+    from im.exploration import minibatch_updates
+
+    cfg = dataclasses.replace(ExplorationConfig(), n_regions=3, initial_samples=4, k=2,
+                              batch_size=3, epochs=2, max_batches_per_epoch=None,
+                              minibatches_per_iteration=2)
+    region = np.array([[0, 0, 0], [1, 2, 1]])
+    # run 0: 6, 8, 10 rows -> 2, 3, 4 batches; run 1: 6, 6, 8 rows -> 2, 2, 3 batches
+    per_run, sequential, iterations = minibatch_updates(cfg, region)
+    assert per_run.tolist() == [2 * 9, 2 * 7]
+    assert sequential == 2 * (2 + 3 + 4) and iterations == 2 * (1 + 2 + 2)
+    capped = minibatch_updates(dataclasses.replace(cfg, max_batches_per_epoch=2), region)
+    assert capped[0].tolist() == [12, 12] and capped[1] == 12

@@ -73,6 +73,7 @@ def test_sweep_writes_every_output(tiny_sweep):
     # where its batch's time went: the compiled calls (device work) and the chunks' saving
     clock = json.loads((out / "experiments/main/main.stage.json").read_text())["batch_clock"]
     assert clock["calls"] >= 1 and clock["call_s"] > 0 and clock["checkpoint_s"] > 0
+    assert 0 < clock["run_updates_max"] <= clock["sequential_updates"]
     # the summary's mean is the mean of the stored curves' last step
     assert main["latent"]["mean"] == pytest.approx(float(res["latent"]["mse"][:, -1].mean()))
     report = (out / "report.md").read_text()
