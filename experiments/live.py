@@ -380,7 +380,9 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
     if timings is not None:
         for phase, seconds in clock.items():
             timings[phase] = timings.get(phase, 0.0) + seconds
-        timings["simulated"] = timings.get("simulated", 0) + int(simulated.sum())
+        # this call's interactions, as its clock's: a resumed run's earlier ones are not timed
+        timings["simulated"] = (timings.get("simulated", 0) + int(simulated.sum())
+                                - simulated_first)
         timings["engine"], timings["loop"] = engine, loop
         timings["objects"] = cfg.objects_per_round
         if loop == "scan" and memory:  # the largest scan of the sweep's live variants

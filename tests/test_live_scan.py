@@ -88,15 +88,16 @@ def test_the_scan_loop_is_deterministic_and_resumes_bit_identical(scan_sweep, tm
     with pytest.raises(RuntimeError, match="killed"):
         _run(sw, preset, checkpoint=saved, checkpoint_s=0.0)
     monkeypatch.setattr(live_scan, "as_numpy", real)
-    lines, records = [], []
+    lines, records, timings = [], [], {}
     resumed = _run(sw, preset, checkpoint=saved, checkpoint_s=0.0, log=lines.append,
-                   progress=records.append)
+                   progress=records.append, timings=timings)
     assert any("resumed after step 2/4" in line for line in lines)
     # its progress counts the steps and interactions of this call alone, after each scan
     (last,) = records
     kept = np.concatenate([r["kept"] for r in stored.values()])
     assert last["steps_done"] == 4 and last["steps_timed"] == 2 and last["loop"] == "scan"
     assert last["simulated"] == kept[:, 2:].sum() and last["scan_run"] > 0
+    assert timings["simulated"] == last["simulated"]  # the rate's count matches its clock
     for m in stored:
         for f in stored[m]:
             np.testing.assert_array_equal(resumed[m][f], stored[m][f], err_msg=f"{m}/{f}")
