@@ -55,15 +55,9 @@ def estimated_work(cfg, rec, rows):
     FLOPs: 6 P per sample per minibatch update (forward + backward), 2 P per evaluated row per
     step (rows: [n_regions, M_r], the updated region's padded slice, or [M], all test rows; the
     padding is computed too, but for cfg.eval_block's blocks only up to the largest region's
-    rows), with P the multiply-adds of one model. Sequential updates:
-    under vmap each step's minibatch loop runs as long as its longest run, so the scan performs
-    sum over steps of max over runs of the updates; SGD's updates depend on each other, so this
-    count bounds the run time from below on any device.
-    Loop iterations: the same with cfg.minibatches_per_iteration updates per iteration.
-    Each run's updates: the sum over steps; their max is what the runs would need if they did
-    not wait for each other at every step (sequential / max is the cost of vmap's lock-step), and
-    run r's is what the sequential reference does for key r. Counts come from the recorded
-    region choices; the first training of each region (init, about 100 updates) is not counted."""
+    rows), with P the multiply-adds of one model. The update counts are
+    `im.exploration.minibatch_updates`' of the recorded region choices; run r's is what the
+    sequential reference does for key r."""
     p = 13 * cfg.hidden + cfg.hidden * 5
     per_run, sequential, iterations = minibatch_updates(cfg, rec.region)
     updates = int(per_run.sum())

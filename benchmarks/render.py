@@ -385,9 +385,9 @@ def live(entries) -> list[str]:
         for loop in loops:
             rate = loop.get("rate_per_s")
             objects = f", {loop['objects']} objects a round" if loop.get("objects") else ""
-            stopped = loop.get("partial")
-            stopped = f", stopped at step {stopped['steps_done']}/{stopped['steps']}" if stopped \
-                else ""
+            partial = loop.get("partial")
+            stopped = (f", stopped at step {partial['steps_done']}/{partial['steps']}"
+                       if partial else "")
             rows.append(_where(run) + [
                 f"in the loop ({loop.get('engine', '?')}, {loop.get('loop', 'host')}"
                 f"{objects}{stopped})",
