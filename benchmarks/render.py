@@ -47,7 +47,8 @@ def suite_of(filename: str) -> str | None:
     if prefix := _variant_prefix(stem):
         return _VARIANT_PREFIXES[prefix]
     return {"multi_device": "multi-device", "update_cost": "update-cost",
-            "determinism_det": "determinism-det", "rollout_trace": "rollout-trace"}.get(stem, stem)
+            "determinism_det": "determinism-det", "rollout_trace": "rollout-trace",
+            "sim_batch": "sim-batch"}.get(stem, stem)
 
 
 def _num(x, fmt: str, none: str = "") -> str:
@@ -215,6 +216,7 @@ def paper(entries) -> list[str]:
                 wall += f" ({invocations} invocations)"
             # MJX_SIM_EXPORTED=1 on a GPU: the engines loaded as exported programs, not traced
             cache = kind + (", exported engines" if run.get("mjx_sim_exported") == "1" else "")
+            cache += "".join(f", {o}" for o in run.get("overrides") or ())  # --set
             rows.append(_where(run) + [commit, data.get("preset") or "?", cache]
                         + [_num(s.get(k), ".1f", "-") for k in stages] + [wall])
     return _table(["device", "date", "commit", "preset", "compilation cache",
@@ -233,15 +235,18 @@ def _compile_and_run(seconds: float, compile_s: float | None,
 def paper_suite(runs: list[dict]) -> dict:
     """The newest paper-suite measurement of each device: {"devices": [{device, date, commit,
     preset, run_dir, cold_s, warm_s, stages: {"cold"|"warm": {stage: {compile_s, run_s}}}}]},
-    newest first. compile_s sums every program's compile seconds (programs compiled at once in
-    several threads each count); run_s is a stage's wall seconds less those during which
+    newest first; of the preset as it is (runs with --set overrides, or with MJX_SIM_EXPORTED
+    set, are left out) and with both sweeps (cold-only runs are left out). compile_s sums
+    every program's compile seconds (programs compiled at once in several threads each
+    count); run_s is a stage's wall seconds less those during which
     something compiled (compile_wall_s, recorded since 2026-12-24), or, for older runs, less
     compile_s where that is smaller (else None: the split is not known)."""
     out, seen = [], set()
     for run in runs:  # newest first
-        for _, data in run["data"].get("paper", []):
+        for labelled, data in run["data"].get("paper", []):
             device = device_label(run, data.get("device") or run.get("device"))
-            if device in seen or "cold_s" not in data:
+            if (device in seen or "cold_s" not in data or "warm_s" not in data
+                    or labelled.get("overrides") or run.get("mjx_sim_exported")):
                 continue
             seen.add(device)
             stages = {}
@@ -402,7 +407,7 @@ RENDERERS = {"sim": sim, "live": live, "dataset": dataset, "scan": scan, "encode
              "paper": paper, "determinism": determinism, "multi-device": multi_device,
              "scan-variants": scan, "scan-sizes": scan, "scan-eval": scan, "scan-path": scan,
              "sim-graphs": sim,
-             "sim-hessian": sim,
+             "sim-hessian": sim, "sim-batch": sim,
              "solver-profile": solver_profile, "update-cost": update_cost,
              "determinism-det": determinism, "routing": routing, "statistics": statistics,
              "rollout-trace": rollout_trace}

@@ -226,7 +226,9 @@ def run(args) -> int:
         left = None if args.time_limit is None else args.time_limit - (time.perf_counter() - t0)
         entry = {"status": "running", "started": _now(), "commands": [], "seconds": 0.0,
                  "labels": suite.labels(size)
-                 | ({"overrides": overrides} if overrides and suite.takes_overrides else {})}
+                 | ({"overrides": overrides} if overrides and suite.takes_overrides else {})
+                 | ({"cold_only": True} if name == "paper"
+                    and getattr(args, "cold_only", False) else {})}
         if size == "gpu" and info["n_devices"] < suite.needs_devices:
             entry |= {"status": "skipped", "reason": f"needs {suite.needs_devices} devices, "
                       f"this machine has {info['n_devices']}"}
@@ -245,7 +247,7 @@ def run(args) -> int:
         ctx = {"n_devices": info["n_devices"],
                "dataset": os.path.abspath(dataset) if dataset else None,
                "cae_from": os.path.abspath(cae_from) if cae_from else None,
-               "overrides": overrides}
+               "overrides": overrides, "cold_only": getattr(args, "cold_only", False)}
         record["suites"][name] = entry
         # a resumable suite the time limit or a failure stopped goes on: its finished commands
         # are kept, the one stopped runs again (resuming its own work) and its seconds add to
@@ -312,6 +314,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="passed to the sweeps of the live and paper suites (experiments.sweep "
                         "--set), e.g. live.objects=8 (repeatable; recorded in the suite's labels)")
+    r.add_argument("--cold-only", action="store_true",
+                   help="the paper suite runs its cold sweep only (no warm one)")
     r.add_argument("--cae-from", default=None, metavar="SWEEP_DIR",
                    help="the live suite's sweeps reuse this sweep's CAE of the same images "
                         "(experiments.sweep --cae-from) instead of training one")

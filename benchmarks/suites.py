@@ -107,6 +107,18 @@ def _sim_hessian(size, run_dir, ctx):
             for kind, batches in runs]
 
 
+SIM_BATCH_CUPS = (4096, 15552)  # rows a call: a quarter of the dataset's cup call, and all of it
+
+
+def _sim_batch(size, run_dir, ctx):
+    """MJX v3 cups with the default Newton Hessian (by blocks) at SIM_BATCH_CUPS rows a call:
+    whether the dataset's cups (one call of 15,552) would simulate faster in smaller calls."""
+    batches = SIM_BATCH_CUPS if size == "gpu" else (8, 16)
+    return [_script("sim_throughput.py", "--physics", "v3", "--types", "cup", "--batches",
+                    *batches, "--c-interactions", 32 if size == "gpu" else 4, "--hessian",
+                    "blocks", "--no-depth-rate", "--out", _json(run_dir, "sim_batch"))]
+
+
 def _solver_profile(size, run_dir, ctx):
     """One vmapped MJX step on recorded states at several batch sizes (cups, then spheres),
     each with a profiler trace and its top ops: why a small batch of cups costs more a row."""
@@ -233,11 +245,13 @@ def paper_suite_experiments(size: str) -> list[str]:
 
 def _paper(size, run_dir, ctx):
     """Cold (empty output directory, empty compilation cache), then warm (a new output
-    directory, the cache the cold run filled)."""
+    directory, the cache the cold run filled); the cold sweep alone with the runner's
+    --cold-only."""
     preset = "paper" if size == "gpu" else "smoke"
     only = ["--only", ",".join(paper_suite_experiments(size))]
     cache = os.path.join(run_dir, "paper_compile_cache")
-    dirs = [os.path.join(run_dir, d) for d in PAPER_SWEEPS]
+    sweeps = PAPER_SWEEPS[:1] if ctx.get("cold_only") else PAPER_SWEEPS
+    dirs = [os.path.join(run_dir, d) for d in sweeps]
     clear = [PY, "-c", "import shutil, sys; [shutil.rmtree(d, ignore_errors=True) "
              "for d in sys.argv[1:]]", cache, *dirs]
     return [clear] + [[PY, "-m", "experiments.sweep", "--preset", preset, "--no-progress",
@@ -375,6 +389,8 @@ SUITES = {s.name: s for s in (
     Suite("sim-hessian", "MJX cups and spheres with the elliptic cones' Newton Hessian by "
           "blocks against MJX's dense assembly, at the live loop's and the dataset's batches "
           "(GPU tuning)", _sim_hessian, experimental=True),
+    Suite("sim-batch", "MJX v3 cups at a quarter of the dataset's cup call and at all of it "
+          "(GPU tuning: the dataset's batch size)", _sim_batch, experimental=True),
     Suite("solver-profile", "one MJX step at several batch sizes on recorded cup and sphere "
           "states, with a profiler trace's top ops each (GPU tuning)", _solver_profile,
           experimental=True),

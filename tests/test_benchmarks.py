@@ -151,6 +151,9 @@ def test_the_paper_suites_stage_times_add_up_over_a_resumed_sweeps_invocations(t
     exported = render.paper([({"date": "2026-12-23", "device": "gpu", "commit": "abcdef123",
                                "mjx_sim_exported": "1"}, paper)])[2]
     assert "| cold, exported engines |" in exported
+    chunked = render.paper([({"date": "2026-12-23", "device": "gpu", "commit": "abcdef123",
+                              "overrides": ["chunk=384"]}, paper)])[2]
+    assert "| cold, chunk=384 |" in chunked
 
 
 def test_suite_needing_devices_is_skipped_with_its_reason(fake_suites, tmp_path):
@@ -204,26 +207,34 @@ def test_report_fills_the_markers_and_check_sees_stale_tables(fake_suites, tmp_p
 
 
 def test_the_paper_suite_summary_keeps_each_devices_newest_run_and_splits_compile(tmp_path):
-    def run_dir(name, started, device, cold):
+    def run_dir(name, started, device, cold, warm=True, labels=None, **run):
         d = tmp_path / name
         d.mkdir()
         (d / "paper.json").write_text(json.dumps({
-            "preset": "smoke", "device": device, "cold_s": cold, "warm_s": cold / 2,
+            "preset": "smoke", "device": device, "cold_s": cold,
+            **({"warm_s": cold / 2} if warm else {}),
             "cold_stages_s": {"explore": 50.0, "cae": 7.0, "dataset": 100.0, "fidelity": 9.0},
             "cold_compile_s": {"explore": 36.0, "cae": 6.5, "dataset": 150.0, "fidelity": 1.0},
             "cold_compile_wall_s": {"fidelity": 0.5},
             "warm_stages_s": {"explore": 28.0}, "warm_compile_s": {"explore": 15.0}}))
         (d / "run.json").write_text(json.dumps({
-            "device": device, "started": started, "commit": name,
-            "suites": {"paper": {"status": "done", "json": ["paper.json"]}}}))
+            "device": device, "started": started, "commit": name, **run,
+            "suites": {"paper": {"status": "done", "json": ["paper.json"],
+                                 "labels": labels or {}}}}))
         return str(d)
 
     dirs = [run_dir("a", "2026-12-16T10:00:00Z", "cpu", 97.0),
             run_dir("b", "2026-12-17T10:00:00Z", "cpu", 90.0),
-            run_dir("c", "2026-12-15T10:00:00Z", "NVIDIA H100", 300.0)]
+            run_dir("c", "2026-12-15T10:00:00Z", "NVIDIA H100", 300.0),
+            # newer, but not the preset as it ships, or without the warm sweep: left out
+            run_dir("e", "2026-12-17T11:00:00Z", "cpu", 50.0, labels={"overrides": ["chunk=4"]}),
+            run_dir("f", "2026-12-17T12:00:00Z", "cpu", 51.0, warm=False,
+                    labels={"cold_only": True}),
+            run_dir("g", "2026-12-17T13:00:00Z", "cpu", 52.0, mjx_sim_exported="1")]
     devices = render.paper_suite(render.load_runs(dirs))["devices"]
     assert [(d["device"], d["commit"], d["cold_s"]) for d in devices] == [
         ("cpu", "b", 90.0), ("NVIDIA H100", "c", 300.0)]
+    dirs = dirs[:3]
     assert devices[0]["stages"]["cold"]["explore"] == {"compile_s": 36.0, "run_s": 14.0}
     # three threads compiled at once: the summed compile seconds exceed the stage's wall
     # seconds, and without the wall-clock compile time the split is not known
@@ -434,6 +445,17 @@ def test_performance_doc_tables_are_generated_from_the_stored_runs():
             "results/paper/bench/paper_suite.json: run python -m benchmarks report"
 
 
+def test_cold_only_is_recorded_in_the_paper_suites_labels(fake_suites, tmp_path):
+    fake_suites["paper"] = suites.Suite(
+        "paper", "test paper suite", lambda size, run_dir, ctx: [
+            [sys.executable, "-c", "import sys; sys.exit(0 if sys.argv[1] == 'True' else 1)",
+             str(ctx.get("cold_only"))]])
+    out = tmp_path / "run"
+    assert runner.main(["run", "scan", "paper", "--out", str(out), "--cold-only"]) == 0
+    rec = json.loads((out / "run.json").read_text())["suites"]
+    assert rec["paper"]["labels"] == {"cold_only": True} and rec["scan"]["labels"] == {}
+
+
 def test_the_paper_suite_times_every_experiment_but_live_at_paper_size(tmp_path):
     from experiments import configs
 
@@ -444,6 +466,11 @@ def test_the_paper_suite_times_every_experiment_but_live_at_paper_size(tmp_path)
     commands = suites.SUITES["paper"].commands("gpu", str(tmp_path), {})
     sweeps = [c for c in commands if "experiments.sweep" in c]
     assert len(sweeps) == 2 and all(c[c.index("--only") + 1] == ",".join(gpu) for c in sweeps)
+    # the runner's --cold-only: the cold sweep alone, into the directory the live suite reads
+    commands = suites.SUITES["paper"].commands("gpu", str(tmp_path), {"cold_only": True})
+    sweeps = [c for c in commands if "experiments.sweep" in c]
+    assert len(sweeps) == 1 and sweeps[0][sweeps[0].index("--out") + 1] == str(
+        tmp_path / suites.PAPER_SWEEPS[0])
 
 
 def test_the_statistics_suite_compares_both_post_hoc_tests_and_renders(tmp_path, monkeypatch):
@@ -483,6 +510,25 @@ def test_the_sim_graphs_suite_runs_each_variant_in_its_own_process_and_renders_t
     assert len(rows) == 2
     assert "MJX (unique, mjx Hessian), graphs default" in rows[0] and "| 100 |" in rows[0]
     assert "MJX (unique, mjx Hessian), graphs while" in rows[1] and "| 250 |" in rows[1]
+
+
+def test_the_sim_batch_suite_times_cups_at_two_call_sizes_and_renders_them(tmp_path):
+    (cmd,) = suites.SUITES["sim-batch"].commands("gpu", str(tmp_path), {})
+    i = cmd.index("--batches")
+    assert cmd[i + 1:i + 3] == ["4096", "15552"] and cmd[cmd.index("--types") + 1] == "cup"
+    assert cmd[cmd.index("--hessian") + 1] == "blocks"
+    assert cmd[cmd.index("--out") + 1] == str(tmp_path / "sim_batch.json")
+    row = {"physics": "v3", "object": "cup", "engine": "mjx", "contacts": "unique",
+           "hessian": "blocks", "batch": 4096, "interactions_per_s": 500.0,
+           "env_steps_per_s": 5.3e5, "compile_s": 40.0}
+    (tmp_path / "sim_batch.json").write_text(json.dumps({"rows": [row]}))
+    (tmp_path / "run.json").write_text(json.dumps({
+        "device": "gpu0", "started": "2026-12-26T00:00:00Z", "suites": {"sim-batch": {
+            "json": ["sim_batch.json"]}}}))
+    table = render.tables(render.load_runs([str(tmp_path)]))
+    assert "sim" not in table
+    (line,) = [x for x in table["sim-batch"] if x.startswith("| gpu0 |")]
+    assert "| cup | MJX (unique, blocks Hessian) | 4,096 | 500 |" in line
 
 
 def test_the_solver_profile_suite_renders_each_batch_with_its_top_op(tmp_path):
