@@ -390,6 +390,8 @@ def live(entries) -> list[str]:
         for loop in loops:
             rate = loop.get("rate_per_s")
             objects = f", {loop['objects']} objects a round" if loop.get("objects") else ""
+            if loop.get("object_levels"):
+                objects += f", {loop['object_levels']:,} object levels"
             partial = loop.get("partial")
             stopped = (f", stopped at step {partial['steps_done']}/{partial['steps']}"
                        if partial else "")

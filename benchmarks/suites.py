@@ -162,7 +162,9 @@ def _encoders(size, run_dir, ctx):
 
 LIVE_GPU_STEPS = 10  # the live suite's steps on a GPU: the paper's batch, a fortieth of its steps
 LIVE_GPU_SCAN_STEPS = 5  # steps per compiled scan there: progress (and its rate) after each
-LIVE_SHARED_OBJECTS = 8  # the second scan's objects a run renders and encodes per round
+# the second scan: every candidate's object drawn anywhere in its range, rendered and encoded
+# in the loop (the paper preset's draws them on object levels, encoded before it)
+LIVE_RENDERED = "live.object_levels=0"
 
 
 def _live(size, run_dir, ctx):
@@ -170,8 +172,9 @@ def _live(size, run_dir, ctx):
     candidate simulator against the dataset's engine, reading those phases. On a GPU the
     paper preset's live experiment at its own 40 runs per method (the step's batch: 5 x 40 runs
     x 16 candidates) for LIVE_GPU_STEPS steps in scans of LIVE_GPU_SCAN_STEPS, on the compiled
-    loop, again with LIVE_SHARED_OBJECTS objects a run and round (what the CAE's encoding costs
-    of a step: unless the runner's --set gives live.objects), then on the host loop, all in
+    loop, again with every proposal's object rendered and encoded in the loop (LIVE_RENDERED:
+    what that costs a step; unless the runner's --set gives live.object_levels), then on the
+    host loop, all in
     one sweep directory (dataset, CAE, regions and the pool runs made once); on a CPU the tiny
     preset's, host loop. The runner's --dataset (else the dataset suite's grid when it ran
     first at this size, else the paper suite's cold sweep's grid) is read instead of simulating,
@@ -218,10 +221,9 @@ def _live(size, run_dir, ctx):
     loops = [os.path.join(sweep, "timings_scan.json")]
     cmds = [sweep_cmd, keep("timings_scan.json"),
             _script("live_throughput.py", "--sweep-timings", *loops, "--out", out)]
-    if not any(a.startswith("live.objects=") for a in ctx.get("overrides") or ()):
-        loops.append(os.path.join(sweep, "timings_scan_shared.json"))
-        cmds += [[*sweep_cmd, "--set", f"live.objects={LIVE_SHARED_OBJECTS}"],
-                 keep("timings_scan_shared.json"),
+    if not any(a.startswith("live.object_levels=") for a in ctx.get("overrides") or ()):
+        loops.append(os.path.join(sweep, "timings_scan_rendered.json"))
+        cmds += [[*sweep_cmd, "--set", LIVE_RENDERED], keep("timings_scan_rendered.json"),
                  _script("live_throughput.py", "--loops-only", "--sweep-timings", *loops,
                          "--out", out)]
     return cmds + [[*sweep_cmd, "--set", "live.loop=host"],

@@ -44,7 +44,11 @@ class LiveConfig:
     candidate its own; o in [1, proposals], candidate j takes the object of candidate j % o
     (`mjx_sim.candidates.share_objects`), its action its own, so a round renders and encodes
     o objects instead of `proposals` (the CAE sets the live loop's cost at the paper's width:
-    docs/performance.md)."""
+    docs/performance.md); object_levels: 0, each candidate's object value (radius, cup yaw)
+    drawn anywhere in its range and rendered and encoded as drawn; L >= 2, drawn on one of L
+    levels of the range (the midpoints of L equal bins: at 4,096 a radius step of 15 um at
+    most, a yaw step of 0.09 degrees), whose codes are rendered and encoded once before the
+    loop (`experiments.live.object_code_table`): a step then renders and encodes nothing."""
 
     proposals: int = 64
     rounds: int = 4
@@ -52,6 +56,7 @@ class LiveConfig:
     engine: str = dataclasses.field(default="auto", metadata={"omit_when_default": True})
     loop: str = dataclasses.field(default="auto", metadata={"omit_when_default": True})
     objects: int = dataclasses.field(default=0, metadata={"omit_when_default": True})
+    object_levels: int = dataclasses.field(default=0, metadata={"omit_when_default": True})
 
     def __post_init__(self):
         for name in ("proposals", "rounds", "neighbours"):
@@ -60,6 +65,9 @@ class LiveConfig:
         if not 0 <= self.objects <= self.proposals:
             raise ValueError(f"LiveConfig.objects must be in [0, proposals = {self.proposals}], "
                              f"got {self.objects}")
+        if self.object_levels < 0 or self.object_levels == 1:
+            raise ValueError(f"LiveConfig.object_levels must be 0 (continuous) or >= 2, got "
+                             f"{self.object_levels}")
         if self.engine not in ("auto", "c", "mjx"):
             raise ValueError(f"LiveConfig.engine must be 'auto', 'c' or 'mjx', got "
                              f"{self.engine!r}")
@@ -368,12 +376,18 @@ def adaptive_regions(explore: ExplorationConfig) -> ExplorationConfig:
                                split_min_points=min(64, 2 * explore.initial_samples))
 
 
+# the paper preset's live objects: 4,096 levels of each range, encoded once before the loop
+# (at the paper's width an encoding is 10.3 GFLOP; proposals would need some 25,000 a step)
+PAPER_OBJECT_LEVELS = 4096
+
+
 def _paper() -> SweepPreset:
     explore, regions = ExplorationConfig(), RegionConfigs()
     runs = RunCounts()
+    live = LiveConfig(proposals=4 * explore.k, object_levels=PAPER_OBJECT_LEVELS)
     return SweepPreset(name="paper", dataset=DatasetConfig(), cae=CAEConfig(), regions=regions,
                        explore=explore, experiments=paper_experiments(explore, regions, runs)
-                       + (live_experiment(explore, regions, runs.live),))
+                       + (live_experiment(explore, regions, runs.live, live),))
 
 
 def _smoke() -> SweepPreset:

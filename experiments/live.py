@@ -58,6 +58,7 @@ from latent.routing import route_points, route_tests_jax
 from latent.triplet import apply_scaler, fit_scaler
 from mjx_sim import candidates as cand_mod
 from mjx_sim import dataset as dataset_mod
+from mjx_sim import scene
 
 LIVE_FIELDS = ("mse", "region", "n_used", "kept", "rounds", "filed_as_routed", "simulated")
 
@@ -93,6 +94,26 @@ def cae_state(sweep):
 
 
 PHASES = ("choose", "propose_render_encode", "route", "simulate", "file", "learn")
+
+
+def object_code_table(configs, state_cae, image_size: int | None, levels: int) -> np.ndarray:
+    """[object types, levels, code] the CAE code of every object level
+    (`LiveConfig.object_levels`): each type's object at each of its levels rendered at its
+    nominal pose, as a candidate is (`mjx_sim.candidates.render`), and encoded. The table
+    holds what encoding the candidate itself would give, to float32 rounding (the encoder
+    sees the images in other batches)."""
+    from latent.cae import downsample, encode
+
+    per_type = []
+    for t, name in enumerate(scene.OBJECT_TYPES):
+        lo, hi = cand_mod.value_range(configs.scene.objects, name)
+        value = lo + (hi - lo) * cand_mod.level_units(levels)
+        objects = cand_mod.Candidates(
+            object_type=np.full(levels, t), value=value, noise=np.zeros((levels, 3), np.float32),
+            r_path=np.zeros(levels), phi_path=np.zeros(levels), gripper=np.zeros(levels, int))
+        per_type.append(np.asarray(encode(state_cae, downsample(cand_mod.render(configs, objects),
+                                                                image_size)), np.float32))
+    return np.stack(per_type)
 
 
 def _to_saved(tree):
@@ -157,6 +178,10 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
                for x in (pool.codes, pool.actions, pool.outcomes)]
     state_cae = cae_state(sweep)
     image_size = sweep.preset.cae_image_size
+    began = time.perf_counter()
+    code_table = (object_code_table(configs, state_cae, image_size, cfg.object_levels)
+                  if cfg.object_levels else None)
+    code_table_s = time.perf_counter() - began
     tests = sweep.tests(n_runs)
     run_keys = pipeline.RunKeys(sweep.preset.seed)
     fits, labels = {}, {}
@@ -205,7 +230,8 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
     def report(done: int) -> None:
         if progress is not None:
             progress(_progress(clock, engine, loop, cfg.objects_per_round, done, steps,
-                               done - first, int(simulated.sum()) - simulated_first))
+                               done - first, int(simulated.sum()) - simulated_first)
+                     | {"object_levels": cfg.object_levels, "code_table_s": code_table_s})
 
     def loop_state():
         """What a resumed loop needs; of x, y and reg only the rows the loop appends (the
@@ -237,7 +263,10 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
             regions=variant.regions, image_size=image_size, n_pool=n, in_dim=in_dim,
             out_dim=out_dim, seed=sweep.preset.seed,
             sim_chunk=sim_chunk or live_scan.default_sim_chunk(batch * k), length=length,
-            encode_at_once=live_scan.candidates_at_once(sweep.preset.cae, cfg.objects_per_round))
+            # on object levels a block only looks codes up and routes: no CAE activations
+            encode_at_once=(live_scan.PROPOSALS_AT_ONCE if cfg.object_levels else
+                            live_scan.candidates_at_once(sweep.preset.cae,
+                                                         cfg.objects_per_round)))
         consts = live_scan.ScanConsts(
             available=available, labels_pool=labels_pool, explorable=explorable, test=t_d,
             test_rows=test_rows, run_id=jax.device_put(run_of.astype(np.int32)),
@@ -245,7 +274,8 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
             inputs_pool=jax.device_put(inputs_pool), scalers=jax.device_put(tuple(scalers)),
             cae=state_cae,
             fits={m: (fits[m].embedding, fits[m].clusters) for m in methods
-                  if region_mod.METHODS[m].features is not None})
+                  if region_mod.METHODS[m].features is not None},
+            code_table=None if code_table is None else jax.device_put(code_table))
         carry = (state, x_d, y_d, reg_d, jax.device_put(simulated.astype(np.int32)))
         scan, clock["scan_compile"] = live_scan.compiled_scan(spec, carry, jnp.int32(first),
                                                               consts)
@@ -291,16 +321,21 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
                 # (one shape), the other runs' rows unused
                 props = [cand_mod.share_objects(cand_mod.propose(np.random.default_rng(
                     [sweep.preset.seed, int(method_of[b]), int(run_of[b]), t, rnd]),
-                    cfg.proposals, configs), cfg.objects) for b in short]
+                    cfg.proposals, configs, cfg.object_levels), cfg.objects) for b in short]
                 flat = cand_mod.Candidates(*(np.concatenate(a) for a in zip(*props, strict=True)))
-                # a run's first `objects` candidates hold its objects (share_objects): encoded
-                objects = cfg.objects_per_round
-                firsts = cand_mod.Candidates(*(np.concatenate([a[:objects] for a in arrays])
-                                               for arrays in zip(*props, strict=True)))
-                codes = np.asarray(encode(state_cae, downsample(cand_mod.render(configs, firsts),
-                                                                image_size)), np.float32)
-                codes = codes.reshape(len(short), objects, -1)[
-                    :, cand_mod.object_owner(cfg.proposals, objects)].reshape(len(flat.r_path), -1)
+                if code_table is not None:  # every object on a level: its code looked up
+                    codes = code_table[flat.object_type, cand_mod.object_level(
+                        flat.object_type, flat.value, configs.scene.objects, cfg.object_levels)]
+                else:
+                    # a run's first `objects` candidates hold its objects (share_objects)
+                    objects = cfg.objects_per_round
+                    firsts = cand_mod.Candidates(*(np.concatenate([a[:objects] for a in arrays])
+                                                   for arrays in zip(*props, strict=True)))
+                    codes = np.asarray(encode(state_cae, downsample(
+                        cand_mod.render(configs, firsts), image_size)), np.float32)
+                    codes = codes.reshape(len(short), objects, -1)[
+                        :, cand_mod.object_owner(cfg.proposals, objects)].reshape(
+                            len(flat.r_path), -1)
                 acts = flat.action().astype(np.float32)
                 lap("propose_render_encode")
                 x = np.zeros((batch, cfg.proposals, in_dim), np.float32)
@@ -385,6 +420,9 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
                                 - simulated_first)
         timings["engine"], timings["loop"] = engine, loop
         timings["objects"] = cfg.objects_per_round
+        # the object levels' codes, made before the loop (not in its phases)
+        timings["object_levels"] = cfg.object_levels
+        timings["code_table_s"] = timings.get("code_table_s", 0.0) + code_table_s
         if loop == "scan" and memory:  # the largest scan of the sweep's live variants
             timings["scan_memory_bytes"] = {
                 f: max(v, (timings.get("scan_memory_bytes") or {}).get(f, 0))

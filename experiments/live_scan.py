@@ -27,7 +27,7 @@ from latent.cae.train import downsample_traced, encode_traced
 from latent.routing import route_points
 from latent.triplet import apply_scaler
 from mjx_sim import live_world
-from mjx_sim.candidates import object_owner, share_objects
+from mjx_sim.candidates import object_level, object_owner, share_objects
 
 # streams of the scan loop's draws (jax.random.fold_in tags)
 _PROPOSALS, _RANDOM_LABELS = 1, 7
@@ -136,7 +136,9 @@ class ScanConsts(NamedTuple):
     explorable [B, N] (each run's pool labels and rows it may route by); test [B, N'];
     test_rows: the evaluation rows; run_id, method_id [B]; inputs_pool [N, in] (scaled);
     scalers: (codes, actions, outcomes) scalers of the pool; cae: the CAE's TrainState; fits:
-    {method: (embedding, clusters)} batched over the method's runs (RandomIM has none)."""
+    {method: (embedding, clusters)} batched over the method's runs (RandomIM has none);
+    code_table: with `LiveConfig.object_levels`, every object level's code [types, levels,
+    code] (`live.object_code_table`), else None."""
 
     available: Any
     labels_pool: Any
@@ -149,6 +151,7 @@ class ScanConsts(NamedTuple):
     scalers: Any
     cae: Any
     fits: Any
+    code_table: Any = None
 
 
 def make_step(spec: ScanSpec):
@@ -165,7 +168,7 @@ def make_step(spec: ScanSpec):
     render = live_world.make_renderer(configs)
     simulate = live_world.make_simulator(configs, spec.sim_chunk)
     neighbours = min(cfg.neighbours, spec.n_pool)
-    objects = cfg.objects_per_round
+    objects, levels = cfg.objects_per_round, cfg.object_levels
     runs_per_chunk = max(1, spec.encode_at_once // objects)
     base = jax.random.key(spec.seed)
     labellers = {m: region_mod._batch_labeller(m, spec.regions.triplet,
@@ -177,12 +180,17 @@ def make_step(spec: ScanSpec):
         scalers = consts.scalers
 
         def encode_inputs(c):
-            # the first `objects` candidates hold every object (share_objects): those encoded
             n = c.r_path.shape[0]
-            first = jax.tree.map(lambda a: a[:objects], c)
-            codes = encode_traced(consts.cae, downsample_traced(render(first), spec.image_size))
-            if objects < n:
-                codes = codes[object_owner(n, objects)]
+            if levels:  # every object on a level: its code looked up, nothing rendered
+                codes = consts.code_table[c.object_type, object_level(
+                    c.object_type, c.value, configs.scene.objects, levels, jnp)]
+            else:
+                # the first `objects` candidates hold every object (share_objects): encoded
+                first = jax.tree.map(lambda a: a[:objects], c)
+                codes = encode_traced(consts.cae, downsample_traced(render(first),
+                                                                    spec.image_size))
+                if objects < n:
+                    codes = codes[object_owner(n, objects)]
             acts = live_world.action(c)
             x = jnp.concatenate([apply_scaler(scalers[0], codes),
                                  apply_scaler(scalers[1], acts)], axis=1)
@@ -195,7 +203,8 @@ def make_step(spec: ScanSpec):
             rnd, count, rounds, kept, codes, acts = c
             short = count < k
             cand = jax.vmap(lambda key: share_objects(live_world.propose(
-                jax.random.fold_in(key, rnd), cfg.proposals, configs), cfg.objects))(keys)
+                jax.random.fold_in(key, rnd), cfg.proposals, configs, levels),
+                cfg.objects))(keys)
             # a bounded number of candidates at a time: images, CAE and distances in memory;
             # only blocks with a run still short (the others' candidates are all dropped)
             codes_p, acts_p, x = map_short_runs(encode_inputs, cand, short, runs_per_chunk)
@@ -213,7 +222,7 @@ def make_step(spec: ScanSpec):
         r, kk = jax.vmap(explorer.choose)(state, consts.available)
         keys = jax.vmap(lambda m, run: _fold(base, _PROPOSALS, m, run, t))(consts.method_id,
                                                                            consts.run_id)
-        empty = jax.vmap(lambda key: live_world.propose(key, k, configs))(keys)
+        empty = jax.vmap(lambda key: live_world.propose(key, k, configs, levels))(keys)
         codes0, acts0, _ = jax.eval_shape(jax.vmap(encode_inputs), empty)
         zeros = jnp.zeros((batch,), jnp.int32)
         init = (jnp.int32(0), zeros, zeros, jax.tree.map(jnp.zeros_like, empty),

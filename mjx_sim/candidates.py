@@ -50,14 +50,36 @@ def value_range(objects: scene.ObjectConfig, object_type: str) -> tuple[float, f
             "sphere": objects.sphere_radius_range}[object_type]
 
 
-def propose(rng: np.random.Generator, n: int, configs: dataset_mod.StageConfigs) -> Candidates:
+def level_units(levels: int, xp=np):
+    """[levels] the midpoints of `levels` equal bins of [0, 1): where a type's value range is
+    cut into object levels (`LiveConfig.object_levels`)."""
+    return (xp.arange(levels) + 0.5) / levels
+
+
+def object_level(object_type, value, objects: scene.ObjectConfig, levels: int, xp=np):
+    """The level (index into `level_units(levels)` of its type's range) each object value lies
+    on: an object drawn on the levels is found again exactly (the levels are 1 / levels of
+    the range apart, float32 rounding some 1e-7 of it); a value off them, at the nearest.
+    object_type, value: [n]; numpy, or jax.numpy traced (xp)."""
+    lo, hi = (xp.asarray([value_range(objects, t)[i] for t in scene.OBJECT_TYPES])
+              for i in (0, 1))
+    unit = (value - lo[object_type]) / (hi[object_type] - lo[object_type])
+    return xp.clip(xp.round(unit * levels - 0.5), 0, levels - 1).astype(xp.int32)
+
+
+def propose(rng: np.random.Generator, n: int, configs: dataset_mod.StageConfigs,
+            levels: int = 0) -> Candidates:
     """n candidates drawn uniformly from the paper's continuous ranges: object type, its value,
-    r_path, phi_path in [0, 2 pi) and gripper state; placement noise as in the dataset."""
+    r_path, phi_path in [0, 2 pi) and gripper state; placement noise as in the dataset.
+    levels: 0, the value anywhere in its range; L > 0, on one of L levels of it drawn
+    uniformly (`level_units`)."""
     if n < 0:
         raise ValueError(f"n must be >= 0, got {n}")
+    if levels < 0:
+        raise ValueError(f"levels must be >= 0, got {levels}")
     objects, cfg = configs.scene.objects, configs.dataset
     types = rng.integers(0, len(scene.OBJECT_TYPES), n)
-    unit = rng.uniform(size=n)
+    unit = level_units(levels)[rng.integers(0, levels, n)] if levels else rng.uniform(size=n)
     value = np.zeros(n)
     for t, name in enumerate(scene.OBJECT_TYPES):
         lo, hi = value_range(objects, name)

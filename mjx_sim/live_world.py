@@ -19,21 +19,24 @@ import numpy as np
 
 from mjx_sim import actions, camera, rollout, scene, sizing
 from mjx_sim import dataset as dataset_mod
-from mjx_sim.candidates import Candidates, cup_geom_poses, type_scene, value_range
+from mjx_sim.candidates import Candidates, cup_geom_poses, level_units, type_scene, value_range
 
 
-def propose(key, n: int, configs: dataset_mod.StageConfigs) -> Candidates:
+def propose(key, n: int, configs: dataset_mod.StageConfigs, levels: int = 0) -> Candidates:
     """n candidates (jax arrays) drawn uniformly from the paper's continuous ranges, as
     `candidates.propose` draws them: object type, its value (cup yaw in [0, 2 pi), else the
-    type's radius range), r_path, phi_path in [0, 2 pi), gripper state; placement noise as in
-    the dataset. Traceable; n static."""
+    type's radius range; levels > 0: on one of that many levels of it, `level_units`),
+    r_path, phi_path in [0, 2 pi), gripper state; placement noise as in the dataset.
+    Traceable; n and levels static."""
     objects, cfg = configs.scene.objects, configs.dataset
     k = jax.random.split(key, 7)
     n_types = len(scene.OBJECT_TYPES)
     types = jax.random.randint(k[0], (n,), 0, n_types)
     lo, hi = (jnp.asarray([value_range(objects, t)[i] for t in scene.OBJECT_TYPES], jnp.float32)
               for i in (0, 1))
-    value = lo[types] + (hi[types] - lo[types]) * jax.random.uniform(k[1], (n,))
+    unit = (level_units(levels, jnp)[jax.random.randint(k[1], (n,), 0, levels)]
+            .astype(jnp.float32) if levels else jax.random.uniform(k[1], (n,)))
+    value = lo[types] + (hi[types] - lo[types]) * unit
     noise = jnp.concatenate([cfg.noise_xy * jax.random.normal(k[2], (n, 2)),
                              cfg.noise_yaw * jax.random.normal(k[3], (n, 1))], axis=1)
     r_lo, r_hi = configs.action.r_path_range

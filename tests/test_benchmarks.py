@@ -315,19 +315,21 @@ def test_the_live_suite_times_both_loops_on_a_gpu_and_reads_a_given_dataset(tmp_
     cmds = live.commands("gpu", str(tmp_path), {"n_devices": 1, "dataset": "/d/grid.npz"})
     sweeps = [c for c in cmds if "experiments.sweep" in c]
     assert len(sweeps) == 3 and all("/d/grid.npz" in c and "paper" in c for c in sweeps)
-    # the scan, the scan with objects shared among a round's proposals, the host loop
-    assert not any("live.loop=host" in c or "live.objects=8" in c for c in sweeps[:1])
-    assert f"live.objects={suites.LIVE_SHARED_OBJECTS}" in sweeps[1]
-    assert "live.loop=host" in sweeps[2] and "live.objects=8" not in sweeps[2]
+    # the scan, the scan rendering and encoding every proposal's object, the host loop
+    assert suites.LIVE_RENDERED == "live.object_levels=0"
+    assert not any("live.loop=host" in c or suites.LIVE_RENDERED in c for c in sweeps[:1])
+    assert suites.LIVE_RENDERED in sweeps[1]
+    assert "live.loop=host" in sweeps[2] and suites.LIVE_RENDERED not in sweeps[2]
     assert len({c[c.index("--out") + 1] for c in sweeps}) == 1
     for c in sweeps:  # short steps in short scans: each scan's progress is written
         assert c[c.index("--live-scan-steps") + 1] == str(suites.LIVE_GPU_SCAN_STEPS)
         assert f"explore.steps={suites.LIVE_GPU_STEPS}" in c
     timings = cmds[-1][cmds[-1].index("--sweep-timings") + 1:][:3]
     assert [os.path.basename(t) for t in timings] == ["timings_scan.json",
-                                                      "timings_scan_shared.json", "timings.json"]
-    # objects the runner's --set gives: no second scan
-    given = live.commands("gpu", str(tmp_path), {"n_devices": 1, "overrides": ["live.objects=4"]})
+                                                      "timings_scan_rendered.json", "timings.json"]
+    # object levels the runner's --set gives: no second scan
+    given = live.commands("gpu", str(tmp_path), {"n_devices": 1,
+                                                 "overrides": ["live.object_levels=64"]})
     assert len([c for c in given if "experiments.sweep" in c]) == 2
     cpu = live.commands("cpu", str(tmp_path), {"n_devices": 1})
     assert "--dataset" not in cpu[0] and "tiny" in cpu[0] and "--cae-from" not in cpu[0]

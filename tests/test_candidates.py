@@ -56,6 +56,39 @@ def test_proposals_stay_in_the_papers_ranges(configs):
 
 
 
+def test_proposals_on_object_levels_lie_on_them_and_are_found_again(configs):
+    """LiveConfig.object_levels: each value one of its type's levels (the midpoints of equal
+    bins of its range), and `object_level` recovers the level drawn, from numpy's float64
+    and from the traced proposals' float32 alike."""
+    import jax
+    import jax.numpy as jnp
+
+    from mjx_sim import live_world
+
+    levels, o = 8, configs.scene.objects
+    c = candidates.propose(np.random.default_rng(0), 600, configs, levels)
+    traced = candidates.Candidates(*(np.asarray(a) for a in jax.jit(
+        lambda key: live_world.propose(key, 600, configs, levels))(jax.random.key(0))))
+    for cands, rtol in ((c, 0.0), (traced, 3e-7)):  # the traced values: float32 arithmetic
+        found = candidates.object_level(cands.object_type, cands.value, o, levels)
+        for t, name in enumerate(scene.OBJECT_TYPES):
+            lo, hi = candidates.value_range(o, name)
+            of_type = cands.object_type == t
+            lattice = lo + (hi - lo) * candidates.level_units(levels)
+            np.testing.assert_allclose(cands.value[of_type], lattice[found[of_type]], rtol=rtol)
+            assert set(found[of_type].tolist()) == set(range(levels))  # every level drawn
+        jitted = jax.jit(lambda t, v: candidates.object_level(t, v, o, levels, jnp))(
+            cands.object_type, cands.value)
+        np.testing.assert_array_equal(np.asarray(jitted), found)
+    # a value between two levels is given the nearest
+    lo, hi = candidates.value_range(o, "sphere")
+    t = scene.OBJECT_TYPES.index("sphere")
+    near = lo + (hi - lo) * np.array([0.0, 0.24 / levels, 1.49 / levels, 1.0])
+    assert candidates.object_level(np.full(4, t), near, o, levels).tolist() == [0, 0, 1, 7]
+    with pytest.raises(ValueError, match="levels must be >= 0"):
+        candidates.propose(np.random.default_rng(0), 3, configs, -2)
+
+
 def test_shared_objects_repeat_the_first_ones_and_keep_every_action(configs):
     import jax
     import jax.numpy as jnp

@@ -164,6 +164,34 @@ def test_the_scan_loop_renders_only_the_shared_objects(scan_sweep, monkeypatch):
 
 
 @slow
+def test_the_scan_loop_on_object_levels_renders_nothing(scan_sweep, monkeypatch):
+    """LiveConfig.object_levels = 8 on the compiled loop: the step looks the codes up (no
+    renderer traced), and every step still simulates exactly what it kept."""
+    sw, _ = scan_sweep
+    preset = overrides.apply(configs.get_preset("tiny"), [*SCAN, "live.object_levels=8"])
+    v = preset.experiment("live").variants[1]
+    traced = []
+    real = live_scan.live_world.make_renderer
+
+    def recording(cfgs):
+        render = real(cfgs)
+
+        def wrapped(c):
+            traced.append(c.r_path.shape)
+            return render(c)
+
+        return wrapped
+
+    monkeypatch.setattr(live_scan.live_world, "make_renderer", recording)
+    sw2 = sweep_mod.Sweep(preset, sw.dir.root, progress=False, log=None)
+    res = live.run_live(sw2, v, v.live, v.key_stream or "explore/live/live", scan_steps=2)
+    assert traced == []
+    for r in res.values():
+        np.testing.assert_array_equal(np.diff(r["simulated"], axis=1, prepend=0), r["kept"])
+        assert r["kept"].sum() > 0 and np.isfinite(r["mse"]).all()
+
+
+@slow
 def test_skipping_the_runs_no_longer_short_changes_no_result(scan_sweep, monkeypatch):
     """The proposal rounds render, encode and route only blocks of runs still short of kappa
     (`live_scan.map_short_runs`): the loop's results equal those of rounds that compute every

@@ -845,6 +845,41 @@ def test_live_runs_with_objects_shared_among_proposals(tiny_sweep, monkeypatch):
         assert r["kept"].max() <= v.explore.k and np.isfinite(r["final_routed_mse"]).all()
 
 
+def test_live_on_object_levels_renders_each_level_once_and_looks_codes_up(tiny_sweep,
+                                                                         monkeypatch):
+    """LiveConfig.object_levels = 8: the host loop renders every level of every type once,
+    before its steps, and nothing in them; a level's code is what encoding a candidate on
+    that level gives; every step still simulates exactly what it kept."""
+    from experiments import live, overrides
+    from latent.cae import downsample, encode
+
+    out, _ = tiny_sweep
+    preset = overrides.apply(configs.get_preset("tiny"), ["live.object_levels=8"])
+    v = preset.experiment("live").variants[1]
+    rendered = []
+    real = live.cand_mod.render
+
+    def counting(cfgs, cands):
+        rendered.append(len(cands.r_path))
+        return real(cfgs, cands)
+
+    monkeypatch.setattr(live.cand_mod, "render", counting)
+    sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
+    timings = {}
+    res = live.run_live(sw, v, v.live, v.key_stream or "explore/live/live", timings=timings)
+    assert rendered == [8, 8, 8]  # the table's three types, then nothing in the loop
+    assert timings["object_levels"] == 8 and timings["code_table_s"] > 0
+    for r in res.values():
+        np.testing.assert_array_equal(np.diff(r["simulated"], axis=1, prepend=0), r["kept"])
+        assert np.isfinite(r["mse"]).all() and np.isfinite(r["final_routed_mse"]).all()
+    cfgs, cae = live.world_configs(sw), live.cae_state(sw)
+    table = live.object_code_table(cfgs, cae, preset.cae_image_size, 8)
+    cands = live.cand_mod.propose(np.random.default_rng(3), 12, cfgs, 8)
+    direct = np.asarray(encode(cae, downsample(real(cfgs, cands), preset.cae_image_size)))
+    level = live.cand_mod.object_level(cands.object_type, cands.value, cfgs.scene.objects, 8)
+    np.testing.assert_allclose(table[cands.object_type, level], direct, rtol=1e-5, atol=1e-6)
+
+
 def test_bad_live_settings_are_one_line_errors(tiny_sweep, tmp_path):
     from experiments import live
 
@@ -855,6 +890,9 @@ def test_bad_live_settings_are_one_line_errors(tiny_sweep, tmp_path):
     for objects in (-1, 65):
         with pytest.raises(ValueError, match=r"objects must be in \[0, proposals = 64\]"):
             configs.LiveConfig(objects=objects)
+    for levels in (-1, 1):
+        with pytest.raises(ValueError, match=r"object_levels must be 0 \(continuous\) or >= 2"):
+            configs.LiveConfig(object_levels=levels)
     preset = configs.get_preset("tiny")
     v = preset.experiment("live").variants[1]
     for bad, message in ((dataclasses.replace(v, live=configs.LiveConfig(proposals=1)),
