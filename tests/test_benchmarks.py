@@ -404,6 +404,9 @@ def test_live_throughput_loops_only_adds_the_loops_to_the_engines_rows(tmp_path,
     text = "\n".join(render.live([({"device": "d", "date": "2026-12-25"},
                                     {"loops": [{**loop, "objects": 8}]})]))
     assert "in the loop (mjx, scan, 8 objects a round, stopped at step 10/25)" in text
+    text = "\n".join(render.live([({"device": "d", "date": "2026-12-25"},
+                                    {"loops": [{**loop, "objects": 64, "object_levels": 4096}]})]))
+    assert "(mjx, scan, 64 objects a round, 4,096 object levels, stopped at step 10/25)" in text
     timings.write_text(json.dumps({"live_s": None, "live_progress": {**progress,
                                                                      "steps_timed": 0}}))
     live_throughput.main(["--loops-only", "--sweep-timings", str(timings), "--out", str(out)])

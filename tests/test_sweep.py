@@ -890,6 +890,10 @@ def test_bad_live_settings_are_one_line_errors(tiny_sweep, tmp_path):
     for objects in (-1, 65):
         with pytest.raises(ValueError, match=r"objects must be in \[0, proposals = 64\]"):
             configs.LiveConfig(objects=objects)
+    # the paper preset draws its live objects on levels; the CPU presets anywhere in range
+    assert configs.get_preset("paper").experiment("live").variants[1].live.object_levels == \
+        configs.PAPER_OBJECT_LEVELS == 4096
+    assert configs.get_preset("smoke").experiment("live").variants[1].live.object_levels == 0
     for levels in (-1, 1):
         with pytest.raises(ValueError, match=r"object_levels must be 0 \(continuous\) or >= 2"):
             configs.LiveConfig(object_levels=levels)
