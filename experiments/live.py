@@ -229,9 +229,8 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
 
     def report(done: int) -> None:
         if progress is not None:
-            progress(_progress(clock, engine, loop, cfg.objects_per_round, done, steps,
-                               done - first, int(simulated.sum()) - simulated_first)
-                     | {"object_levels": cfg.object_levels, "code_table_s": code_table_s})
+            progress(_progress(clock, engine, loop, cfg, done, steps, done - first,
+                               int(simulated.sum()) - simulated_first, code_table_s))
 
     def loop_state():
         """What a resumed loop needs; of x, y and reg only the rows the loop appends (the
@@ -438,14 +437,16 @@ def run_live(sweep, variant, cfg: LiveConfig, stream: str, log=None,
     return res
 
 
-def _progress(clock: dict, engine: str, loop: str, objects: int, done: int, steps: int,
-              timed: int, simulated: int) -> dict:
+def _progress(clock: dict, engine: str, loop: str, cfg: LiveConfig, done: int, steps: int,
+              timed: int, simulated: int, code_table_s: float) -> dict:
     """A live loop's record so far: its phases' seconds (`clock`: PHASES on the host loop,
     scan_compile and scan_run on the compiled one), the objects a run renders and encodes per
-    proposal round, steps_done of steps, and the steps and interactions simulated in this call
-    (steps_timed, simulated: a resumed run's earlier ones are not in the clock)."""
-    return {**clock, "engine": engine, "loop": loop, "objects": objects, "steps_done": done,
-            "steps": steps, "steps_timed": timed, "simulated": simulated}
+    proposal round, the object levels and the seconds their codes took before the loop,
+    steps_done of steps, and the steps and interactions simulated in this call (steps_timed,
+    simulated: a resumed run's earlier ones are not in the clock)."""
+    return {**clock, "engine": engine, "loop": loop, "objects": cfg.objects_per_round,
+            "object_levels": cfg.object_levels, "code_table_s": code_table_s,
+            "steps_done": done, "steps": steps, "steps_timed": timed, "simulated": simulated}
 
 
 def _pace(elapsed: float, done: int, steps: int) -> str:

@@ -135,13 +135,8 @@ def test_candidates_encoded_at_once_keep_the_cae_activation_within_its_budget():
     assert live_scan.candidates_at_once(wide, 64) == 64
 
 
-@slow
-def test_the_scan_loop_renders_only_the_shared_objects(scan_sweep, monkeypatch):
-    """LiveConfig.objects = 2 on the compiled loop: the renderer is traced for two objects a
-    run, and every step still simulates exactly what it kept."""
-    sw, _ = scan_sweep
-    preset = overrides.apply(configs.get_preset("tiny"), [*SCAN, "live.objects=2"])
-    v = preset.experiment("live").variants[1]
+def _trace_renders(monkeypatch) -> list:
+    """The shapes of the candidates every renderer the scan builds is traced with."""
     traced = []
     real = live_scan.live_world.make_renderer
 
@@ -155,6 +150,17 @@ def test_the_scan_loop_renders_only_the_shared_objects(scan_sweep, monkeypatch):
         return wrapped
 
     monkeypatch.setattr(live_scan.live_world, "make_renderer", recording)
+    return traced
+
+
+@slow
+def test_the_scan_loop_renders_only_the_shared_objects(scan_sweep, monkeypatch):
+    """LiveConfig.objects = 2 on the compiled loop: the renderer is traced for two objects a
+    run, and every step still simulates exactly what it kept."""
+    sw, _ = scan_sweep
+    preset = overrides.apply(configs.get_preset("tiny"), [*SCAN, "live.objects=2"])
+    v = preset.experiment("live").variants[1]
+    traced = _trace_renders(monkeypatch)
     sw2 = sweep_mod.Sweep(preset, sw.dir.root, progress=False, log=None)
     res = live.run_live(sw2, v, v.live, v.key_stream or "explore/live/live", scan_steps=2)
     assert traced and all(s == (2,) for s in traced)
@@ -170,19 +176,7 @@ def test_the_scan_loop_on_object_levels_renders_nothing(scan_sweep, monkeypatch)
     sw, _ = scan_sweep
     preset = overrides.apply(configs.get_preset("tiny"), [*SCAN, "live.object_levels=8"])
     v = preset.experiment("live").variants[1]
-    traced = []
-    real = live_scan.live_world.make_renderer
-
-    def recording(cfgs):
-        render = real(cfgs)
-
-        def wrapped(c):
-            traced.append(c.r_path.shape)
-            return render(c)
-
-        return wrapped
-
-    monkeypatch.setattr(live_scan.live_world, "make_renderer", recording)
+    traced = _trace_renders(monkeypatch)
     sw2 = sweep_mod.Sweep(preset, sw.dir.root, progress=False, log=None)
     res = live.run_live(sw2, v, v.live, v.key_stream or "explore/live/live", scan_steps=2)
     assert traced == []

@@ -807,6 +807,21 @@ def test_live_routed_mse_in_passes_of_runs_equals_a_hand_computation():
     assert live.routed_runs_per_pass(5, 10 ** 9, 512) == 1
 
 
+def _count_renders(monkeypatch) -> list:
+    """The number of objects of each call of the live loop's host renderer, from now on."""
+    from experiments import live
+
+    rendered = []
+    real = live.cand_mod.render
+
+    def counting(cfgs, cands):
+        rendered.append(len(cands.r_path))
+        return real(cfgs, cands)
+
+    monkeypatch.setattr(live.cand_mod, "render", counting)
+    return rendered
+
+
 def test_live_runs_with_objects_shared_among_proposals(tiny_sweep, monkeypatch):
     """LiveConfig.objects = 2: each proposal round renders (and encodes) two objects per run
     still short of kappa, every step still simulates exactly what it kept."""
@@ -816,14 +831,7 @@ def test_live_runs_with_objects_shared_among_proposals(tiny_sweep, monkeypatch):
     preset = overrides.apply(configs.get_preset("tiny"), ["live.objects=2"])
     v = preset.experiment("live").variants[1]
     assert v.live.objects == 2 and v.live.proposals > 2
-    rendered = []
-    real = live.cand_mod.render
-
-    def counting(cfgs, cands):
-        rendered.append(len(cands.r_path))
-        return real(cfgs, cands)
-
-    monkeypatch.setattr(live.cand_mod, "render", counting)
+    rendered = _count_renders(monkeypatch)
     sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
     records = []
     res = live.run_live(sw, v, v.live, v.key_stream or "explore/live/live",
@@ -856,14 +864,7 @@ def test_live_on_object_levels_renders_each_level_once_and_looks_codes_up(tiny_s
     out, _ = tiny_sweep
     preset = overrides.apply(configs.get_preset("tiny"), ["live.object_levels=8"])
     v = preset.experiment("live").variants[1]
-    rendered = []
-    real = live.cand_mod.render
-
-    def counting(cfgs, cands):
-        rendered.append(len(cands.r_path))
-        return real(cfgs, cands)
-
-    monkeypatch.setattr(live.cand_mod, "render", counting)
+    rendered = _count_renders(monkeypatch)
     sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
     timings = {}
     res = live.run_live(sw, v, v.live, v.key_stream or "explore/live/live", timings=timings)
@@ -875,7 +876,8 @@ def test_live_on_object_levels_renders_each_level_once_and_looks_codes_up(tiny_s
     cfgs, cae = live.world_configs(sw), live.cae_state(sw)
     table = live.object_code_table(cfgs, cae, preset.cae_image_size, 8)
     cands = live.cand_mod.propose(np.random.default_rng(3), 12, cfgs, 8)
-    direct = np.asarray(encode(cae, downsample(real(cfgs, cands), preset.cae_image_size)))
+    direct = np.asarray(encode(cae, downsample(live.cand_mod.render(cfgs, cands),
+                                                preset.cae_image_size)))
     level = live.cand_mod.object_level(cands.object_type, cands.value, cfgs.scene.objects, 8)
     np.testing.assert_allclose(table[cands.object_type, level], direct, rtol=1e-5, atol=1e-6)
 
