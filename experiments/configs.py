@@ -379,6 +379,9 @@ def adaptive_regions(explore: ExplorationConfig) -> ExplorationConfig:
 # the paper preset's live objects: 4,096 levels of each range, encoded once before the loop
 # (at the paper's width an encoding is 10.3 GFLOP; proposals would need some 25,000 a step)
 PAPER_OBJECT_LEVELS = 4096
+# the smoke preset's: 64 levels (radius steps under 1 mm, yaw steps of 5.6 degrees), whose table
+# takes 2 s to render and encode on 2 CPU cores, against 11 s of in-loop rendering
+SMOKE_OBJECT_LEVELS = 64
 
 
 def _paper() -> SweepPreset:
@@ -408,7 +411,8 @@ def _smoke() -> SweepPreset:
         cae=CAEConfig(channels=(8, 8, 8, 8, 8), image_size=32, epochs=40, batch_size=8),
         cae_image_size=32, regions=regions, explore=explore,
         experiments=paper_experiments(explore, regions, runs)
-        + (live_experiment(explore, regions, 1),),
+        + (live_experiment(explore, regions, 1, LiveConfig(proposals=4 * explore.k,
+                                                           object_levels=SMOKE_OBJECT_LEVELS)),),
         # 16 runs a call: main, routed, epsilon, regions (padded to 5), PCA / AE / k-means and
         # the fixed windows share one compiled scan (compile dominates on a CPU)
         chunk=16,

@@ -282,6 +282,7 @@ def test_interaction_codes(state, images):
         cae.interaction_codes(state, images, np.array([48]))
 
 
+@pytest.mark.slow
 def test_interrupted_training_resumes_bit_identical(fitted, images, tmp_path):
     """A training stopped after 20 of 60 epochs with its checkpoint resumes at epoch 20 and ends
     with the uninterrupted run's parameters, losses and codes, bit for bit; a checkpoint of

@@ -122,6 +122,7 @@ def test_toy_problem_error_falls_and_bookkeeping(run, pool):
         assert np.all(np.asarray(region)[rows] == r)
 
 
+@pytest.mark.slow
 def test_relu_and_linear_runs_share_one_program_and_keep_their_results(run, pool):
     """The activation is a run input (the hidden units' leak): a ReLU program given leak 1 runs
     the linear models bit for bit, and the ReLU with leak 0 is nn.relu's value and gradient."""

@@ -82,6 +82,7 @@ def test_large_cylinder_defeats_half_open_gripper(c_engines, make_plan, configs)
     assert lifted.mean() <= 0.25
 
 
+@pytest.mark.slow
 def test_c_engine_on_worker_processes_equals_threads_bit_for_bit(configs, cylinder_models,
                                                                  make_plan):
     """A batch of PROCESS_MIN_ROWS or more runs on spawned worker processes (the GIL caps

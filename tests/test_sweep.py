@@ -158,6 +158,7 @@ def test_rerun_reuses_every_stage(tiny_sweep):
     assert timings["complete"] and timings["earlier"][0]["complete"]
 
 
+@pytest.mark.slow
 def test_on_an_accelerator_the_fidelity_report_runs_beside_the_cae_to_the_same_files(
         tiny_sweep, tmp_path, monkeypatch):
     """Where JAX's backend is not the CPU the fidelity report (host work) runs in a second
@@ -465,6 +466,7 @@ def test_on_an_accelerator_statistics_and_figures_overlap_the_later_explorations
                 np.testing.assert_array_equal(a[k], b[k], err_msg=f"{name} {k}")
 
 
+@pytest.mark.slow
 def test_explorations_beside_hand_over_their_errors_and_stop_with_the_loop(
         tiny_sweep, tmp_path, monkeypatch):
     """A batch's error reaches the loop at the experiment that waits for it; an error of the
@@ -892,10 +894,12 @@ def test_bad_live_settings_are_one_line_errors(tiny_sweep, tmp_path):
     for objects in (-1, 65):
         with pytest.raises(ValueError, match=r"objects must be in \[0, proposals = 64\]"):
             configs.LiveConfig(objects=objects)
-    # the paper preset draws its live objects on levels; the CPU presets anywhere in range
+    # the paper and smoke presets draw their live objects on levels; tiny anywhere in range
     assert configs.get_preset("paper").experiment("live").variants[1].live.object_levels == \
         configs.PAPER_OBJECT_LEVELS == 4096
-    assert configs.get_preset("smoke").experiment("live").variants[1].live.object_levels == 0
+    assert configs.get_preset("smoke").experiment("live").variants[1].live.object_levels == \
+        configs.SMOKE_OBJECT_LEVELS == 64
+    assert configs.get_preset("tiny").experiment("live").variants[1].live.object_levels == 0
     for levels in (-1, 1):
         with pytest.raises(ValueError, match=r"object_levels must be 0 \(continuous\) or >= 2"):
             configs.LiveConfig(object_levels=levels)
@@ -1553,6 +1557,7 @@ def test_physics_study_with_runs_leaves_the_sweeps_results_alone(tiny_sweep, tmp
     assert physics_table.read_table(str(out))["folder"] == os.path.join("physics", "runs1")
 
 
+@pytest.mark.slow
 def test_physics_study_until_dataset_stops_after_each_variants_fidelity_report(tiny_sweep,
                                                                              tmp_path):
     """--until dataset: every variant's dataset and fidelity report, nothing after (no CAE,
