@@ -414,7 +414,7 @@ def _smoke() -> SweepPreset:
         + (live_experiment(explore, regions, 1, LiveConfig(proposals=4 * explore.k,
                                                            object_levels=SMOKE_OBJECT_LEVELS)),),
         # 16 runs a call: main, routed, epsilon, regions (padded to 5), PCA / AE / k-means and
-        # the fixed windows share one compiled scan (compile dominates on a CPU)
+        # the LP windows share one compiled scan (compile dominates on a CPU)
         chunk=16,
         # a third of the 288 rows: C MuJoCo re-simulates each twice, seconds on a CPU
         fidelity_sample=96,

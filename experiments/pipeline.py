@@ -29,6 +29,7 @@ from im.exploration import (
     model_io,
     region_model,
     run_many,
+    window_setting,
 )
 from im.local_models import LEAKS
 from im.region_adaptation import RegionModel
@@ -211,15 +212,17 @@ def _region_models(parts: list, program: ExplorationConfig) -> RegionModel:
 
 def program_config(cfg: ExplorationConfig) -> ExplorationConfig:
     """What must agree for variants to share one compiled program and batch: all of the config
-    but epsilon, a fixed theta and the activation (run inputs; the fused training kernel
-    compiles the activation in) and n_regions (a batch runs with the largest count, the other
-    runs padded with empty regions that are never available, which changes none of their
-    draws: `im.exploration`). These are set to fixed values here."""
-    fixed = cfg.theta_mode == "fixed"
+    but epsilon, the LP window (theta, fixed or adaptive, and its bounds) and the activation
+    (run inputs; the fused training kernel compiles the activation in) and n_regions (a batch
+    runs with the largest count, the other runs padded with empty regions that are never
+    available, which changes none of their draws: `im.exploration`). These are set to fixed
+    values here; the adaptive window's trend length stays (an array's length)."""
     activation = ExplorationConfig.activation if cfg.train_kernel == "xla" else cfg.activation
     return dataclasses.replace(cfg, epsilon=ExplorationConfig.epsilon, n_regions=1,
-                               theta=ExplorationConfig.theta if fixed else cfg.theta,
-                               activation=activation)
+                               theta=ExplorationConfig.theta,
+                               theta_mode=ExplorationConfig.theta_mode,
+                               theta_min=ExplorationConfig.theta_min,
+                               theta_max=ExplorationConfig.theta_max, activation=activation)
 
 
 def explorer_config(cfg: ExplorationConfig) -> ExplorationConfig:
@@ -307,13 +310,14 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
     for part in parts:
         if program_config(part.cfg) != program:
             raise ValueError("explore_parts: the parts' configs differ in more than epsilon, "
-                             "a fixed theta and n_regions")
+                             "the LP window, the activation and n_regions")
         _check_part(part)
     shapes = program_shapes(parts, chunk, scorings)
     program = dataclasses.replace(program, n_regions=shapes.explorer.n_regions)
     inputs, targets = model_io(program, *pool.scaled)
     explorer = _explorer(shapes.explorer, inputs.shape[1], targets.shape[1])
     run_keys, all_labels, all_tests, epsilons, thetas, leaks, spans = [], [], [], [], [], [], []
+    windows = []
     # other scorings: as many for every run (a part with fewer repeats its own labels)
     n_also = shapes.scorings
     also_labels = []
@@ -329,11 +333,12 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
             epsilons.append(np.full(n_runs, part.cfg.epsilon, np.float32))
             thetas.append(np.full(n_runs, part.cfg.theta, np.int32))
             leaks.append(np.full(n_runs, LEAKS[part.cfg.activation], np.float32))
+            windows.append(np.tile(window_setting(part.cfg), (n_runs, 1)))
         spans.append((list(part.labels), n_runs, part.cfg.region_slots))
     run_keys = np.concatenate([np.asarray(jax.random.key_data(k)) for k in run_keys])  # on the host
     all_labels = np.concatenate(all_labels).astype(np.int32)
     all_tests, epsilons = np.concatenate(all_tests), np.concatenate(epsilons)
-    thetas, leaks = np.concatenate(thetas), np.concatenate(leaks)
+    thetas, leaks, windows = np.concatenate(thetas), np.concatenate(leaks), np.concatenate(windows)
     also_labels = np.concatenate(also_labels).astype(np.int32) if n_also else None
     models = _region_models(parts, program) if program.adaptive_regions else None
     total = len(all_labels)
@@ -342,16 +347,16 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
 
     def call(rows, compile_only=False):
         # the runs' rows taken on the host: on the device each run count compiles a gather
-        key_data, labels, tests, eps, theta, leak = jax.device_put(
+        key_data, labels, tests, eps, theta, leak, window = jax.device_put(
             (run_keys[rows], all_labels[rows], all_tests[rows], epsilons[rows], thetas[rows],
-             leaks[rows]))
+             leaks[rows], windows[rows]))
         return run_many(
             explorer, jax.random.wrap_key_data(key_data), inputs, targets, labels, tests,
             epsilons=eps, thetas=theta, leaks=leak, eval_width=eval_width,
             also_regions=None if also_labels is None else also_labels[rows],
             region_models=None if models is None else jax.device_put(
                 jax.tree.map(lambda a: np.asarray(a)[rows], models)),
-            compile_only=compile_only)
+            compile_only=compile_only, windows=window)
 
     if compile_only:
         call(np.arange(per_call) % total, compile_only=True)
@@ -411,10 +416,13 @@ def explore_parts(parts: list[ExplorePart], pool: Pool, keys: RunKeys,
     out, scored, row = [], [], 0
     for part, (methods, n_runs, k) in zip(parts, spans, strict=True):
         res, others = {}, [{} for _ in part.also]
+        # the window is recorded for every run of the program; kept where it adapts
+        fields = {f: v for f, v in rec.items()
+                  if f != "theta" or part.cfg.theta_mode == "adaptive"}
         for m in methods:
             # per-region records back to the part's own regions (padding dropped)
             res[m] = {f: v[row:row + n_runs, ..., :k] if f in PER_REGION else v[row:row + n_runs]
-                      for f, v in rec.items()}
+                      for f, v in fields.items()}
             for e, other in enumerate(others):  # the same runs, scored by another labelling
                 other[m] = dict(res[m], mse=also_mse[row:row + n_runs, :, e],
                                 initial_mse=also_initial[row:row + n_runs, e])

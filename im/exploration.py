@@ -59,6 +59,9 @@ class ExplorationState:
     theta: jax.Array  # int32: the LP window, an input like epsilon (it changes if it adapts)
     trend: jax.Array  # [theta_trend] the overall error of the latest steps, newest last
     trend_count: jax.Array  # steps recorded in trend (may exceed its length)
+    # int32 [3]: (adaptive 0/1, theta_min, theta_max), an input like theta, so that fixed and
+    # adaptive windows share one program (`window_setting`)
+    window: jax.Array
     regions: RegionState | None = None  # adaptive regions only
     # [E, R] each region's test SSE under E other labellings of the test rows (`Scoring`)
     also_sse: jax.Array | None = None
@@ -74,7 +77,7 @@ class StepRecord:
     mse: jax.Array  # weighted test MSE (paper eqs. 3-4) after the step
     n_new: jax.Array  # interactions sampled this step (< k when the region ran out)
     n_used: jax.Array  # interactions used so far, all regions
-    theta: jax.Array | None = None  # the LP window after the step (adaptive windows only)
+    theta: jax.Array | None = None  # the LP window after the step (constant unless it adapts)
     # adaptive regions only: interactions per region after the step [K], and what the refit
     # just before the step did (share of seen rows relabelled; region split, -1 none; both
     # 0 / -1 on steps that follow no refit)
@@ -213,21 +216,22 @@ def evaluation_rows(tests, multiple: int = 512, regions=None, n_regions: int | N
 
 class Explorer(NamedTuple):
     """init(key, inputs, targets, region, test, epsilon=None, evaluation=None, theta=None,
-      regions=None, leak=None, also=None) -> state;
+      regions=None, leak=None, also=None, window=None) -> state;
     step(state, inputs, targets, region, test, n_test, evaluation=None, also=None) ->
       (state, StepRecord);
     run(key, inputs[N, in], targets[N, out], region[N], test[N], epsilon=None, test_rows=None,
-      theta=None, regions=None, leak=None, also=None) -> (final state, StepRecord stacked over
-      steps, MSE after the initial training; with `also`, that and the [E] MSEs under its
-      labellings). regions: the run's RegionModel, for adaptive regions (which then take
+      theta=None, regions=None, leak=None, also=None, window=None) -> (final state, StepRecord
+      stacked over steps, MSE after the initial training; with `also`, that and the [E] MSEs
+      under its labellings). regions: the run's RegionModel, for adaptive regions (which then take
       test_rows [M] or None). also: a `Scoring`, test rows [n_regions, M_r] only.
     epsilon None: cfg.epsilon; theta None: cfg.theta (the adaptive window's start); leak None:
-    cfg.activation's (`local_models.LEAKS`). All three are traced, not compiled in, so runs of
-    different rates, windows or activations can share one program and one batch. test_rows
-    (see `evaluation_rows`): [M] evaluate on the gathered test rows only instead of the whole
-    pool under the mask, or [n_regions, M_r] on the updated region's test rows only (same value
-    either way). evaluation: an EvalSet or a
-    RegionTestRows (see `eval_set`); None: the whole pool under the mask."""
+    cfg.activation's (`local_models.LEAKS`); window None: cfg's `window_setting` (whether the
+    window adapts, and its bounds). All four are traced, not compiled in, so runs of different
+    rates, windows (fixed or adaptive) or activations can share one program and one batch.
+    test_rows (see `evaluation_rows`): [M] evaluate on the gathered test rows only instead of
+    the whole pool under the mask, or [n_regions, M_r] on the updated region's test rows only
+    (same value either way). evaluation: an EvalSet or a RegionTestRows (see `eval_set`); None:
+    the whole pool under the mask."""
 
     init: callable
     step: callable
@@ -248,7 +252,6 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
     n_regions, cap = cfg.region_slots, cfg.buffer_size
     init_models, predict, sq_error, train = local_models.make_local_models(
         dataclasses.replace(cfg, n_regions=n_regions), in_dim, out_dim)
-    adaptive = cfg.theta_mode == "adaptive"
     adaptive_regions = cfg.adaptive_regions
 
     def sample(key, avail, k):
@@ -312,12 +315,14 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
                           log_count=rs.log_count + jnp.sum(valid).astype(jnp.int32))
 
     def init(key, inputs, targets, region, test, epsilon=None, evaluation=None, theta=None,
-             regions: RegionModel | None = None, leak=None, also: Scoring | None = None):
+             regions: RegionModel | None = None, leak=None, also: Scoring | None = None,
+             window=None):
         ev = check(eval_set(inputs, targets, region, test) if evaluation is None else evaluation)
         if also is not None and adaptive_regions:
             raise ValueError("adaptive regions relabel the test rows: no other scoring")
         epsilon = jnp.asarray(cfg.epsilon if epsilon is None else epsilon, inputs.dtype)
         theta = jnp.asarray(cfg.theta if theta is None else theta, jnp.int32)
+        window = jnp.asarray(window_setting(cfg) if window is None else window, jnp.int32)
         leak = jnp.asarray(local_models.LEAKS[cfg.activation] if leak is None else leak,
                            inputs.dtype)
         if adaptive_regions and regions is None:
@@ -373,7 +378,8 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
             cycles=jnp.zeros((n_regions,), jnp.int32), lp=jnp.zeros((n_regions,), inputs.dtype),
             test_sse=sse, epsilon=epsilon, key=key, theta=theta,
             trend=jnp.zeros((cfg.theta_trend,), inputs.dtype),
-            trend_count=jnp.zeros((), jnp.int32), regions=rs, leak=leak, also_sse=also_sse)
+            trend_count=jnp.zeros((), jnp.int32), window=window, regions=rs, leak=leak,
+            also_sse=also_sse)
 
     def choose(s: ExplorationState, available):
         """The step's region among the `available` ones [K] (learning progress, epsilon-greedy)
@@ -433,19 +439,20 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         errors = s.errors.at[r, jnp.where(active, cyc, cfg.steps)].set(e, mode="drop")
         cycles = s.cycles.at[r].add(active.astype(jnp.int32))
         latest = errors[jnp.arange(n_regions), jnp.maximum(cycles - 1, 0)]
-        theta, trend, trend_count = s.theta, s.trend, s.trend_count
-        if adaptive:
-            trained = cycles > 0
-            overall = jnp.sum(jnp.where(trained, latest, 0.0)) / jnp.maximum(
-                jnp.sum(trained), 1)
-            trend = jnp.where(active, jnp.concatenate([trend[1:], overall[None]]), trend)
-            trend_count = trend_count + active.astype(jnp.int32)
-            theta = jnp.where(active, lp_mod.adapt_window(
-                theta, lp_mod.trend_slope(trend, trend_count), cfg.theta_min, cfg.theta_max),
-                theta)
-            lp = jax.vmap(lp_mod.learning_progress, in_axes=(0, 0, None))(errors, cycles, theta)
-        else:
-            lp = s.lp.at[r].set(lp_mod.learning_progress(errors[r], cycles[r], s.theta))
+        # both windows' updates, the run's own selected: a fixed window's run computes what a
+        # program of fixed windows alone would, and the adaptive one's state stays untouched
+        adaptive = s.window[0] > 0
+        trained = cycles > 0
+        overall = jnp.sum(jnp.where(trained, latest, 0.0)) / jnp.maximum(jnp.sum(trained), 1)
+        moved = adaptive & active
+        trend = jnp.where(moved, jnp.concatenate([s.trend[1:], overall[None]]), s.trend)
+        trend_count = s.trend_count + moved.astype(jnp.int32)
+        theta = jnp.where(moved, lp_mod.adapt_window(
+            s.theta, lp_mod.trend_slope(trend, trend_count), s.window[1], s.window[2]), s.theta)
+        lp = jnp.where(adaptive,
+                       jax.vmap(lp_mod.learning_progress, in_axes=(0, 0, None))(errors, cycles,
+                                                                                 theta),
+                       s.lp.at[r].set(lp_mod.learning_progress(errors[r], cycles[r], s.theta)))
         sse = s.test_sse.at[r].set(region_test_sse(params, r, ev, inputs, targets, region,
                                                      test, s.leak))
         extra = {}
@@ -461,11 +468,12 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         new = ExplorationState(params=params, opt_state=opt_state, buffer=buffer, count=count,
                                seen=seen, errors=errors, cycles=cycles, lp=lp, test_sse=sse,
                                epsilon=s.epsilon, key=key, theta=theta, trend=trend,
-                               trend_count=trend_count, regions=rs, leak=s.leak,
+                               trend_count=trend_count, window=s.window, regions=rs,
+                               leak=s.leak,
                                also_sse=also_sse)
         record = StepRecord(region=r, lp=lp, error=latest,
                             mse=weighted_mse(sse, n_test, out_dim), n_new=n_new,
-                            n_used=jnp.sum(count), theta=theta if adaptive else None, **extra)
+                            n_used=jnp.sum(count), theta=theta, **extra)
         return new, record
 
     def adapt_regions(s: ExplorationState, model: RegionModel, inputs, targets, test,
@@ -513,13 +521,15 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         return s.replace(test_sse=sse)
 
     def run(key, inputs, targets, region, test, epsilon=None, test_rows=None, theta=None,
-            regions: RegionModel | None = None, leak=None, also: Scoring | None = None):
+            regions: RegionModel | None = None, leak=None, also: Scoring | None = None,
+            window=None):
         region = region.astype(jnp.int32)
         n_test = region_test_counts(region, test, n_regions)
         ev = eval_set(inputs, targets, region, test, test_rows)
         if also is not None and not isinstance(ev, RegionTestRows):
             raise ValueError("another scoring needs test rows by region, [n_regions, M_r]")
-        s = init(key, inputs, targets, region, test, epsilon, ev, theta, regions, leak, also)
+        s = init(key, inputs, targets, region, test, epsilon, ev, theta, regions, leak, also,
+                 window)
         initial_mse = weighted_mse(s.test_sse, n_test, out_dim)
         if also is not None:
             initial_mse = (initial_mse, also_mse(s.also_sse, also))
@@ -556,6 +566,12 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
 
     return Explorer(init=init, step=step, run=run, cfg=cfg, choose=choose, learn=learn,
                     predict=predict)
+
+
+def window_setting(cfg: ExplorationConfig) -> np.ndarray:
+    """A run's LP window setting as the program takes it: int32 [3] (1 if cfg's window adapts
+    else 0, theta_min, theta_max); the window's start is the run's theta."""
+    return np.array([cfg.theta_mode == "adaptive", cfg.theta_min, cfg.theta_max], np.int32)
 
 
 def model_io(cfg: ExplorationConfig, object_codes, actions, outcomes):
@@ -600,12 +616,13 @@ def minibatch_updates(cfg: ExplorationConfig, region) -> tuple[np.ndarray, int, 
 def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: int | None = None,
              devices=None, epsilons=None, thetas=None, region_models: RegionModel | None = None,
              leaks=None, eval_width: int | None = None, also_regions=None,
-             compile_only: bool = False):
+             compile_only: bool = False, windows=None):
     """Runs vmapped over a leading run axis of keys, regions, tests, epsilons, thetas, leaks and
     region_models (shared pool), in chunks of `chunk` runs so that a batch that would not fit on
     the device is split; one compile. epsilons: [R] exploration rates, thetas: [R] LP windows,
     leaks: [R] the local models' hidden slopes (None: the explorer's cfg.epsilon, cfg.theta,
-    cfg.activation's leak for all). region_models: each run's
+    cfg.activation's leak for all); windows: [R, 3] LP window settings (`window_setting`; None:
+    the explorer cfg's for all). region_models: each run's
     RegionModel (leaves with a leading run axis), needed by adaptive regions only.
     eval_width: the test rows' padded length (`evaluation_width` of a set of runs these are
     part of; None: these runs' own), so that calls over parts of one set share one shape.
@@ -638,6 +655,10 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
                         if leaks is None else leaks, inputs.dtype)
     if leaks.shape != (n,):
         raise ValueError(f"leaks must have shape ({n},), got {leaks.shape}")
+    windows = jnp.asarray(np.tile(window_setting(explorer.cfg), (n, 1)) if windows is None
+                          else windows, jnp.int32)
+    if windows.shape != (n, 3):
+        raise ValueError(f"windows must have shape ({n}, 3), got {windows.shape}")
     if explorer.cfg.adaptive_regions:
         if region_models is None:
             raise ValueError("adaptive regions need region_models (each run's RegionModel)")
@@ -666,15 +687,15 @@ def run_many(explorer: Explorer, keys, inputs, targets, regions, tests, chunk: i
         sl = slice(start, start + chunk)
         batch = (keys[sl], regions[sl], tests[sl], epsilons[sl], test_rows[sl], thetas[sl],
                  jax.tree.map(lambda a, sl=sl: a[sl], region_models), leaks[sl],
-                 jax.tree.map(lambda a, sl=sl: a[sl], also))
+                 jax.tree.map(lambda a, sl=sl: a[sl], also), windows[sl])
         m = batch[0].shape[0]
         # keep one shape, one compile: pad the chunk by repeating its first run
-        k, r, t, eps, rows, th, rm, lk, al = devices_mod.pad_batch(batch, chunk)
+        padded = devices_mod.pad_batch(batch, chunk)
+        k, r, t = padded[:3]
         if compile_only:  # every chunk has this one shape
-            fn.lower(k, inputs, targets, r, t, eps, rows, th, rm, lk, al).compile()
+            fn.lower(k, inputs, targets, r, t, *padded[3:]).compile()
             return None
-        outs.append(devices_mod.unpad(fn(k, inputs, targets, r, t, eps, rows, th, rm, lk, al),
-                                      m))
+        outs.append(devices_mod.unpad(fn(k, inputs, targets, r, t, *padded[3:]), m))
     out = outs[0] if len(outs) == 1 else jax.tree.map(lambda *a: jnp.concatenate(a), *outs)
     return devices_mod.gather_to_host(out)
 
@@ -704,9 +725,9 @@ def _scorings(also_regions, tests, n_regions: int, width, adaptive: bool) -> Sco
 def _sharded_run(run, mesh):
     """jit(shard_map(vmap(run))) per (explorer, mesh): repeated run_many calls reuse the compile.
     Axis 0 of keys, regions, tests, epsilons, test rows (by region too), thetas, region
-    models, leaks and other scorings is the run axis."""
+    models, leaks, other scorings and window settings is the run axis."""
     return devices_mod.jit_sharded_vmap(run, mesh,
-                                        in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, 0, 0))
+                                        in_axes=(0, None, None, 0, 0, 0, 0, 0, 0, 0, 0, 0))
 
 
 def region_model(points, clusters: ClusterParams, n_slots: int, dim: int | None = None,

@@ -9,7 +9,7 @@ import pytest
 
 from im import learning_progress as lp
 from im.config import ExplorationConfig
-from im.exploration import make_explorer
+from im.exploration import make_explorer, window_setting
 from im.synthetic import IN_DIM as IN
 from im.synthetic import OUT_DIM as OUT
 from im.synthetic import TOY_CONFIG as FIXED
@@ -47,11 +47,34 @@ def test_window_pinned_to_theta_equals_the_fixed_window(pool):
     key = jax.random.key(5)
     _, a, ia = jax.jit(make_explorer(FIXED, IN, OUT).run)(key, *pool)
     _, b, ib = jax.jit(make_explorer(pinned, IN, OUT).run)(key, *pool)
-    assert a.theta is None and np.all(np.asarray(b.theta) == 3)
+    assert np.all(np.asarray(a.theta) == 3) and np.all(np.asarray(b.theta) == 3)
     for f in ("mse", "region", "lp", "error", "n_used"):
         np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)),
                                       err_msg=f)
     assert float(ia) == float(ib)
+
+
+@pytest.mark.slow  # about 15 s: three explorations compiled
+def test_fixed_and_adaptive_windows_share_one_program_and_keep_their_results(pool):
+    """Whether the window adapts, and its bounds, are run inputs (`window_setting`): the
+    program of a fixed window given an adaptive setting runs the adaptive exploration bit for
+    bit, and given none its own fixed one, whose window never moves."""
+    from experiments.pipeline import program_config
+
+    adaptive = dataclasses.replace(FIXED, theta_mode="adaptive", theta=4, theta_min=1,
+                                   theta_max=8)
+    assert program_config(adaptive) == program_config(FIXED)
+    key = jax.random.key(5)
+    run = jax.jit(make_explorer(FIXED, IN, OUT).run)
+    _, shared, ia = run(key, *pool, theta=jnp.int32(4), window=window_setting(adaptive))
+    _, own, ib = jax.jit(make_explorer(adaptive, IN, OUT).run)(key, *pool)
+    for a, b in zip(jax.tree.leaves(shared), jax.tree.leaves(own), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert float(ia) == float(ib)
+    assert len(set(np.asarray(shared.theta).tolist())) > 1  # it moved on this problem
+    _, fixed, _ = run(key, *pool)
+    assert np.all(np.asarray(fixed.theta) == FIXED.theta)
+    assert not np.array_equal(np.asarray(fixed.lp), np.asarray(shared.lp))
 
 
 @pytest.mark.slow  # about 7 s
@@ -101,6 +124,10 @@ def test_auto_theta_experiment_in_the_paper_preset():
     assert len({configs.config_hash(v) for v in e.variants}) == len(e.variants)
     hashed = configs._hashed_fields(fixed[1].explore)
     assert not {"theta_mode", "theta_min", "theta_max", "theta_trend"} & set(hashed)
+    # fixed and adaptive windows run in one program, so the experiment is one batch
+    from experiments.pipeline import program_config
+
+    assert len({program_config(v.explore) for v in e.variants}) == 1
 
 
 @pytest.mark.slow  # about 15 s: two explorations compiled

@@ -128,8 +128,9 @@ def worker(n_devices: int, out: str):
                                                        n_regions=explorer.cfg.n_regions))
         th = jnp.full((8,), explorer.cfg.theta, jnp.int32)
         leak = jnp.zeros((8,))
+        window = jnp.tile(exploration.window_setting(explorer.cfg), (8, 1))
         raw = exploration._sharded_run(explorer.run, mesh)(k, x, y, r, t, eps, rows, th, None,
-                                                           leak, None)
+                                                           leak, None, window)
         mse = raw[1].mse
         assert mse.sharding.spec == PartitionSpec("runs") and len(mse.sharding.device_set) == 4
         assert [s.data.shape[0] for s in mse.addressable_shards] == [2, 2, 2, 2]
