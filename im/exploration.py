@@ -439,8 +439,8 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         errors = s.errors.at[r, jnp.where(active, cyc, cfg.steps)].set(e, mode="drop")
         cycles = s.cycles.at[r].add(active.astype(jnp.int32))
         latest = errors[jnp.arange(n_regions), jnp.maximum(cycles - 1, 0)]
-        # both windows' updates, the run's own selected: a fixed window's run computes what a
-        # program of fixed windows alone would, and the adaptive one's state stays untouched
+        # both windows' updates, the run's own kept: a fixed window's run computes what a
+        # program of fixed windows alone would, its window and trend left as they were
         adaptive = s.window[0] > 0
         trained = cycles > 0
         overall = jnp.sum(jnp.where(trained, latest, 0.0)) / jnp.maximum(jnp.sum(trained), 1)
