@@ -44,6 +44,14 @@ def _run(sw, preset, **kw):
     return live.run_live(sw, v, v.live, v.key_stream or "explore/live/live", scan_steps=2, **kw)
 
 
+def _run_with(scan_sweep, setting: str):
+    """The tiny scan preset's live loop with one more --set `setting`, in scan_sweep's
+    directory (its dataset, CAE and regions reused)."""
+    sw, _ = scan_sweep
+    preset = overrides.apply(configs.get_preset("tiny"), [*SCAN, setting])
+    return _run(sweep_mod.Sweep(preset, sw.dir.root, progress=False, log=None), preset)
+
+
 @slow
 def test_the_scan_loop_records_what_it_kept_and_simulated(scan_sweep):
     sw, preset = scan_sweep
@@ -157,12 +165,8 @@ def _trace_renders(monkeypatch) -> list:
 def test_the_scan_loop_renders_only_the_shared_objects(scan_sweep, monkeypatch):
     """LiveConfig.objects = 2 on the compiled loop: the renderer is traced for two objects a
     run, and every step still simulates exactly what it kept."""
-    sw, _ = scan_sweep
-    preset = overrides.apply(configs.get_preset("tiny"), [*SCAN, "live.objects=2"])
-    v = preset.experiment("live").variants[1]
     traced = _trace_renders(monkeypatch)
-    sw2 = sweep_mod.Sweep(preset, sw.dir.root, progress=False, log=None)
-    res = live.run_live(sw2, v, v.live, v.key_stream or "explore/live/live", scan_steps=2)
+    res = _run_with(scan_sweep, "live.objects=2")
     assert traced and all(s == (2,) for s in traced)
     for r in res.values():
         np.testing.assert_array_equal(np.diff(r["simulated"], axis=1, prepend=0), r["kept"])
@@ -173,12 +177,8 @@ def test_the_scan_loop_renders_only_the_shared_objects(scan_sweep, monkeypatch):
 def test_the_scan_loop_on_object_levels_renders_nothing(scan_sweep, monkeypatch):
     """LiveConfig.object_levels = 8 on the compiled loop: the step looks the codes up (no
     renderer traced), and every step still simulates exactly what it kept."""
-    sw, _ = scan_sweep
-    preset = overrides.apply(configs.get_preset("tiny"), [*SCAN, "live.object_levels=8"])
-    v = preset.experiment("live").variants[1]
     traced = _trace_renders(monkeypatch)
-    sw2 = sweep_mod.Sweep(preset, sw.dir.root, progress=False, log=None)
-    res = live.run_live(sw2, v, v.live, v.key_stream or "explore/live/live", scan_steps=2)
+    res = _run_with(scan_sweep, "live.object_levels=8")
     assert traced == []
     for r in res.values():
         np.testing.assert_array_equal(np.diff(r["simulated"], axis=1, prepend=0), r["kept"])
