@@ -217,10 +217,13 @@ def paper(entries) -> list[str]:
             # MJX_SIM_EXPORTED=1 on a GPU: the engines loaded as exported programs, not traced
             cache = kind + (", exported engines" if run.get("mjx_sim_exported") == "1" else "")
             cache += "".join(f", {o}" for o in run.get("overrides") or ())  # --set
+            speed = data.get(f"{kind}_host_probe")  # benchmarks.host_probe, before the sweep
+            speed = (f"{speed['python_s']:.3f} / {speed['compile_s']:.2f}" if speed else "-")
             rows.append(_where(run) + [commit, data.get("preset") or "?", cache]
-                        + [_num(s.get(k), ".1f", "-") for k in stages] + [wall])
+                        + [_num(s.get(k), ".1f", "-") for k in stages] + [wall, speed])
     return _table(["device", "date", "commit", "preset", "compilation cache",
-                   *(f"{k} s" for k in stages), "wall s"], rows)
+                   *(f"{k} s" for k in stages), "wall s", "host probe s (Python / compile)"],
+                  rows)
 
 
 def _compile_and_run(seconds: float, compile_s: float | None,

@@ -11,7 +11,7 @@ import subprocess
 import sys
 import time
 
-from benchmarks import render
+from benchmarks import host_probe, render
 from benchmarks.suites import MAIN, PAPER_SWEEPS, ROOT, SUITES
 from mjx_sim import files
 
@@ -159,6 +159,8 @@ def _collect_paper(run_dir: str, entry: dict) -> None:
                        k: sorted(v.items(), key=lambda kv: -kv[1])[:5]
                        for k, v in slowest.items()},
                    f"{kind}_invocations": len(cmd.get("invocations_s", [cmd["seconds"]])),
+                   # the host's speed before the sweep (benchmarks.host_probe), where probed
+                   f"{kind}_host_probe": cmd.get("host_probe"),
                    f"{kind}_dataset_stage_timings_s": timings.get("dataset_stage_timings_s")}
     if report:
         files.write_json(os.path.join(run_dir, "paper.json"), report)
@@ -190,6 +192,7 @@ def run(args) -> int:
                            + ", ".join(n for n, s in SUITES.items() if s.takes_overrides)
                            + f"; none of {', '.join(names)} runs one")
     info = probe()
+    probing = not getattr(args, "no_host_probe", False)
     size = args.size if args.size != "auto" else ("cpu" if info["platform"] == "cpu" else "gpu")
     run_dir = os.path.abspath(args.out)
     os.makedirs(run_dir, exist_ok=True)
@@ -266,10 +269,15 @@ def run(args) -> int:
                 entry["seconds"] += before["seconds"]
                 continue
             earlier = []  # past the first command to run again, nothing earlier matches
+            # the host's speed just before the command (CPU timings of other hours compare
+            # through it); not counted in the command's seconds
+            speed = host_probe.probe() if probing else None
             left = (None if args.time_limit is None
                     else args.time_limit - (time.perf_counter() - t0))
             rc, seconds = _run_command(argv, extra, log_path, 1e9 if left is None else left)
             done = {"argv": shown, "env": extra, "rc": rc, "seconds": seconds}
+            if speed is not None:
+                done["host_probe"] = speed
             if before is not None:  # stopped earlier: its invocations' seconds, oldest first
                 done["invocations_s"] = before.get("invocations_s", [before["seconds"]]) \
                     + [seconds]
@@ -282,6 +290,8 @@ def run(args) -> int:
             _write(run_dir, record)
         else:
             entry["status"] = "done"
+        if probing:
+            entry["host_probe_after"] = host_probe.probe()
         if name == "paper":
             _collect_paper(run_dir, entry)
         entry["json"] = sorted(f for f in os.listdir(run_dir) if f.endswith(".json")
@@ -319,6 +329,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--cae-from", default=None, metavar="SWEEP_DIR",
                    help="the live suite's sweeps reuse this sweep's CAE of the same images "
                         "(experiments.sweep --cae-from) instead of training one")
+    r.add_argument("--no-host-probe", action="store_true",
+                   help="skip the host speed probe (benchmarks.host_probe, about 3 s) before "
+                        "each command and after each suite")
     rep = sub.add_parser("report", help="render docs/performance.md's tables from run dirs")
     rep.add_argument("runs", nargs="*", metavar="RUN_DIR",
                      help=f"run directories (default: {render.DEFAULT_GLOB})")

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from benchmarks import render, runner, suites
+from benchmarks import host_probe, render, runner, suites
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -37,6 +37,9 @@ def fake_suites(monkeypatch):
     monkeypatch.setattr(runner, "probe", lambda: {
         "platform": "cpu", "device": "cpu", "n_devices": 1, "cpu_count": 2, "host": "h",
         "jax": "0", "python": "3"})
+    probes = iter(range(1, 1000))  # each probe a new figure, to tell them apart
+    monkeypatch.setattr(runner.host_probe, "probe",
+                        lambda: {"python_s": 0.1, "compile_s": float(next(probes))})
     return table
 
 
@@ -51,6 +54,11 @@ def test_run_records_each_suite_and_resumes(fake_suites, tmp_path, capsys):
     assert rec["suites"]["broken"]["status"] == "failed"
     assert rec["suites"]["broken"]["commands"][0]["rc"] == 3
     assert "boom" in (out / "broken.log").read_text()
+    # the host's speed probed before each command and after each suite, in that order
+    scan, broken = rec["suites"]["scan"], rec["suites"]["broken"]
+    assert [scan["commands"][0]["host_probe"]["compile_s"], scan["host_probe_after"]["compile_s"],
+            broken["commands"][0]["host_probe"]["compile_s"],
+            broken["host_probe_after"]["compile_s"]] == [1.0, 2.0, 3.0, 4.0]
     capsys.readouterr()
     # again: the suite done is not rerun, the failed one is
     assert runner.main(["run", "scan", "broken", "--out", str(out)]) == 1
@@ -133,7 +141,8 @@ def test_the_paper_suites_stage_times_add_up_over_a_resumed_sweeps_invocations(t
                     "cache_hits": 4, "cache_misses": 8, "reused": False}}}))
     entry = {"commands": [{"argv": ["rm"], "rc": 0, "seconds": 0.1},
                           {"argv": ["python", "-m", "experiments.sweep"], "rc": 0,
-                           "seconds": 230.0, "invocations_s": [160.0, 70.0]}]}
+                           "seconds": 230.0, "invocations_s": [160.0, 70.0],
+                           "host_probe": {"python_s": 0.0789, "compile_s": 0.4444}}]}
     runner._collect_paper(str(tmp_path), entry)
     paper = json.loads((tmp_path / "paper.json").read_text())
     assert paper["cold_s"] == 230.0 and paper["cold_invocations"] == 2
@@ -148,12 +157,32 @@ def test_the_paper_suites_stage_times_add_up_over_a_resumed_sweeps_invocations(t
                           "commit_dirty": True}, paper)])[2]
     assert "**230** (2 invocations)" in row and "| abcdef1+ |" in row  # tree != commit
     assert "| cold |" in row
+    assert paper["cold_host_probe"] == {"python_s": 0.0789, "compile_s": 0.4444}
+    assert row.endswith("| 0.079 / 0.44 |")  # the probe before the sweep
     exported = render.paper([({"date": "2026-12-23", "device": "gpu", "commit": "abcdef123",
                                "mjx_sim_exported": "1"}, paper)])[2]
     assert "| cold, exported engines |" in exported
     chunked = render.paper([({"date": "2026-12-23", "device": "gpu", "commit": "abcdef123",
                               "overrides": ["chunk=384"]}, paper)])[2]
     assert "| cold, chunk=384 |" in chunked
+
+
+def test_no_host_probe_leaves_the_probe_out(fake_suites, tmp_path):
+    out = tmp_path / "run"
+    assert runner.main(["run", "scan", "--out", str(out), "--no-host-probe"]) == 0
+    scan = json.loads((out / "run.json").read_text())["suites"]["scan"]
+    assert "host_probe" not in scan["commands"][0] and "host_probe_after" not in scan
+
+
+def test_the_host_probe_times_python_and_a_compile_and_a_failed_one_says_so(monkeypatch,
+                                                                             capsys):
+    speed = host_probe.probe()  # a process of its own: about 3 s
+    assert set(speed) == {"python_s", "compile_s"}
+    # a Python loop of a million iterations and a compile take some ms, not minutes
+    assert 1e-3 < speed["python_s"] < 60 and 1e-3 < speed["compile_s"] < 60
+    monkeypatch.setattr(sys, "executable", "false")
+    assert host_probe.probe() is None
+    assert "warning: host probe failed" in capsys.readouterr().err
 
 
 def test_suite_needing_devices_is_skipped_with_its_reason(fake_suites, tmp_path):
