@@ -90,6 +90,19 @@ def unpad(tree, n: int):
     return tree if batch_size(tree) == n else jax.tree.map(lambda a: a[:n], tree)
 
 
+def batched_as(tree, flag):
+    """tree with every leaf made a function of `flag` (a bool scalar computed from a batched
+    input, so batched under vmap), its values unchanged: select(c, x, x) is x whatever c, and
+    XLA folds it (lax.select, since jnp.where returns an empty array as it is, unbatched).
+
+    For a loop's initial carry: JAX's scan and while batching rules trace the loop body again
+    each time they find a carry leaf batched that was not (a fixpoint), so a carry made of
+    constants (zeros, an optimiser's moments) that the loop makes batched costs a whole extra
+    trace of the body; batched from the start, the body is batched once."""
+    return jax.tree.map(lambda x: jax.lax.select(jnp.broadcast_to(flag, jnp.shape(x)), x, x),
+                        tree)
+
+
 def sharded_vmap(fn, mesh: Mesh, in_axes: Sequence[int | None]):
     """shard_map(vmap(fn, in_axes)) over `mesh`: arguments with in_axis 0 are split over `AXIS`
     (their batch must be a multiple of `mesh.size`), those with None replicated; every output

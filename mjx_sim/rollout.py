@@ -402,14 +402,10 @@ def make_mjx_rollout(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfi
 
 
 def _per_interaction(tree, p: Plan):
-    """tree, every leaf made a function of the interaction's plan: under vmap every leaf is
-    then batched, as the scan's carry becomes after a tick anyway, so vmap batches the scan's
-    body once instead of tracing it again for each carry it finds batched on the way (a
-    fixpoint). The values are unchanged: select(c, x, x) is x, whatever c (XLA folds it);
-    lax.select, since jnp.where returns an empty array as it is, unbatched."""
-    flag = p.variant >= 0
-    return jax.tree.map(lambda x: jax.lax.select(jnp.broadcast_to(flag, jnp.shape(x)), x, x),
-                        tree)
+    """tree, every leaf made a function of the interaction's plan (`devices.batched_as`): under
+    vmap every leaf is then batched, as the scan's carry becomes after a tick anyway, so vmap
+    batches the tick loop's body once."""
+    return devices_mod.batched_as(tree, p.variant >= 0)
 
 
 def make_c_engine(variants: list[mujoco.MjModel], scene_cfg: scene.SceneConfig,

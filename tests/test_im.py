@@ -193,6 +193,42 @@ def test_vmap_over_runs_matches_single_runs(run, pool):
                                    rtol=1e-4)
 
 
+def test_vmap_batches_each_loop_body_of_a_run_once(explorer, pool, monkeypatch):
+    """The exploration state and the initial training's carry are made functions of the run's
+    key (`devices.batched_as`): vmapped over runs as `run_many` vmaps it (every run input
+    batched), each loop body of the run is batched once, not again for each carry leaf it
+    finds batched on the way (the fixpoint of JAX's scan and while batching rules). Tracing
+    only: JAX's batching of jaxprs counted per jaxpr."""
+    from collections import Counter
+
+    batching = pytest.importorskip("jax._src.interpreters.batching")
+    real, counts = batching.batch_jaxpr, Counter()
+
+    def counting(closed_jaxpr, *args, **kwargs):
+        counts[id(closed_jaxpr.jaxpr), len(closed_jaxpr.jaxpr.eqns)] += 1
+        return real(closed_jaxpr, *args, **kwargs)
+
+    monkeypatch.setattr(batching, "batch_jaxpr", counting)
+    inputs, targets, labels, tests = pool
+    runs = 3
+    region = np.tile(np.asarray(labels, np.int32), (runs, 1))
+    test = np.tile(np.asarray(tests, bool), (runs, 1))
+    rows = evaluation_rows(test, regions=region, n_regions=CFG.region_slots)
+    per_run = (jax.random.split(jax.random.key(0), runs), region, test,
+               np.full(runs, CFG.epsilon, np.float32), rows, np.full(runs, CFG.theta, np.int32),
+               np.zeros(runs, np.float32),
+               np.tile(np.array([0, CFG.theta_min, CFG.theta_max], np.int32), (runs, 1)))
+
+    def one(key, region, test, epsilon, rows, theta, leak, window):
+        return explorer.run(key, inputs, targets, region, test, epsilon, rows, theta, None,
+                            leak, None, window)
+
+    jax.eval_shape(jax.vmap(one), *per_run)
+    # the step's scan body, the initial training's loop and the minibatch loops inside them
+    bodies = {size: n for (_, size), n in counts.items() if size > 100}
+    assert bodies and set(bodies.values()) == {1}, sorted(counts.items(), key=lambda kv: -kv[0][1])
+
+
 @pytest.mark.slow  # about 20 s
 def test_epsilon_as_run_input_equals_epsilon_in_config(run, pool):
     """epsilon is traced (one compile serves every rate): passing it equals building the
