@@ -3,8 +3,8 @@ pieces of work, so that CPU timings taken at different hours can be compared.
 
 A shared host's speed drifts: the smoke sweep from an empty compilation cache took 91 s and
 133 s an hour apart on one 2-core AMD EPYC with the same commit (2026-12-25,
-docs/performance_record.md). The benchmark runner therefore probes the host before and
-after each suite and keeps the figures in run.json beside the suite's own.
+docs/performance_record.md). The benchmark runner therefore probes the host before each
+command and after each suite and keeps the figures in run.json beside the suite's own.
 
 - `python_s`: a fixed pure-Python loop (what JAX's tracing and the C engine's control law
   cost on the host), one thread.
@@ -12,7 +12,8 @@ after each suite and keeps the figures in run.json beside the suite's own.
   compilation cache off), what dominates a cold sweep on a CPU.
 
 Each is the median of `REPEATS` timings. The probe runs in a process of its own on the
-CPU backend (it would otherwise take an accelerator's memory), about 2 s in all.
+CPU backend (it would otherwise take an accelerator's memory), about 3 s with the process's
+start (2-core EPYC).
 """
 
 from __future__ import annotations

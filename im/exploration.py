@@ -335,6 +335,10 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
                              splits=jnp.zeros((), jnp.int32),
                              relabelled=jnp.zeros((), inputs.dtype),
                              split=jnp.full((), -1, jnp.int32))
+        # the initial loop's carry and the state returned made functions of the run's key:
+        # under vmap batched from the start, so each loop body is batched once
+        # (`devices.batched_as`)
+        flag = jax.random.key_data(key)[0] >= 0
         # every region's draws come from fold_in(., r), so regions 0..k-1 of a run padded with
         # empty regions (a k-region run in a program for more) draw exactly what they would
         # unpadded
@@ -367,22 +371,19 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
         # region (each copy costs seconds of compile)
         also_sse = (None if also is None else
                     jnp.zeros((also.labels.shape[0], n_regions), inputs.dtype))
-        # the carry's constants made functions of the key: under vmap the loop's body is
-        # batched once (`devices.batched_as`)
         params, opt_state, buffer, count, seen, sse, rs, also_sse = jax.lax.fori_loop(
             0, n_regions, initial_set, devices_mod.batched_as(
                 (params, opt_state, jnp.full((n_regions, cap), 0, jnp.int32),
                  jnp.zeros((n_regions,), jnp.int32), jnp.zeros(region.shape, bool),
-                 jnp.zeros((n_regions,), inputs.dtype), rs, also_sse),
-                jax.random.key_data(key)[0] >= 0))
-        return ExplorationState(
+                 jnp.zeros((n_regions,), inputs.dtype), rs, also_sse), flag))
+        return devices_mod.batched_as(ExplorationState(
             params=params, opt_state=opt_state, buffer=buffer, count=count, seen=seen,
             errors=jnp.zeros((n_regions, cfg.steps), inputs.dtype),
             cycles=jnp.zeros((n_regions,), jnp.int32), lp=jnp.zeros((n_regions,), inputs.dtype),
             test_sse=sse, epsilon=epsilon, key=key, theta=theta,
             trend=jnp.zeros((cfg.theta_trend,), inputs.dtype),
             trend_count=jnp.zeros((), jnp.int32), window=window, regions=rs, leak=leak,
-            also_sse=also_sse)
+            also_sse=also_sse), flag)
 
     def choose(s: ExplorationState, available):
         """The step's region among the `available` ones [K] (learning progress, epsilon-greedy)
@@ -533,8 +534,6 @@ def make_explorer(cfg: ExplorationConfig, in_dim: int, out_dim: int) -> Explorer
             raise ValueError("another scoring needs test rows by region, [n_regions, M_r]")
         s = init(key, inputs, targets, region, test, epsilon, ev, theta, regions, leak, also,
                  window)
-        # the state batched under vmap from the start: each scan body is then batched once
-        s = devices_mod.batched_as(s, jax.random.key_data(key)[0] >= 0)
         initial_mse = weighted_mse(s.test_sse, n_test, out_dim)
         if also is not None:
             initial_mse = (initial_mse, also_mse(s.also_sse, also))

@@ -17,6 +17,24 @@ import pytest  # noqa: E402
 from mjx_sim import dataset, rollout  # noqa: E402
 
 
+@pytest.fixture()
+def batch_jaxpr_counts(monkeypatch):
+    """A Counter of JAX's batchings of jaxprs (vmap's batching of loop bodies), keyed by
+    (jaxpr id, equation count), filled while the test traces: a loop body counted more than
+    once was traced again by the fixpoint of JAX's scan or while batching rule."""
+    from collections import Counter
+
+    batching = pytest.importorskip("jax._src.interpreters.batching")
+    real, counts = batching.batch_jaxpr, Counter()
+
+    def counting(closed_jaxpr, *args, **kwargs):
+        counts[id(closed_jaxpr.jaxpr), len(closed_jaxpr.jaxpr.eqns)] += 1
+        return real(closed_jaxpr, *args, **kwargs)
+
+    monkeypatch.setattr(batching, "batch_jaxpr", counting)
+    return counts
+
+
 @pytest.fixture(scope="session")
 def dies_on_call():
     """wrap(fn, n) -> fn that raises RuntimeError("killed") on its n-th call instead of

@@ -20,6 +20,7 @@ from im.exploration import (
     region_test_counts,
     run_many,
     weighted_mse,
+    window_setting,
 )
 from im.synthetic import IN_DIM as IN
 from im.synthetic import OUT_DIM as OUT
@@ -193,22 +194,13 @@ def test_vmap_over_runs_matches_single_runs(run, pool):
                                    rtol=1e-4)
 
 
-def test_vmap_batches_each_loop_body_of_a_run_once(explorer, pool, monkeypatch):
+def test_vmap_batches_each_loop_body_of_a_run_once(explorer, pool, batch_jaxpr_counts):
     """The exploration state and the initial training's carry are made functions of the run's
     key (`devices.batched_as`): vmapped over runs as `run_many` vmaps it (every run input
     batched), each loop body of the run is batched once, not again for each carry leaf it
     finds batched on the way (the fixpoint of JAX's scan and while batching rules). Tracing
     only: JAX's batching of jaxprs counted per jaxpr."""
-    from collections import Counter
-
-    batching = pytest.importorskip("jax._src.interpreters.batching")
-    real, counts = batching.batch_jaxpr, Counter()
-
-    def counting(closed_jaxpr, *args, **kwargs):
-        counts[id(closed_jaxpr.jaxpr), len(closed_jaxpr.jaxpr.eqns)] += 1
-        return real(closed_jaxpr, *args, **kwargs)
-
-    monkeypatch.setattr(batching, "batch_jaxpr", counting)
+    counts = batch_jaxpr_counts
     inputs, targets, labels, tests = pool
     runs = 3
     region = np.tile(np.asarray(labels, np.int32), (runs, 1))
@@ -217,7 +209,7 @@ def test_vmap_batches_each_loop_body_of_a_run_once(explorer, pool, monkeypatch):
     per_run = (jax.random.split(jax.random.key(0), runs), region, test,
                np.full(runs, CFG.epsilon, np.float32), rows, np.full(runs, CFG.theta, np.int32),
                np.zeros(runs, np.float32),
-               np.tile(np.array([0, CFG.theta_min, CFG.theta_max], np.int32), (runs, 1)))
+               np.tile(window_setting(CFG), (runs, 1)))
 
     def one(key, region, test, epsilon, rows, theta, leak, window):
         return explorer.run(key, inputs, targets, region, test, epsilon, rows, theta, None,

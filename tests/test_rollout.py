@@ -247,21 +247,12 @@ def test_collision_pairs_are_pruned(cylinder_models):
 
 
 def test_vmap_batches_each_loop_body_of_the_rollout_once(cylinder_models, make_plan, configs,
-                                                       monkeypatch):
+                                                       batch_jaxpr_counts):
     """The rollout's initial carry is made a function of the plan (`rollout._per_interaction`):
     vmap then batches the body of the tick loop once, not again for each carry it finds
     batched on the way (the fixpoint of JAX's scan batching rule). Tracing only: JAX's
     batching of jaxprs counted per jaxpr."""
-    from collections import Counter
-
-    batching = pytest.importorskip("jax._src.interpreters.batching")
-    real, counts = batching.batch_jaxpr, Counter()
-
-    def counting(closed_jaxpr, *args, **kwargs):
-        counts[id(closed_jaxpr.jaxpr), len(closed_jaxpr.jaxpr.eqns)] += 1
-        return real(closed_jaxpr, *args, **kwargs)
-
-    monkeypatch.setattr(batching, "batch_jaxpr", counting)
+    counts = batch_jaxpr_counts
     run_one = rollout.make_mjx_rollout(cylinder_models, configs.scene, configs.action)
     plan = make_plan([("cylinder", 0, SMALL_CYLINDER, 0.28, 0.0, 1),
                       ("cylinder", 1, 0.06, 0.30, 1.0, 0)])
