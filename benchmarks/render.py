@@ -27,6 +27,22 @@ PAPER_SUITE_JSON = os.path.join("results", "paper", "bench", "paper_suite.json")
 _MARK = re.compile(r"(<!-- benchmarks: ([\w-]+) -->\n)(.*?)(<!-- /benchmarks: \2 -->)", re.S)
 
 
+def c_tick(entries) -> list[str]:
+    """Per object type: CPU milliseconds an interaction of the engine's loop, of the plainly
+    written law and of the physics alone, and the two loops' Python a control tick."""
+    rows = []
+    for run, data in entries:
+        for r in data.get("rows", []):
+            rows.append(_where(run) + [
+                data.get("physics", ""), r["object"], f"{r['interactions']}", f"{r['reps']}",
+                f"{r['mean_ticks']:.0f}", f"{r['physics_ms']:.2f}", f"{r['engine_ms']:.2f}",
+                f"{r['plain_ms']:.2f}", f"{r['engine_python_us_per_tick']:.1f}",
+                f"{r['plain_python_us_per_tick']:.1f}", "yes" if r["same_results"] else "no"])
+    return _table(["device", "date", "physics", "object", "interactions", "reps", "ticks",
+                   "physics ms", "engine ms", "numpy loop ms", "engine Python us a tick",
+                   "numpy loop Python us a tick", "same results"], rows)
+
+
 class RenderError(ValueError):
     """A run directory or doc that cannot be read: one line."""
 
@@ -48,7 +64,7 @@ def suite_of(filename: str) -> str | None:
         return _VARIANT_PREFIXES[prefix]
     return {"multi_device": "multi-device", "update_cost": "update-cost",
             "determinism_det": "determinism-det", "rollout_trace": "rollout-trace",
-            "sim_batch": "sim-batch"}.get(stem, stem)
+            "sim_batch": "sim-batch", "c_tick": "c-tick"}.get(stem, stem)
 
 
 def _num(x, fmt: str, none: str = "") -> str:
@@ -415,7 +431,7 @@ RENDERERS = {"sim": sim, "live": live, "dataset": dataset, "scan": scan, "encode
              "sim-hessian": sim, "sim-batch": sim,
              "solver-profile": solver_profile, "update-cost": update_cost,
              "determinism-det": determinism, "routing": routing, "statistics": statistics,
-             "rollout-trace": rollout_trace}
+             "rollout-trace": rollout_trace, "c-tick": c_tick}
 # suites whose tables also read another suite's JSON (a sim run with --dataset-out)
 _ALSO = {"dataset": ("sim",)}
 

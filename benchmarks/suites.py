@@ -376,6 +376,11 @@ def _rollout_trace(size, run_dir, ctx):
                     "--check-results", "--out", _json(run_dir, "rollout_trace"))]
 
 
+def _c_tick(size, run_dir, ctx):
+    return [_script(os.path.join("experimental", "c_tick.py"), "--interactions",
+                    64 if size == "gpu" else 32, "--reps", 3, "--out", _json(run_dir, "c_tick"))]
+
+
 def _update_cost(size, run_dir, ctx):
     runs = [200, 1, 25] if size == "gpu" else [4, 1]
     return [_script(os.path.join("experimental", "update_cost.py"), "--runs", *runs,
@@ -435,6 +440,9 @@ SUITES = {s.name: s for s in (
           "tuning)", _update_cost, experimental=True),
     Suite("rollout-trace", "tracing and lowering each type's vmapped MJX engine with the "
           "per-interaction carry and without it, their results compared", _rollout_trace,
+          experimental=True),
+    Suite("c-tick", "the C engine's Python per control tick against the same law written with "
+          "numpy and against its physics alone, CPU seconds of one core", _c_tick,
           experimental=True),
     Suite("host-contention", "the CAE's training (and the C engine's pool start) alone and "
           "beside a busy Python thread, as beside a sweep's tracing", _host_contention,

@@ -1,10 +1,11 @@
 """The C MuJoCo engine's control loop, one interaction at a time, on threads or processes.
 
 The loop steps MuJoCo in C (`mj_step` releases the GIL) but runs its control law in Python
-every control tick: about 60 us a tick, some 15 ms of an interaction's 25-40 ms on one core
-(v3), all of it under the GIL. Threads therefore stop scaling at two or three cores; worker
-processes scale with the cores. This module imports only numpy and mujoco, so that a spawned
-worker starts in a fraction of a second. `rollout.make_c_engine` builds an engine from it.
+every control tick, under the GIL: 8-24 us a tick beside 58-122 us of physics (v3, one core
+of a 2-core EPYC; 35-48 us a tick when written with numpy norms), so threads stop scaling at
+a few cores; worker processes scale with the cores. This module imports only numpy and
+mujoco, so that a spawned worker starts in a fraction of a second. `rollout.make_c_engine`
+builds an engine from it.
 
 Workers run on every CPU the process may use (`process_cpus`), not only on those of the thread
 that starts them: a thread that loads an OpenMP runtime under OMP_PROC_BIND, OMP_PLACES or
@@ -18,6 +19,7 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import dataclasses
+import math
 import multiprocessing
 import os
 import pickle
@@ -98,36 +100,59 @@ class Control:
 
 def interaction(m: mujoco.MjModel, ctl: Control, qpos0, targets, finger_open):
     """One interaction: (final qpos, touched, [max speed, max spin], object qvel at the
-    read-out, hand speed at first contact, settle seconds)."""
+    read-out, hand speed at first contact, settle seconds).
+
+    The tick's Python is kept small, since it holds the GIL and is a quarter to a third of an
+    interaction's time: MjData's arrays are bound once (they are views of its buffers), the
+    speeds are computed on Python floats (the same bits as np.linalg.norm of a 3-vector:
+    the sum of squares in order, then the square root) and the gripper-object table is built
+    once."""
     d = mujoco.MjData(m)
     d.qpos[:] = qpos0
     d.ctrl[:] = np.concatenate([qpos0[:6], [finger_open] * 2])
     mujoco.mj_forward(m, d)
-    touched, vmax, contact_speed, still = False, np.zeros(2), np.nan, 0
+    ctrl, qvel, tcp = d.ctrl, d.qvel, d.site_xpos[ctl.tcp]
+    hand_object = _hand_object_table(m)
+    touched, contact_speed, still, tcp_before = False, np.nan, 0, None
+    max_speed = max_spin = 0.0
     finger = finger_open
-    vadr = ctl.vadr
+    vadr, substeps, close, step_close = ctl.vadr, ctl.substeps, ctl.close, ctl.step_close
+    i = -1
     for i, target in enumerate(targets):
         if touched:
-            finger = max(ctl.close, finger - ctl.step_close)
-        d.ctrl[:6] = target
-        d.ctrl[6:8] = finger
-        tcp_before = d.site_xpos[ctl.tcp].copy()
-        mujoco.mj_step(m, d, nstep=ctl.substeps)
+            finger = max(close, finger - step_close)
+        ctrl[:6] = target
+        ctrl[6] = ctrl[7] = finger
+        if not touched:
+            tcp_before = tcp.copy()
+        mujoco.mj_step(m, d, nstep=substeps)
         if not touched and d.ncon:
-            geom = d.contact.geom[: d.ncon]
-            hit = contact_pair_mask(m, geom) & (d.contact.dist[: d.ncon] < 0)
-            touched = bool(hit.any())
-            if touched:
-                contact_speed = np.linalg.norm(d.site_xpos[ctl.tcp] - tcp_before) / ctl.dt
-        v = d.qvel[vadr:vadr + 6]
-        speeds = [np.linalg.norm(v[:3]), np.linalg.norm(v[3:])]
-        vmax = np.maximum(vmax, speeds)
+            contact = d.contact
+            geom, dist = contact.geom[: d.ncon], contact.dist[: d.ncon]
+            if (hand_object[geom[:, 0], geom[:, 1]] & (dist < 0)).any():
+                touched = True
+                contact_speed = np.linalg.norm(tcp - tcp_before) / ctl.dt
+        vx, vy, vz, wx, wy, wz = qvel[vadr:vadr + 6].tolist()
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+        spin = math.sqrt(wx * wx + wy * wy + wz * wz)
+        max_speed, max_spin = nan_max(max_speed, speed), nan_max(max_spin, spin)
         if ctl.check:
-            still = still + 1 if speeds[0] < ctl.rest_speed and speeds[1] < ctl.rest_spin else 0
+            still = still + 1 if speed < ctl.rest_speed and spin < ctl.rest_spin else 0
             if i + 1 >= ctl.n_move and still >= ctl.hold_ticks:
                 break
-    return (d.qpos.copy(), touched, vmax, d.qvel[vadr:vadr + 6].copy(), contact_speed,
-            ctl.settle_s(i))
+    return (d.qpos.copy(), touched, np.array([max_speed, max_spin]),
+            qvel[vadr:vadr + 6].copy(), contact_speed, ctl.settle_s(i))
+
+
+def nan_max(a: float, b: float) -> float:
+    """np.maximum of two floats: NaN when either is NaN (so an exploded speed stays recorded)."""
+    return b if a == a and not b <= a else a
+
+
+def _hand_object_table(m: mujoco.MjModel) -> np.ndarray:
+    """[ngeom, ngeom] `contact_pair_mask` of every geom pair."""
+    is_hand, is_object = m.geom_group == 2, m.geom_bodyid == m.body("object").id
+    return np.outer(is_hand, is_object) | np.outer(is_object, is_hand)
 
 
 # a worker process's models, set once by its initializer

@@ -616,3 +616,16 @@ def test_the_scan_path_suite_times_the_sweeps_call_beside_the_bare_scan(tmp_path
     lines = render.scan([({"device": "d", "date": "2026-12-25"}, data)])
     assert "| xla, through run_many, 1 other scorings | 13.0 | 16.00 | 0.0800 |" in lines[-1]
     assert render.suite_of("scan_path_1.json") == "scan-path"
+
+
+def test_the_c_tick_table_shows_each_loops_milliseconds_and_python_a_tick():
+    row = {"object": "cup", "interactions": 32, "reps": 3, "mean_ticks": 171.4,
+           "physics_ms": 18.2, "engine_ms": 22.26, "plain_ms": 25.83,
+           "engine_python_us_per_tick": 23.7, "plain_python_us_per_tick": 44.63,
+           "same_results": True}
+    run = {"device": "d", "date": "2026-12-25"}
+    text = "\n".join(render.c_tick([(run, {"physics": "v3", "rows": [row]})]))
+    assert ("| d | 2026-12-25 | v3 | cup | 32 | 3 | 171 | 18.20 | 22.26 | 25.83 | 23.7 | 44.6 "
+            "| yes |") in text
+    assert render.suite_of("c_tick.json") == "c-tick"
+    assert "c-tick" in suites.SUITES and suites.SUITES["c-tick"].experimental

@@ -263,7 +263,7 @@ def test_recalibration_pools_exactly(trainer, state, images):
 def test_recalibration_compiles_only_its_chunk_statistics(images):
     """The chunks' statistics are pooled on the host: eagerly on a device, every BatchNorm
     layer's shape compiled six small programs (42 at the paper's width)."""
-    from experiments.sweep import CompileClock
+    from experiments.compile_clock import CompileClock
 
     cfg = dataclasses.replace(CFG, channels=(5, 3))  # layer shapes no other test compiles
     trainer = cae.make_cae_trainer(cfg)
@@ -335,7 +335,7 @@ def test_save_restore_gives_identical_codes(state, images, tmp_path):
     codes = np.asarray(cae.encode(state, images))
     # the restored arrays are uncommitted, as the trained ones: the compiled encoder serves
     # both (committed arguments, as orbax restores them, would compile it again)
-    from experiments.sweep import CompileClock
+    from experiments.compile_clock import CompileClock
 
     mark = CompileClock.mark()
     np.testing.assert_array_equal(codes, np.asarray(cae.encode(restored, images)))

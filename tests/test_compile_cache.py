@@ -12,7 +12,7 @@ PROGRAM = """
 import sys
 import jax, jax.numpy as jnp
 from jax import monitoring
-from experiments.sweep import CompileClock
+from experiments.compile_clock import CompileClock
 from mjx_sim import compile_cache
 hits = []
 monitoring.register_event_listener(

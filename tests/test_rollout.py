@@ -299,3 +299,43 @@ def test_mjx_matches_c(mjx_cylinder_engine, c_engines, make_plan, configs):
     lo, hi = -(half_h - r), np.hypot(r, half_h) - half_h
     for out in (out_m, out_c):
         assert np.all(out[4:, 2] > lo - 1e-3) and np.all(out[4:, 2] < hi + 1e-3)
+
+
+@pytest.mark.parametrize("physics", ["v3", pytest.param("v1", marks=pytest.mark.slow)])
+def test_c_engine_loop_equals_the_plain_control_law(physics):
+    """The engine's tick loop (Python floats, arrays bound once) gives what the plainly written
+    law gives (`c_tick.plain_interaction`, the C engine's benchmark's yardstick), bit for bit,
+    for lifts, pushes and misses of every type, with the rest-checked read-out (v3) and
+    without (v1)."""
+    from benchmarks.experimental.c_tick import plain_interaction
+    from mjx_sim import c_engine
+    from mjx_sim import physics as physics_mod
+
+    p = physics_mod.get(physics)
+    cfg = dataset.StageConfigs(scene=p.scene, action=p.action, rollout=p.rollout)
+    checked = 0
+    for t, value in (("cup", 0.6), ("cylinder", SMALL_CYLINDER), ("sphere", 0.05)):
+        m = dataset.object_models(cfg, t, np.array([value]))[0]
+        ctl = rollout.control(m, cfg.scene, cfg.action, cfg.rollout)
+        # open onto the near side, closed, half open: lifts, pushes and misses
+        r_path, phi, gripper = np.array([0.26, 0.31, 0.285]), PHIS[[0, 3, 6]], np.array([2, 0, 1])
+        plan = jax.tree.map(np.asarray, rollout.plan_batch(
+            rollout.row_planner(cfg.scene, cfg.action), cfg.scene.objects, t, np.array([value]),
+            np.zeros(3, int), np.zeros((3, 3)), r_path, phi, gripper))
+        for i in range(3):
+            args = (m, ctl, plan.qpos0[i].astype(np.float64),
+                    plan.arm_targets[i].astype(np.float64), float(plan.finger_open[i]))
+            fast, plain = c_engine.interaction(*args), plain_interaction(*args)
+            for a, b in zip(fast, plain, strict=True):
+                np.testing.assert_array_equal(a, b)
+            checked += fast[1]
+    assert checked >= 3  # the hand touched the object in some of them
+
+
+def test_nan_max_is_numpy_maximum():
+    from mjx_sim import c_engine
+
+    values = [0.0, 1.5, -2.0, np.nan, np.inf]
+    for a in values:
+        for b in values:
+            np.testing.assert_array_equal(c_engine.nan_max(a, b), np.maximum(a, b))

@@ -15,6 +15,7 @@ import pytest
 
 from experiments import configs, overrides
 from experiments import sweep as sweep_mod
+from experiments.compile_clock import CompileClock
 from experiments.store import SweepDir, read_npz
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -83,62 +84,17 @@ def test_sweep_writes_every_output(tiny_sweep):
     assert set(stats["region_mean"]) == set(main) and "What the regions alone explain" in report
 
 
-def test_compile_clock_counts_programs_and_host_arrays_put_on_the_device_compile_none(
-        tiny_sweep):
-    """Each stage records the programs XLA compiled and the slowest by name; a host array
-    through jax.device_put compiles none, through jnp.asarray one per shape (why the pipeline
-    puts its arrays)."""
-    import jax
-    import jax.numpy as jnp
-
+def test_stage_timings_count_programs_and_compile_phases(tiny_sweep):
+    """Each stage records the programs XLA compiled, the slowest by name, its compile phases
+    (adding up to its compile seconds) and its compilation-cache hits and misses."""
     timings = json.loads((tiny_sweep[0] / "timings.json").read_text())
     computed = [t for t in timings["stages"].values() if not t["reused"] and t["programs"]]
     assert computed and all(isinstance(t["programs"], int) for t in timings["stages"].values())
     assert any(name == "run" for t in computed for name, _ in t["slowest_programs"])
-    clock = sweep_mod.CompileClock
-    x = np.arange(5 * 3 * 11, dtype=np.float32).reshape(5, 3, 11)  # a shape no other test uses
-
-    def triple_plus_one(a):
-        return a * 3.0 + 1.0
-
-    mark = clock.mark()
-    f = jax.jit(triple_plus_one)
-    f(x)
-    first = clock.since(mark)
-    assert first.programs == 1 and set(first.by_name) == {"triple_plus_one"}
-    assert first.seconds == pytest.approx(first.by_name["triple_plus_one"]) and first.seconds > 0
-    assert first.seconds == pytest.approx(sum(first.phases.values()))
-    assert set(first.phases) == {"trace", "lower", "compile"} and first.phases["compile"] > 0
-    # one thread's phases (trace, lower, compile) follow each other: their wall time is at most
-    # their sum
-    assert 0 < first.wall_seconds <= first.seconds + 1e-6
-    f(x)
-    jax.device_put(x)
-    assert clock.since(mark).programs == 1
-    jnp.asarray(x)
-    assert clock.since(mark).programs == 2
-    # another thread's compile counts for everyone, and `keep` picks the threads and times
-    mark = clock.mark()
-    worker = threading.Thread(target=lambda: jax.jit(triple_plus_one)(x[:2]))
-    worker.start()
-    worker.join()
-    me = threading.get_ident()
-    assert clock.since(mark).programs == 1
-    assert clock.since(mark, keep=lambda thread, at: thread == me).programs == 0
-    assert clock.since(mark, keep=lambda thread, at: thread == worker.ident).programs == 1
-    assert clock.since(mark, keep=lambda thread, at: at < 0).programs == 0
     assert all(isinstance(t["compile_wall_seconds"], float) for t in timings["stages"].values())
     for t in timings["stages"].values():  # the phases add up to the compile seconds
         assert sum(t["compile_phases_seconds"].values()) == pytest.approx(t["compile_seconds"])
         assert t["cache_hits"] >= 0 and t["cache_misses"] >= 0
-
-
-def test_covered_seconds_is_the_length_of_a_union_of_intervals():
-    covered = sweep_mod.covered_seconds
-    assert covered([]) == 0.0
-    assert covered([(0.0, 2.0), (1.0, 3.0), (5.0, 6.0)]) == pytest.approx(4.0)  # overlap once
-    assert covered([(0.0, 10.0), (2.0, 3.0), (4.0, 5.0)]) == pytest.approx(10.0)  # nested
-    assert covered([(3.0, 4.0), (0.0, 1.0)]) == pytest.approx(2.0)  # any order
 
 
 def test_rerun_reuses_every_stage(tiny_sweep):
@@ -533,7 +489,7 @@ def test_a_batch_compiled_ahead_from_stand_in_parts_then_runs_without_compiling(
     sw = sweep_mod.Sweep(preset, str(tmp_path / "s"), progress=False, log=None)
     batches = sw._pending_batches([e for e in preset.experiments if e.name in only])
     assert len(batches) == 1 and batches[0][0].twins  # routed scores main's runs
-    clock = sweep_mod.CompileClock
+    clock = CompileClock
     mark = clock.mark()
     sw._compile_batch(batches[0])
     assert clock.since(mark).by_name.get("run", 0) > 0
@@ -583,7 +539,7 @@ def test_region_fits_compiled_ahead_once_each_then_fitted_without_compiling(
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     monkeypatch.setattr(sw, "_compile_batch", lambda pending: None)
     monkeypatch.setattr(sw, "_explore_batch", lambda pending, parts=None, timed=True: [])
-    clock, me = sweep_mod.CompileClock, threading.get_ident()
+    clock, me = CompileClock, threading.get_ident()
     mark = clock.mark()
     with sw._explorations_beside(list(experiments)):
         pass
