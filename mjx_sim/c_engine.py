@@ -105,14 +105,14 @@ def interaction(m: mujoco.MjModel, ctl: Control, qpos0, targets, finger_open):
     The tick's Python is kept small, since it holds the GIL and is a quarter to a third of an
     interaction's time: MjData's arrays are bound once (they are views of its buffers), the
     speeds are computed on Python floats (the same bits as np.linalg.norm of a 3-vector:
-    the sum of squares in order, then the square root) and the gripper-object table is built
-    once."""
+    the sum of squares in order, then the square root), and the contacts are looked up in the
+    set of gripper-object geom pairs, built once."""
     d = mujoco.MjData(m)
     d.qpos[:] = qpos0
     d.ctrl[:] = np.concatenate([qpos0[:6], [finger_open] * 2])
     mujoco.mj_forward(m, d)
     ctrl, qvel, tcp = d.ctrl, d.qvel, d.site_xpos[ctl.tcp]
-    hand_object = _hand_object_table(m)
+    hand_object = _hand_object_pairs(m)
     touched, contact_speed, still, tcp_before = False, np.nan, 0, None
     max_speed = max_spin = 0.0
     finger = finger_open
@@ -127,9 +127,9 @@ def interaction(m: mujoco.MjModel, ctl: Control, qpos0, targets, finger_open):
             tcp_before = tcp.copy()
         mujoco.mj_step(m, d, nstep=substeps)
         if not touched and d.ncon:
-            contact = d.contact
-            geom, dist = contact.geom[: d.ncon], contact.dist[: d.ncon]
-            if (hand_object[geom[:, 0], geom[:, 1]] & (dist < 0)).any():
+            n, contact = d.ncon, d.contact
+            if any(dist < 0 and (g1, g2) in hand_object for (g1, g2), dist in
+                   zip(contact.geom[:n].tolist(), contact.dist[:n].tolist(), strict=True)):
                 touched = True
                 contact_speed = np.linalg.norm(tcp - tcp_before) / ctl.dt
         vx, vy, vz, wx, wy, wz = qvel[vadr:vadr + 6].tolist()
@@ -149,10 +149,11 @@ def nan_max(a: float, b: float) -> float:
     return b if a == a and not b <= a else a
 
 
-def _hand_object_table(m: mujoco.MjModel) -> np.ndarray:
-    """[ngeom, ngeom] `contact_pair_mask` of every geom pair."""
-    is_hand, is_object = m.geom_group == 2, m.geom_bodyid == m.body("object").id
-    return np.outer(is_hand, is_object) | np.outer(is_object, is_hand)
+def _hand_object_pairs(m: mujoco.MjModel) -> set[tuple[int, int]]:
+    """The (geom1, geom2) pairs that `contact_pair_mask` selects, both orders."""
+    hand = np.flatnonzero(m.geom_group == 2).tolist()
+    obj = np.flatnonzero(m.geom_bodyid == m.body("object").id).tolist()
+    return {p for h in hand for o in obj for p in ((h, o), (o, h))}
 
 
 # a worker process's models, set once by its initializer
