@@ -1,11 +1,11 @@
 """The C MuJoCo engine's control loop, one interaction at a time, on threads or processes.
 
 The loop steps MuJoCo in C (`mj_step` releases the GIL) but runs its control law in Python
-every control tick, under the GIL: 8-24 us a tick beside 58-122 us of physics (v3, one core
-of a 2-core EPYC; 35-48 us a tick when written with numpy norms), so threads stop scaling at
-a few cores; worker processes scale with the cores. This module imports only numpy and
-mujoco, so that a spawned worker starts in a fraction of a second. `rollout.make_c_engine`
-builds an engine from it.
+every control tick, under the GIL: 6-19 us a tick beside 53-108 us of physics (v3, one core
+of a 2-core EPYC; 30-43 us written plainly with numpy, `benchmarks/experimental/c_tick.py`),
+so threads stop scaling at a few cores; worker processes scale with the cores. This module
+imports only numpy and mujoco, so that a spawned worker starts in a fraction of a second.
+`rollout.make_c_engine` builds an engine from it.
 
 Workers run on every CPU the process may use (`process_cpus`), not only on those of the thread
 that starts them: a thread that loads an OpenMP runtime under OMP_PROC_BIND, OMP_PLACES or
