@@ -122,3 +122,10 @@ def program_name(fun_name) -> str:
 
 
 SLOWEST = 5  # programs named in a stage's timings, by compile seconds
+
+
+def working_in(window, thread: int, at: float) -> bool:
+    """Whether a window of work (thread, stage, start, end or None while open) had `thread`
+    working in it at time `at`: a `CompileClock.since` keep, for the compiles of the threads
+    that worked for a stage beside the others."""
+    return window[0] == thread and window[2] <= at and (window[3] is None or at <= window[3])

@@ -133,3 +133,30 @@ class SweepDir:
         rec = self._record(name)
         if os.path.exists(rec):
             os.unlink(rec)
+
+
+# an experiment's results, {method: {field: array}}, as one flat npz and back
+def flatten(res: dict) -> dict:
+    return {f"{m}__{k}": v for m, r in res.items() for k, v in r.items()}
+
+
+def unflatten(arrays: dict) -> dict:
+    out: dict = {}
+    for k, v in arrays.items():
+        m, field = k.split("__", 1)
+        out.setdefault(m, {})[field] = v
+    return out
+
+
+def check_finite(res: dict, experiment: str, variant: str, seed: int, log) -> list:
+    """Runs whose MSE curve holds NaN/inf: reported (id, seed) and returned; the statistics
+    leave them out."""
+    bad = []
+    for m, r in res.items():
+        for run in np.flatnonzero(~np.isfinite(r["mse"]).all(axis=1)):
+            bad.append({"method": m, "run": int(run), "seed": seed})
+    if bad:
+        log(f"WARNING {experiment}/{variant}: {len(bad)} runs diverged (NaN/inf MSE), left out "
+            f"of the statistics: " + ", ".join(f"{b['method']} run {b['run']}" for b in bad[:10])
+            + f" (seed {seed})")
+    return bad

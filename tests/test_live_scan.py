@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from experiments import configs, live, live_scan, overrides
+from experiments import configs, live, live_scan, overrides, store
 from experiments import sweep as sweep_mod
 
 # the tests of the scan itself: about 5 min on 2 cores, one scan compiled, MJX on the CPU
@@ -57,8 +57,8 @@ def test_the_scan_loop_records_what_it_kept_and_simulated(scan_sweep):
     sw, preset = scan_sweep
     v = preset.experiment("live").variants[1]
     assert live.resolve_loop(v.live) == "scan"
-    res = sweep_mod.unflatten(sweep_mod.read_npz(sw.dir.path("experiments/live/live.npz")))
-    pool = sweep_mod.unflatten(sweep_mod.read_npz(sw.dir.path("experiments/live/pool.npz")))
+    res = store.unflatten(sweep_mod.read_npz(sw.dir.path("experiments/live/live.npz")))
+    pool = store.unflatten(sweep_mod.read_npz(sw.dir.path("experiments/live/pool.npz")))
     k, rounds = v.explore.k, v.live.rounds
     assert list(res) == list(v.methods)
     for m, r in res.items():
@@ -85,7 +85,7 @@ def test_the_scan_loop_is_deterministic_and_resumes_bit_identical(scan_sweep, tm
     """The same seed gives the same runs; a loop killed in its second scan resumes from the
     checkpoint saved after the first and ends as the uninterrupted one."""
     sw, preset = scan_sweep
-    stored = sweep_mod.unflatten(sweep_mod.read_npz(sw.dir.path("experiments/live/live.npz")))
+    stored = store.unflatten(sweep_mod.read_npz(sw.dir.path("experiments/live/live.npz")))
     again = _run(sw, preset)
     for m in stored:
         for f in stored[m]:
@@ -193,7 +193,7 @@ def test_skipping_the_runs_no_longer_short_changes_no_result(scan_sweep, monkeyp
     import jax
 
     sw, preset = scan_sweep
-    stored = sweep_mod.unflatten(sweep_mod.read_npz(sw.dir.path("experiments/live/live.npz")))
+    stored = store.unflatten(sweep_mod.read_npz(sw.dir.path("experiments/live/live.npz")))
     monkeypatch.setattr(live_scan, "map_short_runs",
                         lambda fn, xs, short, b: jax.lax.map(fn, xs, batch_size=b))
     every = _run(sw, preset)

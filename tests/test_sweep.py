@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from experiments import configs, overrides
+from experiments import configs, explore_batches, overrides, store
 from experiments import sweep as sweep_mod
 from experiments.compile_clock import CompileClock
 from experiments.store import SweepDir, read_npz
@@ -68,7 +68,7 @@ def test_sweep_writes_every_output(tiny_sweep):
     assert list(main) == ["latent", "object", "action", "outcome", "random"]
     for m, row in main.items():
         assert row["n"] == 2 and np.isfinite(row["mean"]), m
-    res = sweep_mod.unflatten(read_npz(out / "experiments/main/main.npz"))
+    res = store.unflatten(read_npz(out / "experiments/main/main.npz"))
     assert res["latent"]["mse"].shape == (2, 4)
     assert res["latent"]["lp"].shape == (2, 4, 3)
     # where its batch's time went: the compiled calls (device work) and the chunks' saving
@@ -328,7 +328,7 @@ def test_on_an_accelerator_two_explorations_run_at_once_to_the_same_results(
             # the batches go to the workers as their regions are ready, so a worker done with
             # the first may take the second (the overlap itself: the test below)
             assert not any(calls) and threading.get_ident() not in threads
-            assert 1 <= len(threads) <= sweep_mod.EXPLORE_THREADS
+            assert 1 <= len(threads) <= explore_batches.EXPLORE_THREADS
         else:
             assert all(calls) and threads == {threading.get_ident()}
         for e, v in pool:
@@ -467,7 +467,7 @@ def test_explorations_beside_hand_over_their_errors_and_stop_with_the_loop(
 
     monkeypatch.setattr(sw, "_explore_batch", slow)
     # one worker busy, so that epsilon's batch waits in the queue when the loop fails
-    monkeypatch.setattr(sweep_mod, "EXPLORE_THREADS", 1)
+    monkeypatch.setattr(explore_batches, "EXPLORE_THREADS", 1)
     with pytest.raises(KeyError, match="the loop failed"):
         with sw._explorations_beside(experiments):
             assert started.wait(60)
@@ -568,12 +568,12 @@ def test_batches_of_one_program_share_their_compile_ahead(tmp_path):
 
     def shapes(**explore):
         variant = dataclasses.replace(v, explore=dataclasses.replace(v.explore, **explore))
-        return sw._program_shapes([sweep_mod._Pending(main, variant, "k")])
+        return sw._program_shapes([explore_batches.Pending(main, variant, "k")])
 
     assert shapes() == shapes(model="inverse") == shapes(epsilon=0.9)
     assert shapes() != shapes(hidden=v.explore.hidden + 1)
     more = dataclasses.replace(v, n_runs=v.n_runs + 1)
-    assert sw._program_shapes([sweep_mod._Pending(main, more, "k")]) != shapes()
+    assert sw._program_shapes([explore_batches.Pending(main, more, "k")]) != shapes()
 
 
 def test_a_failed_compile_ahead_leaves_the_batch_to_compile_itself(tiny_sweep, tmp_path,
@@ -711,8 +711,8 @@ def test_live_exploration_records(tiny_sweep):
     preset = configs.get_preset("tiny")
     v = preset.experiment("live").variants[1]
     k, rounds = v.explore.k, v.live.rounds
-    live = sweep_mod.unflatten(read_npz(out / "experiments/live/live.npz"))
-    pool = sweep_mod.unflatten(read_npz(out / "experiments/live/pool.npz"))
+    live = store.unflatten(read_npz(out / "experiments/live/live.npz"))
+    pool = store.unflatten(read_npz(out / "experiments/live/pool.npz"))
     assert list(live) == list(v.methods)
     for m, r in live.items():
         kept, sim = r["kept"], r["simulated"]
@@ -1008,7 +1008,7 @@ def test_bad_dataset_file_is_refused(tiny_sweep, tmp_path, kind, capsys):
 def test_diverged_runs_are_reported_and_left_out():
     res = {"latent": {"mse": np.array([[0.2, 0.1], [0.3, np.nan], [0.2, 0.15]])}}
     lines = []
-    bad = sweep_mod.check_finite(res, "main", "main", 5, lines.append)
+    bad = store.check_finite(res, "main", "main", 5, lines.append)
     assert bad == [{"method": "latent", "run": 1, "seed": 5}]
     assert "latent run 1" in lines[0] and "seed 5" in lines[0]
     from experiments import analysis
@@ -1195,7 +1195,7 @@ def test_experiments_sharing_a_program_explore_as_one_batch_with_their_own_resul
     for v, res in zip(experiment.variants, alone, strict=True):
         record = sw.dir.done(f"experiments/epsilon/{v.name}", sw.variant_key(v))
         assert {"main/main", "routed/main", "live/pool"} <= set(record["batched_with"])
-        stored = sweep_mod.unflatten(read_npz(out / f"experiments/epsilon/{v.name}.npz"))
+        stored = store.unflatten(read_npz(out / f"experiments/epsilon/{v.name}.npz"))
         assert set(stored) == set(res)
         for m in res:
             for f, value in res[m].items():
@@ -1213,13 +1213,13 @@ def test_the_routed_comparison_is_main_s_runs_scored_its_way_not_run_again(tiny_
     sw = sweep_mod.Sweep(preset, str(out), progress=False, log=None)
     main_e, routed_e = preset.experiment("main"), preset.experiment("routed")
     v_main, v_routed = main_e.variants[0], routed_e.variants[0]
-    assert sweep_mod._scores_runs_of(routed_e, v_routed, main_e, v_main)
-    assert not sweep_mod._scores_runs_of(main_e, v_main, main_e, v_main)
+    assert explore_batches.scores_runs_of(routed_e, v_routed, main_e, v_main)
+    assert not explore_batches.scores_runs_of(main_e, v_main, main_e, v_main)
     eps = preset.experiment("epsilon")
-    assert not any(sweep_mod._scores_runs_of(eps, v, main_e, v_main) for v in eps.variants)
-    assert sweep_mod._most_twins(preset.experiments) == 1
-    assert sweep_mod._most_twins(configs.get_preset("paper").experiments) == 1
-    assert sweep_mod._most_twins((main_e, eps)) == 0
+    assert not any(explore_batches.scores_runs_of(eps, v, main_e, v_main) for v in eps.variants)
+    assert explore_batches.most_twins(preset.experiments) == 1
+    assert explore_batches.most_twins(configs.get_preset("paper").experiments) == 1
+    assert explore_batches.most_twins((main_e, eps)) == 0
     record = sw.dir.done("experiments/routed/main", sw.variant_key(v_routed))
     assert record["scored_from_runs_of"] == "experiments/main/main"
     assert "the runs of main/main, scored its way" in (out / "report.md").read_text()
@@ -1227,7 +1227,7 @@ def test_the_routed_comparison_is_main_s_runs_scored_its_way_not_run_again(tiny_
                                 v_routed.key_stream)
     alone = pipeline.explore_parts([part], sw.pool(), pipeline.RunKeys(preset.seed),
                                    preset.chunk)[0]
-    stored = sweep_mod.unflatten(read_npz(out / "experiments/routed/main.npz"))
+    stored = store.unflatten(read_npz(out / "experiments/routed/main.npz"))
     for m in alone:
         for f, value in alone[m].items():
             np.testing.assert_array_equal(stored[m][f], value, err_msg=f"{m}:{f}")
@@ -1263,8 +1263,8 @@ def test_routed_comparison_repeats_main_runs_and_scores_them_by_routed_regions(t
     """Only the test rows are routed, and exploration never samples them: with main's key
     stream the routed variant makes the same choices; the test rows' labels differ."""
     out, summary = tiny_sweep
-    main = sweep_mod.unflatten(read_npz(out / "experiments/main/main.npz"))
-    routed = sweep_mod.unflatten(read_npz(out / "experiments/routed/main.npz"))
+    main = store.unflatten(read_npz(out / "experiments/main/main.npz"))
+    routed = store.unflatten(read_npz(out / "experiments/routed/main.npz"))
     for m in main:
         for field in ("region", "lp", "error", "n_used"):
             np.testing.assert_array_equal(routed[m][field], main[m][field], err_msg=m)
@@ -1505,7 +1505,7 @@ def test_physics_study_with_runs_leaves_the_sweeps_results_alone(tiny_sweep, tmp
     assert not (out / "physics" / "physics_study.json").exists()
     table = read_json(out / "physics" / "runs1" / "physics_study.json")
     assert table["runs_per_method"] == 1 and [r["physics"] for r in table["rows"]] == ["v3"]
-    res = sweep_mod.unflatten(read_npz(out / "physics" / "runs1" / "v3" / "experiments" /
+    res = store.unflatten(read_npz(out / "physics" / "runs1" / "v3" / "experiments" /
                                        "main" / "main.npz"))
     assert res["latent"]["mse"].shape[0] == 1
     from experiments import physics_table
