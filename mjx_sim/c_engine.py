@@ -102,11 +102,11 @@ def interaction(m: mujoco.MjModel, ctl: Control, qpos0, targets, finger_open):
     """One interaction: (final qpos, touched, [max speed, max spin], object qvel at the
     read-out, hand speed at first contact, settle seconds).
 
-    The tick's Python is kept small, since it holds the GIL and is a quarter to a third of an
-    interaction's time: MjData's arrays are bound once (they are views of its buffers), the
-    speeds are computed on Python floats (the same bits as np.linalg.norm of a 3-vector:
-    the sum of squares in order, then the square root), and the contacts are looked up in the
-    set of gripper-object geom pairs, built once."""
+    The tick's Python is kept small, since it holds the GIL (module docstring): MjData's
+    arrays are bound once (they are views of its buffers), the speeds are computed on Python
+    floats (the same bits as np.linalg.norm of a 3-vector: the sum of squares in order, then
+    the square root), and the contacts are looked up in the set of gripper-object geom pairs,
+    built once."""
     d = mujoco.MjData(m)
     d.qpos[:] = qpos0
     d.ctrl[:] = np.concatenate([qpos0[:6], [finger_open] * 2])
@@ -150,10 +150,10 @@ def nan_max(a: float, b: float) -> float:
 
 
 def _hand_object_pairs(m: mujoco.MjModel) -> set[tuple[int, int]]:
-    """The (geom1, geom2) pairs that `contact_pair_mask` selects, both orders."""
-    hand = np.flatnonzero(m.geom_group == 2).tolist()
-    obj = np.flatnonzero(m.geom_bodyid == m.body("object").id).tolist()
-    return {p for h in hand for o in obj for p in ((h, o), (o, h))}
+    """The (geom1, geom2) pairs, of every pair of the model's geoms, that `contact_pair_mask`
+    selects."""
+    pairs = np.indices((m.ngeom, m.ngeom)).reshape(2, -1).T
+    return set(map(tuple, pairs[contact_pair_mask(m, pairs)].tolist()))
 
 
 # a worker process's models, set once by its initializer
